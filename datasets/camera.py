@@ -1,0 +1,151 @@
+"""The pinhole camera with radial-tangential distortion of EuRoC's sensor.yaml.
+
+Conventions (written once, used throughout):
+- camera frame ``c``: x right, y down, z forward (optical axis);
+- pixel coordinates ``(u, v)``: the centre of the top-left pixel is (0, 0)
+  (OpenCV's convention, which EuRoC's calibration uses);
+- normalised coordinates ``(x, y) = (X/Z, Y/Z)``; "distorted" ones are what the lens
+  makes of them, and the intrinsics map those to pixels.
+
+The distortion is OpenCV's (Brown-Conrady) model with coefficients
+``k1, k2, p1, p2[, k3]``::
+
+    r2 = x^2 + y^2,  radial = 1 + k1 r2 + k2 r2^2 + k3 r2^3
+    xd = x radial + 2 p1 x y + p2 (r2 + 2 x^2)
+    yd = y radial + p1 (r2 + 2 y^2) + 2 p2 x y
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from datasets.errors import ConfigError
+from datasets.yamlio import get_float, get_transform, get_vector, read_yaml, require
+
+
+@dataclass(frozen=True)
+class PinholeRadtan:
+    """Intrinsics ``fx, fy, cx, cy``, distortion ``(k1, k2, p1, p2, k3)`` and image size."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+    distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+
+    @property
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    @property
+    def has_distortion(self) -> bool:
+        return any(c != 0.0 for c in self.distortion)
+
+    # -- distortion in normalised coordinates -------------------------------------------
+    def distort(self, xy: np.ndarray) -> np.ndarray:
+        """Undistorted normalised (N, 2) -> distorted normalised (N, 2)."""
+        k1, k2, p1, p2, k3 = self.distortion
+        x, y = xy[..., 0], xy[..., 1]
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+        return np.stack([xd, yd], axis=-1)
+
+    def distort_jacobian(self, xy: np.ndarray) -> np.ndarray:
+        """d(distorted)/d(undistorted), shape (N, 2, 2)."""
+        k1, k2, p1, p2, k3 = self.distortion
+        x, y = xy[..., 0], xy[..., 1]
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        dradial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)  # d radial / d r2
+        J = np.empty((*x.shape, 2, 2))
+        J[..., 0, 0] = radial + 2.0 * x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x
+        J[..., 0, 1] = 2.0 * x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y
+        J[..., 1, 0] = 2.0 * x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y
+        J[..., 1, 1] = radial + 2.0 * y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x
+        return J
+
+    def undistort(self, xyd: np.ndarray, iterations: int = 20, tol: float = 1e-12) -> np.ndarray:
+        """Distorted normalised -> undistorted normalised, by Newton's method.
+
+        Starts from the distorted point and converges quadratically inside the
+        calibrated field of view (EuRoC's corners converge in < 8 steps).
+        """
+        xyd = np.asarray(xyd, dtype=np.float64)
+        xy = xyd.copy()
+        for _ in range(iterations):
+            r = self.distort(xy) - xyd
+            J = self.distort_jacobian(xy)
+            step = np.linalg.solve(J, r[..., None])[..., 0]
+            xy -= step
+            if np.max(np.abs(step), initial=0.0) < tol:
+                break
+        return xy
+
+    # -- pixels ------------------------------------------------------------------------
+    def normalized_to_pixels(self, xyd: np.ndarray) -> np.ndarray:
+        return np.stack([self.fx * xyd[..., 0] + self.cx, self.fy * xyd[..., 1] + self.cy], axis=-1)
+
+    def pixels_to_normalized(self, uv: np.ndarray) -> np.ndarray:
+        uv = np.asarray(uv, dtype=np.float64)
+        return np.stack([(uv[..., 0] - self.cx) / self.fx, (uv[..., 1] - self.cy) / self.fy], axis=-1)
+
+    def project(self, points_c: np.ndarray) -> np.ndarray:
+        """3D points in the camera frame (N, 3), z > 0 -> distorted pixels (N, 2)."""
+        p = np.asarray(points_c, dtype=np.float64)
+        xy = p[..., :2] / p[..., 2:3]
+        return self.normalized_to_pixels(self.distort(xy))
+
+    def unproject(self, uv: np.ndarray) -> np.ndarray:
+        """Distorted pixels (N, 2) -> rays (x, y, 1) in the camera frame (N, 3)."""
+        xy = self.undistort(self.pixels_to_normalized(uv))
+        return np.concatenate([xy, np.ones((*xy.shape[:-1], 1))], axis=-1)
+
+    def in_image(self, uv: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        u, v = uv[..., 0], uv[..., 1]
+        return (
+            (u >= -0.5 + margin)
+            & (v >= -0.5 + margin)
+            & (u <= self.width - 0.5 - margin)
+            & (v <= self.height - 0.5 - margin)
+        )
+
+
+@dataclass(frozen=True)
+class CameraSensor:
+    """cam0/sensor.yaml: the camera model, its nominal rate and ``T_BS`` (body <- camera)."""
+
+    model: PinholeRadtan
+    rate_hz: float
+    bTc: np.ndarray = field(repr=False)
+    path: Path | None = None
+
+
+def read_camera_yaml(path: str | Path) -> CameraSensor:
+    path = Path(path)
+    doc = read_yaml(path)
+    model_name = str(doc.get("camera_model", "pinhole"))
+    if model_name != "pinhole":
+        raise ConfigError(path, f"camera_model '{model_name}' is not supported (only 'pinhole')")
+    dist_model = str(doc.get("distortion_model", "radial-tangential"))
+    if dist_model not in ("radial-tangential", "radtan", "plumb_bob"):
+        raise ConfigError(path, f"distortion_model '{dist_model}' is not supported (only radial-tangential)")
+    fx, fy, cx, cy = get_vector(doc, "intrinsics", path, (4,))
+    if fx <= 0 or fy <= 0:
+        raise ConfigError(path, "'intrinsics' focal lengths must be positive")
+    res = get_vector(doc, "resolution", path, (2,))
+    if np.any(res <= 0) or np.any(res != np.round(res)):
+        raise ConfigError(path, f"'resolution' must be two positive integers, got {list(res)}")
+    d = get_vector(doc, "distortion_coefficients", path, (4, 5)) if "distortion_coefficients" in doc else np.zeros(4)
+    d5 = tuple(float(x) for x in np.concatenate([d, np.zeros(5 - d.size)]))
+    rate = get_float(doc, "rate_hz", path, positive=True)
+    bTc = get_transform(doc, "T_BS", path)
+    require(doc, "T_BS", path)
+    model = PinholeRadtan(float(fx), float(fy), float(cx), float(cy), int(res[0]), int(res[1]), d5)  # type: ignore[arg-type]
+    return CameraSensor(model, rate, bTc, path)

@@ -1,0 +1,275 @@
+"""Reading EuRoC ASL folders (``<sequence>/mav0/<sensor>/data.csv`` + ``sensor.yaml``).
+
+Accepted paths: the sequence root (``MH_01_easy/``), its ``mav0/``, or any path
+inside it. Timestamps are int64 nanoseconds throughout. Images are loaded lazily,
+one frame at a time; the frames listed in ``cam0/data.csv`` but absent from
+``cam0/data/`` are counted (``CameraStream.missing``), never hidden.
+
+Frames: the EuRoC world frame ``R`` (gravity along -z) is our ``world``; the body
+frame ``B`` is the IMU's (``imu0`` has ``T_BS`` = identity); ``cam0``'s ``T_BS`` is
+``bTc`` (it maps camera coordinates into the body frame). Ground truth is ``wTb``.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from datasets.camera import CameraSensor, read_camera_yaml
+from datasets.csvio import LineStats, check_column_count, check_timestamps, read_data_lines, read_timestamped_table
+from datasets.errors import ImageError, MissingPathError, ParseError
+from datasets.trajectory import Trajectory
+from datasets.yamlio import get_float, get_transform, read_yaml
+
+IMU_COLUMNS = (
+    "#timestamp [ns]",
+    "w_RS_S_x [rad s^-1]", "w_RS_S_y [rad s^-1]", "w_RS_S_z [rad s^-1]",
+    "a_RS_S_x [m s^-2]", "a_RS_S_y [m s^-2]", "a_RS_S_z [m s^-2]",
+)  # fmt: skip
+GT_COLUMNS = (
+    "#timestamp", "p_RS_R_x [m]", "p_RS_R_y [m]", "p_RS_R_z [m]",
+    "q_RS_w []", "q_RS_x []", "q_RS_y []", "q_RS_z []",
+    "v_RS_R_x [m s^-1]", "v_RS_R_y [m s^-1]", "v_RS_R_z [m s^-1]",
+    "b_w_RS_S_x [rad s^-1]", "b_w_RS_S_y [rad s^-1]", "b_w_RS_S_z [rad s^-1]",
+    "b_a_RS_S_x [m s^-2]", "b_a_RS_S_y [m s^-2]", "b_a_RS_S_z [m s^-2]",
+)  # fmt: skip
+LEICA_COLUMNS = ("#timestamp [ns]", "p_RS_R_x [m]", "p_RS_R_y [m]", "p_RS_R_z [m]")
+
+# Ground-truth sources in order of preference.
+GROUNDTRUTH_FOLDERS = ("state_groundtruth_estimate0", "vicon0", "leica0")
+
+
+# --------------------------------------------------------------------------- streams
+@dataclass
+class CameraStream:
+    """cam0: frame timestamps, file names, calibration; images decoded on request."""
+
+    folder: Path
+    sensor: CameraSensor
+    timestamps: np.ndarray
+    filenames: list[str]
+    on_disk: np.ndarray  # bool per listed frame
+    stats: LineStats
+
+    @property
+    def frames(self) -> int:
+        return int(self.timestamps.size)
+
+    @property
+    def frames_on_disk(self) -> int:
+        return int(self.on_disk.sum())
+
+    @property
+    def missing(self) -> int:
+        return self.frames - self.frames_on_disk
+
+    @property
+    def available(self) -> np.ndarray:
+        """Indices of the listed frames whose image file exists."""
+        return np.flatnonzero(self.on_disk)
+
+    def image_path(self, index: int) -> Path:
+        return self.folder / "data" / self.filenames[index]
+
+    def image(self, index: int) -> np.ndarray:
+        """Decode frame ``index`` as an 8-bit grey (H, W) array; ImageError if bad or missing."""
+        path = self.image_path(index)
+        if not self.on_disk[index]:
+            raise ImageError(path, "image listed in data.csv is not on disk")
+        return load_grey_image(path, (self.sensor.model.width, self.sensor.model.height))
+
+
+def load_grey_image(path: Path, size: tuple[int, int] | None = None) -> np.ndarray:
+    """Read an 8-bit grey image (colour is converted to grey); check its size."""
+    buf = np.fromfile(path, dtype=np.uint8) if path.is_file() else None
+    if buf is None:
+        raise ImageError(path, "image file not found")
+    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if buf.size else None
+    if img is None:
+        raise ImageError(path, "image does not decode (corrupt or truncated file?)")
+    if img.dtype != np.uint8:
+        raise ImageError(path, f"image has {img.dtype} pixels, expected 8-bit")
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
+    if size is not None and (img.shape[1], img.shape[0]) != tuple(size):
+        raise ImageError(path, f"image is {img.shape[1]}x{img.shape[0]}, sensor.yaml says {size[0]}x{size[1]}")
+    return img
+
+
+@dataclass(frozen=True)
+class ImuNoise:
+    """Continuous-time noise densities of imu0/sensor.yaml (ADIS16448 for EuRoC)."""
+
+    gyroscope_noise_density: float  # rad / s / sqrt(Hz)
+    gyroscope_random_walk: float  # rad / s^2 / sqrt(Hz)
+    accelerometer_noise_density: float  # m / s^2 / sqrt(Hz)
+    accelerometer_random_walk: float  # m / s^3 / sqrt(Hz)
+
+
+@dataclass
+class ImuStream:
+    """imu0: angular rate ``gyro`` (rad/s) and specific force ``accel`` (m/s^2), body frame."""
+
+    folder: Path
+    timestamps: np.ndarray
+    gyro: np.ndarray
+    accel: np.ndarray
+    noise: ImuNoise
+    rate_hz: float
+    bTs: np.ndarray = field(repr=False)
+    stats: LineStats = field(default_factory=LineStats)
+
+    @property
+    def samples(self) -> int:
+        return int(self.timestamps.size)
+
+
+@dataclass
+class GroundTruth:
+    """Body poses ``wTb`` (and, with 17 columns, velocity and IMU biases)."""
+
+    kind: str  # folder name: state_groundtruth_estimate0, vicon0 or leica0
+    path: Path
+    columns: int
+    timestamps: np.ndarray
+    positions: np.ndarray
+    quaternions: np.ndarray | None  # (x, y, z, w); None for leica0 (positions only)
+    velocities: np.ndarray | None = None
+    gyro_bias: np.ndarray | None = None
+    accel_bias: np.ndarray | None = None
+    stats: LineStats = field(default_factory=LineStats)
+
+    @property
+    def samples(self) -> int:
+        return int(self.timestamps.size)
+
+    @property
+    def has_orientation(self) -> bool:
+        return self.quaternions is not None
+
+    @property
+    def trajectory(self) -> Trajectory:
+        if self.quaternions is None:
+            raise MissingPathError(self.path, f"{self.kind} holds positions only, no orientation")
+        return Trajectory(self.timestamps, self.positions, self.quaternions, "world", "body")
+
+
+@dataclass
+class EurocSequence:
+    root: Path  # the sequence folder (parent of mav0)
+    mav0: Path
+    cam0: CameraStream | None
+    imu0: ImuStream | None
+    groundtruth: GroundTruth | None  # the preferred pose source
+    extra_groundtruth: dict[str, GroundTruth]
+    body: dict[str, Any] | None
+
+    @property
+    def name(self) -> str:
+        return self.root.name
+
+
+# --------------------------------------------------------------------------- locating
+SENSOR_FOLDERS = ("cam0", "cam1", "imu0", *GROUNDTRUTH_FOLDERS)
+
+
+def find_mav0(path: str | Path) -> Path:
+    """The ``mav0`` folder for a sequence root, a ``mav0`` folder, or a path inside one."""
+    path = Path(path)
+    if not path.exists():
+        raise MissingPathError(path, "no such file or folder")
+    p = path.resolve()
+    if p.is_file():
+        p = p.parent
+    for candidate in (p, *p.parents):
+        if candidate.name == "mav0" and candidate.is_dir():
+            return candidate
+        if (candidate / "mav0").is_dir():
+            return candidate / "mav0"
+    if any((p / s).is_dir() for s in SENSOR_FOLDERS):
+        return p  # a flattened copy without the mav0 level
+    if path.is_file():
+        raise MissingPathError(path, "is a file, not a EuRoC sequence folder (no mav0/ in or above it)")
+    raise MissingPathError(path, "not a EuRoC sequence: no mav0/ folder in or above it")
+
+
+# --------------------------------------------------------------------------- readers
+def read_camera(folder: Path) -> CameraStream:
+    sensor = read_camera_yaml(folder / "sensor.yaml")
+    data = read_data_lines(folder / "data.csv", ",")
+    check_column_count(data, 2, ",")
+    ts = np.empty(len(data.lines), np.int64)
+    names: list[str] = []
+    for k, (line, row) in enumerate(zip(data.lines, data.line_numbers, strict=True)):
+        t, name = (s.strip() for s in line.split(",", 1))
+        if not t.isdigit():
+            raise ParseError(data.path, f"timestamp {t[:30]!r} is not an integer", row=int(row))
+        if not name or "/" in name or "\\" in name:
+            raise ParseError(data.path, f"bad image file name {name[:40]!r}", row=int(row))
+        ts[k] = int(t)
+        names.append(name)
+    check_timestamps(data.path, ts, data.line_numbers)
+    image_dir = folder / "data"
+    present = set(os.listdir(image_dir)) if image_dir.is_dir() else set()
+    on_disk = np.fromiter((n in present for n in names), bool, len(names))
+    return CameraStream(folder, sensor, ts, names, on_disk, data.stats)
+
+
+def read_imu(folder: Path) -> ImuStream:
+    yaml_path = folder / "sensor.yaml"
+    doc = read_yaml(yaml_path)
+    noise = ImuNoise(
+        get_float(doc, "gyroscope_noise_density", yaml_path, positive=True),
+        get_float(doc, "gyroscope_random_walk", yaml_path, positive=True),
+        get_float(doc, "accelerometer_noise_density", yaml_path, positive=True),
+        get_float(doc, "accelerometer_random_walk", yaml_path, positive=True),
+    )
+    rate = get_float(doc, "rate_hz", yaml_path, positive=True)
+    bTs = get_transform(doc, "T_BS", yaml_path) if "T_BS" in doc else np.eye(4)
+    table = read_timestamped_table(folder / "data.csv", 7, IMU_COLUMNS)
+    return ImuStream(folder, table.timestamps, table.values[:, 0:3], table.values[:, 3:6], noise, rate, bTs, table.stats)
+
+
+def read_groundtruth(folder: Path) -> GroundTruth:
+    kind = folder.name
+    path = folder / "data.csv"
+    if kind == "leica0":
+        t = read_timestamped_table(path, 4, LEICA_COLUMNS)
+        return GroundTruth(kind, t.path, 4, t.timestamps, t.values[:, 0:3], None, stats=t.stats)
+    t = read_timestamped_table(path, (17, 8), GT_COLUMNS)
+    q_wxyz = t.values[:, 3:7]
+    norms = np.linalg.norm(q_wxyz, axis=1)
+    bad = np.flatnonzero(np.abs(norms - 1.0) > 1e-2)
+    if bad.size:
+        raise ParseError(t.path, f"quaternion norm {norms[bad[0]]:.4f} is not 1", row=int(t.line_numbers[bad[0]]))
+    q_xyzw = q_wxyz[:, [1, 2, 3, 0]] / norms[:, None]
+    gt = GroundTruth(kind, t.path, t.n_columns, t.timestamps, t.values[:, 0:3], q_xyzw, stats=t.stats)
+    if t.n_columns == 17:
+        gt.velocities = t.values[:, 7:10]
+        gt.gyro_bias = t.values[:, 10:13]
+        gt.accel_bias = t.values[:, 13:16]
+    return gt
+
+
+def open_sequence(path: str | Path) -> EurocSequence:
+    """Open a EuRoC ASL sequence; sensors that are absent are ``None``.
+
+    Raises a :class:`~datasets.errors.DatasetError` subclass for any bad file.
+    """
+    mav0 = find_mav0(path)
+    root = mav0.parent if mav0.name == "mav0" else mav0
+    present = [s for s in SENSOR_FOLDERS if (mav0 / s).is_dir()]
+    if not present:
+        raise MissingPathError(mav0, f"no sensor folders ({', '.join(SENSOR_FOLDERS)}) in it")
+    cam0 = read_camera(mav0 / "cam0") if (mav0 / "cam0").is_dir() else None
+    imu0 = read_imu(mav0 / "imu0") if (mav0 / "imu0").is_dir() else None
+    gts = {k: read_groundtruth(mav0 / k) for k in GROUNDTRUTH_FOLDERS if (mav0 / k).is_dir()}
+    primary = next((gts[k] for k in GROUNDTRUTH_FOLDERS if k in gts and gts[k].has_orientation), None)
+    extra = {k: v for k, v in gts.items() if v is not primary}
+    body = read_yaml(mav0 / "body.yaml") if (mav0 / "body.yaml").is_file() else None
+    return EurocSequence(root, mav0, cam0, imu0, primary, extra, body)

@@ -1,0 +1,171 @@
+"""A small typed trajectory: timestamps, positions and orientations.
+
+Frame convention: a trajectory of poses ``wTx`` holds, for each time, the position of
+frame ``x`` (e.g. ``body`` or ``cam0``) in the parent frame ``w`` (e.g. EuRoC's world
+``R``, or a SLAM frame) and the rotation ``wRx`` that maps ``x`` coordinates into
+``w``: ``p_w = wRx p_x + wPx``. Quaternions are stored in scipy's order
+``(qx, qy, qz, qw)``; the file readers convert from EuRoC's ``w x y z``.
+
+Rotations are handled by :class:`scipy.spatial.transform.Rotation` (and ``Slerp``),
+not by hand-written quaternion algebra.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation, Slerp
+
+
+class TrajectoryError(ValueError):
+    """An ill-formed trajectory or a request it cannot answer (no overlap, out of range)."""
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    timestamps_ns: np.ndarray  # (N,) int64, strictly increasing
+    positions: np.ndarray  # (N, 3) float64, wPx
+    quaternions: np.ndarray  # (N, 4) float64, wRx as (x, y, z, w), unit norm
+    frame: str = "world"
+    child: str = "body"
+
+    def __post_init__(self) -> None:
+        t = np.asarray(self.timestamps_ns)
+        p = np.asarray(self.positions, dtype=np.float64)
+        q = np.asarray(self.quaternions, dtype=np.float64)
+        if t.ndim != 1 or not np.issubdtype(t.dtype, np.integer):
+            raise TrajectoryError("timestamps_ns must be a 1-D integer array of nanoseconds")
+        n = t.shape[0]
+        if p.shape != (n, 3) or q.shape != (n, 4):
+            raise TrajectoryError(f"shapes disagree: {n} times, positions {p.shape}, quaternions {q.shape}")
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(q))):
+            raise TrajectoryError("positions and quaternions must be finite")
+        if n > 1 and np.any(np.diff(t) <= 0):
+            i = int(np.flatnonzero(np.diff(t) <= 0)[0]) + 1
+            raise TrajectoryError(f"timestamps must increase strictly (pose {i})")
+        norms = np.linalg.norm(q, axis=1)
+        if n and np.any(norms < 1e-9):
+            raise TrajectoryError(f"zero quaternion at pose {int(np.argmin(norms))}")
+        object.__setattr__(self, "timestamps_ns", t.astype(np.int64))
+        object.__setattr__(self, "positions", p)
+        object.__setattr__(self, "quaternions", q / norms[:, None] if n else q)
+
+    # -- construction ---------------------------------------------------------------------
+    @classmethod
+    def from_rotations(
+        cls, timestamps_ns: np.ndarray, positions: np.ndarray, rotations: Rotation, frame: str = "world", child: str = "body"
+    ) -> Trajectory:
+        return cls(np.asarray(timestamps_ns, np.int64), positions, rotations.as_quat(), frame, child)
+
+    @classmethod
+    def from_matrices(cls, timestamps_ns: np.ndarray, T: np.ndarray, frame: str = "world", child: str = "body") -> Trajectory:
+        T = np.asarray(T, dtype=np.float64)
+        return cls(np.asarray(timestamps_ns, np.int64), T[:, :3, 3], Rotation.from_matrix(T[:, :3, :3]).as_quat(), frame, child)
+
+    # -- views ----------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return int(self.timestamps_ns.shape[0])
+
+    @property
+    def rotations(self) -> Rotation:
+        return Rotation.from_quat(self.quaternions)
+
+    @property
+    def times_s(self) -> np.ndarray:
+        """Seconds since the first pose (float64; exact relative times)."""
+        if len(self) == 0:
+            return np.zeros(0)
+        return (self.timestamps_ns - self.timestamps_ns[0]).astype(np.float64) * 1e-9
+
+    @property
+    def duration_s(self) -> float:
+        return float((self.timestamps_ns[-1] - self.timestamps_ns[0]) * 1e-9) if len(self) > 1 else 0.0
+
+    def matrices(self) -> np.ndarray:
+        """(N, 4, 4) homogeneous poses wTx."""
+        T = np.tile(np.eye(4), (len(self), 1, 1))
+        T[:, :3, :3] = self.rotations.as_matrix()
+        T[:, :3, 3] = self.positions
+        return T
+
+    def path_length(self) -> float:
+        return float(np.linalg.norm(np.diff(self.positions, axis=0), axis=1).sum()) if len(self) > 1 else 0.0
+
+    # -- editing --------------------------------------------------------------------------
+    def subset(self, index: np.ndarray | slice) -> Trajectory:
+        return Trajectory(self.timestamps_ns[index], self.positions[index], self.quaternions[index], self.frame, self.child)
+
+    def between(self, start_ns: int, end_ns: int) -> Trajectory:
+        keep = (self.timestamps_ns >= start_ns) & (self.timestamps_ns <= end_ns)
+        return self.subset(keep)
+
+    def transformed(self, aTw: np.ndarray | None = None, xTy: np.ndarray | None = None, frame: str | None = None, child: str | None = None) -> Trajectory:
+        """Left- and right-compose: returns ``aTw @ wTx @ xTy`` (change of parent and child frame)."""
+        T = self.matrices()
+        if aTw is not None:
+            T = np.asarray(aTw) @ T
+        if xTy is not None:
+            T = T @ np.asarray(xTy)
+        return Trajectory.from_matrices(self.timestamps_ns, T, frame or self.frame, child or self.child)
+
+    # -- time -----------------------------------------------------------------------------
+    def interpolate(self, timestamps_ns: np.ndarray) -> Trajectory:
+        """Poses at the given times: linear in position, spherical-linear in rotation.
+
+        Every requested time must lie inside the trajectory's span.
+        """
+        t = np.asarray(timestamps_ns, dtype=np.int64)
+        if len(self) < 2:
+            raise TrajectoryError("interpolation needs at least two poses")
+        if t.size and (t.min() < self.timestamps_ns[0] or t.max() > self.timestamps_ns[-1]):
+            raise TrajectoryError("interpolation time outside the trajectory's span")
+        t0 = self.timestamps_ns[0]
+        x = (self.timestamps_ns - t0).astype(np.float64)
+        xi = (t - t0).astype(np.float64)
+        pos = np.stack([np.interp(xi, x, self.positions[:, k]) for k in range(3)], axis=1)
+        rot = Slerp(x, self.rotations)(xi)
+        return Trajectory(t, pos, rot.as_quat(), self.frame, self.child)
+
+    def nearest(self, timestamps_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Index of the nearest pose for each time, and the absolute time difference (ns)."""
+        t = np.asarray(timestamps_ns, dtype=np.int64)
+        if len(self) == 0:
+            raise TrajectoryError("empty trajectory")
+        j = np.searchsorted(self.timestamps_ns, t)
+        j0 = np.clip(j - 1, 0, len(self) - 1)
+        j1 = np.clip(j, 0, len(self) - 1)
+        d0 = np.abs(t - self.timestamps_ns[j0])
+        d1 = np.abs(self.timestamps_ns[j1] - t)
+        idx = np.where(d1 < d0, j1, j0)
+        return idx, np.minimum(d0, d1)
+
+
+def associate(
+    a: Trajectory, b: Trajectory, max_diff_s: float = 0.01, offset_s: float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest-time pairs ``(i, j)`` with ``|t_a[i] + offset - t_b[j]| <= max_diff``.
+
+    Each pose of ``b`` is used at most once (the closest ``a`` pose keeps it). Raises
+    :class:`TrajectoryError` if nothing matches.
+    """
+    if len(a) == 0 or len(b) == 0:
+        raise TrajectoryError("cannot associate an empty trajectory")
+    ta = a.timestamps_ns + int(round(offset_s * 1e9))
+    j, d = b.nearest(ta)
+    ok = d <= int(round(max_diff_s * 1e9))
+    i = np.flatnonzero(ok)
+    j, d = j[ok], d[ok]
+    # keep one a-pose per b-pose: the closest (stable order by time)
+    order = np.lexsort((d, j))
+    first = np.ones(order.size, bool)
+    first[1:] = j[order][1:] != j[order][:-1]
+    keep = np.sort(order[first])
+    if keep.size == 0:
+        span_a = (a.timestamps_ns[0] * 1e-9, a.timestamps_ns[-1] * 1e-9)
+        span_b = (b.timestamps_ns[0] * 1e-9, b.timestamps_ns[-1] * 1e-9)
+        raise TrajectoryError(
+            f"no timestamps match within {max_diff_s} s (spans {span_a[0]:.3f}-{span_a[1]:.3f} s and "
+            f"{span_b[0]:.3f}-{span_b[1]:.3f} s)"
+        )
+    return i[keep], j[keep]

@@ -1,0 +1,114 @@
+"""Trajectory files: TUM (``t x y z qx qy qz qw``, seconds) and EuRoC-style CSV.
+
+EuRoC CSV: ``#timestamp [ns], p_x, p_y, p_z, q_w, q_x, q_y, q_z`` (the first 8 columns
+of ``state_groundtruth_estimate0/data.csv``; extra columns are ignored on read).
+TUM seconds are parsed and written as exact decimal strings, so a nanosecond
+timestamp survives a round trip. Writes are atomic.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from datasets.atomic import atomic_open
+from datasets.csvio import check_column_count, check_timestamps, parse_numeric, read_data_lines
+from datasets.errors import MissingPathError, ParseError
+from datasets.trajectory import Trajectory
+
+TUM_COLUMNS = ("timestamp", "tx", "ty", "tz", "qx", "qy", "qz", "qw")
+EUROC_COLUMNS = ("#timestamp [ns]", "p_x [m]", "p_y [m]", "p_z [m]", "q_w []", "q_x []", "q_y []", "q_z []")
+
+
+def seconds_to_ns(token: str) -> int:
+    """Parse a decimal seconds string exactly into integer nanoseconds."""
+    s = token.strip()
+    if "e" in s or "E" in s:
+        return int(round(float(s) * 1e9))
+    neg = s.startswith("-")
+    s = s.lstrip("+-")
+    whole, _, frac = s.partition(".")
+    if not (whole or frac) or not (whole.isdigit() or whole == "") or not (frac.isdigit() or frac == ""):
+        raise ValueError(token)
+    frac9 = (frac + "000000000")[:9]
+    ns = int(whole or "0") * 1_000_000_000 + int(frac9)
+    if len(frac) > 9 and frac[9] >= "5":
+        ns += 1
+    return -ns if neg else ns
+
+
+def ns_to_seconds_str(ns: int) -> str:
+    sign = "-" if ns < 0 else ""
+    ns = abs(int(ns))
+    return f"{sign}{ns // 1_000_000_000}.{ns % 1_000_000_000:09d}"
+
+
+def read_tum(path: str | Path, frame: str = "world", child: str = "cam0") -> Trajectory:
+    data = read_data_lines(path, None)
+    if not data.lines:
+        raise ParseError(data.path, "no poses in TUM file")
+    check_column_count(data, 8, None)
+    _, values = parse_numeric(data, 8, None, TUM_COLUMNS, first_is_int=False)
+    ts = np.empty(len(data.lines), np.int64)
+    for k, (line, row) in enumerate(zip(data.lines, data.line_numbers, strict=True)):
+        try:
+            ts[k] = seconds_to_ns(line.split(None, 1)[0])
+        except ValueError:
+            raise ParseError(data.path, f"timestamp {line.split(None, 1)[0]!r} is not a number", row=int(row)) from None
+    check_timestamps(data.path, ts, data.line_numbers)
+    _check_quaternions(data.path, values[:, 3:7], data.line_numbers)
+    return Trajectory(ts, values[:, 0:3], values[:, 3:7], frame, child)
+
+
+def read_euroc_csv(path: str | Path, frame: str = "world", child: str = "body") -> Trajectory:
+    data = read_data_lines(path, ",")
+    if not data.lines:
+        raise ParseError(data.path, "no poses in EuRoC CSV")
+    n = check_column_count(data, (8, 17), ",")
+    ts, values = parse_numeric(data, n, ",", EUROC_COLUMNS)
+    check_timestamps(data.path, ts, data.line_numbers)
+    q_wxyz = values[:, 3:7]
+    _check_quaternions(data.path, q_wxyz, data.line_numbers)
+    return Trajectory(ts, values[:, 0:3], q_wxyz[:, [1, 2, 3, 0]], frame, child)
+
+
+def _check_quaternions(path: Path, q: np.ndarray, rows: np.ndarray) -> None:
+    norms = np.linalg.norm(q, axis=1)
+    bad = np.flatnonzero(np.abs(norms - 1.0) > 1e-2)
+    if bad.size:
+        i = int(bad[0])
+        raise ParseError(path, f"quaternion norm {norms[i]:.4f} is not 1", row=int(rows[i]))
+
+
+def write_tum(path: str | Path, traj: Trajectory) -> None:
+    with atomic_open(path) as f:
+        f.write("# timestamp tx ty tz qx qy qz qw\n")
+        for t, p, q in zip(traj.timestamps_ns, traj.positions, traj.quaternions, strict=True):
+            f.write(f"{ns_to_seconds_str(t)} {p[0]:.9f} {p[1]:.9f} {p[2]:.9f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n")
+
+
+def write_euroc_csv(path: str | Path, traj: Trajectory) -> None:
+    with atomic_open(path) as f:
+        f.write(",".join(EUROC_COLUMNS) + "\n")
+        for t, p, q in zip(traj.timestamps_ns, traj.positions, traj.quaternions, strict=True):
+            f.write(f"{int(t)},{p[0]:.9f},{p[1]:.9f},{p[2]:.9f},{q[3]:.9f},{q[0]:.9f},{q[1]:.9f},{q[2]:.9f}\n")
+
+
+def read_trajectory(path: str | Path) -> Trajectory:
+    """Read a TUM file, a EuRoC CSV, or a EuRoC folder's ground truth (by content)."""
+    path = Path(path)
+    if not path.exists():
+        raise MissingPathError(path, "not found")
+    if path.is_dir():
+        from datasets.euroc import open_sequence
+
+        seq = open_sequence(path)
+        if seq.groundtruth is None:
+            raise MissingPathError(seq.mav0, "this EuRoC folder has no pose ground truth")
+        return seq.groundtruth.trajectory
+    data = read_data_lines(path, None)
+    first = data.lines[0] if data.lines else ""
+    if "," in first:
+        return read_euroc_csv(path)
+    return read_tum(path)
