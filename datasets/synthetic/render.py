@@ -94,6 +94,11 @@ class Renderer:
         self.K_v = np.array([[fx, 0.0, self.cx_v], [0.0, fy, self.cy_v], [0.0, 0.0, 1.0]])
         self.map_x = (fx * xy[..., 0] + self.cx_v).astype(np.float32)
         self.map_y = (fy * xy[..., 1] + self.cy_v).astype(np.float32)
+        # canvas pixels the image never looks at start "infinitely near", so nothing is drawn there
+        used = np.zeros((self.canvas_h, self.canvas_w), np.uint8)
+        used[np.floor(self.map_y).astype(int), np.floor(self.map_x).astype(int)] = 1
+        used = cv2.dilate(used, np.ones((5, 5), np.uint8))
+        self._zbuf_init = np.where(used > 0, 0.0, np.inf).astype(np.float32)
         self._u = np.arange(self.canvas_w, dtype=np.float32)
         self._v = np.arange(self.canvas_h, dtype=np.float32)
         # clipping half-spaces in the camera frame: near plane and the canvas frustum
@@ -122,13 +127,16 @@ class Renderer:
         t_cw = -R_cw @ wTc[:3, 3]
         centre = wTc[:3, 3]
         canvas = np.zeros((self.canvas_h, self.canvas_w), np.float32)
-        zbuf = np.zeros((self.canvas_h, self.canvas_w), np.float32)  # inverse depth, 0 = empty
+        zbuf = self._zbuf_init.copy()  # inverse depth: 0 = empty, inf = outside the image's view
         # back-face and frustum culling of bounding spheres, all faces at once
         facing = self._normals @ centre - self._plane_d > 1e-9
         c_cam = self._centres @ R_cw.T + t_cw
         dist = c_cam @ self._planes_unit[:, :3].T + self._planes_unit[:, 3]
         inside = np.all(dist >= -self._radii[:, None], axis=1)
-        for k in np.flatnonzero(facing & inside):
+        visible = np.flatnonzero(facing & inside)
+        # front to back: hidden parts of far faces are then rejected before texturing
+        order = visible[np.argsort(np.linalg.norm(c_cam[visible], axis=1) - self._radii[visible])]
+        for k in order:
             self._draw_face(k, R_cw, t_cw, canvas, zbuf)
         return canvas, zbuf
 
@@ -159,8 +167,13 @@ class Renderer:
         invz = (np.float32(b) * self._v[y0:y1, None] + (np.float32(a) * self._u[None, x0:x1] + np.float32(c)))
         zb = zbuf[y0:y1, x0:x1]
         write = (mask > 0) & (invz > zb)
-        if not write.any():
+        rows, cols = np.flatnonzero(write.any(axis=1)), np.flatnonzero(write.any(axis=0))
+        if rows.size == 0:
             return
+        # texture only the part of the rectangle that is written
+        r0, r1, c0, c1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+        write, invz, zb = write[r0:r1, c0:c1], invz[r0:r1, c0:c1], zb[r0:r1, c0:c1]
+        x0, y0, w, h = x0 + c0, y0 + r0, c1 - c0, r1 - r0
         # texture: mip level from the face's depth over this view
         pyramid = self.textures[face.material]
         depth = float(np.median(poly[:, 2]))
@@ -175,7 +188,7 @@ class Renderer:
         H = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]]) @ H
         warped = cv2.warpPerspective(tex, H, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
         np.copyto(zb, invz, where=write)
-        np.copyto(canvas[y0:y1, x0:x1], warped * np.float32(face.shade), where=write)
+        np.copyto(canvas[y0 : y0 + h, x0 : x0 + w], warped * np.float32(face.shade), where=write)
 
     # ------------------------------------------------------------------------- image
     def render(self, wTc: np.ndarray, rng: np.random.Generator | None = None, gain: float = 1.0) -> np.ndarray:
@@ -195,4 +208,4 @@ class Renderer:
         _, zbuf = self.render_canvas(wTc)
         inv = cv2.remap(zbuf, self.map_x, self.map_y, cv2.INTER_NEAREST)
         with np.errstate(divide="ignore"):
-            return np.where(inv > 0, 1.0 / inv, np.inf)
+            return np.where((inv > 0) & np.isfinite(inv), 1.0 / inv, np.inf)

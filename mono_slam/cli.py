@@ -1,0 +1,260 @@
+"""The ``mono-slam`` command line: a thin layer over library calls.
+
+Every command has ``--help`` with an example. Known failures (bad input files, a
+missing folder) print one line, ``error: <file>:<row>: <what>``, and exit with 1.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any, TypeVar
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+from datasets.errors import DatasetError
+from datasets.trajectory import TrajectoryError
+
+console = Console()
+err_console = Console(stderr=True)
+
+app = typer.Typer(
+    help="Monocular SLAM with IMU-based metric scale recovery on EuRoC MAV sequences.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+dataset_app = typer.Typer(help="Inspect EuRoC folders; generate synthetic EuRoC sequences.", no_args_is_help=True)
+app.add_typer(dataset_app, name="dataset")
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def _fail(message: str, code: int = 1) -> typer.Exit:
+    err_console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    return typer.Exit(code)
+
+
+def handle_errors(fn: F) -> F:
+    """Turn the known failures into one line on stderr and exit status 1."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return fn(*args, **kwargs)
+        except (DatasetError, TrajectoryError) as e:
+            raise _fail(str(e)) from None
+        except FileExistsError as e:
+            raise _fail(str(e)) from None
+        except PermissionError as e:
+            raise _fail(f"{e.filename}: permission denied") from None
+        except OSError as e:
+            raise _fail(f"{e.filename or ''}: {e.strerror or e}") from None
+        except KeyboardInterrupt:
+            raise _fail("interrupted; nothing half-written was left behind", 130) from None
+
+    return wrapper  # type: ignore[return-value]
+
+
+def progress_bar() -> Progress:
+    return Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[rate]}"),
+        TimeRemainingColumn(),
+        console=err_console,
+        transient=False,
+    )
+
+
+# ----------------------------------------------------------------------------- dataset info
+def _fmt(x: Any, unit: str = "", digits: int = 2) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, float):
+        return f"{x:.{digits}f}{unit}"
+    return f"{x}{unit}"
+
+
+def info_table(info: dict[str, Any]) -> Table:
+    """One row per sensor: rows, time span, measured rate, and what is unusual."""
+    t = Table(title=f"{info['name']}  ({info['mav0']})", title_justify="left")
+    for col in ("sensor", "rows", "span", "rate", "notes"):
+        t.add_column(col, overflow="fold")
+
+    def gaps(x: dict[str, Any]) -> str:
+        return f", {x['gaps']} gaps (max {x['max_gap_s']:.3f} s)" if x.get("gaps") else ""
+
+    if "cam0" in info:
+        c = info["cam0"]
+        notes = f"{c['resolution'][0]}x{c['resolution'][1]}, {c['frames_on_disk']} images on disk"
+        if c["missing_images"]:
+            notes += f", [yellow]{c['missing_images']} listed but missing[/]"
+        t.add_row("cam0", str(c["frames"]), _fmt(c["duration_s"], " s"), _fmt(c["rate_hz"], " Hz", 1), notes + gaps(c))
+    else:
+        t.add_row("cam0", "-", "-", "-", "[yellow]absent[/]")
+    if "imu0" in info:
+        s = info["imu0"]
+        t.add_row("imu0", str(s["samples"]), _fmt(s["duration_s"], " s"), _fmt(s["rate_hz"], " Hz", 1), gaps(s)[2:])
+    else:
+        t.add_row("imu0", "-", "-", "-", "[yellow]absent[/]")
+    gts = [info["groundtruth"]] + [info[k] for k in ("vicon0", "leica0") if k in info]
+    for g in gts:
+        if not g.get("kind"):
+            t.add_row("ground truth", "-", "-", "-", "[yellow]absent[/]")
+            continue
+        notes = f"{g['columns']} columns, {g['path_length_m']:.1f} m path"
+        if g.get("starts_after_first_frame_s"):
+            notes += f", starts {g['starts_after_first_frame_s']:.2f} s after the first frame"
+        t.add_row(g["kind"], str(g["samples"]), _fmt(g["duration_s"], " s"), _fmt(g["rate_hz"], " Hz", 1), notes + gaps(g))
+    return t
+
+
+@dataset_app.command("info")
+@handle_errors
+def dataset_info(
+    path: Annotated[Path, typer.Argument(help="A EuRoC sequence folder, its mav0/, or a path inside it.")],
+    json_out: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON instead of a table.")] = False,
+) -> None:
+    """Summarise a EuRoC ASL sequence: sensors, counts, time spans, rates, gaps, missing images.
+
+    Example: mono-slam dataset info ../shared/data/euroc/MH_01_easy --json
+    """
+    from datasets.euroc import open_sequence
+    from datasets.info import sequence_info
+
+    info = sequence_info(open_sequence(path))
+    if json_out:
+        sys.stdout.write(json.dumps(info, indent=2) + "\n")
+    else:
+        console.print(info_table(info))
+
+
+# ----------------------------------------------------------------------------- dataset synth
+@dataset_app.command("synth")
+@handle_errors
+def dataset_synth(
+    out: Annotated[Path, typer.Argument(help="Folder to create (the sequence root; mav0/ goes inside).")],
+    trajectory: Annotated[
+        Path | None, typer.Option(help="Ground truth to replay: a EuRoC folder or its state_groundtruth_estimate0/data.csv.")
+    ] = None,
+    imu: Annotated[str, typer.Option(help="'synthetic' (from the trajectory, ADIS16448 noise) or 'real' (copy the source's imu0).")] = "synthetic",
+    seed: Annotated[int, typer.Option(help="Seed of the world, the flight, and every noise.")] = 0,
+    duration: Annotated[float | None, typer.Option(help="Seconds to generate (default 60 for generated flights, all for replay).")] = None,
+    start: Annotated[float, typer.Option(help="Replay: window start, seconds after the ground truth starts.")] = 0.0,
+    end: Annotated[float | None, typer.Option(help="Replay: window end, seconds after the ground truth starts.")] = None,
+    rate: Annotated[float, typer.Option(help="Camera rate (Hz) when the source has no cam0 timestamps.")] = 20.0,
+    exposure_changes: Annotated[bool, typer.Option(help="Vary the exposure slowly, like auto-exposure.")] = False,
+    noise: Annotated[bool, typer.Option(help="Image and IMU noise (--no-noise for ideal data).")] = True,
+    workers: Annotated[int, typer.Option(help="Rendering processes.")] = max(1, min(2, os.cpu_count() or 1)),
+    force: Annotated[bool, typer.Option(help="Replace OUT if it exists.")] = False,
+) -> None:
+    """Generate a synthetic EuRoC sequence: rendered cam0 images, imu0, 17-column ground truth.
+
+    Example (a 60 s generated flight):  mono-slam dataset synth /tmp/synth --seed 1
+
+    Example (the real MH_01 flight, its real IMU):
+    mono-slam dataset synth /tmp/mh01 --trajectory ../shared/data/euroc/MH_01_easy --imu real
+    """
+    from datasets.synthetic.generate import SynthConfig, generate_sequence
+
+    if imu not in ("synthetic", "real"):
+        raise _fail(f"--imu must be 'synthetic' or 'real', not {imu!r}", 2)
+    cfg = SynthConfig(
+        seed=seed,
+        duration_s=duration if (duration is not None or trajectory is not None) else 60.0,
+        start_s=start,
+        end_s=end,
+        camera_rate_hz=rate,
+        trajectory=str(trajectory) if trajectory else None,
+        imu=imu,  # type: ignore[arg-type]
+        image_noise=noise,
+        imu_noise=noise,
+        exposure_changes=exposure_changes,
+        workers=workers,
+    )
+    result = _synth_with_progress(out, cfg, force)
+    console.print(
+        f"wrote {result.path}: {result.frames} frames, {result.imu_samples} IMU samples, "
+        f"{result.groundtruth_samples} ground-truth rows, {result.duration_s:.1f} s, {result.path_length_m:.1f} m path"
+    )
+
+
+def _synth_with_progress(out: Path, cfg: Any, force: bool) -> Any:
+    import time
+
+    from datasets.synthetic.generate import generate_sequence
+
+    with progress_bar() as bar:
+        task = bar.add_task("rendering", total=None, rate="")
+        t0 = time.perf_counter()
+
+        def update(done: int, total: int) -> None:
+            fps = done / max(time.perf_counter() - t0, 1e-9)
+            bar.update(task, completed=done, total=total, rate=f"{fps:.1f} frames/s")
+
+        return generate_sequence(out, cfg, update, overwrite=force)
+
+
+# ----------------------------------------------------------------------------- run
+GENERATOR_VERSION = 1
+
+
+def default_sequence_path() -> Path:
+    base = Path(os.environ.get("MONO_SLAM_CACHE") or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "mono-slam")
+    return base / f"synthetic-default-v{GENERATOR_VERSION}"
+
+
+def ensure_default_sequence() -> Path:
+    """The built-in default sequence (a 60 s generated flight, seed 0), made on first use."""
+    from datasets.synthetic.generate import SynthConfig
+
+    path = default_sequence_path()
+    if (path / "synthetic.yaml").is_file():
+        return path
+    err_console.print(f"generating the built-in default sequence in {path} (first use only)")
+    workers = max(1, min(2, os.cpu_count() or 1))
+    _synth_with_progress(path, SynthConfig(seed=0, duration_s=60.0, workers=workers), force=path.exists())
+    return path
+
+
+@app.command("run")
+@handle_errors
+def run(
+    path: Annotated[Path | None, typer.Argument(help="A EuRoC sequence folder (default: the built-in synthetic one).")] = None,
+    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs"),
+) -> None:
+    """Run the pipeline on a sequence. Today: load and validate it, and report what it holds.
+
+    The front end, scale estimation and evaluation stages are not built yet (issues 3-6);
+    this command says so rather than pretending.
+
+    Example: mono-slam run ../shared/data/euroc/MH_05_difficult --out runs
+    """
+    from datasets.atomic import atomic_write_text
+    from datasets.euroc import open_sequence
+    from datasets.info import sequence_info
+
+    seq_path = path if path is not None else ensure_default_sequence()
+    info = sequence_info(open_sequence(seq_path))
+    console.print(info_table(info))
+    target = out / info["name"] / "dataset_info.json"
+    atomic_write_text(target, json.dumps(info, indent=2) + "\n")
+    console.print(f"wrote {target}")
+    console.print("[yellow]not yet built:[/] front end (issue 4), scale estimation (issue 3), evaluation (issue 5)")
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()
