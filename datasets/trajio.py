@@ -107,8 +107,7 @@ def read_trajectory(path: str | Path) -> Trajectory:
         if seq.groundtruth is None:
             raise MissingPathError(seq.mav0, "this EuRoC folder has no pose ground truth")
         return seq.groundtruth.trajectory
-    data = read_data_lines(path, None)
-    first = data.lines[0] if data.lines else ""
-    if "," in first:
-        return read_euroc_csv(path)
-    return read_tum(path)
+    with path.open("rb") as f:
+        head = f.read(4096).decode("utf-8", errors="replace")
+    first = next((ln for ln in head.splitlines() if ln.strip() and not ln.lstrip().startswith("#")), "")
+    return read_euroc_csv(path) if "," in first else read_tum(path)

@@ -16,6 +16,7 @@ from typing import Annotated, Any, TypeVar
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -38,7 +39,7 @@ F = TypeVar("F", bound=Callable[..., Any])
 
 
 def _fail(message: str, code: int = 1) -> typer.Exit:
-    err_console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    err_console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
     return typer.Exit(code)
 
 
@@ -86,7 +87,7 @@ def _fmt(x: Any, unit: str = "", digits: int = 2) -> str:
 
 def info_table(info: dict[str, Any]) -> Table:
     """One row per sensor: rows, time span, measured rate, and what is unusual."""
-    t = Table(title=f"{info['name']}  ({info['mav0']})", title_justify="left")
+    t = Table(title=escape(f"{info['name']}  ({info['mav0']})"), title_justify="left")
     for col in ("sensor", "rows", "span", "rate", "notes"):
         t.add_column(col, overflow="fold")
 

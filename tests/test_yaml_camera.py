@@ -1,0 +1,106 @@
+"""sensor.yaml parsing and the radial-tangential camera model."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from datasets.camera import PinholeRadtan, read_camera_yaml
+from datasets.errors import ConfigError, DatasetError, ParseError
+from datasets.synthetic.calibration import EUROC_CAM0, EUROC_bTc0
+from datasets.synthetic.writer import camera_yaml
+from datasets.yamlio import read_yaml
+
+CAM_YAML = camera_yaml(EUROC_CAM0, 20.0, EUROC_bTc0, "test")
+
+
+def test_opencv_header_and_crlf(tmp_path: Path) -> None:
+    p = tmp_path / "sensor.yaml"
+    p.write_bytes(("%YAML:1.0\n" + CAM_YAML).replace("\n", "\r\n").encode())
+    sensor = read_camera_yaml(p)
+    assert sensor.model == EUROC_CAM0
+    np.testing.assert_allclose(sensor.bTc, EUROC_bTc0, atol=1e-9)
+    assert sensor.rate_hz == 20.0
+
+
+def test_opencv_matrix_tag(tmp_path: Path) -> None:
+    p = tmp_path / "s.yaml"
+    p.write_text("%YAML:1.0\nK: !!opencv-matrix\n  rows: 1\n  cols: 2\n  dt: d\n  data: [1, 2]\n")
+    assert read_yaml(p)["K"]["data"] == [1, 2]
+
+
+@pytest.mark.parametrize(
+    ("edit", "needle"),
+    [
+        (lambda s: s.replace("intrinsics:", "intrinsix:"), "missing key 'intrinsics'"),
+        (lambda s: s.replace("rate_hz: 20", "rate_hz: fast"), "'rate_hz' must be a number"),
+        (lambda s: s.replace("resolution: [752, 480]", "resolution: [752]"), "'resolution' must have 2 numbers"),
+        (lambda s: s.replace("camera_model: pinhole", "camera_model: omni"), "not supported"),
+        (lambda s: s.replace("0.0148655429818", "0.5"), "not orthonormal"),
+        (lambda s: s.replace("rows: 4", "rows: 3", 1), "must be 4x4"),
+        (lambda s: s.replace("458.654", ".nan"), "NaN or inf"),
+    ],
+)
+def test_bad_keys_name_the_file_and_key(tmp_path: Path, edit, needle: str) -> None:  # type: ignore[no-untyped-def]
+    p = tmp_path / "sensor.yaml"
+    p.write_text(edit(CAM_YAML))
+    with pytest.raises(ConfigError) as e:
+        read_camera_yaml(p)
+    assert str(e.value).startswith(str(p)) and needle in str(e.value)
+
+
+def test_invalid_yaml_gives_the_line(tmp_path: Path) -> None:
+    p = tmp_path / "sensor.yaml"
+    p.write_text("a: 1\nb: [1, 2\nc: 3\n")
+    with pytest.raises(ParseError) as e:
+        read_yaml(p)
+    assert e.value.row is not None and e.value.row >= 2
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.text(max_size=200))
+def test_fuzz_yaml_only_typed_errors(tmp_path: Path, text: str) -> None:
+    p = tmp_path / "fuzz.yaml"
+    p.write_text(text, encoding="utf-8", errors="surrogatepass") if "\ud800" not in text else p.write_bytes(b"\xff")
+    try:
+        read_camera_yaml(p)
+    except DatasetError as e:
+        assert str(e).startswith(str(p)) and "\n" not in str(e)
+
+
+# --------------------------------------------------------------------------- camera model
+TUM = PinholeRadtan(520.90862, 521.007327, 325.141442, 249.701764, 640, 480, (0.231222, -0.784899, -0.003257, -0.000105, 0.917205))
+
+
+@pytest.mark.parametrize("cam", [EUROC_CAM0, TUM], ids=["euroc", "tum-5-coeffs"])
+def test_projection_matches_opencv(cam: PinholeRadtan) -> None:
+    rng = np.random.default_rng(0)
+    pts = np.c_[rng.uniform(-0.6, 0.6, (200, 2)), np.ones(200)] * rng.uniform(0.5, 20, (200, 1))
+    ours = cam.project(pts)
+    ref, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), cam.K, np.array(cam.distortion))
+    np.testing.assert_allclose(ours, ref[:, 0], atol=1e-9)
+
+
+@pytest.mark.parametrize("cam", [EUROC_CAM0, TUM], ids=["euroc", "tum-5-coeffs"])
+def test_unproject_inverts_project_over_the_whole_image(cam: PinholeRadtan) -> None:
+    uu, vv = np.meshgrid(np.linspace(0, cam.width - 1, 40), np.linspace(0, cam.height - 1, 30))
+    uv = np.c_[uu.ravel(), vv.ravel()]
+    rays = cam.unproject(uv)
+    np.testing.assert_allclose(cam.project(rays * 3.7), uv, atol=1e-8)
+
+
+def test_distortion_jacobian_against_finite_differences() -> None:
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(-0.7, 0.7, (50, 2))
+    J = TUM.distort_jacobian(xy)
+    h = 1e-6
+    for k in range(2):
+        d = np.zeros(2)
+        d[k] = h
+        num = (TUM.distort(xy + d) - TUM.distort(xy - d)) / (2 * h)
+        np.testing.assert_allclose(J[:, :, k], num, atol=1e-7)
