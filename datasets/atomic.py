@@ -45,6 +45,24 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
         f.write(data)
 
 
+def check_output_folder(path: str | Path, overwrite: bool = False) -> None:
+    """Fail early, with one line, if ``path`` cannot be created as a new output folder."""
+    from datasets.errors import DatasetError
+
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise DatasetError(path, "output folder already exists (use --force to replace it)")
+    if path.exists() and not path.is_dir():
+        raise DatasetError(path, "exists and is not a folder")
+    parent = path.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise DatasetError(parent, "is a file, cannot create an output folder inside it")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise DatasetError(parent, "is not writable")
+
+
 @contextlib.contextmanager
 def atomic_directory(path: str | Path, overwrite: bool = False) -> Iterator[Path]:
     """Build a folder under a temporary name beside ``path``; rename it into place at the end.

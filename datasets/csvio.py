@@ -68,8 +68,8 @@ def read_data_lines(path: str | Path, delimiter: str | None = ",") -> DataLines:
         line = raw[: e.start].count(b"\n") + 1
         raise ParseError(path, "not UTF-8 text (binary or corrupt file?)", row=line) from None
     if "\x00" in text:
-        line = text[: text.index("\x00")].count("\n") + 1
-        raise ParseError(path, "contains NUL bytes (binary or corrupt file?)", row=line)
+        nul_row = text[: text.index("\x00")].count("\n") + 1
+        raise ParseError(path, "contains NUL bytes (binary or corrupt file?)", row=nul_row)
     lines: list[str] = []
     numbers: list[int] = []
     comments = headers = blanks = 0
@@ -117,9 +117,7 @@ def check_column_count(data: DataLines, n_columns: int | Sequence[int], delimite
     if bad.size:
         i = int(bad[0])
         hint = " (truncated row?)" if counts[i] < n else " (garbled row?)"
-        raise ParseError(
-            data.path, f"expected {n} columns, found {counts[i]}{hint}", row=int(data.line_numbers[i])
-        )
+        raise ParseError(data.path, f"expected {n} columns, found {counts[i]}{hint}", row=int(data.line_numbers[i]))
     return n
 
 
@@ -153,9 +151,7 @@ def parse_numeric(
             first = np.loadtxt(data.lines, delimiter=delimiter, usecols=0, dtype=np.int64, ndmin=1)
         else:
             first = np.loadtxt(data.lines, delimiter=delimiter, usecols=0, dtype=np.float64, ndmin=1)
-        values = np.loadtxt(
-            data.lines, delimiter=delimiter, usecols=range(1, n_columns), dtype=np.float64, ndmin=2
-        )
+        values = np.loadtxt(data.lines, delimiter=delimiter, usecols=range(1, n_columns), dtype=np.float64, ndmin=2)
     except ValueError:
         _locate_bad_token(data, delimiter, first_is_int, names)
         raise ParseError(data.path, "unreadable table") from None  # pragma: no cover

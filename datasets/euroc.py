@@ -232,7 +232,9 @@ def read_imu(folder: Path) -> ImuStream:
     rate = get_float(doc, "rate_hz", yaml_path, positive=True)
     bTs = get_transform(doc, "T_BS", yaml_path) if "T_BS" in doc else np.eye(4)
     table = read_timestamped_table(folder / "data.csv", 7, IMU_COLUMNS)
-    return ImuStream(folder, table.timestamps, table.values[:, 0:3], table.values[:, 3:6], noise, rate, bTs, table.stats)
+    return ImuStream(
+        folder, table.timestamps, table.values[:, 0:3], table.values[:, 3:6], noise, rate, bTs, table.stats
+    )
 
 
 def read_groundtruth(folder: Path) -> GroundTruth:

@@ -54,14 +54,23 @@ class Trajectory:
     # -- construction ---------------------------------------------------------------------
     @classmethod
     def from_rotations(
-        cls, timestamps_ns: np.ndarray, positions: np.ndarray, rotations: Rotation, frame: str = "world", child: str = "body"
+        cls,
+        timestamps_ns: np.ndarray,
+        positions: np.ndarray,
+        rotations: Rotation,
+        frame: str = "world",
+        child: str = "body",
     ) -> Trajectory:
         return cls(np.asarray(timestamps_ns, np.int64), positions, rotations.as_quat(), frame, child)
 
     @classmethod
-    def from_matrices(cls, timestamps_ns: np.ndarray, T: np.ndarray, frame: str = "world", child: str = "body") -> Trajectory:
+    def from_matrices(
+        cls, timestamps_ns: np.ndarray, T: np.ndarray, frame: str = "world", child: str = "body"
+    ) -> Trajectory:
         T = np.asarray(T, dtype=np.float64)
-        return cls(np.asarray(timestamps_ns, np.int64), T[:, :3, 3], Rotation.from_matrix(T[:, :3, :3]).as_quat(), frame, child)
+        return cls(
+            np.asarray(timestamps_ns, np.int64), T[:, :3, 3], Rotation.from_matrix(T[:, :3, :3]).as_quat(), frame, child
+        )
 
     # -- views ----------------------------------------------------------------------------
     def __len__(self) -> int:
@@ -94,13 +103,21 @@ class Trajectory:
 
     # -- editing --------------------------------------------------------------------------
     def subset(self, index: np.ndarray | slice) -> Trajectory:
-        return Trajectory(self.timestamps_ns[index], self.positions[index], self.quaternions[index], self.frame, self.child)
+        return Trajectory(
+            self.timestamps_ns[index], self.positions[index], self.quaternions[index], self.frame, self.child
+        )
 
     def between(self, start_ns: int, end_ns: int) -> Trajectory:
         keep = (self.timestamps_ns >= start_ns) & (self.timestamps_ns <= end_ns)
         return self.subset(keep)
 
-    def transformed(self, aTw: np.ndarray | None = None, xTy: np.ndarray | None = None, frame: str | None = None, child: str | None = None) -> Trajectory:
+    def transformed(
+        self,
+        aTw: np.ndarray | None = None,
+        xTy: np.ndarray | None = None,
+        frame: str | None = None,
+        child: str | None = None,
+    ) -> Trajectory:
         """Left- and right-compose: returns ``aTw @ wTx @ xTy`` (change of parent and child frame)."""
         T = self.matrices()
         if aTw is not None:
@@ -151,9 +168,9 @@ def associate(
     """
     if len(a) == 0 or len(b) == 0:
         raise TrajectoryError("cannot associate an empty trajectory")
-    ta = a.timestamps_ns + int(round(offset_s * 1e9))
+    ta = a.timestamps_ns + round(offset_s * 1e9)
     j, d = b.nearest(ta)
-    ok = d <= int(round(max_diff_s * 1e9))
+    ok = d <= round(max_diff_s * 1e9)
     i = np.flatnonzero(ok)
     j, d = j[ok], d[ok]
     # keep one a-pose per b-pose: the closest (stable order by time)

@@ -25,7 +25,7 @@ def seconds_to_ns(token: str) -> int:
     """Parse a decimal seconds string exactly into integer nanoseconds."""
     s = token.strip()
     if "e" in s or "E" in s:
-        return int(round(float(s) * 1e9))
+        return round(float(s) * 1e9)
     neg = s.startswith("-")
     s = s.lstrip("+-")
     whole, _, frac = s.partition(".")
@@ -85,7 +85,9 @@ def write_tum(path: str | Path, traj: Trajectory) -> None:
     with atomic_open(path) as f:
         f.write("# timestamp tx ty tz qx qy qz qw\n")
         for t, p, q in zip(traj.timestamps_ns, traj.positions, traj.quaternions, strict=True):
-            f.write(f"{ns_to_seconds_str(t)} {p[0]:.9f} {p[1]:.9f} {p[2]:.9f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n")
+            f.write(
+                f"{ns_to_seconds_str(t)} {p[0]:.9f} {p[1]:.9f} {p[2]:.9f} {q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n"
+            )
 
 
 def write_euroc_csv(path: str | Path, traj: Trajectory) -> None:

@@ -47,7 +47,7 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
         # OpenCV writes "%YAML:1.0", which is not a valid YAML directive; keep the line count.
         text = "#" + text
     try:
-        doc = yaml.load(text, Loader=_Loader)  # noqa: S506 - a SafeLoader subclass
+        doc = yaml.load(text, Loader=_Loader)
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         problem = getattr(e, "problem", None) or str(e).splitlines()[0]

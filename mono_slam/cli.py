@@ -115,7 +115,9 @@ def info_table(info: dict[str, Any]) -> Table:
         notes = f"{g['columns']} columns, {g['path_length_m']:.1f} m path"
         if g.get("starts_after_first_frame_s"):
             notes += f", starts {g['starts_after_first_frame_s']:.2f} s after the first frame"
-        t.add_row(g["kind"], str(g["samples"]), _fmt(g["duration_s"], " s"), _fmt(g["rate_hz"], " Hz", 1), notes + gaps(g))
+        t.add_row(
+            g["kind"], str(g["samples"]), _fmt(g["duration_s"], " s"), _fmt(g["rate_hz"], " Hz", 1), notes + gaps(g)
+        )
     return t
 
 
@@ -145,13 +147,20 @@ def dataset_info(
 def dataset_synth(
     out: Annotated[Path, typer.Argument(help="Folder to create (the sequence root; mav0/ goes inside).")],
     trajectory: Annotated[
-        Path | None, typer.Option(help="Ground truth to replay: a EuRoC folder or its state_groundtruth_estimate0/data.csv.")
+        Path | None,
+        typer.Option(help="Ground truth to replay: a EuRoC folder or its state_groundtruth_estimate0/data.csv."),
     ] = None,
-    imu: Annotated[str, typer.Option(help="'synthetic' (from the trajectory, ADIS16448 noise) or 'real' (copy the source's imu0).")] = "synthetic",
+    imu: Annotated[
+        str, typer.Option(help="'synthetic' (from the trajectory, ADIS16448 noise) or 'real' (copy the source's imu0).")
+    ] = "synthetic",
     seed: Annotated[int, typer.Option(help="Seed of the world, the flight, and every noise.")] = 0,
-    duration: Annotated[float | None, typer.Option(help="Seconds to generate (default 60 for generated flights, all for replay).")] = None,
+    duration: Annotated[
+        float | None, typer.Option(help="Seconds to generate (default 60 for generated flights, all for replay).")
+    ] = None,
     start: Annotated[float, typer.Option(help="Replay: window start, seconds after the ground truth starts.")] = 0.0,
-    end: Annotated[float | None, typer.Option(help="Replay: window end, seconds after the ground truth starts.")] = None,
+    end: Annotated[
+        float | None, typer.Option(help="Replay: window end, seconds after the ground truth starts.")
+    ] = None,
     rate: Annotated[float, typer.Option(help="Camera rate (Hz) when the source has no cam0 timestamps.")] = 20.0,
     exposure_changes: Annotated[bool, typer.Option(help="Vary the exposure slowly, like auto-exposure.")] = False,
     noise: Annotated[bool, typer.Option(help="Image and IMU noise (--no-noise for ideal data).")] = True,
@@ -165,10 +174,13 @@ def dataset_synth(
     Example (the real MH_01 flight, its real IMU):
     mono-slam dataset synth /tmp/mh01 --trajectory ../shared/data/euroc/MH_01_easy --imu real
     """
-    from datasets.synthetic.generate import SynthConfig, generate_sequence
+    from datasets.atomic import check_output_folder
+    from datasets.synthetic.generate import SynthConfig
 
     if imu not in ("synthetic", "real"):
         raise _fail(f"--imu must be 'synthetic' or 'real', not {imu!r}", 2)
+    if imu == "real" and trajectory is None:
+        raise _fail("--imu real needs --trajectory (a real sequence to take imu0 from)")
     cfg = SynthConfig(
         seed=seed,
         duration_s=duration if (duration is not None or trajectory is not None) else 60.0,
@@ -182,6 +194,7 @@ def dataset_synth(
         exposure_changes=exposure_changes,
         workers=workers,
     )
+    check_output_folder(out, force)
     result = _synth_with_progress(out, cfg, force)
     console.print(
         f"wrote {result.path}: {result.frames} frames, {result.imu_samples} IMU samples, "
@@ -210,7 +223,10 @@ GENERATOR_VERSION = 1
 
 
 def default_sequence_path() -> Path:
-    base = Path(os.environ.get("MONO_SLAM_CACHE") or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "mono-slam")
+    base = Path(
+        os.environ.get("MONO_SLAM_CACHE")
+        or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "mono-slam"
+    )
     return base / f"synthetic-default-v{GENERATOR_VERSION}"
 
 
@@ -230,7 +246,9 @@ def ensure_default_sequence() -> Path:
 @app.command("run")
 @handle_errors
 def run(
-    path: Annotated[Path | None, typer.Argument(help="A EuRoC sequence folder (default: the built-in synthetic one).")] = None,
+    path: Annotated[
+        Path | None, typer.Argument(help="A EuRoC sequence folder (default: the built-in synthetic one).")
+    ] = None,
     out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs"),
 ) -> None:
     """Run the pipeline on a sequence. Today: load and validate it, and report what it holds.

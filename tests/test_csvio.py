@@ -82,7 +82,7 @@ def test_missing_empty_binary_and_folder(tmp_path: Path) -> None:
         read_timestamped_table(tmp_path, 4)
     with pytest.raises(ParseError, match="no data rows"):
         read_timestamped_table(write(tmp_path, HEADER), 4)
-    with pytest.raises(ParseError, match="not UTF-8|NUL"):
+    with pytest.raises(ParseError, match=r"not UTF-8|NUL"):
         read_timestamped_table(write(tmp_path, b"\x89PNG\r\n\x1a\n\x00\x00\xff\xfe"), 4)
 
 

@@ -112,7 +112,9 @@ def test_missing_and_corrupt_images(v101_copy: Path) -> None:
 
 def test_sensor_yaml_missing_key(v101_copy: Path) -> None:
     p = v101_copy / "mav0/cam0/sensor.yaml"
-    p.write_text(p.read_text().replace("distortion_coefficients", "distortion_coefficient").replace("intrinsics", "intrinsic"))
+    p.write_text(
+        p.read_text().replace("distortion_coefficients", "distortion_coefficient").replace("intrinsics", "intrinsic")
+    )
     with pytest.raises(ConfigError, match="missing key 'intrinsics'"):
         open_sequence(v101_copy)
     assert "sensor.yaml: missing key 'intrinsics'" in cli_error(v101_copy)

@@ -45,7 +45,9 @@ def test_v1_01_micro_has_95_real_images(euroc_root: Path) -> None:
         ("MH_05_difficult", 2273, 22721, 22212, 17, 97.6, 111),
     ],
 )
-def test_machine_hall_sequences(euroc_root: Path, name: str, frames: int, imu: int, gt: int, cols: int, length: float, duration: float) -> None:
+def test_machine_hall_sequences(
+    euroc_root: Path, name: str, frames: int, imu: int, gt: int, cols: int, length: float, duration: float
+) -> None:
     info = info_json(euroc_root / name)
     assert info["cam0"]["frames"] == frames and info["cam0"]["frames_on_disk"] == 0
     assert info["cam0"]["missing_images"] == frames
@@ -75,7 +77,11 @@ def test_seventeen_column_fields(euroc_root: Path) -> None:
     assert gt.velocities.shape == (22212, 3) and gt.accel_bias.shape == (22212, 3)
     np.testing.assert_allclose(gt.velocities[0], [0.006246, -0.001431, -0.004391])
     # EuRoC stores q as w x y z; ours is scipy's x y z w
-    np.testing.assert_allclose(gt.quaternions[0], np.array([-0.757610, -0.348629, -0.497711, 0.238261]) / np.linalg.norm([0.238261, -0.757610, -0.348629, -0.497711]))
+    np.testing.assert_allclose(
+        gt.quaternions[0],
+        np.array([-0.757610, -0.348629, -0.497711, 0.238261])
+        / np.linalg.norm([0.238261, -0.757610, -0.348629, -0.497711]),
+    )
 
 
 @pytest.mark.parametrize(("name", "size", "dist"), [("TUM_fr2_desk", (640, 480), 5), ("KITTI_00_f100", (1241, 376), 4)])

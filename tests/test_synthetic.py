@@ -28,7 +28,10 @@ REPLAY_POSITION_RMS_TOL_M = 0.003  # spline fit of real ground truth vs the orig
 REPLAY_ROTATION_MAX_TOL_DEG = 0.5
 
 
-def look_at(centre: np.ndarray, target: np.ndarray, up: np.ndarray = np.array([0.0, 0.0, 1.0])) -> np.ndarray:
+UP = np.array([0.0, 0.0, 1.0])
+
+
+def look_at(centre: np.ndarray, target: np.ndarray, up: np.ndarray = UP) -> np.ndarray:
     """wTc of a camera at ``centre`` looking at ``target`` (camera y down)."""
     z = (target - centre) / np.linalg.norm(target - centre)
     x = np.cross(z, up)
@@ -75,7 +78,7 @@ def test_rendered_corners_project_where_the_camera_model_says() -> None:
 
 
 def test_depth_and_occlusion() -> None:
-    world, face = wall_world()
+    world, _ = wall_world()
     rng = np.random.default_rng(0)
     box_lo, box_hi = np.array([1.5, -0.4, -0.5]), np.array([2.0, 0.4, 0.3])
     faces = world.faces + box_faces(box_lo, box_hi, 0, 0.01, rng, 3.0)
@@ -121,7 +124,9 @@ def integrate_imu(seq_path: Path, seconds: float) -> tuple[np.ndarray, np.ndarra
 @pytest.fixture(scope="module")
 def ideal_flight(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("ideal") / "seq"
-    generate_sequence(out, SynthConfig(seed=5, duration_s=20.0, imu_noise=False, image_noise=False, render_images=False))
+    generate_sequence(
+        out, SynthConfig(seed=5, duration_s=20.0, imu_noise=False, image_noise=False, render_images=False)
+    )
     return out
 
 
@@ -147,7 +152,9 @@ def test_generated_flight_starts_at_rest_and_excites_the_scale(ideal_flight: Pat
 @pytest.fixture(scope="module")
 def mh01_replay(euroc_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("replay") / "mh01"
-    cfg = SynthConfig(trajectory=str(euroc_root / "MH_01_easy"), start_s=30.0, duration_s=20.0, imu_noise=False, render_images=False)
+    cfg = SynthConfig(
+        trajectory=str(euroc_root / "MH_01_easy"), start_s=30.0, duration_s=20.0, imu_noise=False, render_images=False
+    )
     generate_sequence(out, cfg)
     return out
 
@@ -161,7 +168,9 @@ def test_replay_keeps_timestamps_and_poses(mh01_replay: Path, euroc_root: Path) 
     np.testing.assert_array_equal(gt_src.timestamps[i], gt_out.timestamps)  # the source's own timestamps
     assert gt_out.samples == 4001 and gt_out.columns == 17
     rms = np.sqrt(np.mean(np.sum((gt_src.positions[i] - gt_out.positions) ** 2, axis=1)))
-    ang = np.rad2deg((Rotation.from_quat(gt_src.quaternions[i]).inv() * Rotation.from_quat(gt_out.quaternions)).magnitude())
+    ang = np.rad2deg(
+        (Rotation.from_quat(gt_src.quaternions[i]).inv() * Rotation.from_quat(gt_out.quaternions)).magnitude()
+    )
     assert rms < REPLAY_POSITION_RMS_TOL_M, rms
     assert ang.max() < REPLAY_ROTATION_MAX_TOL_DEG, ang.max()
     # camera frames are the real cam0 timestamps inside the window
@@ -184,7 +193,9 @@ def test_real_imu_is_copied_verbatim(euroc_root: Path, tmp_path: Path) -> None:
     generate_sequence(whole, SynthConfig(trajectory=str(src), imu="real", duration_s=None, render_images=False))
     assert (whole / "mav0/imu0/data.csv").read_bytes() == (src / "mav0/imu0/data.csv").read_bytes()
     window = tmp_path / "window"
-    generate_sequence(window, SynthConfig(trajectory=str(src), imu="real", start_s=5.0, duration_s=3.0, render_images=False))
+    generate_sequence(
+        window, SynthConfig(trajectory=str(src), imu="real", start_s=5.0, duration_s=3.0, render_images=False)
+    )
     rows = (window / "mav0/imu0/data.csv").read_bytes().split(b"\n")
     src_rows = set((src / "mav0/imu0/data.csv").read_bytes().split(b"\n"))
     assert rows[0].startswith(b"#timestamp") and all(r in src_rows for r in rows if r)
@@ -225,7 +236,11 @@ def test_textures_give_corners_near_and_far() -> None:
 
 
 def digest(folder: Path) -> dict[str, str]:
-    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(folder.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(folder.rglob("*"))
+        if p.is_file()
+    }
 
 
 def test_deterministic_for_a_seed(tmp_path: Path) -> None:

@@ -12,7 +12,15 @@ from scipy.spatial.transform import Rotation
 
 from datasets.errors import ParseError, TimestampError
 from datasets.trajectory import Trajectory, TrajectoryError, associate
-from datasets.trajio import ns_to_seconds_str, read_euroc_csv, read_trajectory, read_tum, seconds_to_ns, write_euroc_csv, write_tum
+from datasets.trajio import (
+    ns_to_seconds_str,
+    read_euroc_csv,
+    read_trajectory,
+    read_tum,
+    seconds_to_ns,
+    write_euroc_csv,
+    write_tum,
+)
 
 
 def make_traj(n: int = 50, seed: int = 0, t0: int = 1403636579763555584) -> Trajectory:
@@ -21,7 +29,9 @@ def make_traj(n: int = 50, seed: int = 0, t0: int = 1403636579763555584) -> Traj
     return Trajectory(ts, rng.normal(size=(n, 3)), Rotation.random(n, random_state=seed).as_quat())
 
 
-@pytest.mark.parametrize(("writer", "reader"), [(write_tum, read_tum), (write_euroc_csv, read_euroc_csv)], ids=["tum", "euroc"])
+@pytest.mark.parametrize(
+    ("writer", "reader"), [(write_tum, read_tum), (write_euroc_csv, read_euroc_csv)], ids=["tum", "euroc"]
+)
 def test_file_round_trip_keeps_nanoseconds(tmp_path: Path, writer, reader) -> None:  # type: ignore[no-untyped-def]
     traj = make_traj()
     p = tmp_path / "traj.txt"

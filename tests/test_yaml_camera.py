@@ -74,7 +74,9 @@ def test_fuzz_yaml_only_typed_errors(tmp_path: Path, text: str) -> None:
 
 
 # --------------------------------------------------------------------------- camera model
-TUM = PinholeRadtan(520.90862, 521.007327, 325.141442, 249.701764, 640, 480, (0.231222, -0.784899, -0.003257, -0.000105, 0.917205))
+TUM = PinholeRadtan(
+    520.90862, 521.007327, 325.141442, 249.701764, 640, 480, (0.231222, -0.784899, -0.003257, -0.000105, 0.917205)
+)
 
 
 @pytest.mark.parametrize("cam", [EUROC_CAM0, TUM], ids=["euroc", "tum-5-coeffs"])

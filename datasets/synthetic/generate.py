@@ -27,7 +27,7 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 
-from datasets.atomic import atomic_directory, atomic_write_text
+from datasets.atomic import atomic_directory, atomic_write_text, check_output_folder
 from datasets.camera import PinholeRadtan
 from datasets.csvio import read_data_lines
 from datasets.errors import DatasetError, MissingPathError, ParseError
@@ -115,18 +115,20 @@ def _load_replay(cfg: SynthConfig) -> _Source:
     else:
         assert gt.quaternions is not None
         ts, pos, quat = gt.timestamps, gt.positions, gt.quaternions
-        biases = (gt.gyro_bias, gt.accel_bias) if gt.gyro_bias is not None else None
+        biases = (gt.gyro_bias, gt.accel_bias) if gt.gyro_bias is not None and gt.accel_bias is not None else None
     t0 = int(ts[0])
-    start = t0 + int(round(cfg.start_s * 1e9))
+    start = t0 + round(cfg.start_s * 1e9)
     if cfg.end_s is not None:
-        end = t0 + int(round(cfg.end_s * 1e9))
+        end = t0 + round(cfg.end_s * 1e9)
     elif cfg.duration_s is not None:
-        end = start + int(round(cfg.duration_s * 1e9))
+        end = start + round(cfg.duration_s * 1e9)
     else:
         end = int(ts[-1])
     keep = (ts >= start) & (ts <= end)
     if keep.sum() < 50:
-        raise DatasetError(src, f"the window {cfg.start_s}-{(end - t0) * 1e-9:.2f} s holds {int(keep.sum())} poses; need 50")
+        raise DatasetError(
+            src, f"the window {cfg.start_s}-{(end - t0) * 1e-9:.2f} s holds {int(keep.sum())} poses; need 50"
+        )
     from scipy.spatial.transform import Rotation
 
     try:
@@ -141,7 +143,7 @@ def _load_replay(cfg: SynthConfig) -> _Source:
 
 
 def _regular(start_ns: int, end_ns: int, rate_hz: float) -> np.ndarray:
-    step = int(round(1e9 / rate_hz))
+    step = round(1e9 / rate_hz)
     return np.arange(start_ns, end_ns + 1, step, dtype=np.int64)
 
 
@@ -175,12 +177,13 @@ def exposure_gain(t_s: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------ the recipe
-def generate_sequence(out: str | Path, cfg: SynthConfig, progress: Progress | None = None, overwrite: bool = False) -> SynthResult:
+def generate_sequence(
+    out: str | Path, cfg: SynthConfig, progress: Progress | None = None, overwrite: bool = False
+) -> SynthResult:
     out = Path(out)
     if cfg.imu == "real" and cfg.trajectory is None:
         raise DatasetError(out, "--imu real needs --trajectory (a real sequence to take imu0 from)")
-    if out.exists() and not overwrite:
-        raise DatasetError(out, "output folder already exists (use --force to replace it)")
+    check_output_folder(out, overwrite)
 
     # 1-2. trajectory and timestamps
     if cfg.trajectory is None:
@@ -221,7 +224,13 @@ def generate_sequence(out: str | Path, cfg: SynthConfig, progress: Progress | No
         # 5. imu0
         if cfg.imu == "real":
             assert source.imu_folder is not None, "checked above"
-            _copy_imu_rows(source.imu_folder, mav0 / "imu0", lo, hi, whole=cfg.start_s == 0 and cfg.end_s is None and cfg.duration_s is None)
+            _copy_imu_rows(
+                source.imu_folder,
+                mav0 / "imu0",
+                lo,
+                hi,
+                whole=cfg.start_s == 0 and cfg.end_s is None and cfg.duration_s is None,
+            )
             imu_n = read_imu(mav0 / "imu0").samples
             gt_gyro_bias = source.gt_biases[0] if source.gt_biases else np.zeros((gt_ts.size, 3))
             gt_accel_bias = source.gt_biases[1] if source.gt_biases else np.zeros((gt_ts.size, 3))
@@ -232,7 +241,10 @@ def generate_sequence(out: str | Path, cfg: SynthConfig, progress: Progress | No
             bias_a = rng.normal(0.0, 0.05, 3) if cfg.imu_noise else None
             imu = synthesize_imu(spline, imu_ts, ADIS16448 if cfg.imu_noise else None, rng, bias_g, bias_a)
             write_imu_csv(mav0 / "imu0" / "data.csv", imu.timestamps, imu.gyro, imu.accel)
-            atomic_write_text(mav0 / "imu0" / "sensor.yaml", imu_yaml(ADIS16448, cfg.imu_rate_hz, "synthetic imu0 (ADIS16448 noise model)"))
+            atomic_write_text(
+                mav0 / "imu0" / "sensor.yaml",
+                imu_yaml(ADIS16448, cfg.imu_rate_hz, "synthetic imu0 (ADIS16448 noise model)"),
+            )
             imu_n = imu.timestamps.size
             gt_gyro_bias = np.stack([np.interp(gt_ts, imu_ts, imu.gyro_bias[:, k]) for k in range(3)], axis=1)
             gt_accel_bias = np.stack([np.interp(gt_ts, imu_ts, imu.accel_bias[:, k]) for k in range(3)], axis=1)
@@ -243,7 +255,10 @@ def generate_sequence(out: str | Path, cfg: SynthConfig, progress: Progress | No
             mav0 / "state_groundtruth_estimate0" / "data.csv",
             gt_ts, gt.position, gt.rotation.as_quat(), gt.velocity, gt_gyro_bias, gt_accel_bias,
         )  # fmt: skip
-        atomic_write_text(mav0 / "state_groundtruth_estimate0" / "sensor.yaml", groundtruth_yaml("synthetic ground truth: the spline the images and IMU come from"))
+        atomic_write_text(
+            mav0 / "state_groundtruth_estimate0" / "sensor.yaml",
+            groundtruth_yaml("synthetic ground truth: the spline the images and IMU come from"),
+        )
         atomic_write_text(mav0 / "body.yaml", body_yaml("synthetic MAV (mono-slam generator)"))
         meta = {
             "generator": "mono-slam datasets.synthetic",
@@ -260,7 +275,13 @@ def generate_sequence(out: str | Path, cfg: SynthConfig, progress: Progress | No
 
 
 def _render_frames(
-    folder: Path, cam_ts: np.ndarray, spline: SplineTrajectory, bTc: np.ndarray, world: World, cfg: SynthConfig, progress: Progress | None
+    folder: Path,
+    cam_ts: np.ndarray,
+    spline: SplineTrajectory,
+    bTc: np.ndarray,
+    world: World,
+    cfg: SynthConfig,
+    progress: Progress | None,
 ) -> None:
     m = spline.sample(cam_ts)
     wTb = np.tile(np.eye(4), (cam_ts.size, 1, 1))
@@ -270,7 +291,10 @@ def _render_frames(
     t_s = spline.seconds(cam_ts)
     gains = exposure_gain(t_s) if cfg.exposure_changes else np.ones(cam_ts.size)
     noise_seed = cfg.seed if cfg.image_noise else None
-    jobs = [(i, int(cam_ts[i]), wTc[i], float(gains[i]), noise_seed, str(folder), cfg.png_compression) for i in range(cam_ts.size)]
+    jobs = [
+        (i, int(cam_ts[i]), wTc[i], float(gains[i]), noise_seed, str(folder), cfg.png_compression)
+        for i in range(cam_ts.size)
+    ]
     init_args = (EUROC_CAM0, world, cfg.seed, SensorModel())
     total = len(jobs)
     if cfg.workers <= 1:

@@ -55,11 +55,11 @@ class SplineTrajectory:
 
     @property
     def start_ns(self) -> int:
-        return self.t0_ns + int(round(self.t_start * 1e9))
+        return self.t0_ns + round(self.t_start * 1e9)
 
     @property
     def end_ns(self) -> int:
-        return self.t0_ns + int(round(self.t_end * 1e9))
+        return self.t0_ns + round(self.t_end * 1e9)
 
     def seconds(self, timestamps_ns: np.ndarray) -> np.ndarray:
         return (np.asarray(timestamps_ns, np.int64) - self.t0_ns).astype(np.float64) * 1e-9
@@ -102,13 +102,15 @@ class SplineTrajectory:
         try:
             pos = make_lsq_spline(t, positions, knots, k=k)
         except (ValueError, np.linalg.LinAlgError) as e:
-            raise ValueError(f"cannot fit a spline to the positions ({e}); is there a gap in the ground truth?") from None
+            raise ValueError(
+                f"cannot fit a spline to the positions ({e}); is there a gap in the ground truth?"
+            ) from None
         q = rotations.as_quat()
         flip = np.cumprod(np.where(np.einsum("ij,ij->i", q[1:], q[:-1]) < 0, -1.0, 1.0))
         q[1:] *= flip[:, None]
         dt = float(np.median(np.diff(t)))
         qs = gaussian_filter1d(q, max(rotation_smoothing_s / dt, 1e-3), axis=0, mode="nearest")
-        step = max(1, int(round(knot_spacing_s / 2 / dt)))
+        step = max(1, round(knot_spacing_s / 2 / dt))
         idx = np.unique(np.r_[np.arange(0, len(t), step), len(t) - 1])
         rot = RotationSpline(t[idx], Rotation.from_quat(qs[idx]))
         return cls(int(ts[0]), pos, rot, t[0], t[-1])
@@ -154,7 +156,7 @@ def generate_flight(
     """
     rng = np.random.default_rng([seed, 1009])
     # sample 1 s past the end so that the end effects of differentiation stay outside
-    n = int(round((duration_s + 1.0) * sample_rate_hz)) + 1
+    n = round((duration_s + 1.0) * sample_rate_hz) + 1
     t = np.linspace(0.0, duration_s + 1.0, n)
     s = t - rest_s
     ramp = _smoothstep5(s / 4.0)  # motion fades in over 4 s: zero velocity, acceleration, jerk at rest
@@ -168,7 +170,9 @@ def generate_flight(
     pos = np.array([0.0, 0.0, 0.3]) + ramp[:, None] * f
     pos[:, 2] += takeoff
     yaw0 = rng.uniform(-np.pi, np.pi)
-    yaw = yaw0 + ramp * (0.6 * np.sin(2 * np.pi * np.maximum(s, 0) / 13.0) + 0.25 * np.sin(2 * np.pi * np.maximum(s, 0) / 5.3 + 1.0))
+    yaw = yaw0 + ramp * (
+        0.6 * np.sin(2 * np.pi * np.maximum(s, 0) / 13.0) + 0.25 * np.sin(2 * np.pi * np.maximum(s, 0) / 5.3 + 1.0)
+    )
     # acceleration for the attitude: differentiate the dense samples twice (exact enough
     # for an attitude that only has to look like a MAV's; the IMU uses the spline below)
     acc = np.gradient(np.gradient(pos, t, axis=0), t, axis=0)

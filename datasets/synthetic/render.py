@@ -164,7 +164,7 @@ class Renderer:
         a = n_c[0] / (fx * d_c)
         b = n_c[1] / (fy * d_c)
         c = (n_c[2] - n_c[0] * self.cx_v / fx - n_c[1] * self.cy_v / fy) / d_c
-        invz = (np.float32(b) * self._v[y0:y1, None] + (np.float32(a) * self._u[None, x0:x1] + np.float32(c)))
+        invz = np.float32(b) * self._v[y0:y1, None] + (np.float32(a) * self._u[None, x0:x1] + np.float32(c))
         zb = zbuf[y0:y1, x0:x1]
         write = (mask > 0) & (invz > zb)
         rows, cols = np.flatnonzero(write.any(axis=1)), np.flatnonzero(write.any(axis=0))

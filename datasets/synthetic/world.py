@@ -87,7 +87,9 @@ def _tiled(
     return faces
 
 
-def box_faces(lo: np.ndarray, hi: np.ndarray, material: int, texel: float, rng: np.random.Generator, max_tile: float) -> list[Face]:
+def box_faces(
+    lo: np.ndarray, hi: np.ndarray, material: int, texel: float, rng: np.random.Generator, max_tile: float
+) -> list[Face]:
     """The five visible faces of an axis-aligned box standing on the floor (no bottom)."""
     ex, ey, ez = np.eye(3)
     sx, sy, sz = hi - lo
@@ -134,8 +136,12 @@ def build_hall(
     faces += _tiled(lo, ex, ey, size[0], size[1], FLOOR, 0.004, rng, max_tile)
     faces += _tiled(np.array([lo[0], hi[1], hi[2]]), ex, -ey, size[0], size[1], CEILING, 0.008, rng, max_tile)
     faces += _tiled(np.array([lo[0], lo[1], lo[2]]), ey, ez, size[1], size[2], WALL, 0.006, rng, max_tile)  # x = lo, +x
-    faces += _tiled(np.array([hi[0], hi[1], lo[2]]), -ey, ez, size[1], size[2], WALL, 0.006, rng, max_tile)  # x = hi, -x
-    faces += _tiled(np.array([hi[0], lo[1], lo[2]]), -ex, ez, size[0], size[2], WALL, 0.006, rng, max_tile)  # y = lo, +y
+    faces += _tiled(
+        np.array([hi[0], hi[1], lo[2]]), -ey, ez, size[1], size[2], WALL, 0.006, rng, max_tile
+    )  # x = hi, -x
+    faces += _tiled(
+        np.array([hi[0], lo[1], lo[2]]), -ex, ez, size[0], size[2], WALL, 0.006, rng, max_tile
+    )  # y = lo, +y
     faces += _tiled(np.array([lo[0], hi[1], lo[2]]), ex, ez, size[0], size[2], WALL, 0.006, rng, max_tile)  # y = hi, -y
 
     boxes: list[tuple[np.ndarray, np.ndarray]] = []

@@ -44,10 +44,10 @@ def imu_yaml(noise: ImuNoise, rate_hz: float, comment: str) -> str:
         f"T_BS:\n{_matrix_yaml(np.eye(4))}"
         f"rate_hz: {rate_hz:g}\n\n"
         "# inertial sensor noise model parameters (static)\n"
-        f"gyroscope_noise_density: {noise.gyroscope_noise_density:.4e}     # [ rad / s / sqrt(Hz) ]   ( gyro \"white noise\" )\n"
-        f"gyroscope_random_walk: {noise.gyroscope_random_walk:.4e}       # [ rad / s^2 / sqrt(Hz) ] ( gyro bias diffusion )\n"
-        f"accelerometer_noise_density: {noise.accelerometer_noise_density:.4e}  # [ m / s^2 / sqrt(Hz) ]   ( accel \"white noise\" )\n"
-        f"accelerometer_random_walk: {noise.accelerometer_random_walk:.4e}  # [ m / s^3 / sqrt(Hz) ].  ( accel bias diffusion )\n"
+        f"gyroscope_noise_density: {noise.gyroscope_noise_density:.4e}  # [ rad / s / sqrt(Hz) ] (gyro white noise)\n"
+        f"gyroscope_random_walk: {noise.gyroscope_random_walk:.4e}  # [ rad / s^2 / sqrt(Hz) ] (gyro bias diffusion)\n"
+        f"accelerometer_noise_density: {noise.accelerometer_noise_density:.4e}  # [ m / s^2 / sqrt(Hz) ] (white)\n"
+        f"accelerometer_random_walk: {noise.accelerometer_random_walk:.4e}  # [ m / s^3 / sqrt(Hz) ] (bias diffusion)\n"
     )
 
 
@@ -65,7 +65,9 @@ def body_yaml(comment: str) -> str:
     return f"comment: {comment}\n"
 
 
-def write_table(path: Path, header: tuple[str, ...], timestamps: np.ndarray, values: np.ndarray, fmt: str = "%.9f") -> None:
+def write_table(
+    path: Path, header: tuple[str, ...], timestamps: np.ndarray, values: np.ndarray, fmt: str = "%.9f"
+) -> None:
     """``#header`` then ``ts,v1,v2,...`` rows; ``values`` (N, k)."""
     lines = [",".join(header)]
     row_fmt = "%d" + ("," + fmt) * values.shape[1]

@@ -1,0 +1,82 @@
+"""The command line: help texts, JSON output, one-line errors, synth and run."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from mono_slam.cli import app
+
+runner = CliRunner()
+
+
+def test_help_lists_commands_and_every_command_has_an_example() -> None:
+    top = runner.invoke(app, ["--help"])
+    assert top.exit_code == 0
+    for name in ("run", "dataset"):
+        assert name in top.stdout
+    for cmd in (["dataset", "info"], ["dataset", "synth"], ["run"]):
+        result = runner.invoke(app, [*cmd, "--help"])
+        assert result.exit_code == 0 and "Example" in result.stdout, cmd
+
+
+def test_synth_then_info_json(tmp_path: Path) -> None:
+    out = tmp_path / "seq"
+    result = runner.invoke(app, ["dataset", "synth", str(out), "--duration", "0.5", "--seed", "4", "--workers", "1"])
+    assert result.exit_code == 0, result.output
+    assert "11 frames" in result.stdout
+    info = json.loads(runner.invoke(app, ["dataset", "info", str(out), "--json"]).stdout)
+    assert info["cam0"]["frames"] == 11 and info["cam0"]["frames_on_disk"] == 11
+    assert info["imu0"]["samples"] == 101
+    assert info["groundtruth"]["samples"] == 101 and info["groundtruth"]["columns"] == 17
+    again = runner.invoke(app, ["dataset", "synth", str(out), "--duration", "0.5"])
+    assert again.exit_code == 1 and "already exists" in again.stderr
+
+
+def test_bad_options_are_one_line_errors(tmp_path: Path) -> None:
+    r = runner.invoke(app, ["dataset", "synth", str(tmp_path / "x"), "--imu", "real"])
+    assert r.exit_code == 1 and "--imu real needs --trajectory" in r.stderr
+    r = runner.invoke(app, ["dataset", "synth", str(tmp_path / "y"), "--imu", "fake"])
+    assert r.exit_code == 2
+    r = runner.invoke(app, ["dataset", "synth", str(tmp_path / "z"), "--trajectory", str(tmp_path / "none.csv")])
+    assert r.exit_code == 1 and "trajectory to replay not found" in r.stderr
+
+
+def test_unwritable_output_folder(tmp_path: Path) -> None:
+    import os
+
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    targets = [a_file / "seq"]  # a file where a folder should be: refused even for root
+    if os.geteuid() != 0:  # permissions do not stop root
+        locked = tmp_path / "locked"
+        locked.mkdir()
+        locked.chmod(0o500)
+        targets.append(locked / "seq")
+    for target in targets:
+        r = runner.invoke(app, ["dataset", "synth", str(target), "--duration", "0.2", "--workers", "1"])
+        assert r.exit_code == 1
+        lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+        assert len(lines) == 1 and ("is a file" in lines[0] or "not writable" in lines[0]), lines
+
+
+def test_run_on_a_sequence_writes_its_info(short_synth: Path, tmp_path: Path) -> None:
+    r = runner.invoke(app, ["run", str(short_synth), "--out", str(tmp_path / "runs")])
+    assert r.exit_code == 0, r.output
+    info = json.loads((tmp_path / "runs" / short_synth.name / "dataset_info.json").read_text())
+    assert info["cam0"]["frames"] == 81
+    assert "not yet built" in r.stdout
+
+
+@pytest.mark.realdata
+def test_replay_synth_from_the_cli(euroc_root: Path, tmp_path: Path) -> None:
+    out = tmp_path / "mh05"
+    r = runner.invoke(app, ["dataset", "synth", str(out), "--trajectory", str(euroc_root / "MH_05_difficult"),
+                            "--imu", "real", "--start", "20", "--duration", "1", "--workers", "2"])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    info = json.loads(runner.invoke(app, ["dataset", "info", str(out), "--json"]).stdout)
+    assert info["cam0"]["frames"] == info["cam0"]["frames_on_disk"] == 20
+    assert info["groundtruth"]["columns"] == 17
