@@ -22,9 +22,9 @@ def atomic_open(path: str | Path, mode: str = "w", newline: str | None = "\n") -
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    binary = "b" in mode
     try:
-        with os.fdopen(fd, mode, **({} if binary else {"newline": newline, "encoding": "utf-8"})) as f:
+        f = os.fdopen(fd, mode) if "b" in mode else os.fdopen(fd, mode, newline=newline, encoding="utf-8")
+        with f:
             yield f
             f.flush()
             os.fsync(f.fileno())

@@ -65,8 +65,8 @@ def read_data_lines(path: str | Path, delimiter: str | None = ",") -> DataLines:
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as e:
-        line = raw[: e.start].count(b"\n") + 1
-        raise ParseError(path, "not UTF-8 text (binary or corrupt file?)", row=line) from None
+        bad_row = raw[: e.start].count(b"\n") + 1
+        raise ParseError(path, "not UTF-8 text (binary or corrupt file?)", row=bad_row) from None
     if "\x00" in text:
         nul_row = text[: text.index("\x00")].count("\n") + 1
         raise ParseError(path, "contains NUL bytes (binary or corrupt file?)", row=nul_row)

@@ -97,8 +97,8 @@ class Renderer:
         # canvas pixels the image never looks at start "infinitely near", so nothing is drawn there
         used = np.zeros((self.canvas_h, self.canvas_w), np.uint8)
         used[np.floor(self.map_y).astype(int), np.floor(self.map_x).astype(int)] = 1
-        used = cv2.dilate(used, np.ones((5, 5), np.uint8))
-        self._zbuf_init = np.where(used > 0, 0.0, np.inf).astype(np.float32)
+        near_used = cv2.dilate(used, np.ones((5, 5), np.uint8))
+        self._zbuf_init = np.where(near_used > 0, 0.0, np.inf).astype(np.float32)
         self._u = np.arange(self.canvas_w, dtype=np.float32)
         self._v = np.arange(self.canvas_h, dtype=np.float32)
         # clipping half-spaces in the camera frame: near plane and the canvas frustum
@@ -194,7 +194,7 @@ class Renderer:
     def render(self, wTc: np.ndarray, rng: np.random.Generator | None = None, gain: float = 1.0) -> np.ndarray:
         """The 8-bit grey image for camera pose ``wTc``; ``rng=None`` renders without noise."""
         canvas, _ = self.render_canvas(wTc)
-        img = cv2.remap(canvas, self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        img: np.ndarray = cv2.remap(canvas, self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         img *= self.vignette * np.float32(gain * self.sensor.brightness)
         if self.sensor.blur_sigma > 0:
             img = cv2.GaussianBlur(img, (0, 0), self.sensor.blur_sigma)
