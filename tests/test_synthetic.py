@@ -58,7 +58,7 @@ def test_rendered_corners_project_where_the_camera_model_says() -> None:
     world, face = wall_world()
     r = Renderer(EUROC_CAM0, world, [mip_pyramid(checker(square=32))], SensorModel(vignetting=0.0))
     wTc = look_at(np.array([0.2, -0.3, 0.1]), np.array([3.0, 0.4, -0.2]))
-    img = r.render(wTc, rng=None)
+    img = r.render(wTc, noise_seed=None)
     # checker corners sit between texels 32k-1 and 32k: texel coordinate 32k - 0.5
     a = np.arange(32, 2000, 32) - 0.5
     A, B = np.meshgrid(a, a)
@@ -230,7 +230,7 @@ def test_textures_give_corners_near_and_far() -> None:
         ey, ez = np.eye(3)[1], np.eye(3)[2]
         far = Face(np.array([distance, 50.0, -50.0]), -ey, ez, 100.0, 100.0, 0, 0.006, (0.0, 0.0), 1.0)
         r = Renderer(EUROC_CAM0, World([far], world.hall_min, world.hall_max, []), [tex[1]])
-        img = r.render(look_at(np.zeros(3), np.array([distance, 0.0, 0.0])), np.random.default_rng(0))
+        img = r.render(look_at(np.zeros(3), np.array([distance, 0.0, 0.0])), noise_seed=0)
         n = len(cv2.goodFeaturesToTrack(img, 1000, 0.02, 10))
         assert n > 100, (distance, n)
 

@@ -69,7 +69,7 @@ class SynthConfig:
     exposure_changes: bool = False
     render_images: bool = True
     workers: int = 1
-    png_compression: int = 1  # 0-9; 1 is fast and still lossless
+    png_compression: int = 1  # 0 stores (fastest, largest); 1-9 deflate (lossless either way)
     extra: dict[str, Any] = field(default_factory=dict)
 
 
@@ -159,9 +159,9 @@ def _init_worker(camera: PinholeRadtan, world: World, texture_seed: int, sensor:
 def _render_one(job: tuple[int, int, np.ndarray, float, int | None, str, int]) -> int:
     index, ts, wTc, gain, noise_seed, folder, compression = job
     renderer: Renderer = _WORKER["renderer"]
-    rng = np.random.default_rng([noise_seed, index]) if noise_seed is not None else None
-    img = renderer.render(wTc, rng, gain)
-    ok, buf = cv2.imencode(".png", img, [cv2.IMWRITE_PNG_COMPRESSION, compression])
+    seed = None if noise_seed is None else (noise_seed * 1_000_003 + index) & 0x7FFFFFFF
+    img = renderer.render(wTc, seed, gain)
+    ok, buf = cv2.imencode(".png", img, png_params(compression))
     if not ok:  # pragma: no cover - encoder failure
         raise RuntimeError(f"PNG encoding failed for frame {index}")
     path = Path(folder) / f"{ts}.png"
@@ -169,6 +169,13 @@ def _render_one(job: tuple[int, int, np.ndarray, float, int | None, str, int]) -
     tmp.write_bytes(buf.tobytes())
     tmp.replace(path)
     return index
+
+
+def png_params(compression: int) -> list[int]:
+    """Lossless PNG; level 0 stores (fastest, ~360 kB a frame), 1-9 deflate (~230 kB)."""
+    if compression == 0:
+        return [cv2.IMWRITE_PNG_COMPRESSION, 0, cv2.IMWRITE_PNG_FILTER, cv2.IMWRITE_PNG_FILTER_NONE]
+    return [cv2.IMWRITE_PNG_COMPRESSION, compression, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY]
 
 
 def exposure_gain(t_s: np.ndarray) -> np.ndarray:

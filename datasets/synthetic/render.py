@@ -119,6 +119,7 @@ class Renderer:
         # vignetting: cos^4-like fall-off towards the corners
         r2 = ((uu - camera.cx) / camera.cx) ** 2 + ((vv - camera.cy) / camera.cy) ** 2
         self.vignette = (1.0 - self.sensor.vignetting * np.clip(r2 / 2.0, 0, 1)).astype(np.float32)
+        self._gain_map = self.vignette * np.float32(self.sensor.brightness)
 
     # ------------------------------------------------------------------------- canvas
     def render_canvas(self, wTc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -166,7 +167,8 @@ class Renderer:
         c = (n_c[2] - n_c[0] * self.cx_v / fx - n_c[1] * self.cy_v / fy) / d_c
         invz = np.float32(b) * self._v[y0:y1, None] + (np.float32(a) * self._u[None, x0:x1] + np.float32(c))
         zb = zbuf[y0:y1, x0:x1]
-        write = (mask > 0) & (invz > zb)
+        write = np.greater(invz, zb)
+        write &= mask.view(bool)
         rows, cols = np.flatnonzero(write.any(axis=1)), np.flatnonzero(write.any(axis=0))
         if rows.size == 0:
             return
@@ -187,21 +189,38 @@ class Renderer:
         H = self.K_v @ np.column_stack([scale * ru, scale * rv, o_c])
         H = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]]) @ H
         warped = cv2.warpPerspective(tex, H, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        warped *= np.float32(face.shade)
         np.copyto(zb, invz, where=write)
-        np.copyto(canvas[y0 : y0 + h, x0 : x0 + w], warped * np.float32(face.shade), where=write)
+        np.copyto(canvas[y0 : y0 + h, x0 : x0 + w], warped, where=write)
 
     # ------------------------------------------------------------------------- image
-    def render(self, wTc: np.ndarray, rng: np.random.Generator | None = None, gain: float = 1.0) -> np.ndarray:
-        """The 8-bit grey image for camera pose ``wTc``; ``rng=None`` renders without noise."""
+    def render(self, wTc: np.ndarray, noise_seed: int | None = None, gain: float = 1.0) -> np.ndarray:
+        """The 8-bit grey image for camera pose ``wTc``.
+
+        ``noise_seed=None`` renders without sensor noise; otherwise the noise is drawn
+        from OpenCV's generator seeded with ``noise_seed`` (deterministic, and several
+        times faster than NumPy's normal sampler at this size).
+        """
         canvas, _ = self.render_canvas(wTc)
         img: np.ndarray = cv2.remap(canvas, self.map_x, self.map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        img *= self.vignette * np.float32(gain * self.sensor.brightness)
+        img *= self._gain_map
+        if gain != 1.0:
+            img *= np.float32(gain)
         if self.sensor.blur_sigma > 0:
             img = cv2.GaussianBlur(img, (0, 0), self.sensor.blur_sigma)
-        if rng is not None:
-            sigma = np.sqrt(self.sensor.read_noise**2 + self.sensor.shot_noise * np.maximum(img, 0.0))
-            img += sigma * rng.standard_normal(img.shape, dtype=np.float32)
-        return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+        if noise_seed is not None:
+            # shot noise (variance proportional to the signal) plus read noise
+            sigma = np.maximum(img, 0.0)
+            sigma *= np.float32(self.sensor.shot_noise)
+            sigma += np.float32(self.sensor.read_noise**2)
+            np.sqrt(sigma, out=sigma)
+            noise = np.empty_like(img)
+            cv2.setRNGSeed(int(noise_seed) & 0x7FFFFFFF)
+            cv2.randn(noise, 0.0, 1.0)
+            noise *= sigma
+            img += noise
+        np.clip(img, 0.0, 255.0, out=img)
+        return cv2.convertScaleAbs(img)  # rounds to the nearest level
 
     def depth(self, wTc: np.ndarray) -> np.ndarray:
         """Depth (z in the camera frame, m) at every distorted pixel; inf where nothing is seen."""
