@@ -90,8 +90,8 @@ def bench_rendering(data: Path | None) -> None:
             size = len(cv2.imencode(".png", img, params)[1]) / 1e3
             fps_all = 1.0 / (1.0 / fps + t_png)
             row(f"  with PNG encoding ({label}, {size:.0f} kB/frame)", f"{fps_all:.1f} frames/s", "", None)
-            minutes = 3600 / fps_all
-            row("    180 s sequence (3,600 frames), one core", f"{minutes:.0f} s", "< 120 s", 120 / minutes)
+            seconds = 3600 / fps_all
+            row("    180 s sequence (3,600 frames), one core", f"{seconds:.0f} s", "< 120 s", 120 / seconds)
         print(f"{'':<52} ({len(world.faces)} faces, {len(world.boxes)} boxes)")
 
 

@@ -165,6 +165,9 @@ def dataset_synth(
     exposure_changes: Annotated[bool, typer.Option(help="Vary the exposure slowly, like auto-exposure.")] = False,
     noise: Annotated[bool, typer.Option(help="Image and IMU noise (--no-noise for ideal data).")] = True,
     workers: Annotated[int, typer.Option(help="Rendering processes.")] = max(1, min(2, os.cpu_count() or 1)),
+    png_compression: Annotated[
+        int, typer.Option(min=0, max=9, help="0 stores PNGs (fastest, ~360 kB/frame); 1-9 deflate (~230 kB).")
+    ] = 1,
     force: Annotated[bool, typer.Option(help="Replace OUT if it exists.")] = False,
 ) -> None:
     """Generate a synthetic EuRoC sequence: rendered cam0 images, imu0, 17-column ground truth.
@@ -193,6 +196,7 @@ def dataset_synth(
         imu_noise=noise,
         exposure_changes=exposure_changes,
         workers=workers,
+        png_compression=png_compression,
     )
     check_output_folder(out, force)
     result = _synth_with_progress(out, cfg, force)
