@@ -1,0 +1,101 @@
+"""Typed configuration of the scale module, with the paper's values where it gives them.
+
+The paper gives gamma = 0.5 I and Pi = 0.9 I (Sect. 3.3-3.4), the SLAM noise
+sigma_v = 0.01 m and the ADIS16448 densities (Sect. 3.1.1). It gives neither Q, nor R
+for the IMU rows, nor psi, nor the initial covariance: the values below are ours,
+chosen from the sensors' noise and documented field by field.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from scale.filters.base import SVSFParams
+
+
+@dataclass
+class ProcessNoise:
+    """Q = diag(q) * T (Q scales with the prediction interval T, NOTES.md). Densities per second."""
+
+    position: float = 1e-6  # SLAM units^2 / s: the model is exact kinematics, little slack
+    velocity: float = 1e-4  # (m/s)^2 / s
+    acceleration: float = 4.0  # (m/s^2)^2 / s: white jerk of a MAV (about 2 m/s^3 / sqrt(Hz))
+    attitude: float = 1e-6  # rad^2 / s
+    attitude_rate: float = 1.0  # (rad/s)^2 / s: white angular acceleration
+    scale: float = 1e-6  # 1 / s: lets lambda follow a slow drift (scenario 4: 2.5 % over a run)
+
+    def diagonal(self) -> np.ndarray:
+        return np.concatenate(
+            [
+                np.full(3, self.position),
+                np.full(3, self.velocity),
+                np.full(3, self.acceleration),
+                np.full(3, self.attitude),
+                np.full(3, self.attitude_rate),
+                [self.scale],
+            ]
+        )
+
+
+@dataclass
+class MeasurementNoise:
+    """Standard deviations of R_v (eq. 14) and R_i (eq. 17)."""
+
+    position: float = 0.01  # SLAM units: the paper's sigma_v = 0.01 m (at unit scale)
+    attitude: float = 0.005  # rad: SLAM attitude noise (not given by the paper)
+    # m/s^2: ADIS white noise at 200 Hz is 2e-3 * sqrt(200) = 0.028; the rest covers the
+    # unestimated accelerometer bias (~0.05-0.1) and attitude errors leaking gravity
+    acceleration: float = 0.1
+    attitude_rate: float = 0.01  # rad/s: gyro white noise at 200 Hz is 2.4e-3, plus residual bias
+
+    def vision(self) -> np.ndarray:
+        return np.diag(np.r_[np.full(3, self.position**2), np.full(3, self.attitude**2)])
+
+    def imu(self) -> np.ndarray:
+        return np.diag(np.r_[np.full(3, self.acceleration**2), np.full(3, self.attitude_rate**2)])
+
+
+@dataclass
+class InitialState:
+    """Y0 from the first vision pose (position, attitude), at rest (v = a = dphi = 0)."""
+
+    scale: float = 1.0  # lambda_0; the paper's scenario 1 starts at 0.5
+    sigma_scale: float = 1.0  # a poor prior: the scale of a SLAM system is arbitrary
+    sigma_position: float = 0.01
+    sigma_velocity: float = 0.05
+    sigma_acceleration: float = 0.5
+    sigma_attitude: float = 0.01
+    sigma_attitude_rate: float = 0.05
+
+    def covariance(self) -> np.ndarray:
+        s = np.r_[
+            np.full(3, self.sigma_position),
+            np.full(3, self.sigma_velocity),
+            np.full(3, self.sigma_acceleration),
+            np.full(3, self.sigma_attitude),
+            np.full(3, self.sigma_attitude_rate),
+            [self.sigma_scale],
+        ]
+        return np.diag(s**2)
+
+
+@dataclass
+class Safeguards:
+    """When a filter is reset instead of producing garbage."""
+
+    scale_min: float = 1e-3  # lambda must stay in (scale_min, scale_max) x its initial value
+    scale_max: float = 1e3
+    check_every: int = 200  # steps between Cholesky (positive-definiteness) checks
+
+
+@dataclass
+class ScaleConfig:
+    process: ProcessNoise = field(default_factory=ProcessNoise)
+    measurement: MeasurementNoise = field(default_factory=MeasurementNoise)
+    initial: InitialState = field(default_factory=InitialState)
+    svsf: SVSFParams = field(default_factory=SVSFParams)
+    safeguards: Safeguards = field(default_factory=Safeguards)
+    rest_s: float = 1.0  # seconds of IMU at rest used to align the frames
+    convergence_tolerance: float = 0.01  # converged: within 1 % from then on

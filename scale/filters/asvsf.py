@@ -1,0 +1,36 @@
+"""The adaptive SVSF correction (Gadsden & Habibi 2010/2011), eqs. (34)-(43), as NOTES.md adopts it.
+
+The optimal boundary layer, from d trace(P) / d Psi = 0 (eq. 34), is the full matrix
+
+    Psi_opt = S (H P H^T)^-1 diag(A),   S = H P H^T + R,   A = |e| + gamma |e_post,prev|
+
+and the correction is ``H+ (A o sat(Psi_opt^-1 e))``. Inside the layer
+(``|Psi_opt^-1 e| <= 1``) it equals ``H+ H P H^T S^-1 e = K_kf e``: the Kalman gain; outside,
+the saturated components are bounded by ``A``. The covariance uses the Joseph form
+(eqs. 42-43 with the transpose restored, NOTES.md erratum 3).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from scale.filters.base import Estimator, Measurement, Prior, gain_from_correction, weighted_pinv_from
+from scale.kalman import sat, solve_spd
+
+
+class ASVSF(Estimator):
+    name = "asvsf"
+
+    def gain_step(self, P: np.ndarray, m: Measurement, prior: Prior):  # type: ignore[no-untyped-def]
+        e = prior.e
+        A = np.maximum(np.abs(e) + self.params.gamma * np.abs(self.previous_posterior_error(m)), 1e-15)
+        psi_opt = prior.S @ solve_spd(prior.HPHt, np.diag(A))  # eqs. (36)/(37)
+        # Psi_opt^-1 e = diag(A)^-1 (H P H^T) S^-1 e: no further factorisation needed
+        y = (prior.HPHt @ prior.S_inv_e) / A
+        saturated = np.abs(y) > 1.0
+        if not saturated.any():
+            return prior.K_kf @ e, prior.K_kf, psi_opt, saturated  # inside: the Kalman gain
+        delta = A * sat(y)
+        Hp = weighted_pinv_from(prior)
+        K = gain_from_correction(Hp, delta, e, np.diag(m.H @ prior.K_kf))
+        return Hp @ delta, K, psi_opt, saturated

@@ -1,0 +1,133 @@
+"""One interface for the four estimators.
+
+Each estimator turns a prior (``Y``, ``P``) and one sensor's measurement into a
+posterior and a :class:`StepResult` with read-only diagnostics. The prediction is
+shared (eqs. 1-4, in :mod:`scale.fusion`); only the correction differs. The SVSF
+family keeps, per sensor, the previous posterior error ``E_{k-1|k-1}`` that its gain
+uses (``gamma |e_post|``, NOTES.md erratum 2).
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+
+import numpy as np
+
+from scale.kalman import joseph_update, solve_spd
+from scale.model import wrap_angle
+
+
+@dataclass(slots=True)
+class Measurement:
+    """``z`` measures ``H Y`` with noise covariance ``R``; ``angle_rows`` wrap to [-pi, pi)."""
+
+    sensor: str  # "vision" or "imu"
+    z: np.ndarray
+    H: np.ndarray
+    R: np.ndarray
+    angle_rows: np.ndarray | None = None  # bool per measurement row, or None
+
+    def residual(self, Y: np.ndarray) -> np.ndarray:
+        """e = z - h(Y) (NOTES.md erratum 1: the paper prints the opposite sign)."""
+        e = self.z - self.H @ Y
+        if self.angle_rows is not None:
+            e[self.angle_rows] = wrap_angle(e[self.angle_rows])
+        return e
+
+
+@dataclass(slots=True)
+class Prior:
+    """What every correction needs, computed once: e, H P, S = H P H^T + R, the Kalman gain."""
+
+    e: np.ndarray
+    HP: np.ndarray
+    HPHt: np.ndarray
+    S: np.ndarray
+    K_kf: np.ndarray  # P H^T S^-1
+    S_inv_e: np.ndarray
+
+
+@dataclass(slots=True)
+class StepResult:
+    """What one correction did. ``boundary_layer`` is the layer the gain used (a vector
+    for SVSF and SVSF-EKF, ASVSF's full ``Psi_opt`` matrix, ``None`` for the EKF)."""
+
+    Y: np.ndarray
+    P: np.ndarray
+    innovation: np.ndarray
+    S: np.ndarray  # innovation covariance H P H^T + R
+    boundary_layer: np.ndarray | None
+    saturated: np.ndarray  # bool per measurement component
+    posterior_error: np.ndarray  # z - h(Y+)
+    nis: float  # e^T S^-1 e
+
+
+@dataclass(frozen=True)
+class SVSFParams:
+    """SVSF family parameters: gamma (eq. 22; paper 0.5), Pi (eq. 30; paper 0.9), and the
+    boundary-layer width psi per measurement component, in units of that component's
+    measurement sigma (the paper does not give psi; NOTES.md: "a few sigma of R")."""
+
+    gamma: float = 0.5
+    pi: float = 0.9
+    psi_sigmas: float = 3.0
+
+
+class Estimator(ABC):
+    """Base class: the correction step of one estimator (stateful only in e_post)."""
+
+    name: str = ""
+
+    def __init__(self, params: SVSFParams | None = None) -> None:
+        self.params = params or SVSFParams()
+        self._e_post: dict[str, np.ndarray] = {}
+
+    def reset(self) -> None:
+        self._e_post.clear()
+
+    def previous_posterior_error(self, m: Measurement) -> np.ndarray:
+        prev = self._e_post.get(m.sensor)
+        return prev if prev is not None else np.zeros(m.z.size)
+
+    def psi(self, m: Measurement) -> np.ndarray:
+        return self.params.psi_sigmas * np.sqrt(np.diag(m.R))
+
+    def correct(self, Y: np.ndarray, P: np.ndarray, m: Measurement) -> StepResult:
+        e = m.residual(Y)
+        n = P.shape[0]
+        rhs = np.empty((e.size, n + 1))  # [H P | e]: one factorisation gives K and S^-1 e
+        HP = np.matmul(m.H, P, out=rhs[:, :n])
+        rhs[:, n] = e
+        HPHt = HP @ m.H.T
+        S = HPHt + m.R
+        sol = solve_spd(S, rhs)
+        prior = Prior(e, HP, HPHt, S, sol[:, :n].T, sol[:, n])
+        dY, K, layer, saturated = self.gain_step(P, m, prior)
+        Y_post = Y + dY
+        P_post = joseph_update(P, K, m.H, m.R)
+        e_post = m.residual(Y_post)
+        self._e_post[m.sensor] = e_post
+        return StepResult(Y_post, P_post, e, S, layer, saturated, e_post, float(e @ prior.S_inv_e))
+
+    @abstractmethod
+    def gain_step(
+        self, P: np.ndarray, m: Measurement, prior: Prior
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
+        """Return (state correction, the gain K with K e = correction, layer, saturated)."""
+
+
+def gain_from_correction(Hp: np.ndarray, delta: np.ndarray, e: np.ndarray, limit: np.ndarray) -> np.ndarray:
+    """K = H+ diag(delta / e): the gain that maps ``e`` to the correction ``H+ delta``.
+
+    Where ``e_j`` is (numerically) zero the ratio is replaced by its limit ``limit_j``
+    (NOTES.md: "use the limit A_j / psi_j instead of dividing by zero").
+    """
+    small = np.abs(e) < 1e-12
+    ratio = np.where(small, limit, delta / np.where(small, 1.0, e))
+    return Hp * ratio[None, :]
+
+
+def weighted_pinv_from(prior: Prior) -> np.ndarray:
+    """H+ = P H^T (H P H^T)^-1 from the prior's H P (see :func:`scale.kalman.weighted_pinv`)."""
+    return solve_spd(prior.HPHt, prior.HP).T

@@ -1,0 +1,15 @@
+"""The extended Kalman filter correction, eqs. (14)-(19)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from scale.filters.base import Estimator, Measurement, Prior
+
+
+class EKF(Estimator):
+    name = "ekf"
+
+    def gain_step(self, P: np.ndarray, m: Measurement, prior: Prior):  # type: ignore[no-untyped-def]
+        K = prior.K_kf  # eq. (14)/(17): P H^T (H P H^T + R)^-1
+        return K @ prior.e, K, None, np.zeros(prior.e.size, bool)

@@ -1,0 +1,35 @@
+"""The smooth variable structure filter correction, eqs. (21)-(29), as NOTES.md adopts it.
+
+    K = H+ diag(A o sat(Psi^-1 e)) diag(e)^-1,   A = |e| + gamma |e_post,prev|
+
+with ``H+ = P H^T (H P H^T)^-1`` (the covariance-weighted pseudo-inverse, so that the
+unmeasured velocity and scale are corrected through their correlation with the
+measured states) and ``Psi = diag(psi)``. The state correction is ``H+ (A o sat(e/psi))``:
+in measurement space it never exceeds ``A`` (the SVSF bound).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from scale.filters.base import Estimator, Measurement, Prior, gain_from_correction, weighted_pinv_from
+from scale.kalman import sat
+
+
+def svsf_correction(
+    e: np.ndarray, e_post_prev: np.ndarray, psi: np.ndarray, gamma: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Measurement-space correction A o sat(e / psi) and the bound A (eq. 22)."""
+    A = np.abs(e) + gamma * np.abs(e_post_prev)
+    return A * sat(e / psi), A
+
+
+class SVSF(Estimator):
+    name = "svsf"
+
+    def gain_step(self, P: np.ndarray, m: Measurement, prior: Prior):  # type: ignore[no-untyped-def]
+        psi = self.psi(m)
+        delta, A = svsf_correction(prior.e, self.previous_posterior_error(m), psi, self.params.gamma)
+        Hp = weighted_pinv_from(prior)
+        K = gain_from_correction(Hp, delta, prior.e, A / psi)
+        return Hp @ delta, K, psi, np.abs(prior.e) > psi

@@ -1,0 +1,191 @@
+"""Multi-rate fusion (eq. 5): predict to each measurement's own time, correct with its sensor.
+
+IMU samples (200 Hz) and vision poses (20 Hz, or irregular) are merged in time order.
+For each: ``T = t - T_a`` (eq. 5), the prediction (eqs. 1-4, ``Q = diag(q) T``), then the
+correction of the chosen estimator with that sensor's measurement. The scale and its
+variance are recorded after every IMU step.
+
+Safeguards: after each step the state and covariance must be finite, the scale inside
+its bounds, and (every ``check_every`` steps) P must be positive definite (a Cholesky
+factorisation). Otherwise the event is recorded (time, filter, reason) and the filter is
+re-initialised at the last vision pose, rather than carrying on with garbage.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from scale.config import ScaleConfig
+from scale.filters.base import Estimator, Measurement
+from scale.model import H_IMU, H_VISION, LAM, N_STATES, imu_measurement, predict_state, process_jacobian
+
+
+@dataclass(frozen=True)
+class FusionInputs:
+    """Measurements in the navigation / vehicle frames (see :mod:`scale.frames`)."""
+
+    vision_t: np.ndarray  # (N,) int64 ns
+    vision_z: np.ndarray  # (N, 6): x_n (SLAM units), phi (rad)
+    imu_t: np.ndarray  # (M,) int64 ns
+    imu_gyro_v: np.ndarray  # (M, 3) rad/s, vehicle frame, bias-corrected
+    imu_accel_v: np.ndarray  # (M, 3) m/s^2, vehicle frame
+
+    def __post_init__(self) -> None:
+        if self.vision_t.size < 2:
+            raise ValueError("need at least two vision poses")
+        if self.imu_t.size == 0:
+            raise ValueError("no IMU samples")
+        for name, arr in (("vision", self.vision_z), ("imu gyro", self.imu_gyro_v), ("imu accel", self.imu_accel_v)):
+            if not np.all(np.isfinite(arr)):
+                row = int(np.argwhere(~np.isfinite(arr))[0, 0])
+                raise ValueError(f"{name} sample {row} is not finite")
+
+
+@dataclass(frozen=True)
+class FilterReset:
+    t_ns: int
+    filter: str
+    reason: str
+
+
+@dataclass
+class ScaleHistory:
+    """The output of one filter run."""
+
+    filter: str
+    t_ns: np.ndarray  # IMU step times
+    scale: np.ndarray
+    sigma: np.ndarray
+    vision_t_ns: np.ndarray
+    vision_states: np.ndarray  # (N, 16) posterior after each vision update
+    nis_vision: np.ndarray
+    nis_imu: np.ndarray
+    saturated_fraction: float
+    steps: int
+    runtime_s: float
+    resets: list[FilterReset] = field(default_factory=list)
+    skipped_imu: int = 0  # IMU samples before the first pose (no state yet)
+
+    @property
+    def steps_per_second(self) -> float:
+        return self.steps / self.runtime_s if self.runtime_s > 0 else float("nan")
+
+    def converged_s(self, reference: float | np.ndarray | None = None, tol: float = 0.01) -> float | None:
+        """Seconds from the first step until lambda stays within ``tol`` (relative) of
+        ``reference`` (default: its own final value) to the end; None if it never does."""
+        ref = self.scale[-1] if reference is None else reference
+        bad = np.flatnonzero(np.abs(self.scale / ref - 1.0) > tol)
+        if bad.size == 0:
+            return 0.0
+        if bad[-1] == self.scale.size - 1:
+            return None
+        return float(self.t_ns[bad[-1] + 1] - self.t_ns[0]) * 1e-9
+
+
+def _initial_state(z: np.ndarray, cfg: ScaleConfig) -> np.ndarray:
+    Y = np.zeros(N_STATES)
+    Y[0:3] = z[0:3]
+    Y[9:12] = z[3:6]
+    Y[LAM] = cfg.initial.scale
+    return Y
+
+
+def run_fusion(estimator: Estimator, inputs: FusionInputs, cfg: ScaleConfig | None = None) -> ScaleHistory:
+    cfg = cfg or ScaleConfig()
+    estimator.reset()
+    q = cfg.process.diagonal()
+    R_v, R_i = cfg.measurement.vision(), cfg.measurement.imu()
+    P0 = cfg.initial.covariance()
+    angle_rows = np.array([False, False, False, True, True, True])
+    lam_lo, lam_hi = cfg.safeguards.scale_min * cfg.initial.scale, cfg.safeguards.scale_max * cfg.initial.scale
+
+    t0 = int(inputs.vision_t[0])
+    imu_start = int(np.searchsorted(inputs.imu_t, t0, side="right"))
+    # merged event list: (time, kind, index); vision before IMU at equal times
+    times = np.concatenate([inputs.vision_t[1:], inputs.imu_t[imu_start:]])
+    kinds = np.concatenate(
+        [np.zeros(inputs.vision_t.size - 1, np.int8), np.ones(inputs.imu_t.size - imu_start, np.int8)]
+    )
+    index = np.concatenate([np.arange(1, inputs.vision_t.size), np.arange(imu_start, inputs.imu_t.size)])
+    order = np.lexsort((kinds, times))
+
+    Y, P = _initial_state(inputs.vision_z[0], cfg), P0.copy()
+    t_last = t0
+    last_vision = 0
+    n_imu = inputs.imu_t.size - imu_start
+    scale, sigma, nis_imu = np.empty(n_imu), np.empty(n_imu), np.empty(n_imu)
+    vis_states, nis_vis = [Y.copy()], [np.nan]
+    vis_t = [t0]
+    resets: list[FilterReset] = []
+    saturated = total_components = 0
+    k_imu = 0
+    start = time.perf_counter()
+    times_l, kinds_l, index_l = times[order].tolist(), kinds[order].tolist(), index[order].tolist()
+    check_every = cfg.safeguards.check_every
+    for step in range(1, order.size + 1):
+        t, kind, i = times_l[step - 1], kinds_l[step - 1], index_l[step - 1]
+        T = (t - t_last) * 1e-9
+        if T > 0:
+            F = process_jacobian(Y, T)
+            Y = predict_state(Y, T)
+            P = F @ P @ F.T
+            P[np.diag_indices(N_STATES)] += q * T
+        t_last = t
+        if kind == 0:
+            m = Measurement("vision", inputs.vision_z[i], H_VISION, R_v, angle_rows)
+        else:
+            z = imu_measurement(Y[9:12], inputs.imu_accel_v[i], inputs.imu_gyro_v[i])
+            m = Measurement("imu", z, H_IMU, R_i)
+        r = estimator.correct(Y, P, m)
+        Y, P = r.Y, r.P
+        saturated += int(r.saturated.sum())
+        total_components += r.saturated.size
+        reason = _check(Y, P, lam_lo, lam_hi, step % check_every == 0)
+        if reason:
+            resets.append(FilterReset(t, estimator.name, reason))
+            estimator.reset()
+            Y, P = _initial_state(inputs.vision_z[last_vision], cfg), P0.copy()
+        if kind == 0:
+            last_vision = i
+            vis_t.append(t)
+            vis_states.append(Y.copy())
+            nis_vis.append(r.nis if not reason else np.nan)
+        else:
+            scale[k_imu], sigma[k_imu] = Y[LAM], np.sqrt(max(P[LAM, LAM], 0.0))
+            nis_imu[k_imu] = r.nis if not reason else np.nan
+            k_imu += 1
+    runtime = time.perf_counter() - start
+    return ScaleHistory(
+        estimator.name,
+        inputs.imu_t[imu_start:],
+        scale,
+        sigma,
+        np.asarray(vis_t, np.int64),
+        np.asarray(vis_states),
+        np.asarray(nis_vis),
+        nis_imu,
+        saturated / max(total_components, 1),
+        int(order.size),
+        runtime,
+        resets,
+        imu_start,
+    )
+
+
+def _check(Y: np.ndarray, P: np.ndarray, lam_lo: float, lam_hi: float, cholesky: bool) -> str:
+    if not (math.isfinite(Y.sum()) and math.isfinite(P.sum())):
+        return "NaN or inf in the state or covariance"
+    if not (lam_lo < Y[LAM] < lam_hi):
+        return f"divergent scale {Y[LAM]:.4g}"
+    if P.diagonal().min() <= 0:
+        return "covariance lost positive definiteness (non-positive variance)"
+    if cholesky:
+        try:
+            np.linalg.cholesky(P)
+        except np.linalg.LinAlgError:
+            return "covariance lost positive definiteness (Cholesky failed)"
+    return ""
