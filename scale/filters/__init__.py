@@ -24,4 +24,4 @@ def make_filter(name: str, params: SVSFParams | None = None) -> Estimator:
         raise ValueError(f"unknown filter {name!r}; choose from {', '.join(FILTERS)}") from None
 
 
-__all__ = ["FILTERS", "LABELS", "Estimator", "Measurement", "StepResult", "SVSFParams", "make_filter"]
+__all__ = ["FILTERS", "LABELS", "Estimator", "Measurement", "SVSFParams", "StepResult", "make_filter"]

@@ -1,0 +1,107 @@
+"""Frame alignment, multi-rate fusion and the safeguards, on simulated runs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from datasets.trajectory import Trajectory
+from scale.config import ScaleConfig
+from scale.estimate import ImuData, estimate_scale
+from scale.frames import AlignmentError, align_frames
+from scale.fusion import FusionInputs
+from scale.simulation import simulate_run
+from scale.slambox import constant_scale
+
+# named tolerances for scenario 1 (lambda0 = 0.5, true 1), seed 0, 30 s
+CONVERGE_S = {"ekf": 8.0, "svsf": 20.0, "svsf-ekf": 8.0, "asvsf": 8.0}
+SCALE_ERROR_AFTER_CONVERGENCE = 0.01
+
+
+@pytest.fixture(scope="module")
+def run30():  # type: ignore[no-untyped-def]
+    return simulate_run(30.0, seed=0, scale=constant_scale(1.0))
+
+
+def test_alignment_undoes_a_known_rotation(run30) -> None:  # type: ignore[no-untyped-def]
+    """The SLAM frame is a random rotation of the world: R_ns must undo it up to a yaw."""
+    rng = np.random.default_rng(1)
+    from scale.slambox import simulate_slam
+
+    sTc, _ = simulate_slam(run30.groundtruth, run30.bTc, run30.poses.timestamps_ns, constant_scale(2.0), rng,
+                           sigma_position=0.0, sigma_attitude=0.0)  # fmt: skip
+    a = align_frames(sTc, run30.imu.timestamps_ns, run30.imu.gyro, run30.imu.accel, run30.bTc)
+    # the world->SLAM rotation from two displacement sets
+    d_w = run30.groundtruth.interpolate(sTc.timestamps_ns[[0, 100, 300]]).positions
+    wTc = run30.groundtruth.interpolate(sTc.timestamps_ns).matrices() @ run30.bTc
+    d_w = wTc[[100, 300], :3, 3] - wTc[0, :3, 3]
+    d_n = (sTc.positions[[100, 300]] - sTc.positions[0]) @ a.R_ns.T * 2.0
+    # nav and world differ by a rotation about z only: z components and norms agree
+    np.testing.assert_allclose(d_n[:, 2], d_w[:, 2], atol=2e-3)
+    np.testing.assert_allclose(np.linalg.norm(d_n, axis=1), np.linalg.norm(d_w, axis=1), atol=1e-9)
+    z = a.vision_measurements(sTc)
+    assert np.abs(z[:20, 3:5]).max() < 2e-3  # at rest the vehicle frame is level
+    assert a.rest_is_static
+
+
+def test_all_four_converge_on_scenario_1(run30) -> None:  # type: ignore[no-untyped-def]
+    cfg = ScaleConfig()
+    cfg.initial.scale = 0.5
+    result = estimate_scale(run30.poses, run30.imu, run30.bTc, ["ekf", "svsf", "svsf-ekf", "asvsf"], cfg)
+    for name, h in result.histories.items():
+        conv = h.converged_s(1.0)
+        assert conv is not None and conv <= CONVERGE_S[name], (name, conv)
+        t = (h.t_ns - h.t_ns[0]) * 1e-9
+        assert np.abs(h.scale[t > conv] - 1.0).max() < SCALE_ERROR_AFTER_CONVERGENCE
+        assert not h.resets and h.sigma[-1] < 0.05
+        assert h.t_ns.size == run30.imu.timestamps_ns.size - h.skipped_imu  # lambda at every IMU step
+
+
+def test_metric_trajectory_is_metric(run30) -> None:  # type: ignore[no-untyped-def]
+    from scale.slambox import simulate_slam
+
+    sTc, _ = simulate_slam(run30.groundtruth, run30.bTc, run30.poses.timestamps_ns, constant_scale(3.0),
+                           np.random.default_rng(2))  # fmt: skip
+    result = estimate_scale(sTc, run30.imu, run30.bTc, ["ekf"])
+    metric = result.metric("ekf")
+    wTc = run30.groundtruth.interpolate(metric.timestamps_ns).matrices() @ run30.bTc
+    late = metric.times_s > 15
+    d_est = np.linalg.norm(metric.positions[late] - metric.positions[late][0], axis=1)
+    d_gt = np.linalg.norm(wTc[late, :3, 3] - wTc[late][0, :3, 3], axis=1)
+    assert np.abs(d_est - d_gt).max() < 0.05  # metres, after convergence
+
+
+def test_garbage_in_gives_clear_errors(run30) -> None:  # type: ignore[no-untyped-def]
+    imu = run30.imu
+    bad = imu.accel.copy()
+    bad[500, 1] = np.nan
+    with pytest.raises(ValueError, match="imu accel sample 500 is not finite"):
+        estimate_scale(run30.poses, ImuData(imu.timestamps_ns, imu.gyro, bad), run30.bTc, ["ekf"])
+    empty = Trajectory(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 4)))
+    with pytest.raises(AlignmentError, match="at least two poses"):
+        estimate_scale(empty, imu, run30.bTc, ["ekf"])
+    later = Trajectory(run30.poses.timestamps_ns + 10**12, run30.poses.positions, run30.poses.quaternions)
+    with pytest.raises(AlignmentError, match="do not overlap"):
+        estimate_scale(later, imu, run30.bTc, ["ekf"])
+    with pytest.raises(ValueError, match="need at least two vision poses"):
+        FusionInputs(np.zeros(1, np.int64), np.zeros((1, 6)), imu.timestamps_ns, imu.gyro, imu.accel)
+
+
+def test_a_divergent_scale_is_detected_and_the_filter_reset(run30) -> None:  # type: ignore[no-untyped-def]
+    cfg = ScaleConfig()
+    cfg.initial.scale = 0.5
+    cfg.safeguards.scale_max = 1.5  # lambda > 0.75 counts as divergent here; the truth is 1
+    h = estimate_scale(run30.poses, run30.imu, run30.bTc, ["ekf"], cfg).histories["ekf"]
+    assert h.resets and "divergent scale" in h.resets[0].reason and h.resets[0].filter == "ekf"
+    assert np.all(np.isfinite(h.scale)) and h.scale.max() < 0.75 + 1e-9
+
+
+def test_frames_with_an_arbitrary_slam_frame_and_scale(run30) -> None:  # type: ignore[no-untyped-def]
+    """Same run, SLAM frame rotated by 120 deg about a tilted axis and scaled by 1/4."""
+    R = Rotation.from_rotvec([1.2, -0.8, 1.5])
+    p = R.apply(run30.poses.positions) / 4.0
+    q = (R * run30.poses.rotations).as_quat()
+    sTc = Trajectory(run30.poses.timestamps_ns, p, q)
+    h = estimate_scale(sTc, run30.imu, run30.bTc, ["ekf"]).histories["ekf"]
+    assert h.scale[-1] == pytest.approx(4.0, rel=0.01)
