@@ -222,6 +222,116 @@ def _synth_with_progress(out: Path, cfg: Any, force: bool) -> Any:
         return generate_sequence(out, cfg, update, overwrite=force)
 
 
+# ----------------------------------------------------------------------------- scale
+@app.command("scale")
+@handle_errors
+def scale_cmd(
+    poses: Annotated[Path, typer.Option(help="Up-to-scale camera trajectory: TUM file or EuRoC CSV.")],
+    imu: Annotated[Path, typer.Option(help="imu0/data.csv, an imu0/ folder, or a EuRoC sequence folder.")],
+    out: Annotated[Path, typer.Option(help="Output folder: <filter>/scale.csv and <filter>/trajectory.tum.")],
+    filters: Annotated[str, typer.Option(help="Comma-separated: ekf,svsf,svsf-ekf,asvsf.")] = "ekf,svsf,svsf-ekf,asvsf",
+    scale0: Annotated[float, typer.Option(help="Initial scale lambda_0 (metres per SLAM unit).")] = 1.0,
+    json_out: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
+) -> None:
+    """Recover the metric scale of an up-to-scale trajectory from the IMU, with each filter.
+
+    Example: mono-slam scale --poses ORB_traj.txt --imu ~/euroc/MH_01_easy --out runs/scale --filters ekf,asvsf
+    """
+    from datasets.trajio import read_trajectory
+    from scale.config import ScaleConfig
+    from scale.estimate import estimate_scale
+    from scale.filters import FILTERS
+    from scale.frames import AlignmentError
+    from scale.io import read_imu_source, write_outputs
+
+    names = [f.strip() for f in filters.split(",") if f.strip()]
+    unknown = [n for n in names if n not in FILTERS]
+    if unknown or not names:
+        raise _fail(f"unknown filter(s) {', '.join(unknown) or '(none)'}; choose from {', '.join(FILTERS)}", 2)
+    traj = read_trajectory(poses)
+    source = read_imu_source(imu)
+    cfg = ScaleConfig()
+    cfg.initial.scale = scale0
+    try:
+        run = estimate_scale(traj, source.imu, source.bTc, names, cfg)
+    except (AlignmentError, ValueError) as e:
+        raise _fail(f"{poses}: {e}") from None
+    write_outputs(out, run)
+    summary = {}
+    for name, h in run.histories.items():
+        summary[name] = {
+            "scale": float(h.scale[-1]),
+            "sigma": float(h.sigma[-1]),
+            "converged_s": h.converged_s(None, cfg.convergence_tolerance),
+            "steps_per_second": round(h.steps_per_second),
+            "resets": [vars(r) for r in h.resets],
+        }
+    if json_out:
+        sys.stdout.write(json.dumps(summary, indent=2) + "\n")
+        return
+    if not run.alignment.rest_is_static:
+        err_console.print(
+            "[yellow]warning:[/] the IMU does not look static at the start; the frame alignment may be off"
+        )
+    t = Table(title="scale (converged: within 1 % of the final value from then on)")
+    for col in ("filter", "final scale", "sigma", "converged (s)", "steps/s", "resets"):
+        t.add_column(col, justify="right" if col != "filter" else "left")
+    for name, v in summary.items():
+        conv = "never" if v["converged_s"] is None else f"{v['converged_s']:.1f}"
+        t.add_row(
+            name, f"{v['scale']:.4f}", f"{v['sigma']:.4f}", conv, f"{v['steps_per_second']:,}", str(len(v["resets"]))
+        )
+    console.print(t)
+    console.print(f"wrote {out}/<filter>/scale.csv and trajectory.tum (T_BS from {source.bTc_from})")
+
+
+# ----------------------------------------------------------------------------- paper
+paper_app = typer.Typer(help="Reproduce the paper's experiments (tables and figures).", no_args_is_help=True)
+app.add_typer(paper_app, name="paper")
+
+
+@paper_app.command("simulate")
+@handle_errors
+def paper_simulate(
+    out: Annotated[Path, typer.Option(help="Output folder for tables/ and figures/.")],
+    trials: Annotated[int, typer.Option(min=1, help="Monte-Carlo trials per robustness / accuracy point.")] = 10,
+    seed: Annotated[int, typer.Option(help="Base seed.")] = 0,
+    duration: Annotated[float, typer.Option(help="Seconds per scenario run (Figs. 2-5).")] = 60.0,
+    workers: Annotated[int, typer.Option(min=1, help="Processes for the Monte-Carlo trials.")] = max(
+        1, min(2, os.cpu_count() or 1)
+    ),
+) -> None:
+    """The simulation study (Sect. 4): scenarios 1-4, robustness, accuracy, rates.
+
+    Writes tables (Markdown, CSV, LaTeX) and PNG figures. Example: mono-slam paper simulate --out runs/paper --trials 10
+    """
+    from scale.report import simulate_report
+
+    with console.status("running the simulation study"):
+        md = simulate_report(out, trials=trials, seed=seed, duration_s=duration, workers=workers, log=err_console.print)
+    console.print(md)
+
+
+@paper_app.command("real")
+@handle_errors
+def paper_real(
+    out: Annotated[Path, typer.Option(help="Output folder for tables/ and figures/.")],
+    data: Annotated[Path, typer.Option(help="Folder holding MH_01_easy, MH_03_medium, MH_05_difficult.")] = Path(
+        "../shared/data/euroc"
+    ),
+    seed: Annotated[int, typer.Option(help="Seed of the simulated SLAM box.")] = 0,
+) -> None:
+    """Table 2's layout on the real ADIS16448 data of MH_01/03/05, with the simulated SLAM box.
+
+    Example: mono-slam paper real --data ../shared/data/euroc --out runs/paper
+    """
+    from scale.report import real_report
+
+    with console.status("running the four filters on MH_01, MH_03, MH_05"):
+        md = real_report(out, data, seed=seed, log=err_console.print)
+    console.print(md)
+
+
 # ----------------------------------------------------------------------------- run
 GENERATOR_VERSION = 1
 

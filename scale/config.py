@@ -49,6 +49,10 @@ class MeasurementNoise:
     # unestimated accelerometer bias (~0.05-0.1) and attitude errors leaking gravity
     acceleration: float = 0.1
     attitude_rate: float = 0.01  # rad/s: gyro white noise at 200 Hz is 2.4e-3, plus residual bias
+    # Raise the IMU rows of R to the noise measured in the data when that is larger: the
+    # real ADIS16448 on the Firefly sees rotor vibration of 0.5-1.1 m/s^2 (std of the
+    # accelerometer above ~4 Hz on MH_01/03/05), 20-40 times its datasheet white noise.
+    imu_from_data: bool = True
 
     def vision(self) -> np.ndarray:
         return np.diag(np.r_[np.full(3, self.position**2), np.full(3, self.attitude**2)])

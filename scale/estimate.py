@@ -8,6 +8,7 @@ metric    = metric_trajectory(history, ...)   # lambda(t) * x(t) as camera poses
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,10 +50,24 @@ class ScaleRun:
         return metric_trajectory(self.histories[name], self.alignment)
 
 
+def measured_imu_noise(imu: ImuData, smoothing_samples: float = 10.0) -> tuple[float, float]:
+    """RMS (over axes) of the accelerometer and gyro above ~4 Hz at 200 Hz: what the motion
+    model cannot explain, i.e. vibration and white noise."""
+    from scipy.ndimage import gaussian_filter1d
+
+    a = imu.accel - gaussian_filter1d(imu.accel, smoothing_samples, axis=0)
+    w = imu.gyro - gaussian_filter1d(imu.gyro, smoothing_samples, axis=0)
+    return float(np.sqrt(np.mean(a**2))), float(np.sqrt(np.mean(w**2)))
+
+
 def estimate_scale(
     sTc: Trajectory, imu: ImuData, bTc: np.ndarray, filters: list[str], cfg: ScaleConfig | None = None
 ) -> ScaleRun:
-    cfg = cfg or ScaleConfig()
+    cfg = copy.deepcopy(cfg or ScaleConfig())
+    if cfg.measurement.imu_from_data and imu.timestamps_ns.size > 100:
+        sa, sg = measured_imu_noise(imu)
+        cfg.measurement.acceleration = max(cfg.measurement.acceleration, sa)
+        cfg.measurement.attitude_rate = max(cfg.measurement.attitude_rate, sg)
     alignment = align_frames(sTc, imu.timestamps_ns, imu.gyro, imu.accel, bTc, cfg.rest_s)
     inputs = fusion_inputs(alignment, sTc, imu)
     histories = {name: run_fusion(make_filter(name, cfg.svsf), inputs, cfg) for name in filters}

@@ -44,6 +44,6 @@ def simulate_run(
     gt = Trajectory(imu_t, motion.position, motion.rotation.as_quat())
     rng = np.random.default_rng([seed, 4242])
     imu = synthesize_imu(flight, imu_t, ADIS16448 if imu_noise else None, rng)
-    step = int(round(200.0 / camera_rate_hz))
+    step = round(200.0 / camera_rate_hz)
     poses, lam = simulate_slam(gt, EUROC_bTc0, imu_t[::step], scale or constant_scale(1.0), rng, sigma_position)
     return SimulatedRun(gt, ImuData(imu_t, imu.gyro, imu.accel), poses, lam, EUROC_bTc0)

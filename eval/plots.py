@@ -1,0 +1,84 @@
+"""Reusable plot functions: each draws on a given matplotlib Axes; ``save`` writes a PNG atomically."""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Mapping
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
+
+COLORS = {"ekf": "tab:blue", "svsf": "tab:orange", "svsf-ekf": "tab:green", "asvsf": "tab:red", "truth": "black"}
+
+
+def scale_vs_time(
+    ax: Axes,
+    curves: Mapping[str, tuple[np.ndarray, np.ndarray]],
+    labels: Mapping[str, str],
+    truth: tuple[np.ndarray, np.ndarray] | None = None,
+) -> None:
+    for name, (t, lam) in curves.items():
+        ax.plot(t, lam, color=COLORS.get(name), lw=1.2, label=labels.get(name, name))
+    if truth is not None:
+        ax.plot(truth[0], truth[1], color="black", lw=1.0, ls="--", label="true scale")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("scale $\\lambda$")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+
+
+def curves_vs_x(
+    ax: Axes,
+    x: np.ndarray,
+    ys: Mapping[str, np.ndarray],
+    labels: Mapping[str, str],
+    xlabel: str,
+    ylabel: str,
+    hline: float | None = None,
+) -> None:
+    for name, y in ys.items():
+        ax.plot(x, y, marker="o", ms=3, color=COLORS.get(name), label=labels.get(name, name))
+    if hline is not None:
+        ax.axhline(hline, color="grey", ls=":", lw=1)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+
+
+def top_view(ax: Axes, trajectories: Mapping[str, np.ndarray], labels: Mapping[str, str]) -> None:
+    for name, p in trajectories.items():
+        ax.plot(
+            p[:, 0], p[:, 1], color=COLORS.get(name), lw=1.0 if name != "truth" else 1.6, label=labels.get(name, name)
+        )
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+
+
+def figure(width: float = 7.0, height: float = 4.0) -> tuple[Figure, Axes]:
+    fig, ax = plt.subplots(figsize=(width, height), dpi=110)
+    return fig, ax
+
+
+def save(fig: Figure, path: Path) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".png", dir=path.parent)
+    os.close(fd)
+    try:
+        fig.tight_layout()
+        fig.savefig(tmp, format="png")
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        if os.path.exists(tmp):
+            os.unlink(tmp)

@@ -1,0 +1,69 @@
+"""Tables as Markdown, CSV and LaTeX, from one list of rows (strings or numbers)."""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from datasets.atomic import atomic_write_text
+
+
+def _cell(x: Any, digits: int) -> str:
+    if x is None:
+        return "-"
+    if isinstance(x, float):
+        return f"{x:.{digits}f}" if abs(x) < 1e5 else f"{x:.3g}"
+    return str(x)
+
+
+def markdown(header: Sequence[str], rows: Sequence[Sequence[Any]], caption: str = "", digits: int = 4) -> str:
+    out = [f"**{caption}**", ""] if caption else []
+    out.append("| " + " | ".join(header) + " |")
+    out.append("|" + "|".join("---" for _ in header) + "|")
+    out += ["| " + " | ".join(_cell(c, digits) for c in r) + " |" for r in rows]
+    return "\n".join(out) + "\n"
+
+
+def latex(header: Sequence[str], rows: Sequence[Sequence[Any]], caption: str = "", digits: int = 4) -> str:
+    def esc(s: str) -> str:
+        return (
+            s.replace("\\", "\\textbackslash{}")
+            .replace("&", "\\&")
+            .replace("%", "\\%")
+            .replace("_", "\\_")
+            .replace("#", "\\#")
+        )
+
+    lines = [
+        "\\begin{table}[ht]",
+        "\\centering",
+        f"\\caption{{{esc(caption)}}}",
+        "\\begin{tabular}{" + "l" + "r" * (len(header) - 1) + "}",
+        "\\hline",
+    ]
+    lines.append(" & ".join(esc(h) for h in header) + " \\\\ \\hline")
+    lines += [" & ".join(esc(_cell(c, digits)) for c in r) + " \\\\" for r in rows]
+    lines += ["\\hline", "\\end{tabular}", "\\end{table}"]
+    return "\n".join(lines) + "\n"
+
+
+def csv_text(header: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    w.writerows([[("" if c is None else c) for c in r] for r in rows])
+    return buf.getvalue()
+
+
+def write_table(
+    folder: Path, name: str, header: Sequence[str], rows: Sequence[Sequence[Any]], caption: str, digits: int = 4
+) -> str:
+    """Write ``name``.md / .csv / .tex atomically; return the Markdown."""
+    md = markdown(header, rows, caption, digits)
+    atomic_write_text(folder / f"{name}.md", md)
+    atomic_write_text(folder / f"{name}.csv", csv_text(header, rows))
+    atomic_write_text(folder / f"{name}.tex", latex(header, rows, caption, digits))
+    return md

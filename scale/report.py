@@ -1,0 +1,166 @@
+"""Run the paper's experiments and write their tables (Markdown, CSV, LaTeX) and figures (PNG)."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from datasets.atomic import atomic_write_text
+from eval import plots
+from eval.tables import write_table
+from scale.experiments import FILTER_NAMES, accuracy, real_sequence, robustness, run_scenario
+from scale.filters import LABELS
+
+# the paper's numbers, for comparison only (never used as outputs)
+PAPER_TABLE1 = {"ekf": 0.084, "svsf": 0.086, "svsf-ekf": 0.085, "asvsf": 0.086}
+PAPER_TABLE2 = {
+    "ekf": (0.0857, 0.0987, 0.0997),
+    "svsf": (0.0590, 0.0773, 0.0882),
+    "svsf-ekf": (0.0319, 0.0468, 0.0643),
+    "asvsf": (0.0425, 0.0564, 0.0725),
+}
+PAPER_LENGTH = (80.6, 130.9, 97.6)
+PAPER_DURATION = (182, 132, 111)
+PAPER_TABLE3_HZ = {"ekf": 93, "svsf": 105, "svsf-ekf": 88, "asvsf": 97}
+PAPER_BREAK = {"ekf": "< 10 %", "svsf": "~10 %", "svsf-ekf": "~30 %", "asvsf": "~15 %"}
+REAL_SEQUENCES = ("MH_01_easy", "MH_03_medium", "MH_05_difficult")
+
+Log = Callable[[str], Any]
+
+
+def _pct(x: float | None) -> str:
+    return "none up to 100 %" if x is None else f"{100 * x:.0f} %"
+
+
+def simulate_report(
+    out: Path, trials: int = 10, seed: int = 0, duration_s: float = 60.0, workers: int = 2, log: Log = print
+) -> str:
+    tables, figures = out / "tables", out / "figures"
+    md: list[str] = []
+    results: dict[str, Any] = {}
+    # Figs. 2-5 and the scenario table
+    rows = []
+    rates: dict[str, list[float]] = {n: [] for n in FILTER_NAMES}
+    for k in (1, 2, 3, 4):
+        log(f"scenario {k} ({duration_s:.0f} s, lambda0 = 0.5)")
+        r = run_scenario(k, duration_s, seed)
+        fig, ax = plots.figure()
+        plots.scale_vs_time(ax, {n: (r.t, r.scale[n]) for n in FILTER_NAMES}, LABELS, (r.true_t, r.true_scale))
+        ax.set_title(f"Scenario {k} (paper Fig. {k + 1})")
+        ax.set_ylim(0.4, 1.3)
+        plots.save(fig, figures / f"fig{k + 1}_scenario{k}.png")
+        for n in FILTER_NAMES:
+            conv = r.converged_s[n]
+            rows.append([k, LABELS[n], "never" if conv is None else round(conv, 2), 100 * r.error_after[n]])
+            rates[n].append(r.steps_per_second[n])
+        results[f"scenario{k}"] = {"converged_s": r.converged_s, "error_after": r.error_after}
+    header = ["scenario", "filter", "converged to 1 % (s)", "mean error after (%)"]
+    md.append(write_table(tables, "scenarios", header, rows,
+                          "Scenarios 1-4: time until lambda stays within 1 % of the true scale, and the mean relative "
+                          "error from then on (paper, scenario 1: 8 s and 0.8 %)", 3))  # fmt: skip
+    # Fig. 6
+    log(f"robustness: {trials} trials x 21 contamination levels x 4 filters")
+    rob = robustness(trials, seed, workers=workers)
+    fig, ax = plots.figure()
+    plots.curves_vs_x(
+        ax,
+        100 * rob.contaminations,
+        rob.max_bias,
+        LABELS,
+        "scale contamination (%)",
+        "max bias of $\\lambda$ (eq. 44)",
+        rob.tolerance,
+    )
+    ax.set_title("Robustness (paper Fig. 6)")
+    plots.save(fig, figures / "fig6_robustness.png")
+    rows = [
+        [f"{100 * c:.0f}"] + [float(rob.max_bias[n][i]) for n in FILTER_NAMES] for i, c in enumerate(rob.contaminations)
+    ]
+    md.append(write_table(tables, "robustness", ["contamination (%)"] + [LABELS[n] for n in FILTER_NAMES], rows,
+                          f"Robustness (eq. 44): max |lambda_i - lambda_Ref| over {trials} trials", 4))  # fmt: skip
+    rows = [[LABELS[n], _pct(rob.break_point[n]), PAPER_BREAK[n]] for n in FILTER_NAMES]
+    md.append(write_table(tables, "break_points", ["filter", "break point (ours)", "break point (paper)"], rows,
+                          f"Break points: smallest contamination whose max bias exceeds {rob.tolerance}"))  # fmt: skip
+    results["robustness"] = {
+        "break_point": rob.break_point,
+        "max_bias": {n: v.tolist() for n, v in rob.max_bias.items()},
+    }
+    # Fig. 7, Table 1
+    log(f"accuracy: {max(1, trials // 2)} trials x 11 outlier fractions x 4 filters")
+    acc = accuracy(max(1, trials // 2), seed, workers=workers)
+    fig, ax = plots.figure()
+    plots.curves_vs_x(ax, 100 * acc.fractions, acc.rmse, LABELS, "points with scale 0.88 (%)", "RMSE of $\\lambda$")
+    ax.set_title("Accuracy (paper Fig. 7)")
+    plots.save(fig, figures / "fig7_accuracy.png")
+    rows = [[LABELS[n], acc.mean_rmse[n], PAPER_TABLE1[n]] for n in FILTER_NAMES]
+    md.append(write_table(tables, "table1", ["filter", "mean RMSE (ours)", "mean RMSE (paper)"], rows,
+                          "Table 1: mean over f = 0..100 % of the RMSE of lambda against nominal 1", 4))  # fmt: skip
+    results["table1"] = acc.mean_rmse
+    # Table 3
+    rows = [[LABELS[n], float(np.median(rates[n])), PAPER_TABLE3_HZ[n]] for n in FILTER_NAMES]
+    md.append(write_table(tables, "table3", ["filter", "steps/s (ours, Python, one core)", "Hz (paper, Matlab)"], rows,
+                          "Table 3: estimation rate (one step = one prediction + one correction)", 0))  # fmt: skip
+    results["table3_steps_per_second"] = {n: float(np.median(rates[n])) for n in FILTER_NAMES}
+    atomic_write_text(out / "simulate.json", json.dumps(results, indent=2, default=_json) + "\n")
+    text = "\n".join(md)
+    atomic_write_text(out / "simulate.md", text)
+    return text
+
+
+def real_report(out: Path, data: Path, seed: int = 0, log: Log = print) -> str:
+    tables, figures = out / "tables", out / "figures"
+    res = []
+    for name in REAL_SEQUENCES:
+        log(f"{name}: real imu0, simulated SLAM box (lambda = 2, sigma_v = 0.01 m)")
+        res.append(real_sequence(str(data / name), seed=seed))
+    header = ["", *(r.sequence for r in res), *(f"paper {r.sequence[:5]}" for r in res)]
+    rows: list[list[Any]] = [
+        ["Length (m)", *(round(r.length_m, 1) for r in res), *PAPER_LENGTH],
+        ["Duration (s)", *(round(r.duration_s) for r in res), *PAPER_DURATION],
+    ]
+    for n in FILTER_NAMES:
+        rows.append([f"{LABELS[n]}: scale RMSE", *(r.scale_rmse[n] for r in res), *PAPER_TABLE2[n]])
+    for n in FILTER_NAMES:
+        rows.append([f"{LABELS[n]}: ATE SE(3) (m)", *(r.ate_se3[n] for r in res), None, None, None])
+    md = write_table(tables, "table2", header, rows,
+                     "Table 2 layout, real IMU with the simulated SLAM box. Scale RMSE: relative, "
+                     "RMS of lambda_hat(t)/lambda_ref - 1 after the first 10 s (lambda_ref = 2, exact). "
+                     "ATE: RMSE (m) of the metric trajectory lambda_hat(t) x(t) after an SE(3) alignment "
+                     "(no scale correction). The paper's metric is undefined (NOTES.md).", 4)  # fmt: skip
+    mh01 = res[0]
+    fig, ax = plots.figure(6, 6)
+    plots.top_view(ax, {"truth": mh01.truth_xy, **mh01.metric_xy}, {"truth": "ground truth", **LABELS})
+    ax.set_title("MH_01 top view, metric trajectories (paper Fig. 8/10)")
+    plots.save(fig, figures / "fig8_mh01_top_view.png")
+    fig, ax = plots.figure()
+    plots.scale_vs_time(ax, mh01.curves, LABELS, (np.array([0, mh01.duration_s]), np.array([2.0, 2.0])))
+    ax.set_ylim(0, 4)
+    ax.set_title("MH_01 scale estimation (paper Fig. 9)")
+    plots.save(fig, figures / "fig9_mh01_scale.png")
+    fig, ax = plots.figure()
+    x = np.arange(len(FILTER_NAMES))
+    ax.bar(x, [mh01.ate_se3[n] for n in FILTER_NAMES], color=[plots.COLORS[n] for n in FILTER_NAMES])
+    ax.set_xticks(x, [LABELS[n] for n in FILTER_NAMES])
+    ax.set_ylabel("ATE RMSE after SE(3) (m)")
+    ax.set_title("MH_01 trajectory RMSE per estimator (paper Fig. 11)")
+    plots.save(fig, figures / "fig11_mh01_rmse.png")
+    summary = {
+        r.sequence: {"length_m": r.length_m, "duration_s": r.duration_s, "scale_rmse": r.scale_rmse,
+                     "ate_se3_m": r.ate_se3, "final_scale": r.final_scale, "converged_s": r.converged_s}
+        for r in res
+    }  # fmt: skip
+    atomic_write_text(out / "real.json", json.dumps(summary, indent=2, default=_json) + "\n")
+    atomic_write_text(out / "real.md", md)
+    return md
+
+
+def _json(x: Any) -> Any:
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    raise TypeError(type(x))
