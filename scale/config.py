@@ -102,4 +102,8 @@ class ScaleConfig:
     svsf: SVSFParams = field(default_factory=SVSFParams)
     safeguards: Safeguards = field(default_factory=Safeguards)
     rest_s: float = 1.0  # seconds of IMU at rest used to align the frames
+    # Start the fusion at motion onset (minus a lead): at rest lambda is unobservable and
+    # a filter started there only wanders on noise (a deviation: the paper is silent)
+    start_at_motion: bool = True
+    start_lead_s: float = 0.5
     convergence_tolerance: float = 0.01  # converged: within 1 % from then on

@@ -27,10 +27,44 @@ class ImuData:
     gyro: np.ndarray  # body frame, rad/s
     accel: np.ndarray  # body frame, m/s^2 (specific force)
 
+    def __post_init__(self) -> None:
+        n = self.timestamps_ns.size
+        if self.gyro.shape != (n, 3) or self.accel.shape != (n, 3):
+            raise ValueError(f"imu: {n} timestamps but gyro {self.gyro.shape} and accel {self.accel.shape}")
+        for name, arr in (("gyro", self.gyro), ("accel", self.accel)):
+            bad = ~np.isfinite(arr)
+            if bad.any():
+                raise ValueError(f"imu {name} sample {int(np.argwhere(bad)[0, 0])} is not finite")
+        if n > 1 and np.any(np.diff(self.timestamps_ns) <= 0):
+            k = int(np.flatnonzero(np.diff(self.timestamps_ns) <= 0)[0]) + 1
+            raise ValueError(f"imu timestamps not increasing at sample {k}")
 
-def fusion_inputs(alignment: FrameAlignment, sTc: Trajectory, imu: ImuData) -> FusionInputs:
+
+def motion_onset_ns(
+    imu: ImuData, alignment: FrameAlignment, after_ns: int, accel_tol: float = 0.3, gyro_tol: float = 0.1
+) -> int:
+    """First IMU time after ``after_ns`` where the smoothed specific force leaves its rest
+    value by ``accel_tol`` m/s^2 or the rate exceeds ``gyro_tol`` rad/s; the last sample
+    if the vehicle never moves."""
+    from scipy.ndimage import gaussian_filter1d
+
+    f = gaussian_filter1d(imu.accel, 10.0, axis=0)
+    w = gaussian_filter1d(imu.gyro - alignment.gyro_bias, 10.0, axis=0)
+    rest = alignment.R_vb.T @ np.array([0.0, 0.0, 1.0]) * np.linalg.norm(imu.accel[:50].mean(axis=0))
+    moving = (np.linalg.norm(f - rest, axis=1) > accel_tol) | (np.linalg.norm(w, axis=1) > gyro_tol)
+    idx = np.flatnonzero(moving & (imu.timestamps_ns > after_ns))
+    return int(imu.timestamps_ns[idx[0]]) if idx.size else int(imu.timestamps_ns[-1])
+
+
+def fusion_inputs(
+    alignment: FrameAlignment, sTc: Trajectory, imu: ImuData, start_ns: int | None = None
+) -> FusionInputs:
+    """Measurements from ``start_ns`` on (default: all)."""
     gyro_v, accel_v = alignment.imu_in_vehicle(imu.timestamps_ns, imu.gyro, imu.accel)
-    return FusionInputs(sTc.timestamps_ns, alignment.vision_measurements(sTc), imu.timestamps_ns, gyro_v, accel_v)
+    z = alignment.vision_measurements(sTc)
+    v = sTc.timestamps_ns >= (start_ns or 0)
+    i = imu.timestamps_ns >= (start_ns or 0)
+    return FusionInputs(sTc.timestamps_ns[v], z[v], imu.timestamps_ns[i], gyro_v[i], accel_v[i])
 
 
 def metric_trajectory(history: ScaleHistory, alignment: FrameAlignment) -> Trajectory:
@@ -69,6 +103,13 @@ def estimate_scale(
         cfg.measurement.acceleration = max(cfg.measurement.acceleration, sa)
         cfg.measurement.attitude_rate = max(cfg.measurement.attitude_rate, sg)
     alignment = align_frames(sTc, imu.timestamps_ns, imu.gyro, imu.accel, bTc, cfg.rest_s)
-    inputs = fusion_inputs(alignment, sTc, imu)
+    # the scale is not observable while the vehicle rests: the filter starts at motion onset
+    start = None
+    if cfg.start_at_motion:
+        onset = motion_onset_ns(imu, alignment, int(sTc.timestamps_ns[0]))
+        start = max(int(sTc.timestamps_ns[0]), onset - int(cfg.start_lead_s * 1e9))
+        if np.sum(sTc.timestamps_ns >= start) < 2:
+            start = None  # never moves: run over everything
+    inputs = fusion_inputs(alignment, sTc, imu, start)
     histories = {name: run_fusion(make_filter(name, cfg.svsf), inputs, cfg) for name in filters}
     return ScaleRun(alignment, histories)

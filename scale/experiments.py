@@ -12,8 +12,9 @@ Definitions where the paper is silent (NOTES.md, and the docs):
   trial's estimate without contamination; the max bias is max over trials and time of
   |lambda_i - lambda_Ref|; the break point is the smallest c whose max bias exceeds 0.1;
 - accuracy: a random fraction f of the poses (not the first, used for alignment)
-  carries lambda = 0.88; the RMSE of lambda_hat(t) is against the nominal scale 1 over the
-  whole run; Table 1 is its mean over f = 0..100 %.
+  carries lambda = 0.88; the RMSE of lambda_hat(t) is against the nominal scale 1, from
+  10 s on (the first seconds are the rest, where the scale is not observable, and the
+  take-off); Table 1 is its mean over f = 0..100 %.
 """
 
 from __future__ import annotations
@@ -85,7 +86,8 @@ def run_scenario(k: int, duration_s: float = 60.0, seed: int = 0, cfg: ScaleConf
         out.scale[name], out.sigma[name] = h.scale, h.sigma
         conv = h.converged_s(truth, cfg.convergence_tolerance)
         out.converged_s[name] = conv
-        after = t >= (conv if conv is not None else t[-1])
+        t_filter = (h.t_ns - h.t_ns[0]) * 1e-9  # converged_s counts from the filter's start
+        after = t_filter >= (conv if conv is not None else t_filter[-1])
         out.error_after[name] = (
             float(np.mean(np.abs(h.scale[after] / truth[after] - 1.0))) if after.any() else float("nan")
         )
@@ -160,7 +162,8 @@ def robustness(
     return RobustnessResult(grid, max_bias, breaks, tolerance, trials)
 
 
-ACCURACY_DURATION_S = 20.0
+ACCURACY_DURATION_S = 30.0
+ACCURACY_FROM_S = 10.0
 OUTLIER_SCALE = 0.88
 
 
@@ -178,7 +181,9 @@ def _accuracy_trial(job: tuple[int, tuple[float, ...]]) -> dict[str, list[float]
         sim = simulate_run(ACCURACY_DURATION_S, seed, lambda t, lam=lam: lam[: t.size])
         res = estimate_scale(sim.poses, sim.imu, sim.bTc, list(FILTER_NAMES), cfg)
         for name in FILTER_NAMES:
-            out[name].append(float(np.sqrt(np.mean((res.histories[name].scale - 1.0) ** 2))))
+            h = res.histories[name]
+            late = (h.t_ns - sim.poses.timestamps_ns[0]) * 1e-9 >= ACCURACY_FROM_S
+            out[name].append(float(np.sqrt(np.mean((h.scale[late] - 1.0) ** 2))))
     return out
 
 
@@ -234,14 +239,14 @@ def real_sequence(
     sTc, _ = simulate_slam(gt, bTc, cam_t, constant_scale(true_scale), np.random.default_rng([seed, 5]))
     imu = seq.imu0
     res = estimate_scale(sTc, ImuData(imu.timestamps, imu.gyro, imu.accel), bTc, list(FILTER_NAMES), cfg)
-    wTc = gt.interpolate(cam_t).matrices() @ bTc
     out = RealResult(seq.name, gt.path_length(), gt.duration_s, true_scale, {}, {}, {}, {})
-    out.truth_xy = wTc[:, :3, 3]
     for name, h in res.histories.items():
         t = (h.t_ns - cam_t[0]) * 1e-9
         keep = t >= skip_s
         out.scale_rmse[name] = float(np.sqrt(np.mean((h.scale[keep] / true_scale - 1.0) ** 2)))
         metric = res.metric(name)
+        wTc = gt.interpolate(metric.timestamps_ns).matrices() @ bTc  # the poses the filter ran over
+        out.truth_xy = wTc[:, :3, 3]
         out.ate_se3[name] = ate_rmse(metric.positions, wTc[:, :3, 3], with_scale=False)[0]
         out.final_scale[name] = float(h.scale[-1])
         out.converged_s[name] = h.converged_s(true_scale)

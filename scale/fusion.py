@@ -176,14 +176,18 @@ def run_fusion(estimator: Estimator, inputs: FusionInputs, cfg: ScaleConfig | No
     )
 
 
-def _check(Y: np.ndarray, P: np.ndarray, lam_lo: float, lam_hi: float, cholesky: bool) -> str:
-    if not (math.isfinite(Y.sum()) and math.isfinite(P.sum())):
-        return "NaN or inf in the state or covariance"
+def _check(Y: np.ndarray, P: np.ndarray, lam_lo: float, lam_hi: float, full: bool) -> str:
+    """Cheap checks every step (a NaN in P reaches Y at the next correction); the
+    covariance in full every ``check_every`` steps."""
+    if not math.isfinite(Y.sum()):
+        return "NaN or inf in the state"
     if not (lam_lo < Y[LAM] < lam_hi):
         return f"divergent scale {Y[LAM]:.4g}"
-    if P.diagonal().min() <= 0:
-        return "covariance lost positive definiteness (non-positive variance)"
-    if cholesky:
+    if P[LAM, LAM] <= 0:
+        return "covariance lost positive definiteness (non-positive scale variance)"
+    if full:
+        if not math.isfinite(P.sum()):
+            return "NaN or inf in the covariance"
         try:
             np.linalg.cholesky(P)
         except np.linalg.LinAlgError:

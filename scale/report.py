@@ -98,7 +98,7 @@ def simulate_report(
     plots.save(fig, figures / "fig7_accuracy.png")
     rows = [[LABELS[n], acc.mean_rmse[n], PAPER_TABLE1[n]] for n in FILTER_NAMES]
     md.append(write_table(tables, "table1", ["filter", "mean RMSE (ours)", "mean RMSE (paper)"], rows,
-                          "Table 1: mean over f = 0..100 % of the RMSE of lambda against nominal 1", 4))  # fmt: skip
+                          "Table 1: mean over f = 0..100 % of the RMSE of lambda vs 1 (from 10 s)", 4))  # fmt: skip
     results["table1"] = acc.mean_rmse
     # Table 3
     rows = [[LABELS[n], float(np.median(rates[n])), PAPER_TABLE3_HZ[n]] for n in FILTER_NAMES]

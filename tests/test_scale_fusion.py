@@ -55,7 +55,8 @@ def test_all_four_converge_on_scenario_1(run30) -> None:  # type: ignore[no-unty
         t = (h.t_ns - h.t_ns[0]) * 1e-9
         assert np.abs(h.scale[t > conv] - 1.0).max() < SCALE_ERROR_AFTER_CONVERGENCE
         assert not h.resets and h.sigma[-1] < 0.05
-        assert h.t_ns.size == run30.imu.timestamps_ns.size - h.skipped_imu  # lambda at every IMU step
+        imu_t = run30.imu.timestamps_ns
+        np.testing.assert_array_equal(h.t_ns, imu_t[imu_t > h.vision_t_ns[0]])  # lambda at every IMU step
 
 
 def test_metric_trajectory_is_metric(run30) -> None:  # type: ignore[no-untyped-def]

@@ -59,7 +59,7 @@ class StepResult:
     S: np.ndarray  # innovation covariance H P H^T + R
     boundary_layer: np.ndarray | None
     saturated: np.ndarray  # bool per measurement component
-    posterior_error: np.ndarray  # z - h(Y+)
+    posterior_error: np.ndarray | None  # z - h(Y+) (None for the EKF, which does not use it)
     nis: float  # e^T S^-1 e
 
 
@@ -78,6 +78,7 @@ class Estimator(ABC):
     """Base class: the correction step of one estimator (stateful only in e_post)."""
 
     name: str = ""
+    uses_posterior_error: bool = True  # the SVSF family needs e_post of the previous step
 
     def __init__(self, params: SVSFParams | None = None) -> None:
         self.params = params or SVSFParams()
@@ -106,8 +107,9 @@ class Estimator(ABC):
         dY, K, layer, saturated = self.gain_step(P, m, prior)
         Y_post = Y + dY
         P_post = joseph_update(P, K, m.H, m.R)
-        e_post = m.residual(Y_post)
-        self._e_post[m.sensor] = e_post
+        e_post = m.residual(Y_post) if self.uses_posterior_error else None
+        if e_post is not None:
+            self._e_post[m.sensor] = e_post
         return StepResult(Y_post, P_post, e, S, layer, saturated, e_post, float(e @ prior.S_inv_e))
 
     @abstractmethod

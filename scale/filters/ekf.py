@@ -9,6 +9,7 @@ from scale.filters.base import Estimator, Measurement, Prior
 
 class EKF(Estimator):
     name = "ekf"
+    uses_posterior_error = False
 
     def gain_step(self, P: np.ndarray, m: Measurement, prior: Prior):  # type: ignore[no-untyped-def]
         K = prior.K_kf  # eq. (14)/(17): P H^T (H P H^T + R)^-1

@@ -1,0 +1,107 @@
+"""`mono-slam scale` and the paper commands, end to end on small inputs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from datasets.synthetic.calibration import EUROC_CAM0
+from datasets.synthetic.imu import ADIS16448
+from datasets.synthetic.writer import camera_yaml, imu_yaml, write_imu_csv
+from datasets.trajio import read_tum, write_tum
+from mono_slam.cli import app
+from scale.simulation import simulate_run
+from scale.slambox import constant_scale
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def inputs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, object]:
+    sim = simulate_run(25.0, seed=2, scale=constant_scale(0.25))  # SLAM units are 4 m: lambda = 0.25
+    root = tmp_path_factory.mktemp("scale_cli")
+    seq = root / "seq" / "mav0"
+    (seq / "imu0").mkdir(parents=True)
+    (seq / "cam0").mkdir()
+    write_imu_csv(seq / "imu0" / "data.csv", sim.imu.timestamps_ns, sim.imu.gyro, sim.imu.accel)
+    (seq / "imu0" / "sensor.yaml").write_text(imu_yaml(ADIS16448, 200, "test"))
+    (seq / "cam0" / "sensor.yaml").write_text(camera_yaml(EUROC_CAM0, 20, sim.bTc, "test"))
+    poses = root / "poses.tum"
+    write_tum(poses, sim.poses)
+    return poses, root / "seq", sim
+
+
+def test_scale_command_writes_outputs_and_json(inputs, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    poses, seq, sim = inputs
+    out = tmp_path / "out"
+    r = runner.invoke(
+        app, ["scale", "--poses", str(poses), "--imu", str(seq), "--out", str(out), "--json", "--scale0", "0.5"]
+    )
+    assert r.exit_code == 0, r.output
+    summary = json.loads(r.stdout)
+    assert set(summary) == {"ekf", "svsf", "svsf-ekf", "asvsf"}
+    for name, v in summary.items():
+        assert set(v) >= {"scale", "sigma", "converged_s"}
+        assert (out / name / "scale.csv").is_file() and (out / name / "trajectory.tum").is_file()
+    assert summary["ekf"]["scale"] == pytest.approx(0.25, rel=0.02)
+    metric = read_tum(out / "ekf" / "trajectory.tum")
+    # the filter starts at motion onset (after ~3 s of rest) and runs to the end
+    assert 0.8 * len(sim.poses) < len(metric) < len(sim.poses)
+    assert metric.timestamps_ns[-1] == sim.poses.timestamps_ns[-1]
+    rows = (out / "ekf" / "scale.csv").read_text().splitlines()
+    after = np.sum(sim.imu.timestamps_ns > metric.timestamps_ns[0])
+    assert rows[0].startswith("# t") and len(rows) - 1 == after  # lambda at every IMU step
+    table = runner.invoke(app, ["scale", "--poses", str(poses), "--imu", str(seq / "mav0" / "imu0" / "data.csv"),
+                                "--out", str(out), "--filters", "ekf,asvsf"])  # fmt: skip
+    assert table.exit_code == 0 and "asvsf" in table.stdout and "svsf-ekf" not in table.stdout
+
+
+def test_scale_command_bad_input_is_one_line(inputs, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    poses, seq, sim = inputs
+    (tmp_path / "imu0").mkdir()
+    bad = tmp_path / "imu0" / "data.csv"
+    lines = (seq / "mav0" / "imu0" / "data.csv").read_text().splitlines()
+    lines[40] = lines[40].rsplit(",", 1)[0] + ",nan"
+    bad.write_text("\n".join(lines))
+    (tmp_path / "imu0" / "sensor.yaml").write_text((seq / "mav0" / "imu0" / "sensor.yaml").read_text())
+    r = runner.invoke(app, ["scale", "--poses", str(poses), "--imu", str(bad), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 1 and "imu0/data.csv:41:" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    far = tmp_path / "far.tum"
+    from datasets.trajectory import Trajectory
+
+    write_tum(far, Trajectory(sim.poses.timestamps_ns + 10**13, sim.poses.positions, sim.poses.quaternions))
+    r = runner.invoke(app, ["scale", "--poses", str(far), "--imu", str(seq), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 1 and "do not overlap" in r.stderr
+    r = runner.invoke(
+        app, ["scale", "--poses", str(poses), "--imu", str(seq), "--out", str(tmp_path / "o"), "--filters", "ukf"]
+    )
+    assert r.exit_code == 2 and "unknown filter" in r.stderr
+
+
+def test_monte_carlo_pieces_on_a_coarse_grid() -> None:
+    from scale.experiments import accuracy, robustness
+
+    rob = robustness(trials=1, seed=0, step=0.5, workers=1)
+    assert rob.contaminations.tolist() == [0.0, 0.5, 1.0]
+    for name, mb in rob.max_bias.items():
+        assert mb[0] == 0.0 and np.all(np.diff(mb) >= -1e-9), name  # more contamination, more bias
+    acc = accuracy(trials=1, seed=0, step=0.5, workers=1)
+    for name, v in acc.rmse.items():
+        assert v[0] < 0.02 and v[-1] == pytest.approx(0.12, abs=0.03), name  # all outliers: lambda -> 0.88
+
+
+@pytest.mark.realdata
+def test_real_imu_table2_layout(euroc_root: Path) -> None:
+    """MH_05 (the shortest): Length and Duration as the paper's; scale RMSE below the paper's."""
+    from scale.experiments import real_sequence
+    from scale.report import PAPER_TABLE2
+
+    r = real_sequence(str(euroc_root / "MH_05_difficult"))
+    assert round(r.length_m, 1) == 97.6 and round(r.duration_s) == 111
+    for name, rmse in r.scale_rmse.items():
+        assert rmse < PAPER_TABLE2[name][2], (name, rmse)
+        assert r.ate_se3[name] < 1.0
