@@ -2,8 +2,8 @@
 
 Run: ``.venv/bin/python benchmarks/bench_scale.py``. A 180 s simulated flight (36,000
 IMU + 3,600 vision updates, the size of a long EuRoC sequence); each filter runs it
-twice and the faster run counts. Targets (issue 3): >= 20,000 steps/s per filter, so a
-180 s sequence takes < 2 s per filter.
+with the compiled loop (best of 3) and with the plain-numpy reference (once).
+Targets (issue 3): >= 20,000 steps/s per filter, so a 180 s sequence takes < 2 s per filter.
 """
 
 from __future__ import annotations
@@ -16,16 +16,22 @@ from scale.simulation import simulate_run
 
 def main() -> None:
     sim = simulate_run(180.0, seed=0)
-    print(f"{'filter':<10} {'steps':>8} {'best time':>10} {'steps/s':>10} {'target':>8} {'ratio':>6}")
-    for name in FILTERS:
-        best = None
-        for _ in range(2):
-            h = estimate_scale(sim.poses, sim.imu, sim.bTc, [name], ScaleConfig()).histories[name]
-            if best is None or h.runtime_s < best.runtime_s:
-                best = h
-        assert best is not None
-        rate = best.steps_per_second
-        print(f"{name:<10} {best.steps:>8} {best.runtime_s:>9.2f}s {rate:>10,.0f} {20000:>8,} {rate / 20000:>5.2f}x")
+    print(f"{'filter':<10} {'backend':<10} {'steps':>8} {'best time':>10} {'steps/s':>10} {'target':>8} {'ratio':>6}")
+    for backend, repeats in (("numba", 3), ("reference", 1)):
+        cfg = ScaleConfig()
+        cfg.backend = backend
+        for name in FILTERS:
+            best = None
+            for _ in range(repeats):  # the first compiled run includes JIT compilation
+                h = estimate_scale(sim.poses, sim.imu, sim.bTc, [name], cfg).histories[name]
+                if best is None or h.runtime_s < best.runtime_s:
+                    best = h
+            assert best is not None
+            rate = best.steps_per_second
+            print(
+                f"{name:<10} {backend:<10} {best.steps:>8} {best.runtime_s:>9.2f}s {rate:>10,.0f} {20000:>8,} "
+                f"{rate / 20000:>5.2f}x"
+            )
 
 
 if __name__ == "__main__":

@@ -107,3 +107,6 @@ class ScaleConfig:
     start_at_motion: bool = True
     start_lead_s: float = 0.5
     convergence_tolerance: float = 0.01  # converged: within 1 % from then on
+    # "numba": the compiled loop of scale.fast; "reference": the plain-numpy classes of
+    # scale.filters (same results, ~10x slower; the readable definition)
+    backend: str = "numba"

@@ -113,6 +113,9 @@ def run_fusion(estimator: Estimator, inputs: FusionInputs, cfg: ScaleConfig | No
     index = np.concatenate([np.arange(1, inputs.vision_t.size), np.arange(imu_start, inputs.imu_t.size)])
     order = np.lexsort((kinds, times))
 
+    if cfg.backend == "numba" and _compiled_available(estimator):
+        return _run_compiled(estimator, inputs, cfg, times[order], kinds[order], index[order], t0, imu_start)
+
     Y, P = _initial_state(inputs.vision_z[0], cfg), P0.copy()
     t_last = t0
     last_vision = 0
@@ -174,6 +177,40 @@ def run_fusion(estimator: Estimator, inputs: FusionInputs, cfg: ScaleConfig | No
         resets,
         imu_start,
     )
+
+
+def _compiled_available(estimator: Estimator) -> bool:
+    from scale.filters import FILTERS
+
+    return type(estimator) is FILTERS.get(estimator.name)
+
+
+def _run_compiled(
+    estimator: Estimator, inputs: FusionInputs, cfg: ScaleConfig, times: np.ndarray, kinds: np.ndarray,
+    index: np.ndarray, t0: int, imu_start: int,
+) -> ScaleHistory:  # fmt: skip
+    """The same loop, compiled (:mod:`scale.fast`)."""
+    from scale import fast
+
+    p = estimator.params
+    args = (
+        fast.KIND[estimator.name], times.astype(np.int64), kinds.astype(np.int64), index.astype(np.int64), t0,
+        np.ascontiguousarray(inputs.vision_z), np.ascontiguousarray(inputs.imu_gyro_v),
+        np.ascontiguousarray(inputs.imu_accel_v), cfg.process.diagonal(), cfg.measurement.vision(),
+        cfg.measurement.imu(), cfg.initial.covariance(), cfg.initial.scale,
+        cfg.safeguards.scale_min * cfg.initial.scale, cfg.safeguards.scale_max * cfg.initial.scale,
+        p.gamma, p.pi, p.psi_sigmas, cfg.safeguards.check_every,
+    )  # fmt: skip
+    start = time.perf_counter()
+    scale, sigma, nis_imu, vis_states, vis_t, nis_vis, n_sat, n_comp, reset_t, reset_code = fast.run_kernel(*args)
+    runtime = time.perf_counter() - start
+    resets = [
+        FilterReset(int(t), estimator.name, fast.REASONS[int(c)]) for t, c in zip(reset_t, reset_code, strict=True)
+    ]
+    return ScaleHistory(
+        estimator.name, inputs.imu_t[imu_start:], scale, sigma, vis_t, vis_states, nis_vis, nis_imu,
+        n_sat / max(n_comp, 1), int(times.size), runtime, resets, imu_start,
+    )  # fmt: skip
 
 
 def _check(Y: np.ndarray, P: np.ndarray, lam_lo: float, lam_hi: float, full: bool) -> str:

@@ -1,0 +1,328 @@
+"""The multi-rate fusion loop compiled with numba: the same four corrections as
+:mod:`scale.filters`, about 10x faster.
+
+:mod:`scale.filters` is the readable reference (one class per filter, plain numpy);
+this module is its compiled twin for long runs and Monte-Carlo studies. Python's
+per-call overhead caps the reference at ~12,000 steps/s on one core (30 small numpy
+calls per step); compiled, a step costs a few microseconds. ``tests/test_scale_fast.py``
+runs both on the same inputs and requires them to agree.
+
+Exploits what the reference leaves general: both measurement matrices select rows of
+the state (eqs. 7 and 10), so ``H P = P[rows]`` and ``K H`` scatters K's columns.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+EKF, SVSF, SVSF_EKF, ASVSF = 0, 1, 2, 3
+KIND = {"ekf": EKF, "svsf": SVSF, "svsf-ekf": SVSF_EKF, "asvsf": ASVSF}
+REASONS = (
+    "",
+    "NaN or inf in the state",
+    "divergent scale",
+    "covariance lost positive definiteness (non-positive scale variance)",
+    "NaN or inf in the covariance",
+    "covariance lost positive definiteness (Cholesky failed)",
+)
+
+
+@njit(cache=True)
+def _cholesky(S: np.ndarray) -> tuple[np.ndarray, bool]:
+    m = S.shape[0]
+    L = np.zeros((m, m))
+    for i in range(m):
+        for j in range(i + 1):
+            s = S[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            if i == j:
+                if not s > 0.0:
+                    return L, False
+                L[i, i] = np.sqrt(s)
+            else:
+                L[i, j] = s / L[j, j]
+    return L, True
+
+
+@njit(cache=True)
+def _solve_spd(S: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """S^-1 B by Cholesky; a general solve if S is not positive definite."""
+    L, ok = _cholesky(S)
+    if not ok:
+        return np.linalg.solve(S, B)
+    m = S.shape[0]
+    X = B.copy()
+    for c in range(B.shape[1]):
+        for i in range(m):
+            s = X[i, c]
+            for k in range(i):
+                s -= L[i, k] * X[k, c]
+            X[i, c] = s / L[i, i]
+        for i in range(m - 1, -1, -1):
+            s = X[i, c]
+            for k in range(i + 1, m):
+                s -= L[k, i] * X[k, c]
+            X[i, c] = s / L[i, i]
+    return X
+
+
+@njit(cache=True)
+def _wrap(a: float) -> float:
+    return (a + np.pi) % (2.0 * np.pi) - np.pi
+
+
+@njit(cache=True)
+def _predict(Y: np.ndarray, P: np.ndarray, T: float, q: np.ndarray) -> None:
+    """Eqs. (2)-(4) in place: F P F^T + diag(q) T with F of eq. (3), by row and column operations."""
+    lam = Y[15]
+    a, b = T / lam, 0.5 * T * T / lam
+    c = np.empty(3)
+    for i in range(3):
+        c[i] = -(T * Y[3 + i] + 0.5 * T * T * Y[6 + i]) / (lam * lam)
+    n = 16
+    # rows: FP (sources 3:6, 6:9, 12:15, 15 are read before they are changed)
+    for i in range(3):
+        for j in range(n):
+            P[i, j] += a * P[3 + i, j] + b * P[6 + i, j] + c[i] * P[15, j]
+    for i in range(3):
+        for j in range(n):
+            P[3 + i, j] += T * P[6 + i, j]
+            P[9 + i, j] += T * P[12 + i, j]
+    # columns: (FP) F^T
+    for j in range(3):
+        for i in range(n):
+            P[i, j] += a * P[i, 3 + j] + b * P[i, 6 + j] + c[j] * P[i, 15]
+    for j in range(3):
+        for i in range(n):
+            P[i, 3 + j] += T * P[i, 6 + j]
+            P[i, 9 + j] += T * P[i, 12 + j]
+    for i in range(n):
+        P[i, i] += q[i] * T
+    for i in range(3):
+        Y[i] += a * Y[3 + i] + b * Y[6 + i]
+        Y[3 + i] += T * Y[6 + i]
+        Y[9 + i] += T * Y[12 + i]
+
+
+@njit(cache=True)
+def _imu_z(phi: np.ndarray, f: np.ndarray, w: np.ndarray) -> np.ndarray:
+    cr, sr = np.cos(phi[0]), np.sin(phi[0])
+    cp, sp = np.cos(phi[1]), np.sin(phi[1])
+    cy, sy = np.cos(phi[2]), np.sin(phi[2])
+    tp = sp / cp
+    z = np.empty(6)
+    z[0] = cy * cp * f[0] + (cy * sp * sr - sy * cr) * f[1] + (cy * sp * cr + sy * sr) * f[2]
+    z[1] = sy * cp * f[0] + (sy * sp * sr + cy * cr) * f[1] + (sy * sp * cr - cy * sr) * f[2]
+    z[2] = -sp * f[0] + cp * sr * f[1] + cp * cr * f[2] - 9.81
+    z[3] = w[0] + sr * tp * w[1] + cr * tp * w[2]
+    z[4] = cr * w[1] - sr * w[2]
+    z[5] = sr / cp * w[1] + cr / cp * w[2]
+    return z
+
+
+@njit(cache=True)
+def _correct(
+    kind: int, Y: np.ndarray, P: np.ndarray, z: np.ndarray, rows: np.ndarray, R: np.ndarray,
+    angles: bool, e_prev: np.ndarray, gamma: float, pi: float, psi_sig: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, float]:  # fmt: skip
+    m, n = rows.size, 16
+    e = np.empty(m)
+    for j in range(m):
+        e[j] = z[j] - Y[rows[j]]
+    if angles:
+        for j in range(3, 6):
+            e[j] = _wrap(e[j])
+    HP = np.empty((m, n))
+    for j in range(m):
+        HP[j] = P[rows[j]]
+    HPHt = np.empty((m, m))
+    for j in range(m):
+        for k in range(m):
+            HPHt[j, k] = HP[j, rows[k]]
+    S = HPHt + R
+    rhs = np.empty((m, n + 1))
+    rhs[:, :n] = HP
+    rhs[:, n] = e
+    sol = _solve_spd(S, rhs)
+    K_kf = sol[:, :n].T.copy()
+    s_inv_e = sol[:, n].copy()
+    nis = float(e @ s_inv_e)
+    n_sat = 0
+    use_kf = kind == EKF
+    delta = np.empty(m)
+    limit = np.empty(m)
+    if not use_kf:
+        psi = np.empty(m)
+        A = np.empty(m)
+        for j in range(m):
+            psi[j] = psi_sig * np.sqrt(R[j, j])
+            A[j] = abs(e[j]) + gamma * abs(e_prev[j])
+        if kind == SVSF:
+            for j in range(m):
+                delta[j] = A[j] * min(1.0, max(-1.0, e[j] / psi[j]))
+                limit[j] = A[j] / psi[j]
+                if abs(e[j]) > psi[j]:
+                    n_sat += 1
+        elif kind == SVSF_EKF:
+            for j in range(m):
+                if abs(e[j]) > psi[j]:
+                    n_sat += 1
+            if n_sat == 0:
+                use_kf = True
+            else:
+                d_kf = HPHt @ s_inv_e
+                for j in range(m):
+                    if abs(e[j]) > psi[j]:
+                        d_s = A[j] * min(1.0, max(-1.0, e[j] / psi[j]))
+                        delta[j] = min(A[j], max(-A[j], pi * d_kf[j] + (1.0 - pi) * d_s))
+                    else:
+                        delta[j] = d_kf[j]
+                    limit[j] = K_kf[rows[j], j]
+        else:  # ASVSF
+            y = HPHt @ s_inv_e
+            for j in range(m):
+                A[j] = max(A[j], 1e-15)
+                y[j] /= A[j]
+                if abs(y[j]) > 1.0:
+                    n_sat += 1
+            if n_sat == 0:
+                use_kf = True
+            else:
+                for j in range(m):
+                    delta[j] = A[j] * min(1.0, max(-1.0, y[j]))
+                    limit[j] = K_kf[rows[j], j]
+    if use_kf:
+        K = K_kf
+        dY = K_kf @ e
+    else:
+        Hp = _solve_spd(HPHt, HP).T.copy()
+        K = np.empty((n, m))
+        for j in range(m):
+            r = limit[j] if abs(e[j]) < 1e-12 else delta[j] / e[j]
+            for i in range(n):
+                K[i, j] = Hp[i, j] * r
+        dY = Hp @ delta
+    Yn = Y + dY
+    IKH = np.eye(n)
+    for j in range(m):
+        for i in range(n):
+            IKH[i, rows[j]] -= K[i, j]
+    Pn = IKH @ P @ IKH.T + K @ R @ K.T
+    Pn = 0.5 * (Pn + Pn.T)
+    e_post = np.empty(m)
+    for j in range(m):
+        e_post[j] = z[j] - Yn[rows[j]]
+    if angles:
+        for j in range(3, 6):
+            e_post[j] = _wrap(e_post[j])
+    return Yn, Pn, e_post, n_sat, nis
+
+
+@njit(cache=True)
+def _check(Y: np.ndarray, P: np.ndarray, lam_lo: float, lam_hi: float, full: bool) -> int:
+    if not np.isfinite(Y.sum()):
+        return 1
+    if not (lam_lo < Y[15] < lam_hi):
+        return 2
+    if P[15, 15] <= 0:
+        return 3
+    if full:
+        if not np.isfinite(P.sum()):
+            return 4
+        _, ok = _cholesky(P)
+        if not ok:
+            return 5
+    return 0
+
+
+@njit(cache=True)
+def run_kernel(
+    kind: int, times: np.ndarray, kinds: np.ndarray, index: np.ndarray, t0: int,
+    vision_z: np.ndarray, imu_gyro: np.ndarray, imu_accel: np.ndarray,
+    q: np.ndarray, R_v: np.ndarray, R_i: np.ndarray, P0: np.ndarray, lam0: float,
+    lam_lo: float, lam_hi: float, gamma: float, pi: float, psi_sig: float, check_every: int,
+):  # type: ignore[no-untyped-def]  # fmt: skip
+    """The loop of :func:`scale.fusion.run_fusion` (same event order, same safeguards)."""
+    n_ev = times.size
+    n_imu = 0
+    n_vis = 1
+    for k in range(n_ev):
+        if kinds[k] == 1:
+            n_imu += 1
+        else:
+            n_vis += 1
+    rows_v = np.array([0, 1, 2, 9, 10, 11])
+    rows_i = np.array([6, 7, 8, 12, 13, 14])
+    scale = np.empty(n_imu)
+    sigma = np.empty(n_imu)
+    nis_imu = np.empty(n_imu)
+    vis_states = np.empty((n_vis, 16))
+    vis_t = np.empty(n_vis, np.int64)
+    nis_vis = np.empty(n_vis)
+    reset_t = np.empty(n_ev, np.int64)
+    reset_code = np.empty(n_ev, np.int64)
+    n_resets = 0
+
+    def init(z: np.ndarray) -> np.ndarray:
+        Y = np.zeros(16)
+        Y[0:3] = z[0:3]
+        Y[9:12] = z[3:6]
+        Y[15] = lam0
+        return Y
+
+    Y = init(vision_z[0])
+    P = P0.copy()
+    e_v = np.zeros(6)
+    e_i = np.zeros(6)
+    vis_states[0] = Y
+    vis_t[0] = t0
+    nis_vis[0] = np.nan
+    t_last = t0
+    last_vision = 0
+    k_imu = 0
+    k_vis = 1
+    n_sat = 0
+    n_comp = 0
+    for step in range(1, n_ev + 1):
+        t = times[step - 1]
+        kd = kinds[step - 1]
+        i = index[step - 1]
+        T = (t - t_last) * 1e-9
+        if T > 0:
+            _predict(Y, P, T, q)
+        t_last = t
+        if kd == 0:
+            Y, P, e_post, s, nis = _correct(kind, Y, P, vision_z[i], rows_v, R_v, True, e_v, gamma, pi, psi_sig)
+            if kind != EKF:
+                e_v = e_post
+        else:
+            z = _imu_z(Y[9:12], imu_accel[i], imu_gyro[i])
+            Y, P, e_post, s, nis = _correct(kind, Y, P, z, rows_i, R_i, False, e_i, gamma, pi, psi_sig)
+            if kind != EKF:
+                e_i = e_post
+        n_sat += s
+        n_comp += 6
+        code = _check(Y, P, lam_lo, lam_hi, step % check_every == 0)
+        if code != 0:
+            reset_t[n_resets] = t
+            reset_code[n_resets] = code
+            n_resets += 1
+            e_v = np.zeros(6)
+            e_i = np.zeros(6)
+            Y = init(vision_z[last_vision])
+            P = P0.copy()
+            nis = np.nan
+        if kd == 0:
+            last_vision = i
+            vis_t[k_vis] = t
+            vis_states[k_vis] = Y
+            nis_vis[k_vis] = nis
+            k_vis += 1
+        else:
+            scale[k_imu] = Y[15]
+            sigma[k_imu] = np.sqrt(max(P[15, 15], 0.0))
+            nis_imu[k_imu] = nis
+            k_imu += 1
+    return scale, sigma, nis_imu, vis_states, vis_t, nis_vis, n_sat, n_comp, reset_t[:n_resets], reset_code[:n_resets]
