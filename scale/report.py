@@ -101,8 +101,9 @@ def simulate_report(
                           "Table 1: mean over f = 0..100 % of the RMSE of lambda vs 1 (from 10 s)", 4))  # fmt: skip
     results["table1"] = acc.mean_rmse
     # Table 3
-    rows = [[LABELS[n], float(np.median(rates[n])), PAPER_TABLE3_HZ[n]] for n in FILTER_NAMES]
-    md.append(write_table(tables, "table3", ["filter", "steps/s (ours, Python, one core)", "Hz (paper, Matlab)"], rows,
+    rows = [[LABELS[n], f"{np.median(rates[n]):,.0f}", PAPER_TABLE3_HZ[n]] for n in FILTER_NAMES]
+    header3 = ["filter", "steps/s (ours: compiled loop, one core)", "Hz (paper, Matlab)"]
+    md.append(write_table(tables, "table3", header3, rows,
                           "Table 3: estimation rate (one step = one prediction + one correction)", 0))  # fmt: skip
     results["table3_steps_per_second"] = {n: float(np.median(rates[n])) for n in FILTER_NAMES}
     atomic_write_text(out / "simulate.json", json.dumps(results, indent=2, default=_json) + "\n")
@@ -119,8 +120,8 @@ def real_report(out: Path, data: Path, seed: int = 0, log: Log = print) -> str:
         res.append(real_sequence(str(data / name), seed=seed))
     header = ["", *(r.sequence for r in res), *(f"paper {r.sequence[:5]}" for r in res)]
     rows: list[list[Any]] = [
-        ["Length (m)", *(round(r.length_m, 1) for r in res), *PAPER_LENGTH],
-        ["Duration (s)", *(round(r.duration_s) for r in res), *PAPER_DURATION],
+        ["Length (m)", *(f"{r.length_m:.1f}" for r in res), *(f"{x:.1f}" for x in PAPER_LENGTH)],
+        ["Duration (s)", *(f"{r.duration_s:.0f}" for r in res), *(str(x) for x in PAPER_DURATION)],
     ]
     for n in FILTER_NAMES:
         rows.append([f"{LABELS[n]}: scale RMSE", *(r.scale_rmse[n] for r in res), *PAPER_TABLE2[n]])
