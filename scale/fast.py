@@ -123,17 +123,24 @@ def _imu_z(phi: np.ndarray, f: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
+def _residual(z: np.ndarray, Y: np.ndarray, rows: np.ndarray, angles: bool) -> np.ndarray:
+    """e = z - H Y, the attitude rows (3:6 of the vision measurement) wrapped."""
+    e = np.empty(rows.size)
+    for j in range(rows.size):
+        e[j] = z[j] - Y[rows[j]]
+    if angles:
+        for j in range(3, 6):
+            e[j] = _wrap(e[j])
+    return e
+
+
+@njit(cache=True)
 def _correct(
     kind: int, Y: np.ndarray, P: np.ndarray, z: np.ndarray, rows: np.ndarray, R: np.ndarray,
     angles: bool, e_prev: np.ndarray, gamma: float, pi: float, psi_sig: float,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, float]:  # fmt: skip
     m, n = rows.size, 16
-    e = np.empty(m)
-    for j in range(m):
-        e[j] = z[j] - Y[rows[j]]
-    if angles:
-        for j in range(3, 6):
-            e[j] = _wrap(e[j])
+    e = _residual(z, Y, rows, angles)
     HP = np.empty((m, n))
     for j in range(m):
         HP[j] = P[rows[j]]
@@ -211,13 +218,7 @@ def _correct(
             IKH[i, rows[j]] -= K[i, j]
     Pn = IKH @ P @ IKH.T + K @ R @ K.T
     Pn = 0.5 * (Pn + Pn.T)
-    e_post = np.empty(m)
-    for j in range(m):
-        e_post[j] = z[j] - Yn[rows[j]]
-    if angles:
-        for j in range(3, 6):
-            e_post[j] = _wrap(e_post[j])
-    return Yn, Pn, e_post, n_sat, nis
+    return Yn, Pn, _residual(z, Yn, rows, angles), n_sat, nis
 
 
 @njit(cache=True)
