@@ -53,6 +53,10 @@ class MeasurementNoise:
     # real ADIS16448 on the Firefly sees rotor vibration of 0.5-1.1 m/s^2 (std of the
     # accelerometer above ~4 Hz on MH_01/03/05), 20-40 times its datasheet white noise.
     imu_from_data: bool = True
+    # Likewise raise the vision position sigma to the pose source's own noise, measured in
+    # its (arbitrary) units from second differences: a source whose unit is 0.37 m has
+    # 2.7x the noise in its units of one whose unit is 1 m.
+    vision_from_data: bool = True
 
     def vision(self) -> np.ndarray:
         return np.diag(np.r_[np.full(3, self.position**2), np.full(3, self.attitude**2)])

@@ -94,6 +94,15 @@ def measured_imu_noise(imu: ImuData, smoothing_samples: float = 10.0) -> tuple[f
     return float(np.sqrt(np.mean(a**2))), float(np.sqrt(np.mean(w**2)))
 
 
+def measured_position_noise(sTc: Trajectory) -> float:
+    """Position noise of a pose source in its own units, from second differences:
+    ``x[k+1] - 2 x[k] + x[k-1]`` of white noise has variance 6 sigma^2, while smooth motion
+    contributes only ``a dt^2``. Median absolute deviation, so outliers do not count."""
+    d2 = sTc.positions[2:] - 2.0 * sTc.positions[1:-1] + sTc.positions[:-2]
+    mad = np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0) * 1.4826
+    return float(np.sqrt(np.mean(mad**2)) / np.sqrt(6.0))
+
+
 def estimate_scale(
     sTc: Trajectory, imu: ImuData, bTc: np.ndarray, filters: list[str], cfg: ScaleConfig | None = None
 ) -> ScaleRun:
@@ -102,6 +111,9 @@ def estimate_scale(
         sa, sg = measured_imu_noise(imu)
         cfg.measurement.acceleration = max(cfg.measurement.acceleration, sa)
         cfg.measurement.attitude_rate = max(cfg.measurement.attitude_rate, sg)
+    if cfg.measurement.vision_from_data and len(sTc) > 20:
+        # the units of a pose source are arbitrary: never trust it more than its own noise
+        cfg.measurement.position = max(cfg.measurement.position, measured_position_noise(sTc))
     alignment = align_frames(sTc, imu.timestamps_ns, imu.gyro, imu.accel, bTc, cfg.rest_s)
     # the scale is not observable while the vehicle rests: the filter starts at motion onset
     start = None

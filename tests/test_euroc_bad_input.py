@@ -136,3 +136,14 @@ def test_missing_sensors_and_files(v101_copy: Path, tmp_path: Path) -> None:
     (empty / "mav0").mkdir()
     assert "no sensor folders" in cli_error(empty)
     assert "no such file or folder" in cli_error(tmp_path / "nowhere")
+
+
+def test_vicon_ground_truth_is_used_when_there_is_no_state_estimate(v101_copy: Path) -> None:
+    mav0 = v101_copy / "mav0"
+    (mav0 / "vicon0").mkdir()
+    rows = (mav0 / "state_groundtruth_estimate0/data.csv").read_text().splitlines()
+    pose_only = [",".join(r.split(",")[:8]) for r in rows]
+    (mav0 / "vicon0/data.csv").write_text("\n".join(pose_only) + "\n")
+    shutil.rmtree(mav0 / "state_groundtruth_estimate0")
+    seq = open_sequence(v101_copy)
+    assert seq.groundtruth.kind == "vicon0" and seq.groundtruth.columns == 8 and seq.groundtruth.samples == 999

@@ -106,3 +106,13 @@ def test_frames_with_an_arbitrary_slam_frame_and_scale(run30) -> None:  # type: 
     sTc = Trajectory(run30.poses.timestamps_ns, p, q)
     h = estimate_scale(sTc, run30.imu, run30.bTc, ["ekf"]).histories["ekf"]
     assert h.scale[-1] == pytest.approx(4.0, rel=0.01)
+
+
+def test_position_noise_is_measured_in_the_sources_units(run30) -> None:  # type: ignore[no-untyped-def]
+    from scale.estimate import measured_position_noise
+    from scale.slambox import simulate_slam
+
+    for lam in (0.37, 1.0, 4.0):
+        sTc, _ = simulate_slam(run30.groundtruth, run30.bTc, run30.poses.timestamps_ns, constant_scale(lam),
+                               np.random.default_rng(3), sigma_position=0.01)  # fmt: skip
+        assert measured_position_noise(sTc) * lam == pytest.approx(0.01, rel=0.1)
