@@ -230,7 +230,12 @@ def scale_cmd(
     imu: Annotated[Path, typer.Option(help="imu0/data.csv, an imu0/ folder, or a EuRoC sequence folder.")],
     out: Annotated[Path, typer.Option(help="Output folder: <filter>/scale.csv and <filter>/trajectory.tum.")],
     filters: Annotated[str, typer.Option(help="Comma-separated: ekf,svsf,svsf-ekf,asvsf.")] = "ekf,svsf,svsf-ekf,asvsf",
-    scale0: Annotated[float, typer.Option(help="Initial scale lambda_0 (metres per SLAM unit).")] = 1.0,
+    scale0: Annotated[
+        float | None,
+        typer.Option(
+            help="Initial scale lambda_0 (metres per SLAM unit); default: fitted to the first seconds of motion."
+        ),
+    ] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
 ) -> None:
     """Recover the metric scale of an up-to-scale trajectory from the IMU, with each filter.
@@ -251,7 +256,10 @@ def scale_cmd(
     traj = read_trajectory(poses)
     source = read_imu_source(imu)
     cfg = ScaleConfig()
-    cfg.initial.scale = scale0
+    if scale0 is None:
+        cfg.initial.scale_from_motion = True
+    else:
+        cfg.initial.scale = scale0
     try:
         run = estimate_scale(traj, source.imu, source.bTc, names, cfg)
     except (AlignmentError, ValueError) as e:

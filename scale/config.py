@@ -44,6 +44,7 @@ class MeasurementNoise:
     """Standard deviations of R_v (eq. 14) and R_i (eq. 17)."""
 
     position: float = 0.01  # SLAM units: the paper's sigma_v = 0.01 m (at unit scale)
+    position_metres: float = 0.02  # used instead when lambda_0 comes from the motion (scale_from_motion)
     attitude: float = 0.005  # rad: SLAM attitude noise (not given by the paper)
     # m/s^2: ADIS white noise at 200 Hz is 2e-3 * sqrt(200) = 0.028; the rest covers the
     # unestimated accelerometer bias (~0.05-0.1) and attitude errors leaking gravity
@@ -70,6 +71,10 @@ class InitialState:
     """Y0 from the first vision pose (position, attitude), at rest (v = a = dphi = 0)."""
 
     scale: float = 1.0  # lambda_0; the paper's scenario 1 starts at 0.5
+    # Replace lambda_0 by a least-squares fit of the first seconds of motion (SLAM
+    # displacement vs the twice-integrated IMU), with sigma = 50 % of it. Off for the
+    # paper's experiments, which prescribe lambda_0; on by default in `mono-slam scale`.
+    scale_from_motion: bool = False
     sigma_scale: float = 1.0  # a poor prior: the scale of a SLAM system is arbitrary
     sigma_position: float = 0.01
     sigma_velocity: float = 0.05

@@ -103,6 +103,41 @@ def measured_position_noise(sTc: Trajectory) -> float:
     return float(np.sqrt(np.mean(mad**2)) / np.sqrt(6.0))
 
 
+def initial_scale_from_motion(inputs: FusionInputs, window_s: float = 6.0) -> float | None:
+    """A first guess of lambda from the first seconds of motion, by linear least squares.
+
+    Over the window, ``lambda x_k = p0 + v0 (t_k - t0) + D_k`` at every pose, with ``D_k``
+    the IMU's nav-frame acceleration (attitude from the poses, Slerp-interpolated)
+    integrated twice from t0. Unknowns lambda, p0, v0: 3N equations, 7 unknowns. Returns
+    None if the window is too short or the answer is not a positive scale.
+    """
+    from scipy.spatial.transform import Rotation, Slerp
+
+    t0 = int(inputs.vision_t[0])
+    v = inputs.vision_t <= t0 + int(window_s * 1e9)
+    i = (inputs.imu_t >= t0) & (inputs.imu_t <= int(inputs.vision_t[v][-1]))
+    if v.sum() < 10 or i.sum() < 50:
+        return None
+    tv = (inputs.vision_t[v] - t0) * 1e-9
+    ti = (inputs.imu_t[i] - t0) * 1e-9
+    rot = Slerp(tv, Rotation.from_euler("ZYX", inputs.vision_z[v][:, 5:2:-1]))(np.clip(ti, tv[0], tv[-1]))
+    a_n = rot.apply(inputs.imu_accel_v[i]) + np.array([0.0, 0.0, -9.81])
+    dt = np.diff(ti)[:, None]
+    vel = np.vstack([np.zeros(3), np.cumsum(0.5 * (a_n[1:] + a_n[:-1]) * dt, axis=0)])
+    pos = np.vstack([np.zeros(3), np.cumsum(0.5 * (vel[1:] + vel[:-1]) * dt, axis=0)])
+    D = np.stack([np.interp(tv, ti, pos[:, k]) for k in range(3)], axis=1)
+    x = inputs.vision_z[v][:, 0:3]
+    n = tv.size
+    A = np.zeros((3 * n, 7))
+    for k in range(3):
+        A[k::3, 0] = x[:, k]
+        A[k::3, 1 + k] = -1.0
+        A[k::3, 4 + k] = -tv
+    sol, *_ = np.linalg.lstsq(A, D.reshape(-1), rcond=None)
+    lam = float(sol[0])
+    return lam if np.isfinite(lam) and lam > 0 else None
+
+
 def estimate_scale(
     sTc: Trajectory, imu: ImuData, bTc: np.ndarray, filters: list[str], cfg: ScaleConfig | None = None
 ) -> ScaleRun:
@@ -123,5 +158,13 @@ def estimate_scale(
         if np.sum(sTc.timestamps_ns >= start) < 2:
             start = None  # never moves: run over everything
     inputs = fusion_inputs(alignment, sTc, imu, start)
+    if cfg.initial.scale_from_motion:
+        guess = initial_scale_from_motion(inputs)
+        if guess is not None:
+            cfg.initial.scale = guess
+            cfg.initial.sigma_scale = 0.5 * guess  # a rough guess: +-50 %
+            # with a scale in hand, the vision sigma is set in metres (0.02 m = the paper's
+            # sigma_v with a margin for the model) and converted to SLAM units
+            cfg.measurement.position = max(cfg.measurement.position_metres / guess, measured_position_noise(sTc))
     histories = {name: run_fusion(make_filter(name, cfg.svsf), inputs, cfg) for name in filters}
     return ScaleRun(alignment, histories)

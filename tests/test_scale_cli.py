@@ -58,6 +58,9 @@ def test_scale_command_writes_outputs_and_json(inputs, tmp_path: Path) -> None: 
     table = runner.invoke(app, ["scale", "--poses", str(poses), "--imu", str(seq / "mav0" / "imu0" / "data.csv"),
                                 "--out", str(out), "--filters", "ekf,asvsf"])  # fmt: skip
     assert table.exit_code == 0 and "asvsf" in table.stdout and "svsf-ekf" not in table.stdout
+    auto = runner.invoke(app, ["scale", "--poses", str(poses), "--imu", str(seq), "--out", str(out), "--json",
+                               "--filters", "ekf"])  # fmt: skip  # lambda_0 fitted to the first seconds of motion
+    assert json.loads(auto.stdout)["ekf"]["scale"] == pytest.approx(0.25, rel=0.02)
 
 
 def test_scale_command_bad_input_is_one_line(inputs, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]

@@ -116,3 +116,20 @@ def test_position_noise_is_measured_in_the_sources_units(run30) -> None:  # type
         sTc, _ = simulate_slam(run30.groundtruth, run30.bTc, run30.poses.timestamps_ns, constant_scale(lam),
                                np.random.default_rng(3), sigma_position=0.01)  # fmt: skip
         assert measured_position_noise(sTc) * lam == pytest.approx(0.01, rel=0.1)
+
+
+@pytest.mark.parametrize("lam", [0.2, 1.0, 8.0])
+def test_initial_scale_from_motion_is_within_a_factor_of_the_truth(run30, lam: float) -> None:  # type: ignore[no-untyped-def]
+    from scale.estimate import fusion_inputs, initial_scale_from_motion, motion_onset_ns
+    from scale.slambox import simulate_slam
+
+    sTc, _ = simulate_slam(run30.groundtruth, run30.bTc, run30.poses.timestamps_ns, constant_scale(lam),
+                           np.random.default_rng(4))  # fmt: skip
+    a = align_frames(sTc, run30.imu.timestamps_ns, run30.imu.gyro, run30.imu.accel, run30.bTc)
+    start = motion_onset_ns(run30.imu, a, int(sTc.timestamps_ns[0])) - 500_000_000
+    guess = initial_scale_from_motion(fusion_inputs(a, sTc, run30.imu, start))
+    assert guess is not None and 0.7 < guess / lam < 1.4
+    cfg = ScaleConfig()
+    cfg.initial.scale_from_motion = True
+    h = estimate_scale(sTc, run30.imu, run30.bTc, ["ekf"], cfg).histories["ekf"]
+    assert h.scale[-1] == pytest.approx(lam, rel=0.01)
