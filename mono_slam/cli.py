@@ -265,7 +265,7 @@ def scale_cmd(
     except (AlignmentError, ValueError) as e:
         raise _fail(f"{poses}: {e}") from None
     write_outputs(out, run)
-    summary = {}
+    summary: dict[str, dict[str, Any]] = {}
     for name, h in run.histories.items():
         summary[name] = {
             "scale": float(h.scale[-1]),

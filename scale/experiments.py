@@ -178,13 +178,18 @@ def _accuracy_trial(job: tuple[int, tuple[float, ...]]) -> dict[str, list[float]
     for f in fractions:
         lam = noise.copy()
         lam[order[: round(f * (n_poses - 1))]] = OUTLIER_SCALE
-        sim = simulate_run(ACCURACY_DURATION_S, seed, lambda t, lam=lam: lam[: t.size])
+        sim = simulate_run(ACCURACY_DURATION_S, seed, _fixed_profile(lam))
         res = estimate_scale(sim.poses, sim.imu, sim.bTc, list(FILTER_NAMES), cfg)
         for name in FILTER_NAMES:
             h = res.histories[name]
             late = (h.t_ns - sim.poses.timestamps_ns[0]) * 1e-9 >= ACCURACY_FROM_S
             out[name].append(float(np.sqrt(np.mean((h.scale[late] - 1.0) ** 2))))
     return out
+
+
+def _fixed_profile(lam: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """lambda at the first ``t.size`` pose times, from a precomputed array."""
+    return lambda t: lam[: t.size]
 
 
 @dataclass

@@ -134,6 +134,7 @@ def real_report(out: Path, data: Path, seed: int = 0, log: Log = print) -> str:
                      "(no scale correction). The paper's metric is undefined (NOTES.md).", 4)  # fmt: skip
     mh01 = res[0]
     fig, ax = plots.figure(6, 6)
+    assert mh01.truth_xy is not None
     plots.top_view(ax, {"truth": mh01.truth_xy, **mh01.metric_xy}, {"truth": "ground truth", **LABELS})
     ax.set_title("MH_01 top view, metric trajectories (paper Fig. 8/10)")
     plots.save(fig, figures / "fig8_mh01_top_view.png")

@@ -188,7 +188,7 @@ class Renderer:
         o_c = R_cw @ face.origin + t_cw - face.texel * (off_u * ru + off_v * rv)
         H = self.K_v @ np.column_stack([scale * ru, scale * rv, o_c])
         H = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]]) @ H
-        warped = cv2.warpPerspective(tex, H, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+        warped: np.ndarray = cv2.warpPerspective(tex, H, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
         warped *= np.float32(face.shade)
         np.copyto(zb, invz, where=write)
         np.copyto(canvas[y0 : y0 + h, x0 : x0 + w], warped, where=write)
@@ -216,7 +216,7 @@ class Renderer:
             np.sqrt(sigma, out=sigma)
             noise = np.empty_like(img)
             cv2.setRNGSeed(int(noise_seed) & 0x7FFFFFFF)
-            cv2.randn(noise, 0.0, 1.0)
+            cv2.randn(noise, 0.0, 1.0)  # type: ignore[call-overload]
             noise *= sigma
             img += noise
         np.clip(img, 0.0, 255.0, out=img)
