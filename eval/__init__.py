@@ -1,4 +1,5 @@
-"""Evaluation: alignment (``align``), tables (``tables``) and figures (``plots``).
+"""Evaluation: association, alignment and metrics equal to evo's (``metrics``, ``align``),
+tables (``tables``) and figures (``plots``).
 
-The evo-equivalent metrics, the pycolmap comparison and the GTSAM baseline are issue 5.
+The pycolmap comparison, the GTSAM baseline and ``paper tables`` are issue 5's remaining parts.
 """

@@ -293,6 +293,75 @@ def scale_cmd(
     console.print(f"wrote {out}/<filter>/scale.csv and trajectory.tum (T_BS from {source.bTc_from})")
 
 
+# ----------------------------------------------------------------------------- evaluate
+@app.command("evaluate")
+@handle_errors
+def evaluate_cmd(
+    est: Annotated[Path, typer.Option(help="Estimated trajectory: TUM file or EuRoC CSV.")],
+    gt: Annotated[Path, typer.Option(help="Reference: TUM file, EuRoC CSV, or a EuRoC folder (its ground truth).")],
+    align: Annotated[str, typer.Option(help="sim3 | se3 | posyaw | none.")] = "sim3",
+    n: Annotated[int, typer.Option(help="Align on the first N matched poses (-1: all).")] = -1,
+    max_diff: Annotated[float, typer.Option(help="Max. time difference for association (s).")] = 0.01,
+    offset: Annotated[float, typer.Option(help="Time offset added to the reference's stamps (s).")] = 0.0,
+    est_frame: Annotated[
+        str,
+        typer.Option(help="cam0: the estimate holds camera poses; a EuRoC reference (body) is moved to cam0 via T_BS."),
+    ] = "cam0",
+    plots: Annotated[Path | None, typer.Option(help="Folder for PNG figures (top view, error over time).")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
+) -> None:
+    """ATE (and RPE over 1 frame) of a trajectory against a reference, computed as evo computes them.
+
+    Example: mono-slam evaluate --est runs/scale/ekf/trajectory.tum --gt ~/euroc/MH_01_easy --align se3
+    """
+    from datasets.trajio import read_trajectory
+    from eval.metrics import evaluate
+
+    if align not in ("sim3", "se3", "posyaw", "none"):
+        raise _fail(f"--align must be sim3, se3, posyaw or none, not {align!r}", 2)
+    if est_frame not in ("cam0", "body"):
+        raise _fail(f"--est-frame must be cam0 or body, not {est_frame!r}", 2)
+    est_traj = read_trajectory(est)
+    ref = read_trajectory(gt)
+    if gt.is_dir() and est_frame == "cam0":
+        from datasets.euroc import open_sequence
+
+        seq = open_sequence(gt)
+        if seq.cam0 is not None:
+            ref = ref.transformed(xTy=seq.cam0.sensor.bTc, child="cam0")
+    try:
+        result = evaluate(est_traj, ref, align, n, max_diff, offset)  # type: ignore[arg-type]
+    except ValueError as e:
+        raise _fail(f"{est}: {e}") from None
+    summary = {
+        "ate_rmse": result.ate["rmse"], "ate_mean": result.ate["mean"], "ate_median": result.ate["median"],
+        "ate_std": result.ate["std"], "ate_max": result.ate["max"], "scale": result.scale, "matched": result.matched,
+        "alignment": align, "rpe_rmse": result.rpe["rmse"] if result.rpe else None,
+    }  # fmt: skip
+    if plots is not None:
+        from eval import plots as figs
+
+        fig, ax = figs.figure(6, 6)
+        figs.top_view(ax, {"truth": result.ref[:, :3, 3], "est": result.est_aligned[:, :3, 3]},
+                   {"truth": "reference", "est": f"estimate ({align})"})  # fmt: skip
+        figs.save(fig, plots / "top_view.png")
+        fig, ax = figs.figure()
+        ax.plot((result.t_ns - result.t_ns[0]) * 1e-9, result.errors, lw=1)
+        ax.set_xlabel("time (s)")
+        ax.set_ylabel(f"position error after {align} (m)")
+        ax.grid(alpha=0.3)
+        figs.save(fig, plots / "error_over_time.png")
+    if json_out:
+        sys.stdout.write(json.dumps(summary, indent=2) + "\n")
+        return
+    t = Table(title=f"ATE after {align} alignment ({result.matched} matched poses)")
+    for col in ("rmse (m)", "mean", "median", "std", "max", "scale", "RPE rmse (1 frame)"):
+        t.add_column(col, justify="right")
+    rp = f"{result.rpe['rmse']:.4f}" if result.rpe else "-"
+    t.add_row(*(f"{result.ate[k]:.4f}" for k in ("rmse", "mean", "median", "std", "max")), f"{result.scale:.4f}", rp)
+    console.print(t)
+
+
 # ----------------------------------------------------------------------------- paper
 paper_app = typer.Typer(help="Reproduce the paper's experiments (tables and figures).", no_args_is_help=True)
 app.add_typer(paper_app, name="paper")

@@ -16,9 +16,10 @@ runner = CliRunner()
 def test_help_lists_commands_and_every_command_has_an_example() -> None:
     top = runner.invoke(app, ["--help"])
     assert top.exit_code == 0
-    for name in ("run", "dataset", "scale", "paper"):
+    for name in ("run", "dataset", "scale", "paper", "evaluate"):
         assert name in top.stdout
-    commands = (["dataset", "info"], ["dataset", "synth"], ["run"], ["scale"], ["paper", "simulate"], ["paper", "real"])
+    commands = (["dataset", "info"], ["dataset", "synth"], ["run"], ["scale"], ["evaluate"],
+                ["paper", "simulate"], ["paper", "real"])  # fmt: skip
     for cmd in commands:
         result = runner.invoke(app, [*cmd, "--help"])
         assert result.exit_code == 0 and "Example" in result.stdout, cmd

@@ -1,0 +1,103 @@
+"""Our metrics equal evo's (the dev dependency used as an oracle) on real trajectories."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from datasets.euroc import open_sequence
+from datasets.trajectory import Trajectory
+from eval.metrics import associate, evaluate, posyaw_alignment
+from scale.slambox import constant_scale, simulate_slam
+
+evo_sync = pytest.importorskip("evo.core.sync")
+from evo.core import metrics as evo_metrics  # noqa: E402
+from evo.core.trajectory import PoseTrajectory3D  # noqa: E402
+
+EVO_TOL = 1e-6
+
+
+def to_evo(t: Trajectory) -> PoseTrajectory3D:
+    return PoseTrajectory3D(t.positions, t.quaternions[:, [3, 0, 1, 2]], t.timestamps_ns * 1e-9)
+
+
+@pytest.fixture(scope="module")
+def pair(euroc_root: Path) -> tuple[Trajectory, Trajectory]:
+    """MH_05's real ground truth, and a noisy, scaled, rotated estimate at the cam0 stamps."""
+    seq = open_sequence(euroc_root / "MH_05_difficult")
+    gt = seq.groundtruth.trajectory
+    cam = seq.cam0.timestamps
+    cam = cam[(cam > gt.timestamps_ns[0]) & (cam < gt.timestamps_ns[-1])]
+    est, _ = simulate_slam(gt, np.eye(4), cam + 3_000_000, constant_scale(1.7), np.random.default_rng(0),
+                           sigma_position=0.05, sigma_attitude=0.01)  # fmt: skip
+    return est, gt
+
+
+@pytest.mark.realdata
+@pytest.mark.parametrize("mode", ["sim3", "se3", "none"])
+def test_ate_and_rpe_equal_evo(pair, mode: str) -> None:  # type: ignore[no-untyped-def]
+    est, gt = pair
+    ours = evaluate(est, gt, mode, rpe_delta=10)  # type: ignore[arg-type]
+    ref_e, est_e = evo_sync.associate_trajectories(to_evo(gt), to_evo(est), max_diff=0.01)
+    if mode != "none":
+        est_e.align(ref_e, correct_scale=mode == "sim3")
+    ape = evo_metrics.APE(evo_metrics.PoseRelation.translation_part)
+    ape.process_data((ref_e, est_e))
+    theirs = ape.get_all_statistics()
+    assert ours.matched == ref_e.num_poses
+    for key in ("rmse", "mean", "median", "std", "min", "max", "sse"):
+        assert ours.ate[key] == pytest.approx(theirs[key], rel=EVO_TOL, abs=EVO_TOL), key
+    rpe = evo_metrics.RPE(evo_metrics.PoseRelation.translation_part, delta=10, delta_unit=evo_metrics.Unit.frames)
+    rpe.process_data((ref_e, est_e))
+    for key, value in rpe.get_all_statistics().items():
+        assert ours.rpe[key] == pytest.approx(value, rel=EVO_TOL, abs=EVO_TOL), key
+
+
+@pytest.mark.realdata
+def test_association_equals_evo_with_an_offset(pair) -> None:  # type: ignore[no-untyped-def]
+    est, gt = pair
+    for offset in (0.0, 0.004, -0.02):
+        i, j = associate(est, gt, 0.01, offset)
+        ref_e, est_e = evo_sync.associate_trajectories(to_evo(gt), to_evo(est), max_diff=0.01, offset_2=-offset)
+        np.testing.assert_allclose(est.timestamps_ns[i] * 1e-9, est_e.timestamps, atol=1e-9)
+        np.testing.assert_allclose(gt.timestamps_ns[j] * 1e-9, ref_e.timestamps, atol=1e-9)
+
+
+def test_posyaw_round_trip() -> None:
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(80, 3))
+    R = Rotation.from_euler("z", 1.1).as_matrix()
+    y = x @ R.T + np.array([2.0, -1.0, 0.3])
+    R_, t_ = posyaw_alignment(x, y)
+    np.testing.assert_allclose(R_, R, atol=1e-12)
+    np.testing.assert_allclose(t_, [2.0, -1.0, 0.3], atol=1e-12)
+
+
+@pytest.mark.realdata
+def test_evaluate_command_json(euroc_root: Path, tmp_path: Path) -> None:
+    import json
+
+    from typer.testing import CliRunner
+
+    from datasets.trajio import write_tum
+    from mono_slam.cli import app
+
+    seq = open_sequence(euroc_root / "MH_05_difficult")
+    gt = seq.groundtruth.trajectory
+    cam = seq.cam0.timestamps
+    cam = cam[(cam > gt.timestamps_ns[0]) & (cam < gt.timestamps_ns[-1])]
+    bTc = seq.cam0.sensor.bTc
+    est, _ = simulate_slam(gt, bTc, cam, constant_scale(0.5), np.random.default_rng(1), sigma_position=0.02)
+    write_tum(tmp_path / "est.tum", est)
+    args = ["evaluate", "--est", str(tmp_path / "est.tum"), "--gt", str(euroc_root / "MH_05_difficult"),
+            "--json", "--plots", str(tmp_path / "plots")]  # fmt: skip
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.stdout)
+    assert set(out) >= {"ate_rmse", "ate_mean", "ate_median", "ate_max", "scale", "matched"}
+    assert out["matched"] == len(est) and out["scale"] == pytest.approx(0.5, rel=1e-3)
+    assert out["ate_rmse"] == pytest.approx(0.02 * np.sqrt(3), rel=0.1)  # cam0 vs cam0: only the added noise
+    assert (tmp_path / "plots" / "top_view.png").is_file()
