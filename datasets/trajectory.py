@@ -161,28 +161,30 @@ class Trajectory:
 def associate(
     a: Trajectory, b: Trajectory, max_diff_s: float = 0.01, offset_s: float = 0.0
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Nearest-time pairs ``(i, j)`` with ``|t_a[i] + offset - t_b[j]| <= max_diff``.
+    """Nearest-time pairs ``(i, j)`` with ``|t_a[i] - (t_b[j] + offset)| <= max_diff``, as evo does it.
 
-    Each pose of ``b`` is used at most once (the closest ``a`` pose keeps it). Raises
-    :class:`TrajectoryError` if nothing matches.
+    evo's rule (``evo.core.sync.matching_time_indices``): the trajectory with fewer poses
+    is the base; each of its stamps takes the nearest stamp of the other within
+    ``max_diff`` (on a tie, the earlier one). Raises :class:`TrajectoryError` if nothing
+    matches.
     """
     if len(a) == 0 or len(b) == 0:
         raise TrajectoryError("cannot associate an empty trajectory")
-    ta = a.timestamps_ns + round(offset_s * 1e9)
-    j, d = b.nearest(ta)
-    ok = d <= round(max_diff_s * 1e9)
-    i = np.flatnonzero(ok)
-    j, d = j[ok], d[ok]
-    # keep one a-pose per b-pose: the closest (stable order by time)
-    order = np.lexsort((d, j))
-    first = np.ones(order.size, bool)
-    first[1:] = j[order][1:] != j[order][:-1]
-    keep = np.sort(order[first])
-    if keep.size == 0:
-        span_a = (a.timestamps_ns[0] * 1e-9, a.timestamps_ns[-1] * 1e-9)
-        span_b = (b.timestamps_ns[0] * 1e-9, b.timestamps_ns[-1] * 1e-9)
+    t_a = a.timestamps_ns.astype(np.float64) * 1e-9
+    t_b = b.timestamps_ns.astype(np.float64) * 1e-9 + offset_s
+    b_longer = len(b) > len(a)
+    short, long_ = (t_a, t_b) if b_longer else (t_b, t_a)
+    j = np.minimum(np.searchsorted(long_, short, side="right"), long_.size - 1)
+    diff_ub = long_[j] - short
+    diff_lb = np.where(j > 0, short - long_[np.maximum(j - 1, 0)], np.inf)
+    in_range = (short >= long_[0] - max_diff_s) & (short <= long_[-1] + max_diff_s)
+    take_ub = (diff_ub <= max_diff_s) & (diff_ub < diff_lb)
+    take_lb = ~take_ub & (diff_lb <= max_diff_s) & (diff_lb <= diff_ub)
+    ok = in_range & (take_ub | take_lb)
+    i_short, i_long = np.flatnonzero(ok), np.where(take_ub, j, j - 1)[ok]
+    if i_short.size == 0:
         raise TrajectoryError(
-            f"no timestamps match within {max_diff_s} s (spans {span_a[0]:.3f}-{span_a[1]:.3f} s and "
-            f"{span_b[0]:.3f}-{span_b[1]:.3f} s)"
+            f"no timestamps match within {max_diff_s} s (time offset {offset_s} s; spans "
+            f"{t_a[0]:.3f}-{t_a[-1]:.3f} s and {t_b[0]:.3f}-{t_b[-1]:.3f} s)"
         )
-    return i[keep], j[keep]
+    return (i_short, i_long) if b_longer else (i_long, i_short)

@@ -1,8 +1,6 @@
 """Trajectory metrics, defined as evo defines them (and tested equal to evo to 1e-6).
 
-- :func:`associate`: evo's nearest-time matching (``evo.core.sync``): the trajectory with
-  fewer poses is the base; each of its stamps takes the nearest stamp of the other within
-  ``max_diff`` seconds (ties go to the earlier pose);
+- :func:`datasets.trajectory.associate`: evo's nearest-time matching (``evo.core.sync``);
 - :func:`align`: ``sim3`` / ``se3`` (Umeyama, :mod:`eval.align`), ``posyaw`` (translation
   and a rotation about gravity, for metric VIO-like output; evo has no such mode) or
   ``none``, over all matched poses or the first ``n``;
@@ -19,33 +17,11 @@ from typing import Literal
 
 import numpy as np
 
-from datasets.trajectory import Trajectory, TrajectoryError
+from datasets.trajectory import Trajectory, associate
 from eval.align import umeyama
 
 AlignMode = Literal["sim3", "se3", "posyaw", "none"]
-
-
-def associate(
-    est: Trajectory, ref: Trajectory, max_diff_s: float = 0.01, offset_s: float = 0.0
-) -> tuple[np.ndarray, np.ndarray]:
-    """Indices (i_est, i_ref) of matched poses; ``offset_s`` is added to the reference's stamps."""
-    t_est = est.timestamps_ns.astype(np.float64) * 1e-9
-    t_ref = ref.timestamps_ns.astype(np.float64) * 1e-9 + offset_s
-    ref_longer = len(ref) > len(est)
-    short, long_ = (t_est, t_ref) if ref_longer else (t_ref, t_est)
-    j = np.searchsorted(long_, short, side="right")
-    j = np.minimum(j, long_.size - 1)
-    diff_ub = long_[j] - short
-    diff_lb = np.where(j > 0, short - long_[np.maximum(j - 1, 0)], np.inf)
-    in_range = (short >= long_[0] - max_diff_s) & (short <= long_[-1] + max_diff_s)
-    take_ub = (diff_ub <= max_diff_s) & (diff_ub < diff_lb)
-    take_lb = ~take_ub & (diff_lb <= max_diff_s) & (diff_lb <= diff_ub)
-    ok = in_range & (take_ub | take_lb)
-    best = np.where(take_ub, j, j - 1)
-    i_short, i_long = np.flatnonzero(ok), best[ok]
-    if i_short.size == 0:
-        raise TrajectoryError(f"no matching timestamps within {max_diff_s} s (time offset {offset_s} s)")
-    return (i_short, i_long) if ref_longer else (i_long, i_short)
+__all__ = ["AlignMode", "Evaluation", "align", "associate", "evaluate", "posyaw_alignment", "rpe", "statistics"]
 
 
 def posyaw_alignment(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

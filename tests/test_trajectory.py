@@ -81,13 +81,13 @@ def test_association_with_max_difference() -> None:
     np.testing.assert_array_equal(j, np.arange(20))
     with pytest.raises(TrajectoryError, match="no timestamps match"):
         associate(a, shifted, max_diff_s=0.001)
-    i, _ = associate(a, shifted, max_diff_s=0.001, offset_s=0.003)
+    i, _ = associate(a, shifted, max_diff_s=0.001, offset_s=-0.003)  # the offset applies to the second
     assert i.size == 20
-    # each reference pose is used once even if two estimates are near it
+    # evo's rule: the shorter trajectory is the base; a tie goes to the earlier pose
     dense = Trajectory(np.array([0, 2_000_000, 4_000_000]), np.zeros((3, 3)), np.tile([0, 0, 0, 1.0], (3, 1)))
     sparse = Trajectory(np.array([3_000_000]), np.zeros((1, 3)), np.array([[0, 0, 0, 1.0]]))
     i, j = associate(dense, sparse, max_diff_s=0.01)
-    assert list(i) in ([1], [2]) and list(j) == [0]
+    assert list(i) == [1] and list(j) == [0]
 
 
 def test_invalid_trajectories_are_refused() -> None:
