@@ -444,8 +444,9 @@ def run(
 ) -> None:
     """Run the pipeline on a sequence. Today: load and validate it, and report what it holds.
 
-    The front end, scale estimation and evaluation stages are not built yet (issues 3-6);
-    this command says so rather than pretending.
+    The front end and the chained pipeline are not built yet (issues 4 and 6); this command
+    says so rather than pretending. The scale module and the evaluation are available as
+    `mono-slam scale` and `mono-slam evaluate`.
 
     Example: mono-slam run ../shared/data/euroc/MH_05_difficult --out runs
     """
@@ -459,7 +460,10 @@ def run(
     target = out / info["name"] / "dataset_info.json"
     atomic_write_text(target, json.dumps(info, indent=2) + "\n")
     console.print(f"wrote {target}")
-    console.print("[yellow]not yet built:[/] front end (issue 4), scale estimation (issue 3), evaluation (issue 5)")
+    console.print(
+        "[yellow]not yet built:[/] the front end (issue 4) and the pipeline that chains it to the scale module "
+        "and the evaluation (issue 6); those two exist as `mono-slam scale` and `mono-slam evaluate`"
+    )
 
 
 def main() -> None:
