@@ -362,6 +362,66 @@ def evaluate_cmd(
     console.print(t)
 
 
+# ----------------------------------------------------------------------------- colmap
+@app.command("colmap")
+@handle_errors
+def colmap_cmd(
+    path: Annotated[Path, typer.Argument(help="A EuRoC sequence folder with cam0 images.")],
+    out: Annotated[Path, typer.Option(help="Output folder: trajectory.tum, colmap/ (database, sparse model).")],
+    every: Annotated[int, typer.Option(min=1, help="Use every N-th frame.")] = 1,
+    start: Annotated[float | None, typer.Option(help="Window start, seconds after the first frame.")] = None,
+    end: Annotated[float | None, typer.Option(help="Window end, seconds after the first frame.")] = None,
+    vocab_tree: Annotated[
+        str | None, typer.Option(help="A COLMAP vocabulary tree file, to enable loop detection.")
+    ] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
+) -> None:
+    """Reconstruct the cam0 frames with pycolmap (SIFT, sequential matching, incremental mapping).
+
+    Writes the largest reconstruction's camera trajectory as TUM (up to scale), ready for
+    `mono-slam scale` and `mono-slam evaluate`.
+
+    Example: mono-slam colmap ~/euroc/MH_01_easy --out runs/colmap --every 5 --start 60 --end 120
+    """
+    from datasets.atomic import atomic_write_text
+    from datasets.euroc import open_sequence
+    from datasets.trajio import write_tum
+    from eval.colmap import run_colmap
+    from eval.metrics import evaluate
+
+    with err_console.status("pycolmap: features, matching, mapping"):
+        result = run_colmap(path, out, every, start, end, vocab_tree=vocab_tree)
+    write_tum(out / "trajectory.tum", result.trajectory)
+    summary: dict[str, Any] = {
+        "frames": result.frames, "registered": result.registered,
+        "registered_fraction": result.registered_fraction, "runtime_s": result.runtime_s,
+        "reconstructions": result.reconstructions, "ate_sim3_rmse": None,
+    }  # fmt: skip
+    seq = open_sequence(path)
+    if seq.groundtruth is not None and seq.cam0 is not None:
+        ref = seq.groundtruth.trajectory.transformed(xTy=seq.cam0.sensor.bTc, child="cam0")
+        try:
+            summary["ate_sim3_rmse"] = evaluate(result.trajectory, ref, "sim3").ate["rmse"]
+        except ValueError as e:
+            err_console.print(f"[yellow]no ATE:[/] {escape(str(e))}")
+    atomic_write_text(out / "colmap.json", json.dumps(summary, indent=2) + "\n")
+    if json_out:
+        sys.stdout.write(json.dumps(summary, indent=2) + "\n")
+        return
+    t = Table(title=f"pycolmap on {path}")
+    for col in ("frames", "registered", "runtime (s)", "ATE after Sim(3) (m)"):
+        t.add_column(col, justify="right")
+    ate = "-" if summary["ate_sim3_rmse"] is None else f"{summary['ate_sim3_rmse']:.4f}"
+    t.add_row(
+        str(result.frames),
+        f"{result.registered} ({100 * result.registered_fraction:.0f} %)",
+        f"{result.runtime_s:.1f}",
+        ate,
+    )
+    console.print(t)
+    console.print(f"wrote {out / 'trajectory.tum'}")
+
+
 # ----------------------------------------------------------------------------- paper
 paper_app = typer.Typer(help="Reproduce the paper's experiments (tables and figures).", no_args_is_help=True)
 app.add_typer(paper_app, name="paper")
@@ -384,7 +444,7 @@ def paper_simulate(
     """
     from scale.report import simulate_report
 
-    with console.status("running the simulation study"):
+    with err_console.status("running the simulation study"):
         md = simulate_report(out, trials=trials, seed=seed, duration_s=duration, workers=workers, log=err_console.print)
     console.print(md)
 
@@ -404,7 +464,7 @@ def paper_real(
     """
     from scale.report import real_report
 
-    with console.status("running the four filters on MH_01, MH_03, MH_05"):
+    with err_console.status("running the four filters on MH_01, MH_03, MH_05"):
         md = real_report(out, data, seed=seed, log=err_console.print)
     console.print(md)
 

@@ -1,0 +1,29 @@
+"""pycolmap on a short rendered sequence (the real MH_01 flight replayed in a synthetic hall)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from datasets.synthetic.generate import SynthConfig, generate_sequence
+from mono_slam.cli import app
+
+pytestmark = [pytest.mark.realdata, pytest.mark.slow]
+
+REGISTERED_MIN = 0.9  # fraction of the frames in the largest reconstruction
+ATE_SIM3_MAX_M = 0.01  # on a 2.4 m path of noiseless renders
+
+
+def test_colmap_registers_most_frames_and_is_accurate(euroc_root: Path, tmp_path: Path) -> None:
+    seq = tmp_path / "mh01"
+    generate_sequence(seq, SynthConfig(trajectory=str(euroc_root / "MH_01_easy"), start_s=100.0, duration_s=3.0,
+                                       render_images=True, image_noise=False, imu_noise=False))  # fmt: skip
+    r = CliRunner().invoke(app, ["colmap", str(seq), "--out", str(tmp_path / "out"), "--every", "2", "--json"])
+    assert r.exit_code == 0, r.output
+    out = json.loads(r.stdout)
+    assert out["registered_fraction"] >= REGISTERED_MIN
+    assert out["ate_sim3_rmse"] < ATE_SIM3_MAX_M
+    assert (tmp_path / "out" / "trajectory.tum").is_file()
