@@ -21,7 +21,10 @@ from datasets.trajectory import Trajectory, associate
 from eval.align import umeyama
 
 AlignMode = Literal["sim3", "se3", "posyaw", "none"]
-__all__ = ["AlignMode", "Evaluation", "align", "associate", "evaluate", "posyaw_alignment", "rpe", "statistics"]
+__all__ = [
+    "AlignMode", "Evaluation", "align", "associate", "evaluate", "pairs_by_path",
+    "posyaw_alignment", "rpe", "statistics",
+]  # fmt: skip
 
 
 def posyaw_alignment(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -96,10 +99,32 @@ def evaluate(
     return Evaluation(statistics(err), rpe_stats, s, int(i_est.size), mode, err, est.timestamps_ns[i_est], P, Q)
 
 
-def rpe(P: np.ndarray, Q: np.ndarray, delta: int = 1) -> dict[str, float]:
-    """Relative translation error (evo's RPE, frames, consecutive pairs) of aligned poses."""
-    ids = np.arange(0, len(P), delta)
-    i, j = ids[:-1], ids[1:]
+def pairs_by_path(positions: np.ndarray, delta_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """Consecutive index pairs at least ``delta_m`` metres of travelled path apart (evo's rule)."""
+    steps = np.linalg.norm(np.diff(positions, axis=0), axis=1)
+    ids = [0]
+    path = 0.0
+    for k, step in enumerate(steps, start=1):
+        path += float(step)
+        if path >= delta_m:
+            ids.append(k)
+            path = 0.0
+    a = np.asarray(ids)
+    return a[:-1], a[1:]
+
+
+def rpe(
+    P: np.ndarray, Q: np.ndarray, delta: float = 1, unit: Literal["frames", "meters"] = "frames"
+) -> dict[str, float]:
+    """Relative translation error of aligned poses (evo's RPE, consecutive pairs): pairs
+    ``delta`` frames apart, or ``delta`` metres of the estimate's path apart."""
+    if unit == "frames":
+        ids = np.arange(0, len(P), int(delta))
+        i, j = ids[:-1], ids[1:]
+    else:
+        i, j = pairs_by_path(P[:, :3, 3], float(delta))
+    if i.size == 0:
+        raise ValueError(f"no pose pairs {delta} {unit} apart")
     rel_q = np.linalg.inv(Q[i]) @ Q[j]
     rel_p = np.linalg.inv(P[i]) @ P[j]
     E = np.linalg.inv(rel_q) @ rel_p

@@ -101,3 +101,40 @@ def test_evaluate_command_json(euroc_root: Path, tmp_path: Path) -> None:
     assert out["matched"] == len(est) and out["scale"] == pytest.approx(0.5, rel=1e-3)
     assert out["ate_rmse"] == pytest.approx(0.02 * np.sqrt(3), rel=0.1)  # cam0 vs cam0: only the added noise
     assert (tmp_path / "plots" / "top_view.png").is_file()
+
+
+@pytest.mark.realdata
+def test_rpe_over_metres_equals_evo(pair) -> None:  # type: ignore[no-untyped-def]
+    from eval.metrics import rpe
+
+    est, gt = pair
+    ours = evaluate(est, gt, "sim3", rpe_delta=None)
+    ref_e, est_e = evo_sync.associate_trajectories(to_evo(gt), to_evo(est), max_diff=0.01)
+    est_e.align(ref_e, correct_scale=True)
+    for delta in (1.0, 5.0):
+        theirs = evo_metrics.RPE(
+            evo_metrics.PoseRelation.translation_part, delta=delta, delta_unit=evo_metrics.Unit.meters
+        )
+        theirs.process_data((ref_e, est_e))
+        mine = rpe(ours.est_aligned, ours.ref, delta, "meters")
+        for key, value in theirs.get_all_statistics().items():
+            assert mine[key] == pytest.approx(value, rel=EVO_TOL, abs=EVO_TOL), (delta, key)
+
+
+def test_scale_metrics_recover_a_known_drift() -> None:
+    from eval.scale_metrics import reference_scale, scale_error, scale_rmse, windowed_scale
+
+    t = np.arange(0, 60, 0.05)
+    ts = (t * 1e9).astype(np.int64)
+    p = np.c_[3 * np.sin(0.3 * t), 2 * np.sin(0.5 * t + 1), 0.5 * np.sin(0.7 * t)]
+    q = np.tile([0.0, 0.0, 0.0, 1.0], (t.size, 1))
+    ref = Trajectory(ts, p, q)
+    lam = 2.0 * (1 + 0.005 * t)  # metres per unit, drifting 0.5 %/s
+    est = Trajectory(ts, p / lam[:, None], q)
+    assert reference_scale(Trajectory(ts, p / 2.0, q), ref) == pytest.approx(2.0, rel=1e-12)
+    centres, s = windowed_scale(est, ref, window_s=4.0, step_s=2.0)
+    # each 4 s window holds a 2 % scale change, so the window's single scale is good to ~2 %
+    np.testing.assert_allclose(s, 2.0 * (1 + 0.005 * centres), rtol=2e-2)
+    assert np.corrcoef(centres, s)[0, 1] > 0.95  # the drift is seen
+    assert scale_rmse(t, lam, t, lam) == 0.0 and scale_rmse(t, lam * 1.01, t, lam) > 0
+    assert scale_error(1.1, 1.0) == pytest.approx(0.1) and scale_error(1 / 1.1, 1.0) == pytest.approx(0.1)

@@ -1,0 +1,54 @@
+"""Scale metrics for up-to-scale trajectories and scale estimates.
+
+- :func:`reference_scale`: the Sim(3) scale that maps the estimate onto the reference
+  (metres per estimate unit: our lambda), over the whole run;
+- :func:`windowed_scale`: the same over sliding time windows, which shows scale drift;
+- :func:`scale_rmse`: RMSE of an estimated scale history against a reference;
+- :func:`scale_error`: ``max(s / s_ref, s_ref / s) - 1``, symmetric in over- and under-estimation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from datasets.trajectory import Trajectory, associate
+from eval.align import DegenerateAlignmentError, umeyama
+
+
+def reference_scale(est: Trajectory, ref: Trajectory, max_diff_s: float = 0.01) -> float:
+    i, j = associate(est, ref, max_diff_s)
+    return umeyama(est.positions[i], ref.positions[j], with_scale=True)[2]
+
+
+def windowed_scale(
+    est: Trajectory, ref: Trajectory, window_s: float = 10.0, step_s: float = 1.0, max_diff_s: float = 0.01,
+    min_poses: int = 10,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """(window centre times in seconds since the estimate's start, Sim(3) scale per window).
+
+    Windows with fewer than ``min_poses`` matches or degenerate (collinear) motion are skipped.
+    """
+    i, j = associate(est, ref, max_diff_s)
+    t = (est.timestamps_ns[i] - est.timestamps_ns[0]) * 1e-9
+    centres, scales = [], []
+    for lo in np.arange(t[0], max(t[-1] - window_s, t[0]) + 1e-9, step_s):
+        w = (t >= lo) & (t <= lo + window_s)
+        if w.sum() < min_poses:
+            continue
+        try:
+            scales.append(umeyama(est.positions[i[w]], ref.positions[j[w]], with_scale=True)[2])
+        except DegenerateAlignmentError:
+            continue
+        centres.append(lo + window_s / 2)
+    return np.asarray(centres), np.asarray(scales)
+
+
+def scale_rmse(t: np.ndarray, scale: np.ndarray, t_ref: np.ndarray, scale_ref: np.ndarray | float) -> float:
+    """RMSE of ``scale(t)`` against the reference, interpolated at ``t`` (inside its span)."""
+    ref = np.interp(t, t_ref, scale_ref) if np.ndim(scale_ref) else np.full(t.shape, float(scale_ref))
+    inside = (t >= np.min(t_ref)) & (t <= np.max(t_ref)) if np.ndim(scale_ref) else np.ones(t.shape, bool)
+    return float(np.sqrt(np.mean((scale[inside] - ref[inside]) ** 2)))
+
+
+def scale_error(s: float | np.ndarray, s_ref: float | np.ndarray) -> float | np.ndarray:
+    return np.maximum(np.asarray(s) / s_ref, s_ref / np.asarray(s)) - 1.0
