@@ -219,14 +219,17 @@ class RealResult:
     ate_se3: dict[str, float]  # metres, metric trajectory vs ground truth camera positions
     final_scale: dict[str, float]
     converged_s: dict[str, float | None]
+    smoother_error: float | None = None  # relative error of the GTSAM smoother's scale
+    smoother_sigma: float | None = None  # its marginal sigma, relative
     curves: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     metric_xy: dict[str, np.ndarray] = field(default_factory=dict)
     truth_xy: np.ndarray | None = None
 
 
 def real_sequence(
-    path: str, true_scale: float = 2.0, seed: int = 0, skip_s: float = 10.0, cfg: ScaleConfig | None = None
-) -> RealResult:
+    path: str, true_scale: float = 2.0, seed: int = 0, skip_s: float = 10.0, cfg: ScaleConfig | None = None,
+    smoother: bool = False,
+) -> RealResult:  # fmt: skip
     """The real imu0 + ground truth of a EuRoC folder, with the simulated SLAM box."""
     from datasets.euroc import open_sequence
     from eval.align import ate_rmse
@@ -260,4 +263,10 @@ def real_sequence(
 
         R, tt, s = umeyama(metric.positions, wTc[:, :3, 3], with_scale=False)
         out.metric_xy[name] = apply(R, tt, s, metric.positions)
+    if smoother:
+        from eval.smoother import smooth_scale
+
+        sm = smooth_scale(sTc, ImuData(imu.timestamps, imu.gyro, imu.accel), bTc)
+        out.smoother_error = sm.scale / true_scale - 1.0
+        out.smoother_sigma = sm.sigma / true_scale
     return out

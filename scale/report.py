@@ -117,7 +117,7 @@ def real_report(out: Path, data: Path, seed: int = 0, log: Log = print) -> str:
     res = []
     for name in REAL_SEQUENCES:
         log(f"{name}: real imu0, simulated SLAM box (lambda = 2, sigma_v = 0.01 m)")
-        res.append(real_sequence(str(data / name), seed=seed))
+        res.append(real_sequence(str(data / name), seed=seed, smoother=True))
     header = ["", *(r.sequence for r in res), *(f"paper {r.sequence[:5]}" for r in res)]
     rows: list[list[Any]] = [
         ["Length (m)", *(f"{r.length_m:.1f}" for r in res), *(f"{x:.1f}" for x in PAPER_LENGTH)],
@@ -127,11 +127,15 @@ def real_report(out: Path, data: Path, seed: int = 0, log: Log = print) -> str:
         rows.append([f"{LABELS[n]}: scale RMSE", *(r.scale_rmse[n] for r in res), *PAPER_TABLE2[n]])
     for n in FILTER_NAMES:
         rows.append([f"{LABELS[n]}: ATE SE(3) (m)", *(r.ate_se3[n] for r in res), None, None, None])
+    rows.append(["smoother (offline): scale error", *(r.smoother_error for r in res), None, None, None])
+    rows.append(["smoother (offline): its sigma", *(r.smoother_sigma for r in res), None, None, None])
     md = write_table(tables, "table2", header, rows,
                      "Table 2 layout, real IMU with the simulated SLAM box. Scale RMSE: relative, "
                      "RMS of lambda_hat(t)/lambda_ref - 1 after the first 10 s (lambda_ref = 2, exact). "
                      "ATE: RMSE (m) of the metric trajectory lambda_hat(t) x(t) after an SE(3) alignment "
-                     "(no scale correction). The paper's metric is undefined (NOTES.md).", 4)  # fmt: skip
+                     "(no scale correction). The paper's metric is undefined (NOTES.md). Smoother: the GTSAM batch "
+                     "estimate (eval.smoother), lambda_hat / lambda_ref - 1 and its marginal sigma, "
+                     "relative.", 4)  # fmt: skip
     mh01 = res[0]
     fig, ax = plots.figure(6, 6)
     assert mh01.truth_xy is not None
