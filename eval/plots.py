@@ -65,7 +65,21 @@ def top_view(ax: Axes, trajectories: Mapping[str, np.ndarray], labels: Mapping[s
     ax.legend(fontsize=8)
 
 
-def figure(width: float = 7.0, height: float = 4.0) -> tuple[Figure, Axes]:
+def trajectories_3d(ax: Axes, trajectories: Mapping[str, np.ndarray], labels: Mapping[str, str]) -> None:
+    """On an Axes created with ``projection="3d"``."""
+    for name, p in trajectories.items():
+        ax.plot(p[:, 0], p[:, 1], p[:, 2], color=COLORS.get(name), lw=1.0 if name != "truth" else 1.6,
+                label=labels.get(name, name))  # fmt: skip
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_zlabel("z (m)")  # type: ignore[attr-defined]
+    ax.legend(fontsize=8)
+
+
+def figure(width: float = 7.0, height: float = 4.0, projection: str | None = None) -> tuple[Figure, Axes]:
+    if projection:
+        fig = plt.figure(figsize=(width, height), dpi=110)
+        return fig, fig.add_subplot(projection=projection)
     fig, ax = plt.subplots(figsize=(width, height), dpi=110)
     return fig, ax
 

@@ -469,6 +469,29 @@ def paper_real(
     console.print(md)
 
 
+@paper_app.command("tables")
+@handle_errors
+def paper_tables(
+    out: Annotated[Path, typer.Option(help="Output folder for tables/ and figures/.")],
+    data: Annotated[Path, typer.Option(help="Folder holding MH_01_easy, MH_03_medium, MH_05_difficult.")] = Path(
+        "../shared/data/euroc"
+    ),
+    trials: Annotated[int, typer.Option(min=1, help="Monte-Carlo trials per robustness / accuracy point.")] = 10,
+    seed: Annotated[int, typer.Option(help="Base seed.")] = 0,
+    colmap: Annotated[bool, typer.Option(help="Also run the pycolmap comparison (about 40 s).")] = True,
+) -> None:
+    """All of the paper's tables (1, 2, 3, with the paper's values beside ours) and Figs. 2-11.
+
+    Runs the simulation study, the real-IMU study and the pycolmap comparison.
+    Example: mono-slam paper tables --out docs/paper --trials 20
+    """
+    from scale.report import tables_report
+
+    with err_console.status("running the experiments"):
+        md = tables_report(out, data, trials=trials, seed=seed, colmap=colmap, log=err_console.print)
+    console.print(md)
+
+
 # ----------------------------------------------------------------------------- run
 GENERATOR_VERSION = 1
 

@@ -142,6 +142,10 @@ def real_report(out: Path, data: Path, seed: int = 0, log: Log = print) -> str:
     plots.top_view(ax, {"truth": mh01.truth_xy, **mh01.metric_xy}, {"truth": "ground truth", **LABELS})
     ax.set_title("MH_01 top view, metric trajectories (paper Fig. 8/10)")
     plots.save(fig, figures / "fig8_mh01_top_view.png")
+    fig, ax = plots.figure(7, 6, projection="3d")
+    plots.trajectories_3d(ax, {"truth": mh01.truth_xy, **mh01.metric_xy}, {"truth": "ground truth", **LABELS})
+    ax.set_title("MH_01 3D trajectories (paper Fig. 10)")
+    plots.save(fig, figures / "fig10_mh01_3d.png")
     fig, ax = plots.figure()
     plots.scale_vs_time(ax, mh01.curves, LABELS, (np.array([0, mh01.duration_s]), np.array([2.0, 2.0])))
     ax.set_ylim(0, 4)
@@ -170,3 +174,54 @@ def _json(x: Any) -> Any:
     if isinstance(x, np.ndarray):
         return x.tolist()
     raise TypeError(type(x))
+
+
+def tables_report(
+    out: Path, data: Path, trials: int = 10, seed: int = 0, workers: int = 2, colmap: bool = True, log: Log = print
+) -> str:
+    """All of the paper's tables and figures: the simulation study, the real-IMU study, and
+    the pycolmap comparison on a rendered window of MH_01 (the front-end rows wait for issue 4)."""
+    parts = [
+        simulate_report(out, trials=trials, seed=seed, workers=workers, log=log),
+        real_report(out, data, seed=seed, log=log),
+    ]
+    if colmap:
+        parts.append(colmap_report(out, data, log=log))
+    text = "\n".join(parts)
+    atomic_write_text(out / "tables.md", text)
+    return text
+
+
+def colmap_report(out: Path, data: Path, log: Log = print) -> str:
+    """pycolmap vs our front end on the same frames: a rendered 4 s window of the real MH_01
+    flight (every 2nd frame). Our EKF front end is issue 4: its row says so."""
+    import tempfile
+
+    from datasets.synthetic.calibration import EUROC_bTc0
+    from datasets.synthetic.generate import SynthConfig, generate_sequence
+    from eval.colmap import run_colmap
+    from eval.metrics import evaluate
+
+    with tempfile.TemporaryDirectory() as tmp:
+        seq = Path(tmp) / "mh01_window"
+        log("pycolmap: rendering a 4 s window of MH_01 (from 100 s), every 2nd frame")
+        generate_sequence(seq, SynthConfig(trajectory=str(data / "MH_01_easy"), start_s=100.0, duration_s=4.0,
+                                           image_noise=False, imu_noise=False))  # fmt: skip
+        from datasets.euroc import open_sequence
+
+        gt = open_sequence(seq).groundtruth
+        assert gt is not None
+        ref = gt.trajectory.transformed(xTy=EUROC_bTc0, child="cam0")
+        res = run_colmap(seq, Path(tmp) / "colmap", every=2)
+        ate = evaluate(res.trajectory, ref, "sim3").ate["rmse"]
+    rows: list[list[Any]] = [
+        ["pycolmap (SIFT, sequential, incremental)", res.frames, f"{100 * res.registered_fraction:.0f} %",
+         res.runtime_s, ate],
+        ["our inverse-depth EKF front end", "-", "not built (issue 4)", None, None],
+    ]  # fmt: skip
+    header = ["front end", "frames", "registered", "runtime (s)", "ATE Sim(3) (m)"]
+    caption = (
+        f"Front ends on the same frames: a rendered 4 s window of MH_01 ({ref.path_length():.1f} m path, every 2nd "
+        "frame, no image noise); ATE after Sim(3) against the rendered ground truth"
+    )
+    return write_table(out / "tables", "frontends", header, rows, caption, 4)

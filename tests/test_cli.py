@@ -19,7 +19,7 @@ def test_help_lists_commands_and_every_command_has_an_example() -> None:
     for name in ("run", "dataset", "scale", "paper", "evaluate"):
         assert name in top.stdout
     commands = (["dataset", "info"], ["dataset", "synth"], ["run"], ["scale"], ["evaluate"], ["colmap"],
-                ["paper", "simulate"], ["paper", "real"])  # fmt: skip
+                ["paper", "tables"], ["paper", "simulate"], ["paper", "real"])  # fmt: skip
     for cmd in commands:
         result = runner.invoke(app, [*cmd, "--help"])
         assert result.exit_code == 0 and "Example" in result.stdout, cmd
