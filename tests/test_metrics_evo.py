@@ -138,3 +138,27 @@ def test_scale_metrics_recover_a_known_drift() -> None:
     assert np.corrcoef(centres, s)[0, 1] > 0.95  # the drift is seen
     assert scale_rmse(t, lam, t, lam) == 0.0 and scale_rmse(t, lam * 1.01, t, lam) > 0
     assert scale_error(1.1, 1.0) == pytest.approx(0.1) and scale_error(1 / 1.1, 1.0) == pytest.approx(0.1)
+
+
+@pytest.mark.realdata
+def test_first_n_alignment_equals_evo_and_quaternion_sign_does_not_matter(pair) -> None:  # type: ignore[no-untyped-def]
+    est, gt = pair
+    ours = evaluate(est, gt, "sim3", n=200, rpe_delta=None)
+    ref_e, est_e = evo_sync.associate_trajectories(to_evo(gt), to_evo(est), max_diff=0.01)
+    est_e.align(ref_e, correct_scale=True, n=200)
+    ape = evo_metrics.APE(evo_metrics.PoseRelation.translation_part)
+    ape.process_data((ref_e, est_e))
+    assert ours.ate["rmse"] == pytest.approx(ape.get_all_statistics()["rmse"], rel=EVO_TOL)
+    flipped = Trajectory(est.timestamps_ns, est.positions, -est.quaternions)  # q and -q: the same rotation
+    a, b = evaluate(est, gt, "se3", rpe_delta=5), evaluate(flipped, gt, "se3", rpe_delta=5)
+    assert a.ate == b.ate and a.rpe["rmse"] == pytest.approx(b.rpe["rmse"], abs=1e-12)
+
+
+def test_no_overlap_is_a_clear_error() -> None:
+    from datasets.trajectory import TrajectoryError
+
+    q = np.tile([0.0, 0.0, 0.0, 1.0], (10, 1))
+    a = Trajectory(np.arange(10) * 10**8, np.random.default_rng(0).normal(size=(10, 3)), q)
+    b = Trajectory(np.arange(10) * 10**8 + 10**12, a.positions, q)
+    with pytest.raises(TrajectoryError, match="no timestamps match"):
+        evaluate(a, b)
