@@ -1,1 +1,2 @@
-"""mono-slam: the command line (``cli``). The inverse-depth EKF front end is issue 4."""
+"""mono-slam: the command line (``cli``) and the inverse-depth MonoSLAM front end (issue 4;
+so far its geometry: ``geometry``)."""

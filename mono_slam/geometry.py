@@ -1,0 +1,238 @@
+"""Geometry of the inverse-depth MonoSLAM (Civera, Davison, Montiel, IEEE T-RO 2008), with Jacobians.
+
+Conventions (as in the paper, written once):
+- world frame ``W``, camera frame ``C`` (x right, y down, z forward, as :mod:`datasets.camera`);
+- camera state ``x_C = (r^WC, q^WC, v^W, w^C)``: position, orientation quaternion
+  ``q = (w, x, y, z)`` mapping camera to world coordinates, linear velocity in ``W``,
+  angular velocity in ``C``;
+- a feature in inverse depth ``y = (x_i, y_i, z_i, theta, phi, rho)``: the camera centre
+  when it was first seen, the azimuth and elevation of the ray in ``W``, and the inverse
+  depth along it; the point is ``p = (x_i, y_i, z_i) + m(theta, phi) / rho`` with
+  ``m = (cos(phi) sin(theta), -sin(phi), cos(phi) cos(theta))`` (eq. 3-4 of the paper);
+- a feature in Euclidean form is ``p = (X, Y, Z)`` in ``W``.
+
+Every function returns its value and, where the filter needs it, the Jacobian; the tests
+compare each Jacobian with central finite differences.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from datasets.camera import PinholeRadtan
+
+
+# ----------------------------------------------------------------------------- quaternions
+def quat_to_matrix(q: np.ndarray) -> np.ndarray:
+    """R(q) for q = (w, x, y, z), not assumed unit (the filter normalises it)."""
+    w, x, y, z = q / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def d_rotate_dq(q: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """d(R(q) p)/dq (3x4), q = (w, x, y, z), of the homogeneous form ``R(q) |q|^2``.
+
+    Along directions that keep ``|q| = 1`` (all the filter moves in, as it renormalises)
+    this equals the derivative of ``R(q / |q|) p``.
+    """
+    w, x, y, z = q
+    px, py, pz = p
+    return 2.0 * np.array(
+        [
+            [w * px - z * py + y * pz, x * px + y * py + z * pz, -y * px + x * py + w * pz, -z * px - w * py + x * pz],
+            [z * px + w * py - x * pz, y * px - x * py - w * pz, x * px + y * py + z * pz, w * px - z * py + y * pz],
+            [-y * px + x * py + w * pz, z * px + w * py - x * pz, -w * px + z * py - y * pz, x * px + y * py + z * pz],
+        ]
+    )
+
+
+def quat_conj(q: np.ndarray) -> np.ndarray:
+    return np.array([q[0], -q[1], -q[2], -q[3]])
+
+
+# ----------------------------------------------------------------------------- inverse depth
+def direction(theta: float, phi: float) -> np.ndarray:
+    """m(theta, phi): the unit ray of azimuth theta and elevation phi in W."""
+    return np.array([np.cos(phi) * np.sin(theta), -np.sin(phi), np.cos(phi) * np.cos(theta)])
+
+
+def d_direction(theta: float, phi: float) -> np.ndarray:
+    """dm/d(theta, phi), 3x2."""
+    return np.array(
+        [
+            [np.cos(phi) * np.cos(theta), -np.sin(phi) * np.sin(theta)],
+            [0.0, -np.cos(phi)],
+            [-np.cos(phi) * np.sin(theta), -np.sin(phi) * np.cos(theta)],
+        ]
+    )
+
+
+def inverse_depth_to_xyz(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """p = c + m / rho and dp/dy (3x6): the conversion of a feature to Euclidean form."""
+    c, theta, phi, rho = y[0:3], y[3], y[4], y[5]
+    m = direction(theta, phi)
+    J = np.zeros((3, 6))
+    J[:, 0:3] = np.eye(3)
+    J[:, 3:5] = d_direction(theta, phi) / rho
+    J[:, 5] = -m / (rho * rho)
+    return c + m / rho, J
+
+
+def linearity_index(y: np.ndarray, P_y: np.ndarray, r_wc: np.ndarray) -> float:
+    """Civera's linearity index of the depth: L = 4 sigma_d / d_1 |cos(alpha)|.
+
+    ``d_1`` is the distance from the current camera to the point, ``sigma_d = sigma_rho /
+    rho^2`` the depth uncertainty, ``alpha`` the angle between the ray from the first
+    camera and the ray from the current one. Below ~0.1 the point is well enough
+    estimated for the Euclidean form (the paper's threshold).
+    """
+    c, rho = y[0:3], y[5]
+    m = direction(y[3], y[4])
+    p = c + m / rho
+    h = p - r_wc
+    d1 = np.linalg.norm(h)
+    sigma_d = np.sqrt(max(P_y[5, 5], 0.0)) / (rho * rho)
+    cos_a = float(m @ h) / d1
+    return float(4.0 * sigma_d / d1 * abs(cos_a))
+
+
+def init_from_pixel(
+    uv: np.ndarray, r_wc: np.ndarray, q_wc: np.ndarray, cam: PinholeRadtan, rho0: float = 0.1
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A new feature from its first observation (undelayed initialisation).
+
+    Returns ``y`` (6) and its Jacobians with respect to the camera pose (6x7: r, q) and
+    to the pixel (6x2); the inverse depth is the prior ``rho0`` (the caller adds its
+    variance, the paper's sigma_rho = 0.5 for rho0 = 0.1, so that infinity is inside 95 %).
+    """
+    ray_c = cam.unproject(np.asarray(uv, float)[None])[0]  # (x, y, 1), undistorted
+    R = quat_to_matrix(q_wc)
+    h = R @ ray_c
+    hx, hy, hz = h
+    s2 = hx * hx + hz * hz
+    theta = np.arctan2(hx, hz)
+    phi = np.arctan2(-hy, np.sqrt(s2))
+    y = np.array([*r_wc, theta, phi, rho0])
+    # d(theta, phi)/dh
+    dang_dh = np.array(
+        [
+            [hz / s2, 0.0, -hx / s2],
+            [
+                hx * hy / ((s2 + hy * hy) * np.sqrt(s2)),
+                -np.sqrt(s2) / (s2 + hy * hy),
+                hz * hy / ((s2 + hy * hy) * np.sqrt(s2)),
+            ],
+        ]
+    )
+    J_pose = np.zeros((6, 7))
+    J_pose[0:3, 0:3] = np.eye(3)
+    J_pose[3:5, 3:7] = dang_dh @ d_rotate_dq(q_wc / np.linalg.norm(q_wc), ray_c)
+    # d(ray_c)/d(uv): the inverse of the distortion Jacobian, scaled by the focal lengths
+    xy = ray_c[:2]
+    Jd = cam.distort_jacobian(xy[None])[0]
+    dxy_duv = np.linalg.inv(Jd) @ np.diag([1.0 / cam.fx, 1.0 / cam.fy])
+    J_pix = np.zeros((6, 2))
+    J_pix[3:5] = dang_dh @ R[:, 0:2] @ dxy_duv
+    return y, J_pose, J_pix
+
+
+# ----------------------------------------------------------------------------- projection
+def project_point(
+    p_w: np.ndarray, r_wc: np.ndarray, q_wc: np.ndarray, cam: PinholeRadtan
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Distorted pixel of a Euclidean point, with d(uv)/d(r, q) (2x7) and d(uv)/dp (2x3)."""
+    R = quat_to_matrix(q_wc)
+    h_c = R.T @ (p_w - r_wc)
+    uv, J_hc = project_camera(h_c, cam)
+    J_p = J_hc @ R.T
+    qc = quat_conj(q_wc / np.linalg.norm(q_wc))
+    dqc_dq = np.diag([1.0, -1.0, -1.0, -1.0])
+    J_q = J_hc @ d_rotate_dq(qc, p_w - r_wc) @ dqc_dq
+    return uv, np.hstack([-J_p, J_q]), J_p, h_c
+
+
+def project_inverse_depth(
+    y: np.ndarray, r_wc: np.ndarray, q_wc: np.ndarray, cam: PinholeRadtan
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Distorted pixel of an inverse-depth feature (eq. 11: h^C = R^CW (rho (c - r) + m)),
+    with d(uv)/d(r, q) (2x7) and d(uv)/dy (2x6). Valid at rho -> 0 (points at infinity)."""
+    c, theta, phi, rho = y[0:3], y[3], y[4], y[5]
+    m = direction(theta, phi)
+    R = quat_to_matrix(q_wc)
+    v = rho * (c - r_wc) + m
+    h_c = R.T @ v
+    uv, J_hc = project_camera(h_c, cam)
+    J_v = J_hc @ R.T
+    qc = quat_conj(q_wc / np.linalg.norm(q_wc))
+    J_q = J_hc @ d_rotate_dq(qc, v) @ np.diag([1.0, -1.0, -1.0, -1.0])
+    J_y = np.zeros((2, 6))
+    J_y[:, 0:3] = J_v * rho
+    J_y[:, 3:5] = J_v @ d_direction(theta, phi)
+    J_y[:, 5] = J_v @ (c - r_wc)
+    return uv, np.hstack([-J_v * rho, J_q]), J_y, h_c
+
+
+def project_camera(h_c: np.ndarray, cam: PinholeRadtan) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel of a camera-frame direction (any positive multiple), and d(uv)/d(h_c) (2x3)."""
+    x, y, z = h_c
+    xy = np.array([x / z, y / z])
+    J_norm = np.array([[1 / z, 0.0, -x / (z * z)], [0.0, 1 / z, -y / (z * z)]])
+    Jd = cam.distort_jacobian(xy[None])[0]
+    uv = cam.normalized_to_pixels(cam.distort(xy[None]))[0]
+    return uv, np.diag([cam.fx, cam.fy]) @ Jd @ J_norm
+
+
+# ----------------------------------------------------------------------------- motion model
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a * b, (w, x, y, z) (tested against scipy's composition)."""
+    return left_matrix(a) @ b
+
+
+def left_matrix(a: np.ndarray) -> np.ndarray:
+    """L(a) with a * b = L(a) b."""
+    w, x, y, z = a
+    return np.array([[w, -x, -y, -z], [x, w, -z, y], [y, z, w, -x], [z, -y, x, w]])
+
+
+def right_matrix(b: np.ndarray) -> np.ndarray:
+    """R(b) with a * b = R(b) a."""
+    w, x, y, z = b
+    return np.array([[w, -x, -y, -z], [x, w, z, -y], [y, -z, w, x], [z, y, -x, w]])
+
+
+def quat_from_rotvec(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """q(theta) = (cos(|theta|/2), sin(|theta|/2) theta/|theta|) and dq/dtheta (4x3), exact at 0."""
+    a = float(np.linalg.norm(t))
+    if a < 1e-8:
+        return np.array([1.0, *(0.5 * t)]), np.vstack([-0.25 * t[None], 0.5 * np.eye(3)])
+    u = t / a
+    s, c = np.sin(a / 2), np.cos(a / 2)
+    q = np.array([c, *(s * u)])
+    J = np.zeros((4, 3))
+    J[0] = -0.5 * s * u
+    J[1:] = s / a * (np.eye(3) - np.outer(u, u)) + 0.5 * c * np.outer(u, u)
+    return q, J
+
+
+def constant_velocity(x: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The camera motion model of the paper (eq. 1-2): x = (r, q, v, w) (13), noise
+    n = (V, Omega) = (a dt, alpha dt) (6). Returns f(x, 0), df/dx (13x13), df/dn (13x6)."""
+    r, q, v, w = x[0:3], x[3:7], x[7:10], x[10:13]
+    qw, dqw = quat_from_rotvec(w * dt)
+    xn = np.concatenate([r + v * dt, quat_multiply(q, qw), v, w])
+    F = np.eye(13)
+    F[0:3, 7:10] = np.eye(3) * dt
+    F[3:7, 3:7] = right_matrix(qw)
+    F[3:7, 10:13] = left_matrix(q) @ dqw * dt
+    G = np.zeros((13, 6))
+    G[0:3, 0:3] = np.eye(3) * dt
+    G[3:7, 3:6] = left_matrix(q) @ dqw * dt
+    G[7:10, 0:3] = np.eye(3)
+    G[10:13, 3:6] = np.eye(3)
+    return xn, F, G
