@@ -1,0 +1,110 @@
+"""The MonoSLAM filter state: covariance bookkeeping against explicit formulas."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from datasets.synthetic.calibration import EUROC_CAM0
+from mono_slam.geometry import constant_velocity, init_from_pixel, inverse_depth_to_xyz
+from mono_slam.state import CAMERA, MonoSlamState
+
+
+def moving_state() -> MonoSlamState:
+    s = MonoSlamState.at_rest()
+    s.x[7:10] = [0.2, 0.0, 0.1]
+    s.x[10:13] = [0.0, 0.1, 0.0]
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(CAMERA, CAMERA)) * 0.01
+    s.P = A @ A.T + s.P
+    return s
+
+
+def test_predict_matches_the_full_jacobian_form() -> None:
+    s = moving_state()
+    s.add_feature(np.array([300.0, 200.0]), EUROC_CAM0)
+    x0, P0 = s.x.copy(), s.P.copy()
+    s.predict(0.05, sigma_a=4.0, sigma_alpha=6.0)
+    _, F, G = constant_velocity(x0[:CAMERA], 0.05)
+    n = x0.size
+    Ff = np.eye(n)
+    Ff[:CAMERA, :CAMERA] = F
+    Gf = np.zeros((n, 6))
+    Gf[:CAMERA] = G
+    Q = np.diag(np.r_[np.full(3, (4.0 * 0.05) ** 2), np.full(3, (6.0 * 0.05) ** 2)])
+    np.testing.assert_allclose(s.P, Ff @ P0 @ Ff.T + Gf @ Q @ Gf.T, atol=1e-12)
+    np.testing.assert_allclose(s.x[CAMERA:], x0[CAMERA:])  # features do not move
+
+
+def test_add_feature_augments_the_covariance() -> None:
+    s = moving_state()
+    P0 = s.P.copy()
+    fid = s.add_feature(np.array([100.0, 380.0]), EUROC_CAM0, sigma_pixel=1.0)
+    f = s.feature(fid)
+    y, J_pose, J_pix = init_from_pixel(np.array([100.0, 380.0]), s.r, s.q, EUROC_CAM0)
+    np.testing.assert_allclose(s.x[f.offset :], y)
+    J = np.zeros((6, CAMERA))
+    J[:, :7] = J_pose
+    expected = J @ P0 @ J.T + J_pix @ J_pix.T
+    expected[5, 5] += 0.5**2
+    np.testing.assert_allclose(s.P[f.offset :, f.offset :], expected, atol=1e-12)
+    np.testing.assert_allclose(s.P[f.offset :, :CAMERA], J @ P0, atol=1e-12)
+    assert np.all(np.linalg.eigvalsh(s.P) > -1e-12)
+
+
+def test_conversion_keeps_the_pixel_and_transforms_the_covariance() -> None:
+    s = moving_state()
+    a = s.add_feature(np.array([300.0, 200.0]), EUROC_CAM0)
+    b = s.add_feature(np.array([500.0, 300.0]), EUROC_CAM0)
+    o = s.feature(a).offset
+    s.x[o + 5] = 0.4  # pretend it has been estimated
+    uv_before, _ = s.predict_pixel(a, EUROC_CAM0)
+    uv_b_before, _ = s.predict_pixel(b, EUROC_CAM0)
+    P_before, y = s.P.copy(), s.x[o : o + 6].copy()
+    s.to_xyz(a)
+    assert s.feature(a).kind == "xyz" and s.x.size == CAMERA + 3 + 6 and s.feature(b).offset == CAMERA + 3
+    np.testing.assert_allclose(s.predict_pixel(a, EUROC_CAM0)[0], uv_before, atol=1e-9)
+    np.testing.assert_allclose(s.predict_pixel(b, EUROC_CAM0)[0], uv_b_before, atol=1e-12)
+    _, J6 = inverse_depth_to_xyz(y)
+    np.testing.assert_allclose(s.P[o : o + 3, o : o + 3], J6 @ P_before[o : o + 6, o : o + 6] @ J6.T, atol=1e-12)
+    s.remove(b)
+    assert [f.id for f in s.features] == [a] and s.x.size == CAMERA + 3
+
+
+def test_measurement_jacobian_against_finite_differences() -> None:
+    s = moving_state()
+    fid = s.add_feature(np.array([250.0, 120.0]), EUROC_CAM0)
+    s.x[s.feature(fid).offset + 5] = 0.3
+    s.predict(0.05)
+    _, H = s.predict_pixel(fid, EUROC_CAM0)
+    num = np.zeros_like(H)
+    h = 1e-6
+    for i in range(s.x.size):
+        if 3 <= i < 7:
+            continue  # quaternion: checked on the tangent in test_front_end_geometry
+        x0 = s.x.copy()
+        s.x[i] += h
+        up = s.predict_pixel(fid, EUROC_CAM0)[0]
+        s.x[i] -= 2 * h
+        down = s.predict_pixel(fid, EUROC_CAM0)[0]
+        s.x = x0
+        num[:, i] = (up - down) / (2 * h)
+    cols = [i for i in range(s.x.size) if not 3 <= i < 7]
+    np.testing.assert_allclose(H[:, cols], num[:, cols], atol=1e-4)
+
+
+def test_update_equals_a_textbook_kalman_update() -> None:
+    s = moving_state()
+    fid = s.add_feature(np.array([250.0, 120.0]), EUROC_CAM0)
+    uv, H = s.predict_pixel(fid, EUROC_CAM0)
+    R = np.eye(2)
+    x0, P0 = s.x.copy(), s.P.copy()
+    z = uv + np.array([0.5, -0.3])
+    nis = s.update(z - uv, H, R)
+    S = H @ P0 @ H.T + R
+    K = P0 @ H.T @ np.linalg.inv(S)
+    x_ref = x0 + K @ (z - uv)
+    x_ref[3:7] /= np.linalg.norm(x_ref[3:7])
+    np.testing.assert_allclose(s.x, x_ref, atol=1e-10)
+    np.testing.assert_allclose(s.P, (np.eye(x0.size) - K @ H) @ P0, atol=1e-10)
+    assert nis == pytest.approx((z - uv) @ np.linalg.solve(S, z - uv))
