@@ -293,6 +293,50 @@ def scale_cmd(
     console.print(f"wrote {out}/<filter>/scale.csv and trajectory.tum (T_BS from {source.bTc_from})")
 
 
+# ----------------------------------------------------------------------------- slam
+@app.command("slam")
+@handle_errors
+def slam_cmd(
+    path: Annotated[Path, typer.Argument(help="A EuRoC sequence folder with cam0 images.")],
+    out: Annotated[Path, typer.Option(help="Output folder: trajectory.tum/.csv, frames.csv, map.csv.")],
+    start: Annotated[float | None, typer.Option(help="Start, seconds after the first frame.")] = None,
+    end: Annotated[float | None, typer.Option(help="End, seconds after the first frame.")] = None,
+    every: Annotated[int, typer.Option(min=1, help="Use every N-th frame.")] = 1,
+) -> None:
+    """Track cam0 with the inverse-depth EKF MonoSLAM (work in progress: see README).
+
+    Example: mono-slam slam ~/euroc/MH_01_easy --out runs/slam --start 0 --end 60
+    """
+    import time
+
+    from mono_slam.slam import run_slam
+
+    with progress_bar() as bar:
+        task = bar.add_task("tracking", total=None, rate="")
+        t0 = time.perf_counter()
+
+        def update(done: int, total: int, st: Any) -> None:
+            fps = done / max(time.perf_counter() - t0, 1e-9)
+            bar.update(
+                task,
+                completed=done,
+                total=total,
+                rate=f"{fps:.1f} frames/s, {st.visible} visible, {st.inliers + st.rescued} inliers",
+            )
+
+        result = run_slam(path, out, start, end, every, progress=update)
+    t = Table(title=f"front end on {path}")
+    for col in ("frames", "tracked", "re-initialised", "skipped", "frames/s", "interrupted"):
+        t.add_column(col, justify="right")
+    fps = len(result.stats) / result.runtime_s if result.runtime_s else 0.0
+    t.add_row(str(len(result.stats)), f"{100 * result.tracked_fraction:.0f} %", str(len(result.reinitialised)),
+              str(len(result.skipped)), f"{fps:.1f}", "yes" if result.interrupted else "no")  # fmt: skip
+    console.print(t)
+    for line in result.skipped[:5]:
+        err_console.print(f"[yellow]skipped:[/] {escape(line)}")
+    console.print(f"wrote {out}/trajectory.tum, trajectory.csv, frames.csv, map.csv")
+
+
 # ----------------------------------------------------------------------------- evaluate
 @app.command("evaluate")
 @handle_errors
