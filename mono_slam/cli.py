@@ -303,7 +303,7 @@ def slam_cmd(
     end: Annotated[float | None, typer.Option(help="End, seconds after the first frame.")] = None,
     every: Annotated[int, typer.Option(min=1, help="Use every N-th frame.")] = 1,
 ) -> None:
-    """Track cam0 with the inverse-depth EKF MonoSLAM (work in progress: see README).
+    """Track cam0 with the inverse-depth EKF MonoSLAM (a first version; see the README).
 
     Example: mono-slam slam ~/euroc/MH_01_easy --out runs/slam --start 0 --end 60
     """
