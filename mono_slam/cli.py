@@ -571,9 +571,8 @@ def run(
 ) -> None:
     """Run the pipeline on a sequence. Today: load and validate it, and report what it holds.
 
-    The front end and the chained pipeline are not built yet (issues 4 and 6); this command
-    says so rather than pretending. The scale module and the evaluation are available as
-    `mono-slam scale` and `mono-slam evaluate`.
+    The chained pipeline is not built yet (issue 6); this command says so rather than
+    pretending. The stages exist as `mono-slam slam`, `mono-slam scale` and `mono-slam evaluate`.
 
     Example: mono-slam run ../shared/data/euroc/MH_05_difficult --out runs
     """
@@ -588,8 +587,8 @@ def run(
     atomic_write_text(target, json.dumps(info, indent=2) + "\n")
     console.print(f"wrote {target}")
     console.print(
-        "[yellow]not yet built:[/] the front end (issue 4) and the pipeline that chains it to the scale module "
-        "and the evaluation (issue 6); those two exist as `mono-slam scale` and `mono-slam evaluate`"
+        "[yellow]not yet built:[/] the pipeline that chains the front end, the scale module and the evaluation "
+        "(issue 6); run them one by one: `mono-slam slam`, `mono-slam scale`, `mono-slam evaluate`"
     )
 
 

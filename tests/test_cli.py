@@ -18,7 +18,7 @@ def test_help_lists_commands_and_every_command_has_an_example() -> None:
     assert top.exit_code == 0
     for name in ("run", "dataset", "scale", "paper", "evaluate"):
         assert name in top.stdout
-    commands = (["dataset", "info"], ["dataset", "synth"], ["run"], ["scale"], ["evaluate"], ["colmap"],
+    commands = (["dataset", "info"], ["dataset", "synth"], ["run"], ["slam"], ["scale"], ["evaluate"], ["colmap"],
                 ["paper", "tables"], ["paper", "simulate"], ["paper", "real"])  # fmt: skip
     for cmd in commands:
         result = runner.invoke(app, [*cmd, "--help"])
