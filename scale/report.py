@@ -194,7 +194,7 @@ def tables_report(
 
 def colmap_report(out: Path, data: Path, log: Log = print) -> str:
     """pycolmap vs our front end on the same frames: a rendered 4 s window of the real MH_01
-    flight (every 2nd frame). Our EKF front end is issue 4: its row says so."""
+    flight (every 2nd frame, the camera already moving)."""
     import tempfile
 
     from datasets.synthetic.calibration import EUROC_bTc0
@@ -214,12 +214,18 @@ def colmap_report(out: Path, data: Path, log: Log = print) -> str:
         ref = gt.trajectory.transformed(xTy=EUROC_bTc0, child="cam0")
         res = run_colmap(seq, Path(tmp) / "colmap", every=2)
         ate = evaluate(res.trajectory, ref, "sim3").ate["rmse"]
+        from mono_slam.slam import run_slam
+
+        log("our front end on the same frames")
+        ours = run_slam(seq, Path(tmp) / "slam", every=2)
+        ate_ours = evaluate(ours.trajectory, ref, "sim3").ate["rmse"]
     rows: list[list[Any]] = [
         ["pycolmap (SIFT, sequential, incremental)", res.frames, f"{100 * res.registered_fraction:.0f} %",
          res.runtime_s, ate],
-        ["our inverse-depth EKF front end", "-", "not built (issue 4)", None, None],
+        ["our inverse-depth EKF front end (first version)", len(ours.stats), f"{100 * ours.tracked_fraction:.0f} %",
+         ours.runtime_s, ate_ours],
     ]  # fmt: skip
-    header = ["front end", "frames", "registered", "runtime (s)", "ATE Sim(3) (m)"]
+    header = ["front end", "frames", "registered / tracked", "runtime (s)", "ATE Sim(3) (m)"]
     caption = (
         f"Front ends on the same frames: a rendered 4 s window of MH_01 ({ref.path_length():.1f} m path, every 2nd "
         "frame, no image noise); ATE after Sim(3) against the rendered ground truth"
