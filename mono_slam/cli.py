@@ -567,29 +567,50 @@ def run(
     path: Annotated[
         Path | None, typer.Argument(help="A EuRoC sequence folder (default: the built-in synthetic one).")
     ] = None,
-    out: Annotated[Path, typer.Option(help="Output folder.")] = Path("runs"),
+    out: Annotated[
+        Path, typer.Option(help="Runs folder: a timestamped run directory and a 'latest' link go here.")
+    ] = Path("runs"),
+    poses: Annotated[
+        Path | None, typer.Option(help="Take the up-to-scale trajectory from here instead of our front end.")
+    ] = None,
+    smoother: Annotated[bool, typer.Option(help="Also run the GTSAM offline smoother (--no-smoother to skip).")] = True,
+    start: Annotated[float | None, typer.Option(help="Front end: start, seconds after the first frame.")] = None,
+    end: Annotated[float | None, typer.Option(help="Front end: end, seconds after the first frame.")] = None,
+    every: Annotated[int, typer.Option(min=1, help="Front end: every N-th frame.")] = 1,
 ) -> None:
-    """Run the pipeline on a sequence. Today: load and validate it, and report what it holds.
+    """The whole pipeline: front end, scale with the four filters (and the smoother), evaluation, report.
 
-    The chained pipeline is not built yet (issue 6); this command says so rather than
-    pretending. The stages exist as `mono-slam slam`, `mono-slam scale` and `mono-slam evaluate`.
+    Writes OUT/<timestamp>/ (report.md, metrics.json, steps.json, trajectories, scale histories,
+    figures) and points OUT/latest at it. A step that fails is reported, the others go on.
 
-    Example: mono-slam run ../shared/data/euroc/MH_05_difficult --out runs
+    Example: mono-slam run ~/euroc/MH_01_easy --out runs
     """
-    from datasets.atomic import atomic_write_text
-    from datasets.euroc import open_sequence
-    from datasets.info import sequence_info
+    from mono_slam.pipeline import RunOptions, run_pipeline
 
     seq_path = path if path is not None else ensure_default_sequence()
-    info = sequence_info(open_sequence(seq_path))
-    console.print(info_table(info))
-    target = out / info["name"] / "dataset_info.json"
-    atomic_write_text(target, json.dumps(info, indent=2) + "\n")
-    console.print(f"wrote {target}")
-    console.print(
-        "[yellow]not yet built:[/] the pipeline that chains the front end, the scale module and the evaluation "
-        "(issue 6); run them one by one: `mono-slam slam`, `mono-slam scale`, `mono-slam evaluate`"
-    )
+    opts = RunOptions(poses=str(poses) if poses else None, start_s=start, end_s=end, every=every, smoother=smoother)
+    result = run_pipeline(seq_path, out, opts, log=lambda m: err_console.print(escape(m)))
+    t = Table(title=f"mono-slam run: {result.run_dir}")
+    for col in ("filter", "final scale", "sigma", "scale RMSE (rel.)", "ATE SE(3) (m)", "ATE pos+yaw (m)"):
+        t.add_column(col, justify="right" if col != "filter" else "left")
+
+    def f(x: Any, d: int = 4) -> str:
+        return "-" if x is None else f"{x:.{d}f}"
+
+    for r in result.summary:
+        t.add_row(
+            r["filter"],
+            f(r["scale"]),
+            f(r["sigma"]),
+            f(r.get("scale_rmse_rel")),
+            f(r.get("ate_se3"), 3),
+            f(r.get("ate_posyaw"), 3),
+        )
+    console.print(t)
+    console.print(f"report: {result.run_dir / 'report.md'}")
+    failed = [s for s in result.steps if s.status == "failed"]
+    if failed:
+        raise _fail(f"{failed[0].name} failed: {failed[0].message}")
 
 
 def main() -> None:

@@ -101,7 +101,8 @@ def _pool_map(fn: Callable[[Any], Any], jobs: Sequence[Any], workers: int) -> li
         return [fn(j) for j in jobs]
     import multiprocessing as mp
 
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("fork")) as pool:
+    # spawn: a forked child of a process that has used OpenCV's or numba's threads can deadlock
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
         return list(pool.map(fn, jobs, chunksize=1))
 
 

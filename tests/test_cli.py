@@ -65,12 +65,17 @@ def test_unwritable_output_folder(tmp_path: Path) -> None:
         assert len(lines) == 1 and ("is a file" in lines[0] or "not writable" in lines[0]), lines
 
 
-def test_run_on_a_sequence_writes_its_info(short_synth: Path, tmp_path: Path) -> None:
-    r = runner.invoke(app, ["run", str(short_synth), "--out", str(tmp_path / "runs")])
-    assert r.exit_code == 0, r.output
-    info = json.loads((tmp_path / "runs" / short_synth.name / "dataset_info.json").read_text())
-    assert info["cam0"]["frames"] == 81
-    assert "not yet built" in r.stdout
+def test_run_writes_a_report_and_a_latest_link(short_synth: Path, tmp_path: Path) -> None:
+    r = runner.invoke(app, ["run", str(short_synth), "--out", str(tmp_path / "runs"), "--no-smoother"])
+    latest = tmp_path / "runs" / "latest"
+    assert latest.is_symlink() and (latest / "report.md").is_file(), r.output
+    steps = {s["name"]: s["status"] for s in json.loads((latest / "steps.json").read_text())}
+    assert steps["load"] == "ok" and steps["frontend"] == "ok" and steps["smoother"] == "skipped"
+    assert json.loads((latest / "dataset_info.json").read_text())["cam0"]["frames"] == 81
+    assert (latest / "frontend" / "trajectory.tum").is_file()
+    # 4 s with 1 s of motion: whatever the scale step made of it, the report says so
+    assert "## Steps" in (latest / "report.md").read_text()
+    assert r.exit_code in (0, 1)
 
 
 @pytest.mark.realdata

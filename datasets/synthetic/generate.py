@@ -315,7 +315,9 @@ def _render_frames(
         finally:
             cv2.setNumThreads(threads)
         return
-    ctx = mp.get_context("fork")
+    # spawn, not fork: a parent that has used OpenCV (or numba) holds thread pools whose
+    # locks a forked child inherits in a locked state and then deadlocks on
+    ctx = mp.get_context("spawn")
     with ctx.Pool(cfg.workers, initializer=_init_worker, initargs=init_args) as pool:
         for done, _ in enumerate(pool.imap_unordered(_render_one, jobs, chunksize=8), start=1):
             if progress:

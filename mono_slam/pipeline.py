@@ -1,0 +1,277 @@
+"""``mono-slam run``: one command from a EuRoC folder to a report, as a recipe of named steps.
+
+    load      open and validate the sequence                      -> dataset_info.json
+    frontend  the inverse-depth EKF MonoSLAM (or --poses TRAJ)     -> frontend/trajectory.tum ...
+    scale     the four filters on the up-to-scale poses + the IMU  -> scale/<filter>/scale.csv ...
+    smoother  the GTSAM offline scale (unless --no-smoother)       -> smoother.json
+    evaluate  against the ground truth, when the folder has one    -> metrics.json
+    report    summary table and figures                            -> report.md, figures/*.png
+
+Each step's status and time go to ``steps.json``; a step that fails is recorded with its
+one-line error, the steps that need its output are skipped, and the report is written
+with what finished. Every file is written atomically; runs go to ``OUT/<timestamp>/``
+with ``OUT/latest`` pointing at the newest.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from datasets.atomic import atomic_write_text
+from datasets.errors import DatasetError
+from datasets.trajectory import TrajectoryError
+
+Log = Callable[[str], Any]
+
+
+@dataclass
+class RunOptions:
+    poses: str | None = None  # an up-to-scale trajectory instead of our front end
+    start_s: float | None = None
+    end_s: float | None = None
+    every: int = 1
+    filters: tuple[str, ...] = ("ekf", "svsf", "svsf-ekf", "asvsf")
+    smoother: bool = True
+
+
+@dataclass
+class StepRecord:
+    name: str
+    status: str = "pending"  # ok, failed, skipped
+    seconds: float = 0.0
+    message: str = ""
+
+
+@dataclass
+class RunResult:
+    run_dir: Path
+    steps: list[StepRecord] = field(default_factory=list)
+    summary: list[dict[str, Any]] = field(default_factory=list)
+
+    def step(self, name: str) -> StepRecord:
+        return next(s for s in self.steps if s.name == name)
+
+
+STEPS = ("load", "frontend", "scale", "smoother", "evaluate", "report")
+
+
+def new_run_dir(out: Path) -> Path:
+    stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
+    run_dir = out / stamp
+    k = 1
+    while run_dir.exists():
+        run_dir = out / f"{stamp}-{k}"
+        k += 1
+    run_dir.mkdir(parents=True)
+    latest = out / "latest"
+    tmp = out / f".latest.{os.getpid()}"
+    if tmp.is_symlink() or tmp.exists():
+        tmp.unlink()
+    tmp.symlink_to(run_dir.name)
+    os.replace(tmp, latest)
+    return run_dir
+
+
+def run_pipeline(path: Path, out: Path, opts: RunOptions | None = None, log: Log = print) -> RunResult:
+    opts = opts or RunOptions()
+    run_dir = new_run_dir(out)
+    result = RunResult(run_dir, [StepRecord(n) for n in STEPS])
+    ctx: dict[str, Any] = {}
+    atomic_write_text(run_dir / "config.json", json.dumps({"sequence": str(path), **asdict(opts)}, indent=2) + "\n")
+
+    def run(name: str, fn: Callable[[], None], needs: tuple[str, ...] = ()) -> None:
+        rec = result.step(name)
+        missing = [n for n in needs if result.step(n).status != "ok"]
+        if missing:
+            rec.status, rec.message = "skipped", f"needs {', '.join(missing)}"
+        else:
+            t0 = time.perf_counter()
+            try:
+                fn()
+                rec.status = "ok"
+            except (DatasetError, TrajectoryError, ValueError) as e:
+                rec.status, rec.message = "failed", str(e).splitlines()[0]
+            except KeyboardInterrupt:
+                rec.status, rec.message = "failed", "interrupted"
+                _write_steps(result)
+                raise
+            except Exception as e:  # a bug: keep the traceback in the log, go on with the rest
+                rec.status, rec.message = "failed", f"{type(e).__name__}: {e}"
+                (run_dir / "error.log").write_text(traceback.format_exc())
+            rec.seconds = time.perf_counter() - t0
+        log(f"{name}: {rec.status}{' (' + rec.message + ')' if rec.message else ''} [{rec.seconds:.1f} s]")
+        _write_steps(result)
+
+    run("load", lambda: _load(path, run_dir, ctx))
+    run("frontend", lambda: _frontend(path, run_dir, opts, ctx, log), needs=("load",))
+    run("scale", lambda: _scale(run_dir, opts, ctx), needs=("frontend",))
+    if opts.smoother:
+        run("smoother", lambda: _smoother(run_dir, ctx), needs=("frontend",))
+    else:
+        result.step("smoother").status, result.step("smoother").message = "skipped", "--no-smoother"
+    run("evaluate", lambda: _evaluate(run_dir, ctx, result), needs=("scale",))
+    run("report", lambda: _report(run_dir, ctx, result))
+    return result
+
+
+def _write_steps(result: RunResult) -> None:
+    atomic_write_text(result.run_dir / "steps.json", json.dumps([asdict(s) for s in result.steps], indent=2) + "\n")
+
+
+# ----------------------------------------------------------------------------- steps
+def _load(path: Path, run_dir: Path, ctx: dict[str, Any]) -> None:
+    from datasets.euroc import open_sequence
+    from datasets.info import sequence_info
+
+    seq = open_sequence(path)
+    ctx["seq"] = seq
+    atomic_write_text(run_dir / "dataset_info.json", json.dumps(sequence_info(seq), indent=2) + "\n")
+    if seq.imu0 is None:
+        raise DatasetError(seq.mav0, "no imu0: the scale cannot be estimated")
+
+
+def _frontend(path: Path, run_dir: Path, opts: RunOptions, ctx: dict[str, Any], log: Log) -> None:
+    if opts.poses:
+        from datasets.trajio import read_trajectory
+
+        ctx["poses"] = read_trajectory(opts.poses)
+        return
+    from mono_slam.slam import run_slam
+
+    res = run_slam(path, run_dir / "frontend", opts.start_s, opts.end_s, opts.every)
+    if len(res.trajectory) < 20:
+        raise ValueError(f"the front end produced {len(res.trajectory)} poses")
+    ctx["poses"] = res.trajectory
+    ctx["frontend"] = {"frames": len(res.stats), "tracked_fraction": res.tracked_fraction,
+                       "reinitialised": len(res.reinitialised), "skipped": len(res.skipped),
+                       "frames_per_s": len(res.stats) / res.runtime_s if res.runtime_s else None}  # fmt: skip
+
+
+def _scale(run_dir: Path, opts: RunOptions, ctx: dict[str, Any]) -> None:
+    from scale.config import ScaleConfig
+    from scale.estimate import ImuData, estimate_scale
+    from scale.io import write_outputs
+
+    seq = ctx["seq"]
+    cfg = ScaleConfig()
+    cfg.initial.scale_from_motion = True
+    imu = ImuData(seq.imu0.timestamps, seq.imu0.gyro, seq.imu0.accel)
+    bTc = seq.cam0.sensor.bTc if seq.cam0 is not None else np.eye(4)
+    ctx["imu"], ctx["bTc"] = imu, bTc
+    run = estimate_scale(ctx["poses"], imu, bTc, list(opts.filters), cfg)
+    write_outputs(run_dir / "scale", run)
+    ctx["scale_run"] = run
+
+
+def _smoother(run_dir: Path, ctx: dict[str, Any]) -> None:
+    from eval.smoother import smooth_scale
+    from scale.estimate import ImuData
+
+    seq = ctx["seq"]
+    imu = ctx.get("imu") or ImuData(seq.imu0.timestamps, seq.imu0.gyro, seq.imu0.accel)
+    bTc = ctx.get("bTc", seq.cam0.sensor.bTc if seq.cam0 is not None else np.eye(4))
+    sm = smooth_scale(ctx["poses"], imu, bTc)
+    ctx["smoother"] = sm
+    atomic_write_text(run_dir / "smoother.json", json.dumps(asdict(sm), indent=2) + "\n")
+
+
+def _evaluate(run_dir: Path, ctx: dict[str, Any], result: RunResult) -> None:
+    from eval.metrics import evaluate
+    from eval.scale_metrics import reference_scale
+
+    seq, run = ctx["seq"], ctx["scale_run"]
+    rows = []
+    metrics: dict[str, Any] = {"frontend": ctx.get("frontend")}
+    ref = None
+    if seq.groundtruth is not None and seq.groundtruth.has_orientation:
+        ref = seq.groundtruth.trajectory.transformed(xTy=ctx["bTc"], child="cam0")
+        lam_ref = reference_scale(ctx["poses"], ref, max_diff_s=0.02)
+        metrics["reference_scale_sim3"] = lam_ref
+        metrics["frontend_ate_sim3"] = evaluate(ctx["poses"], ref, "sim3", max_diff_s=0.02).ate["rmse"]
+    for name, h in run.histories.items():
+        row: dict[str, Any] = {"filter": name, "scale": float(h.scale[-1]), "sigma": float(h.sigma[-1]),
+                               "converged_s": h.converged_s(None), "steps_per_s": h.steps_per_second}  # fmt: skip
+        if ref is not None:
+            t = (h.t_ns - h.t_ns[0]) * 1e-9
+            late = t >= 10.0
+            row["scale_rmse_rel"] = (
+                float(np.sqrt(np.mean((h.scale[late] / lam_ref - 1.0) ** 2))) if late.any() else None
+            )
+            metric = run.metric(name)
+            for mode in ("se3", "posyaw"):
+                row[f"ate_{mode}"] = evaluate(metric, ref, mode, max_diff_s=0.02).ate["rmse"]  # type: ignore[arg-type]
+        rows.append(row)
+    if "smoother" in ctx:
+        sm = ctx["smoother"]
+        lam = metrics.get("reference_scale_sim3")
+        err = abs(sm.scale / lam - 1.0) if lam else None
+        rows.append({"filter": "smoother (offline)", "scale": sm.scale, "sigma": sm.sigma, "converged_s": None,
+                     "steps_per_s": None, "scale_rmse_rel": err})  # fmt: skip
+    metrics["filters"] = rows
+    result.summary = rows
+    ctx["metrics"], ctx["ref"] = metrics, ref
+    atomic_write_text(run_dir / "metrics.json", json.dumps(metrics, indent=2, default=float) + "\n")
+
+
+def _report(run_dir: Path, ctx: dict[str, Any], result: RunResult) -> None:
+    from eval import plots
+    from eval.tables import markdown
+    from scale.filters import LABELS
+
+    lines = [f"# mono-slam run: {ctx['seq'].name if 'seq' in ctx else '?'}", ""]
+    step_rows = [[s.name, s.status, round(s.seconds, 1), s.message] for s in result.steps]
+    lines += ["## Steps", "", markdown(["step", "status", "seconds", "note"], step_rows)]
+    m = ctx.get("metrics")
+    if m:
+        if m.get("frontend"):
+            f = m["frontend"]
+            lines += [f"Front end: {f['frames']} frames, {100 * f['tracked_fraction']:.0f} % tracked, "
+                      f"{f['reinitialised']} re-initialisations, {f['frames_per_s']:.1f} frames/s."]  # fmt: skip
+        if "reference_scale_sim3" in m:
+            lines += [f"Reference scale (Sim(3) of the up-to-scale trajectory on the ground truth): "
+                      f"{m['reference_scale_sim3']:.4f} m per SLAM unit; front-end ATE after Sim(3): "
+                      f"{m['frontend_ate_sim3']:.3f} m.", ""]  # fmt: skip
+        header = ["filter", "final scale", "sigma", "converged (s)", "scale RMSE (rel., after 10 s)",
+                  "ATE SE(3) (m)", "ATE pos+yaw (m)", "steps/s"]  # fmt: skip
+        rows = [[r["filter"], r["scale"], r["sigma"], r.get("converged_s"), r.get("scale_rmse_rel"), r.get("ate_se3"),
+                 r.get("ate_posyaw"), None if r.get("steps_per_s") is None else f"{r['steps_per_s']:,.0f}"]
+                for r in m["filters"]]  # fmt: skip
+        lines += ["## Scale", "", markdown(header, rows, "Per filter: final scale and sigma; scale RMSE against the "
+                                           "reference scale; ATE of the metric trajectory lambda(t) x(t) after SE(3) "
+                                           "and position+yaw alignments (no scale correction)")]  # fmt: skip
+        run = ctx["scale_run"]
+        fig, ax = plots.figure()
+        t0 = min(h.t_ns[0] for h in run.histories.values())
+        curves = {n: ((h.t_ns - t0) * 1e-9, h.scale) for n, h in run.histories.items()}
+        truth = None
+        if "reference_scale_sim3" in m:
+            truth = (np.array([0.0, max(c[0][-1] for c in curves.values())]), np.full(2, m["reference_scale_sim3"]))
+        plots.scale_vs_time(ax, curves, LABELS, truth)
+        plots.save(fig, run_dir / "figures" / "scale_vs_time.png")
+        if ctx.get("ref") is not None:
+            from eval.metrics import evaluate
+
+            trajs: dict[str, np.ndarray] = {}
+            for n in run.histories:
+                e = evaluate(run.metric(n), ctx["ref"], "se3", max_diff_s=0.02)
+                trajs.setdefault("truth", e.ref[:, :3, 3])
+                trajs[n] = e.est_aligned[:, :3, 3]
+            fig, ax = plots.figure(6, 6)
+            plots.top_view(ax, trajs, {"truth": "ground truth", **LABELS})
+            plots.save(fig, run_dir / "figures" / "top_view.png")
+            lines += ["![top view](figures/top_view.png)", ""]
+        lines += ["![scale](figures/scale_vs_time.png)", ""]
+    failed = [s for s in result.steps if s.status == "failed"]
+    if failed:
+        lines += ["## What did not finish", ""] + [f"- {s.name}: {s.message}" for s in failed]
+    atomic_write_text(run_dir / "report.md", "\n".join(lines) + "\n")
