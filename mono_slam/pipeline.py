@@ -229,7 +229,8 @@ def _report(run_dir: Path, ctx: dict[str, Any], result: RunResult) -> None:
     from scale.filters import LABELS
 
     lines = [f"# mono-slam run: {ctx['seq'].name if 'seq' in ctx else '?'}", ""]
-    step_rows = [[s.name, s.status, round(s.seconds, 1), s.message] for s in result.steps]
+    step_rows = [[s.name, "this file" if s.name == "report" else s.status, round(s.seconds, 1), s.message]
+                 for s in result.steps]  # fmt: skip
     lines += ["## Steps", "", markdown(["step", "status", "seconds", "note"], step_rows)]
     m = ctx.get("metrics")
     if m:
