@@ -138,6 +138,10 @@ def _load(path: Path, run_dir: Path, ctx: dict[str, Any]) -> None:
     atomic_write_text(run_dir / "dataset_info.json", json.dumps(sequence_info(seq), indent=2) + "\n")
     if seq.imu0 is None:
         raise DatasetError(seq.mav0, "no imu0: the scale cannot be estimated")
+    from scale.estimate import ImuData
+
+    ctx["imu"] = ImuData(seq.imu0.timestamps, seq.imu0.gyro, seq.imu0.accel)
+    ctx["bTc"] = seq.cam0.sensor.bTc if seq.cam0 is not None else np.eye(4)
 
 
 def _frontend(path: Path, run_dir: Path, opts: RunOptions, ctx: dict[str, Any], log: Log) -> None:
@@ -159,28 +163,20 @@ def _frontend(path: Path, run_dir: Path, opts: RunOptions, ctx: dict[str, Any], 
 
 def _scale(run_dir: Path, opts: RunOptions, ctx: dict[str, Any]) -> None:
     from scale.config import ScaleConfig
-    from scale.estimate import ImuData, estimate_scale
+    from scale.estimate import estimate_scale
     from scale.io import write_outputs
 
-    seq = ctx["seq"]
     cfg = ScaleConfig()
     cfg.initial.scale_from_motion = True
-    imu = ImuData(seq.imu0.timestamps, seq.imu0.gyro, seq.imu0.accel)
-    bTc = seq.cam0.sensor.bTc if seq.cam0 is not None else np.eye(4)
-    ctx["imu"], ctx["bTc"] = imu, bTc
-    run = estimate_scale(ctx["poses"], imu, bTc, list(opts.filters), cfg)
+    run = estimate_scale(ctx["poses"], ctx["imu"], ctx["bTc"], list(opts.filters), cfg)
     write_outputs(run_dir / "scale", run)
     ctx["scale_run"] = run
 
 
 def _smoother(run_dir: Path, ctx: dict[str, Any]) -> None:
     from eval.smoother import smooth_scale
-    from scale.estimate import ImuData
 
-    seq = ctx["seq"]
-    imu = ctx.get("imu") or ImuData(seq.imu0.timestamps, seq.imu0.gyro, seq.imu0.accel)
-    bTc = ctx.get("bTc", seq.cam0.sensor.bTc if seq.cam0 is not None else np.eye(4))
-    sm = smooth_scale(ctx["poses"], imu, bTc)
+    sm = smooth_scale(ctx["poses"], ctx["imu"], ctx["bTc"])
     ctx["smoother"] = sm
     atomic_write_text(run_dir / "smoother.json", json.dumps(asdict(sm), indent=2) + "\n")
 
@@ -191,6 +187,7 @@ def _evaluate(run_dir: Path, ctx: dict[str, Any], result: RunResult) -> None:
 
     seq, run = ctx["seq"], ctx["scale_run"]
     rows = []
+    top_view: dict[str, np.ndarray] = {}
     metrics: dict[str, Any] = {"frontend": ctx.get("frontend")}
     ref = None
     if seq.groundtruth is not None and seq.groundtruth.has_orientation:
@@ -209,7 +206,11 @@ def _evaluate(run_dir: Path, ctx: dict[str, Any], result: RunResult) -> None:
             )
             metric = run.metric(name)
             for mode in ("se3", "posyaw"):
-                row[f"ate_{mode}"] = evaluate(metric, ref, mode, max_diff_s=0.02).ate["rmse"]  # type: ignore[arg-type]
+                e = evaluate(metric, ref, mode, max_diff_s=0.02)  # type: ignore[arg-type]
+                row[f"ate_{mode}"] = e.ate["rmse"]
+                if mode == "se3":  # kept for the report's top view
+                    top_view.setdefault("truth", e.ref[:, :3, 3])
+                    top_view[name] = e.est_aligned[:, :3, 3]
         rows.append(row)
     if "smoother" in ctx:
         sm = ctx["smoother"]
@@ -219,7 +220,7 @@ def _evaluate(run_dir: Path, ctx: dict[str, Any], result: RunResult) -> None:
                      "steps_per_s": None, "scale_rmse_rel": err})  # fmt: skip
     metrics["filters"] = rows
     result.summary = rows
-    ctx["metrics"], ctx["ref"] = metrics, ref
+    ctx["metrics"], ctx["top_view"] = metrics, top_view
     atomic_write_text(run_dir / "metrics.json", json.dumps(metrics, indent=2, default=float) + "\n")
 
 
@@ -259,16 +260,9 @@ def _report(run_dir: Path, ctx: dict[str, Any], result: RunResult) -> None:
             truth = (np.array([0.0, max(c[0][-1] for c in curves.values())]), np.full(2, m["reference_scale_sim3"]))
         plots.scale_vs_time(ax, curves, LABELS, truth)
         plots.save(fig, run_dir / "figures" / "scale_vs_time.png")
-        if ctx.get("ref") is not None:
-            from eval.metrics import evaluate
-
-            trajs: dict[str, np.ndarray] = {}
-            for n in run.histories:
-                e = evaluate(run.metric(n), ctx["ref"], "se3", max_diff_s=0.02)
-                trajs.setdefault("truth", e.ref[:, :3, 3])
-                trajs[n] = e.est_aligned[:, :3, 3]
+        if ctx.get("top_view"):
             fig, ax = plots.figure(6, 6)
-            plots.top_view(ax, trajs, {"truth": "ground truth", **LABELS})
+            plots.top_view(ax, ctx["top_view"], {"truth": "ground truth", **LABELS})
             plots.save(fig, run_dir / "figures" / "top_view.png")
             lines += ["![top view](figures/top_view.png)", ""]
         lines += ["![scale](figures/scale_vs_time.png)", ""]

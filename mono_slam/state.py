@@ -145,17 +145,23 @@ class MonoSlamState:
     # ------------------------------------------------------------------------- measurement
     def predict_pixel(self, fid: int, cam: PinholeRadtan) -> tuple[np.ndarray, np.ndarray]:
         """Predicted pixel of a feature and d(uv)/dx over the whole state (2 x n)."""
+        uv, H, _ = self.project(fid, cam)
+        return uv, H
+
+    def project(self, fid: int, cam: PinholeRadtan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """As :meth:`predict_pixel`, plus the feature's direction in the camera frame (its z
+        is positive when the feature is in front of the camera)."""
         f = self.feature(fid)
         o = f.offset
         H = np.zeros((2, self.x.size))
         if f.kind == "inverse_depth":
-            uv, J_pose, J_y, _ = project_inverse_depth(self.x[o : o + 6], self.r, self.q, cam)
+            uv, J_pose, J_y, h_c = project_inverse_depth(self.x[o : o + 6], self.r, self.q, cam)
             H[:, o : o + 6] = J_y
         else:
-            uv, J_pose, J_y, _ = project_point(self.x[o : o + 3], self.r, self.q, cam)
+            uv, J_pose, J_y, h_c = project_point(self.x[o : o + 3], self.r, self.q, cam)
             H[:, o : o + 3] = J_y
         H[:, 0:7] = J_pose
-        return uv, H
+        return uv, H, h_c
 
     def update(self, residual: np.ndarray, H: np.ndarray, R: np.ndarray) -> float:
         """EKF update with stacked measurements; Joseph form (robust to rounding). Returns the NIS."""

@@ -99,24 +99,13 @@ class Tracker:
         R = np.eye(2) * self.cfg.sigma_pixel**2
         half = self.cfg.patch // 2 + 1
         for f in self.state.features:
-            uv, H = self.state.predict_pixel(f.id, self.cam)
-            if not self._in_front(f.id) or not np.all(np.isfinite(uv)):
+            uv, H, h_c = self.state.project(f.id, self.cam)
+            if h_c[2] <= 1e-6 or not np.all(np.isfinite(uv)):
                 continue
             if not (half <= uv[0] < self.cam.width - half and half <= uv[1] < self.cam.height - half):
                 continue
             out[f.id] = (uv, H, H @ self.state.P @ H.T + R)
         return out
-
-    def _in_front(self, fid: int) -> bool:
-        from mono_slam.geometry import project_inverse_depth, project_point
-
-        f = self.state.feature(fid)
-        o = f.offset
-        if f.kind == "inverse_depth":
-            h_c = project_inverse_depth(self.state.x[o : o + 6], self.state.r, self.state.q, self.cam)[3]
-        else:
-            h_c = project_point(self.state.x[o : o + 3], self.state.r, self.state.q, self.cam)[3]
-        return bool(h_c[2] > 1e-6)
 
     def search_all(self, image: np.ndarray, predictions: dict) -> dict[int, np.ndarray]:  # type: ignore[type-arg]
         img = image.astype(np.float32)

@@ -233,7 +233,7 @@ def real_sequence(
 ) -> RealResult:  # fmt: skip
     """The real imu0 + ground truth of a EuRoC folder, with the simulated SLAM box."""
     from datasets.euroc import open_sequence
-    from eval.align import ate_rmse
+    from eval.align import apply, umeyama
     from scale.estimate import ImuData
     from scale.slambox import constant_scale, simulate_slam
 
@@ -246,28 +246,26 @@ def real_sequence(
         (seq.cam0.timestamps >= gt.timestamps_ns[0]) & (seq.cam0.timestamps <= gt.timestamps_ns[-1])
     ]
     sTc, _ = simulate_slam(gt, bTc, cam_t, constant_scale(true_scale), np.random.default_rng([seed, 5]))
-    imu = seq.imu0
-    res = estimate_scale(sTc, ImuData(imu.timestamps, imu.gyro, imu.accel), bTc, list(FILTER_NAMES), cfg)
+    imu = ImuData(seq.imu0.timestamps, seq.imu0.gyro, seq.imu0.accel)
+    res = estimate_scale(sTc, imu, bTc, list(FILTER_NAMES), cfg)
     out = RealResult(seq.name, gt.path_length(), gt.duration_s, true_scale, {}, {}, {}, {})
     for name, h in res.histories.items():
         t = (h.t_ns - cam_t[0]) * 1e-9
         keep = t >= skip_s
         out.scale_rmse[name] = float(np.sqrt(np.mean((h.scale[keep] / true_scale - 1.0) ** 2)))
         metric = res.metric(name)
-        wTc = gt.interpolate(metric.timestamps_ns).matrices() @ bTc  # the poses the filter ran over
-        out.truth_xy = wTc[:, :3, 3]
-        out.ate_se3[name] = ate_rmse(metric.positions, wTc[:, :3, 3], with_scale=False)[0]
+        if out.truth_xy is None or len(out.truth_xy) != len(metric):  # the poses the filters ran over
+            out.truth_xy = (gt.interpolate(metric.timestamps_ns).matrices() @ bTc)[:, :3, 3]
+        R, tt, s = umeyama(metric.positions, out.truth_xy, with_scale=False)
+        out.metric_xy[name] = apply(R, tt, s, metric.positions)
+        out.ate_se3[name] = float(np.sqrt(np.mean(np.sum((out.metric_xy[name] - out.truth_xy) ** 2, axis=1))))
         out.final_scale[name] = float(h.scale[-1])
         out.converged_s[name] = h.converged_s(true_scale)
         out.curves[name] = (t, h.scale)
-        from eval.align import apply, umeyama
-
-        R, tt, s = umeyama(metric.positions, wTc[:, :3, 3], with_scale=False)
-        out.metric_xy[name] = apply(R, tt, s, metric.positions)
     if smoother:
         from eval.smoother import smooth_scale
 
-        sm = smooth_scale(sTc, ImuData(imu.timestamps, imu.gyro, imu.accel), bTc)
+        sm = smooth_scale(sTc, imu, bTc)
         out.smoother_error = sm.scale / true_scale - 1.0
         out.smoother_sigma = sm.sigma / true_scale
     return out
