@@ -22,11 +22,13 @@ def reference_scale(est: Trajectory, ref: Trajectory, max_diff_s: float = 0.01) 
 
 def windowed_scale(
     est: Trajectory, ref: Trajectory, window_s: float = 10.0, step_s: float = 1.0, max_diff_s: float = 0.01,
-    min_poses: int = 10,
+    min_poses: int = 10, min_path_m: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """(window centre times in seconds since the estimate's start, Sim(3) scale per window).
 
-    Windows with fewer than ``min_poses`` matches or degenerate (collinear) motion are skipped.
+    Windows with fewer than ``min_poses`` matches, a reference path shorter than
+    ``min_path_m`` (a scale from millimetres of motion is noise) or degenerate (collinear)
+    motion are skipped.
     """
     i, j = associate(est, ref, max_diff_s)
     t = (est.timestamps_ns[i] - est.timestamps_ns[0]) * 1e-9
@@ -34,6 +36,9 @@ def windowed_scale(
     for lo in np.arange(t[0], max(t[-1] - window_s, t[0]) + 1e-9, step_s):
         w = (t >= lo) & (t <= lo + window_s)
         if w.sum() < min_poses:
+            continue
+        p = ref.positions[j[w]]
+        if min_path_m > 0 and np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1)) < min_path_m:
             continue
         try:
             scales.append(umeyama(est.positions[i[w]], ref.positions[j[w]], with_scale=True)[2])

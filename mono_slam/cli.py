@@ -302,8 +302,10 @@ def slam_cmd(
     start: Annotated[float | None, typer.Option(help="Start, seconds after the first frame.")] = None,
     end: Annotated[float | None, typer.Option(help="End, seconds after the first frame.")] = None,
     every: Annotated[int, typer.Option(min=1, help="Use every N-th frame.")] = 1,
+    video: Annotated[Path | None, typer.Option(help="Write an MP4 of the tracked features.")] = None,
+    overlay_dir: Annotated[Path | None, typer.Option(help="Write a PNG of the tracked features per frame.")] = None,
 ) -> None:
-    """Track cam0 with the inverse-depth EKF MonoSLAM (a first version; see the README).
+    """Track cam0 with the inverse-depth EKF MonoSLAM and 1-point RANSAC.
 
     Example: mono-slam slam ~/euroc/MH_01_easy --out runs/slam --start 0 --end 60
     """
@@ -324,7 +326,7 @@ def slam_cmd(
                 rate=f"{fps:.1f} frames/s, {st.visible} visible, {st.inliers + st.rescued} inliers",
             )
 
-        result = run_slam(path, out, start, end, every, progress=update)
+        result = run_slam(path, out, start, end, every, progress=update, video=video, overlay_dir=overlay_dir)
     t = Table(title=f"front end on {path}")
     for col in ("frames", "tracked", "re-initialised", "skipped", "frames/s", "interrupted"):
         t.add_column(col, justify="right")
@@ -332,6 +334,14 @@ def slam_cmd(
     t.add_row(str(len(result.stats)), f"{100 * result.tracked_fraction:.0f} %", str(len(result.reinitialised)),
               str(len(result.skipped)), f"{fps:.1f}", "yes" if result.interrupted else "no")  # fmt: skip
     console.print(t)
+    times = result.time_breakdown()
+    if times:
+        tt = Table(title="where the time goes (ms per frame)")
+        for k in times:
+            tt.add_column(k, justify="right")
+        tt.add_column("total", justify="right")
+        tt.add_row(*(f"{v:.1f}" for v in times.values()), f"{sum(times.values()):.1f}")
+        console.print(tt)
     for line in result.skipped[:5]:
         err_console.print(f"[yellow]skipped:[/] {escape(line)}")
     console.print(f"wrote {out}/trajectory.tum, trajectory.csv, frames.csv, map.csv")
@@ -537,28 +547,16 @@ def paper_tables(
 
 
 # ----------------------------------------------------------------------------- run
-GENERATOR_VERSION = 1
-
-
-def default_sequence_path() -> Path:
-    base = Path(
-        os.environ.get("MONO_SLAM_CACHE")
-        or Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "mono-slam"
-    )
-    return base / f"synthetic-default-v{GENERATOR_VERSION}"
-
-
 def ensure_default_sequence() -> Path:
-    """The built-in default sequence (a 60 s generated flight, seed 0), made on first use."""
-    from datasets.synthetic.generate import SynthConfig
+    """The built-in default sequence (datasets.synthetic.default), generated with a progress bar."""
+    from datasets.synthetic.default import default_sequence_path
+    from datasets.synthetic.default import ensure_default_sequence as ensure
 
-    path = default_sequence_path()
-    if (path / "synthetic.yaml").is_file():
-        return path
-    err_console.print(f"generating the built-in default sequence in {path} (first use only)")
-    workers = max(1, min(2, os.cpu_count() or 1))
-    _synth_with_progress(path, SynthConfig(seed=0, duration_s=60.0, workers=workers), force=path.exists())
-    return path
+    if (default_sequence_path() / "synthetic.yaml").is_file():
+        return default_sequence_path()
+    with progress_bar() as bar:
+        task = bar.add_task("rendering the default sequence", total=None, rate="")
+        return ensure(lambda done, total: bar.update(task, completed=done, total=total), err_console.print)
 
 
 @app.command("run")

@@ -24,15 +24,15 @@ from datasets.camera import PinholeRadtan
 
 # ----------------------------------------------------------------------------- quaternions
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """R(q) for q = (w, x, y, z), not assumed unit (the filter normalises it)."""
-    w, x, y, z = q / np.linalg.norm(q)
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    """R(q) for q = (w, x, y, z), not assumed unit (the filter normalises it); q may be (..., 4)."""
+    q = np.asarray(q, float)
+    w, x, y, z = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
+    rows = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ]
+    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
 
 
 def d_rotate_dq(q: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -236,3 +236,81 @@ def constant_velocity(x: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray,
     G[7:10, 0:3] = np.eye(3)
     G[10:13, 3:6] = np.eye(3)
     return xn, F, G
+
+
+# ----------------------------------------------------------------------------- many features at once
+def project_many(
+    y: np.ndarray, inverse: np.ndarray, r_wc: np.ndarray, q_wc: np.ndarray, cam: PinholeRadtan,
+    jacobians: bool = True,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:  # fmt: skip
+    """:func:`project_inverse_depth` and :func:`project_point` for N features in one pass.
+
+    ``y`` is (N, 6): inverse-depth features as they are, Euclidean ones with ``(X, Y, Z)``
+    in the first three columns (the rest ignored); ``inverse`` (N,) says which is which.
+    Returns ``uv`` (N, 2), ``h_c`` (N, 3) and, if asked, ``J_pose`` (N, 2, 7) and ``J_y``
+    (N, 2, 6) (the last three columns zero for Euclidean features). Without Jacobians the
+    pose may differ per row (``r_wc`` (N, 3), ``q_wc`` (N, 4)): the RANSAC hypotheses are
+    projected in one call so. The tracker calls this
+    for every visible feature and every RANSAC hypothesis; the per-feature functions stay
+    as the readable reference the tests compare it with.
+    """
+    y = np.asarray(y, float)
+    inv = np.asarray(inverse, bool)
+    c = y[:, 0:3]
+    theta, phi = y[:, 3], y[:, 4]
+    rho = np.where(inv, y[:, 5], 1.0)
+    cp, sp, ct, st = np.cos(phi), np.sin(phi), np.cos(theta), np.sin(theta)
+    m = np.where(inv[:, None], np.stack([cp * st, -sp, cp * ct], axis=1), 0.0)
+    d = c - r_wc  # (N, 3)
+    v = rho[:, None] * d + m  # a positive multiple of the ray, in W
+    if np.ndim(q_wc) == 2:
+        if jacobians:
+            raise ValueError("Jacobians need one camera pose for all rows")
+        Rn = quat_to_matrix(q_wc)  # (N, 3, 3)
+        h_c = np.einsum("nij,ni->nj", Rn, v)  # R^T v per row
+        xy = h_c[:, :2] / h_c[:, 2:3]
+        return cam.normalized_to_pixels(cam.distort(xy)), h_c, None, None
+    R = quat_to_matrix(q_wc)
+    h_c = v @ R  # R^T v, row-wise
+    x_n, y_n = h_c[:, 0] / h_c[:, 2], h_c[:, 1] / h_c[:, 2]
+    xy = np.stack([x_n, y_n], axis=1)
+    uv = cam.normalized_to_pixels(cam.distort(xy))
+    if not jacobians:
+        return uv, h_c, None, None
+    iz = 1.0 / h_c[:, 2]
+    N = y.shape[0]
+    J_norm = np.zeros((N, 2, 3))
+    J_norm[:, 0, 0] = iz
+    J_norm[:, 1, 1] = iz
+    J_norm[:, 0, 2] = -x_n * iz
+    J_norm[:, 1, 2] = -y_n * iz
+    J_hc = np.array([cam.fx, cam.fy])[None, :, None] * (cam.distort_jacobian(xy) @ J_norm)  # (N, 2, 3)
+    J_v = J_hc @ R.T  # d uv / d v
+    # d(R(qc) v)/dqc for qc = conj(q), then the chain rule through conj: columns 1..3 flip sign
+    qn = q_wc / np.linalg.norm(q_wc)
+    w, qx, qy, qz = qn[0], -qn[1], -qn[2], -qn[3]
+    px, py, pz = v[:, 0], v[:, 1], v[:, 2]
+    D = 2.0 * np.stack(
+        [
+            np.stack([w * px - qz * py + qy * pz, qx * px + qy * py + qz * pz,
+                      -qy * px + qx * py + w * pz, -qz * px - w * py + qx * pz], axis=1),
+            np.stack([qz * px + w * py - qx * pz, qy * px - qx * py - w * pz,
+                      qx * px + qy * py + qz * pz, w * px - qz * py + qy * pz], axis=1),
+            np.stack([-qy * px + qx * py + w * pz, qz * px + w * py - qx * pz,
+                      -w * px + qz * py - qy * pz, qx * px + qy * py + qz * pz], axis=1),
+        ],
+        axis=1,
+    )  # fmt: skip
+    D[:, :, 1:] *= -1.0
+    J_pose = np.empty((N, 2, 7))
+    J_pose[:, :, 0:3] = -J_v * rho[:, None, None]
+    J_pose[:, :, 3:7] = J_hc @ D
+    J_y = np.zeros((N, 2, 6))
+    J_y[:, :, 0:3] = J_v * rho[:, None, None]
+    dm = np.zeros((N, 3, 2))
+    dm[:, 0, 0], dm[:, 0, 1] = cp * ct, -sp * st
+    dm[:, 1, 1] = -cp
+    dm[:, 2, 0], dm[:, 2, 1] = -cp * st, -sp * ct
+    J_y[:, :, 3:5] = np.where(inv[:, None, None], J_v @ dm, 0.0)
+    J_y[:, :, 5] = np.where(inv[:, None], np.einsum("nij,nj->ni", J_v, d), 0.0)
+    return uv, h_c, J_pose, J_y

@@ -48,9 +48,10 @@ def search(
         return None
     region = image[v0 - ry : v1 + ry + 1, u0 - rx : u1 + rx + 1]
     scores = cv2.matchTemplate(region, template, cv2.TM_CCOEFF_NORMED)  # (v1-v0+1, u1-u0+1)
-    us, vs = np.meshgrid(np.arange(u0, u1 + 1) - uv[0], np.arange(v0, v1 + 1) - uv[1])
-    d = np.stack([us, vs], axis=-1)
-    inside = np.einsum("...i,ij,...j->...", d, np.linalg.inv(S), d) <= chi2
+    du_ = (np.arange(u0, u1 + 1) - uv[0])[None, :]
+    dv_ = (np.arange(v0, v1 + 1) - uv[1])[:, None]
+    det = S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]  # d^T S^-1 d with the 2x2 inverse written out
+    inside = (S[1, 1] * du_**2 - (S[0, 1] + S[1, 0]) * du_ * dv_ + S[0, 0] * dv_**2) <= chi2 * det
     scores = np.where(inside, scores, -np.inf)
     j, i = np.unravel_index(int(np.argmax(scores)), scores.shape)
     best = float(scores[j, i])

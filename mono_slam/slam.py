@@ -22,8 +22,9 @@ from datasets.errors import ImageError
 from datasets.euroc import open_sequence
 from datasets.trajectory import Trajectory
 from datasets.trajio import write_euroc_csv, write_tum
+from mono_slam.overlay import ImageSequenceWriter, VideoWriter, draw
 from mono_slam.state import MonoSlamState
-from mono_slam.tracker import FrameStats, Tracker, TrackerConfig
+from mono_slam.tracker import STEPS, FrameStats, Tracker, TrackerConfig
 
 
 @dataclass
@@ -34,18 +35,32 @@ class SlamResult:
     reinitialised: list[int] = field(default_factory=list)  # frame timestamps
     interrupted: bool = False
     runtime_s: float = 0.0
+    read_s: float = 0.0  # time spent reading and decoding images
+
+    def time_breakdown(self) -> dict[str, float]:
+        """Mean milliseconds per frame of each tracker step, plus image reading."""
+        if not self.stats:
+            return {}
+        out = {k: 1e3 * float(np.mean([s.times.get(k, 0.0) for s in self.stats])) for k in STEPS}
+        out["read"] = 1e3 * self.read_s / len(self.stats)
+        return out
 
     @property
     def tracked_fraction(self) -> float:
-        ok = [s for s in self.stats if s.inliers + s.rescued >= 3]
-        return len(ok) / len(self.stats) if self.stats else 0.0
+        """Frames with at least 3 inlier matches; the first frame, which starts the map at the
+        origin (its pose is the SLAM frame's definition), counts as tracked."""
+        ok = [k == 0 or s.inliers + s.rescued >= 3 for k, s in enumerate(self.stats)]
+        return sum(ok) / len(self.stats) if self.stats else 0.0
 
 
 def run_slam(
     path: str | Path, out: str | Path, start_s: float | None = None, end_s: float | None = None, every: int = 1,
     cfg: TrackerConfig | None = None, lost_frames: int = 5,
     progress: Callable[[int, int, FrameStats], None] | None = None,
+    video: Path | None = None, overlay_dir: Path | None = None,
 ) -> SlamResult:  # fmt: skip
+    """Track ``path``'s cam0 frames (``start_s``..``end_s`` after the first, every N-th);
+    ``video`` (MP4) and ``overlay_dir`` (PNG per frame) get pictures of the tracked features."""
     seq = open_sequence(path)
     if seq.cam0 is None:
         raise ImageError(seq.mav0, "no cam0 in this sequence")
@@ -61,14 +76,23 @@ def run_slam(
     result = SlamResult(Trajectory(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 4))), [])
     ts, ps, qs = [], [], []
     lost = 0
+    writers: list[ImageSequenceWriter | VideoWriter] = []
+    if video is not None:
+        writers.append(VideoWriter(video, cam.sensor.rate_hz / max(1, every), (cam.sensor.model.width,
+                                                                             cam.sensor.model.height)))  # fmt: skip
+    if overlay_dir is not None:
+        writers.append(ImageSequenceWriter(overlay_dir))
     t0 = time.perf_counter()
     try:
         for n, k in enumerate(idx, start=1):
+            t_read = time.perf_counter()
             try:
                 image = cam.image(int(k))
             except ImageError as e:
                 result.skipped.append(str(e))
                 continue
+            finally:
+                result.read_s += time.perf_counter() - t_read
             st = tracker.process(int(cam.timestamps[k]), image)
             lost = lost + 1 if st.visible >= 5 and st.inliers + st.rescued == 0 else 0
             if lost >= lost_frames:
@@ -80,10 +104,17 @@ def run_slam(
             ps.append(r)
             qs.append(q[[1, 2, 3, 0]])
             result.stats.append(st)
+            if writers and tracker.view is not None:
+                frame = draw(image, tracker.view, f"{st.inliers}+{st.rescued} inliers of {st.visible} visible")
+                for w in writers:
+                    w.write(st.t_ns, frame)
             if progress:
                 progress(n, idx.size, st)
     except KeyboardInterrupt:
         result.interrupted = True
+    finally:
+        for w in writers:
+            w.close()
     result.runtime_s = time.perf_counter() - t0
     if ts:
         result.trajectory = Trajectory(np.array(ts, np.int64), np.array(ps), np.array(qs), "slam", "cam0")
@@ -106,11 +137,13 @@ def _write(out: Path, result: SlamResult, tracker: Tracker) -> None:
         write_tum(out / "trajectory.tum", result.trajectory)
         write_euroc_csv(out / "trajectory.csv", result.trajectory)
     lines = [
-        "# t_ns,visible,matched,inliers,rescued,features,state_size,new"
+        "# t_ns,visible,matched,inliers,rescued,features,state_size,new,"
+        + ",".join(f"ms_{k}" for k in STEPS)
         + (" (interrupted)" if result.interrupted else "")
     ]
     lines += [
-        f"{s.t_ns},{s.visible},{s.matched},{s.inliers},{s.rescued},{s.features},{s.state_size},{s.new}"
+        f"{s.t_ns},{s.visible},{s.matched},{s.inliers},{s.rescued},{s.features},{s.state_size},{s.new},"
+        + ",".join(f"{1e3 * s.times.get(k, 0.0):.3f}" for k in STEPS)
         for s in result.stats
     ]
     atomic_write_text(out / "frames.csv", "\n".join(lines) + "\n")

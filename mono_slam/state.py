@@ -12,7 +12,13 @@ Operations (each a plain method, each tested in ``tests/test_front_end_state.py`
   initialisation Jacobians;
 - :meth:`to_xyz`: conversion of a well-estimated feature to Euclidean form;
 - :meth:`predict_pixel`: the measurement prediction and its Jacobian over the whole state;
-- :meth:`update`: an EKF update (Joseph form) with any set of feature measurements.
+- :meth:`project_batch`: the same for many features at once, with the Jacobian kept sparse
+  (a feature's row touches only the camera pose and its own block);
+- :meth:`update`: an EKF update with any set of feature measurements.
+
+Cost: with ``n`` state entries and ``m`` measurements, every operation here is
+``O(n^2 m)`` or less; nothing forms an ``n x n`` product of two ``n x n`` matrices, which
+at n ~ 400 would cost more than the rest of a frame.
 """
 
 from __future__ import annotations
@@ -27,6 +33,7 @@ from mono_slam.geometry import (
     init_from_pixel,
     inverse_depth_to_xyz,
     project_inverse_depth,
+    project_many,
     project_point,
 )
 
@@ -102,13 +109,16 @@ class MonoSlamState:
     ) -> int:
         y, J_pose, J_pix = init_from_pixel(uv, self.r, self.q, cam, rho0)
         n = self.x.size
-        J = np.zeros((6, n))
-        J[:, 0:7] = J_pose
         P = self.P
-        P_new = J @ P @ J.T + J_pix @ J_pix.T * sigma_pixel**2
+        cross = J_pose @ P[0:7, :]  # J P with J non-zero on the pose only
+        P_new = cross[:, 0:7] @ J_pose.T + J_pix @ J_pix.T * sigma_pixel**2
         P_new[5, 5] += sigma_rho**2
-        cross = J @ P
-        self.P = np.block([[P, cross.T], [cross, P_new]])
+        P_aug = np.empty((n + 6, n + 6))
+        P_aug[:n, :n] = P
+        P_aug[n:, :n] = cross
+        P_aug[:n, n:] = cross.T
+        P_aug[n:, n:] = P_new
+        self.P = P_aug
         self.x = np.concatenate([self.x, y])
         f = Feature(self.next_id, "inverse_depth", n)
         self.features.append(f)
@@ -132,12 +142,17 @@ class MonoSlamState:
         p, J6 = inverse_depth_to_xyz(self.x[o : o + 6])
         n = self.x.size
         # the linear map from the old state to the new: identity except the feature block
-        rows_before, rows_after = np.arange(o), np.arange(o + 6, n)
-        T = np.zeros((n - 3, n))
-        T[np.arange(o), rows_before] = 1.0
-        T[o : o + 3, o : o + 6] = J6
-        T[np.arange(o + 3, n - 3), rows_after] = 1.0
-        self.P = T @ self.P @ T.T
+        # T P T^T, done by blocks: only the feature's rows and columns change
+        keep = np.r_[np.arange(o), np.arange(o + 6, n)]
+        P = self.P
+        rows = J6 @ P[o : o + 6, :]  # (3, n)
+        P_new = np.empty((n - 3, n - 3))
+        idx = np.r_[np.arange(o), np.arange(o + 3, n - 3)]  # where the kept entries go
+        P_new[np.ix_(idx, idx)] = P[np.ix_(keep, keep)]
+        P_new[o : o + 3, idx] = rows[:, keep]
+        P_new[idx, o : o + 3] = rows[:, keep].T
+        P_new[o : o + 3, o : o + 3] = rows[:, o : o + 6] @ J6.T
+        self.P = P_new
         self.x = np.concatenate([self.x[:o], p, self.x[o + 6 :]])
         f.kind = "xyz"
         self._reindex()
@@ -163,13 +178,85 @@ class MonoSlamState:
         H[:, 0:7] = J_pose
         return uv, H, h_c
 
+    def layout(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Feature ids, offsets and inverse-depth flags as arrays (in list order)."""
+        ids = np.array([f.id for f in self.features], int)
+        offs = np.array([f.offset for f in self.features], int)
+        inv = np.array([f.kind == "inverse_depth" for f in self.features], bool)
+        return ids, offs, inv
+
+    def project_batch(
+        self, cam: PinholeRadtan, x: np.ndarray | None = None, jacobians: bool = True
+    ) -> BatchProjection:
+        """Every feature projected with the state ``x`` (default: the current one)."""
+        x = self.x if x is None else x
+        ids, offs, inv = self.layout()
+        cols = offs[:, None] + np.arange(6)[None, :]
+        cols = np.where(inv[:, None], cols, offs[:, None] + np.array([0, 1, 2, 0, 1, 2])[None, :])
+        y = x[np.minimum(cols, x.size - 1)] if ids.size else np.zeros((0, 6))
+        uv, h_c, J_pose, J_y = project_many(y, inv, x[0:3], x[3:7], cam, jacobians)
+        return BatchProjection(ids, uv, h_c, J_pose, J_y, cols)
+
+    def innovation_covariances(self, proj: BatchProjection, sel: np.ndarray, R: np.ndarray) -> np.ndarray:
+        """S_i = H_i P H_i^T + R for the selected features (k, 2, 2), from the sparse rows."""
+        J, cols = proj.rows(sel)
+        Pb = self.P[cols[:, :, None], cols[:, None, :]]  # (k, 13, 13)
+        return J @ Pb @ J.transpose(0, 2, 1) + R
+
+    def gain_columns(self, proj: BatchProjection, sel: np.ndarray) -> np.ndarray:
+        """P H_i^T for the selected features (k, n, 2)."""
+        J, cols = proj.rows(sel)
+        return np.einsum("nkc,kjc->knj", self.P[:, cols], J)
+
+    def dense_rows(self, proj: BatchProjection, sel: np.ndarray) -> np.ndarray:
+        """The stacked measurement Jacobian (2k, n) of the selected features."""
+        J, cols = proj.rows(sel)
+        k = J.shape[0]
+        H = np.zeros((k, 2, self.x.size))
+        for j in range(2):
+            np.add.at(H[:, j, :], (np.arange(k)[:, None], cols), J[:, j, :])
+        return H.reshape(2 * k, -1)
+
     def update(self, residual: np.ndarray, H: np.ndarray, R: np.ndarray) -> float:
-        """EKF update with stacked measurements; Joseph form (robust to rounding). Returns the NIS."""
-        S = H @ self.P @ H.T + R
-        K = np.linalg.solve(S, H @ self.P).T
+        """EKF update with stacked measurements. Returns the NIS.
+
+        The covariance is the Joseph form expanded,
+        ``P - K H P - (K H P)^T + K S K^T``: equal to ``(I - KH) P (I - KH)^T + K R K^T``
+        for any gain (so it stays right when K is not exactly optimal, as after rounding),
+        but built from ``n x m`` products in ``O(n^2 m)`` instead of the ``O(n^3)`` of the
+        factored form. It is symmetrised after.
+        """
+        PHt = self.P @ H.T
+        S = H @ PHt + R
+        K = np.linalg.solve(S, PHt.T).T
         self.x = self.x + K @ residual
         self.x[3:7] /= np.linalg.norm(self.x[3:7])
-        IKH = np.eye(self.x.size) - K @ H
-        self.P = IKH @ self.P @ IKH.T + K @ R @ K.T
+        KHP = K @ PHt.T
+        self.P = self.P - KHP - KHP.T + (K @ S) @ K.T
         self.P = 0.5 * (self.P + self.P.T)
         return float(residual @ np.linalg.solve(S, residual))
+
+
+@dataclass
+class BatchProjection:
+    """Projections of the features of a state, one row per feature (in list order).
+
+    A feature's measurement Jacobian is non-zero on 13 state columns only: the camera
+    pose (0..6) and its own block (``cols``: 6 indices, Euclidean features repeat their 3
+    with zero Jacobian in the repeats).
+    """
+
+    ids: np.ndarray
+    uv: np.ndarray
+    h_c: np.ndarray
+    J_pose: np.ndarray | None
+    J_y: np.ndarray | None
+    cols: np.ndarray
+
+    def rows(self, sel: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Jacobian blocks (k, 2, 13) and their state columns (k, 13) of the selection."""
+        assert self.J_pose is not None and self.J_y is not None
+        k = len(sel)
+        J = np.concatenate([self.J_pose[sel], self.J_y[sel]], axis=2)
+        cols = np.concatenate([np.broadcast_to(np.arange(7), (k, 7)), self.cols[sel]], axis=1)
+        return J, cols

@@ -108,3 +108,40 @@ def test_update_equals_a_textbook_kalman_update() -> None:
     np.testing.assert_allclose(s.x, x_ref, atol=1e-10)
     np.testing.assert_allclose(s.P, (np.eye(x0.size) - K @ H) @ P0, atol=1e-10)
     assert nis == pytest.approx((z - uv) @ np.linalg.solve(S, z - uv))
+
+
+def test_batch_projection_equals_the_per_feature_reference() -> None:
+    s = moving_state()
+    for uv in ([300.0, 200.0], [500.0, 300.0], [100.0, 380.0], [650.0, 60.0]):
+        s.add_feature(np.array(uv), EUROC_CAM0)
+    s.x[s.feature(1).offset + 5] = 0.4
+    s.to_xyz(1)
+    s.x[s.feature(2).offset + 5] = 0.25
+    s.predict(0.05)
+    proj = s.project_batch(EUROC_CAM0)
+    sel = np.arange(len(s.features))
+    H_dense = s.dense_rows(proj, sel)
+    R = np.eye(2) * 1.5
+    S = s.innovation_covariances(proj, sel, R)
+    PHt = s.gain_columns(proj, sel)
+    for k, f in enumerate(s.features):
+        uv, H = s.predict_pixel(f.id, EUROC_CAM0)
+        np.testing.assert_allclose(proj.uv[k], uv, atol=1e-9)
+        np.testing.assert_allclose(H_dense[2 * k : 2 * k + 2], H, atol=1e-9)
+        np.testing.assert_allclose(S[k], H @ s.P @ H.T + R, atol=1e-9)
+        np.testing.assert_allclose(PHt[k], s.P @ H.T, atol=1e-12)
+    uv_only = s.project_batch(EUROC_CAM0, jacobians=False)
+    np.testing.assert_allclose(uv_only.uv, proj.uv)
+
+
+def test_expanded_joseph_update_equals_the_factored_form_for_any_gain() -> None:
+    s = moving_state()
+    fid = s.add_feature(np.array([250.0, 120.0]), EUROC_CAM0)
+    _uv, H = s.predict_pixel(fid, EUROC_CAM0)
+    R = np.eye(2) * 0.7
+    P0 = s.P.copy()
+    s.update(np.array([0.2, 0.1]), H, R)
+    K = P0 @ H.T @ np.linalg.inv(H @ P0 @ H.T + R)
+    IKH = np.eye(P0.shape[0]) - K @ H
+    np.testing.assert_allclose(s.P, IKH @ P0 @ IKH.T + K @ R @ K.T, atol=1e-10)
+    assert np.all(np.linalg.eigvalsh(s.P) > -1e-10)
