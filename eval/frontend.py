@@ -1,8 +1,8 @@
 """Accuracy of an up-to-scale front end against a sequence's ground truth.
 
 The figures the front-end benchmark and the real-sequence tests report, in one place:
-ATE RMSE after Sim(3) (metres, and percent of the ground-truth path length over the
-matched span), the fraction of frames tracked, and the scale drift, read off the
+ATE RMSE after Sim(3) (metres, and percent of the ground-truth path length through the
+matched frames), the fraction of frames tracked, and the scale drift, read off the
 windowed Sim(3) scale (:func:`eval.scale_metrics.windowed_scale`) as the ratio of its
 largest to its smallest value minus one.
 """
@@ -24,7 +24,7 @@ class FrontendAccuracy:
     frames: int
     tracked_fraction: float
     matched: int
-    path_m: float  # ground-truth path length over the matched span
+    path_m: float  # ground-truth path length through the matched frames
     ate_rmse_m: float  # after Sim(3)
     ate_percent: float  # of path_m
     scale: float  # the Sim(3) scale (metres per SLAM unit)
@@ -52,9 +52,7 @@ def frontend_accuracy(
 ) -> FrontendAccuracy:
     e = evaluate(est, ref, "sim3", max_diff_s=max_diff_s)
     i, j = associate(est, ref, max_diff_s)
-    lo, hi = ref.timestamps_ns[j[0]], ref.timestamps_ns[j[-1]]
-    span = (ref.timestamps_ns >= lo) & (ref.timestamps_ns <= hi)
-    path = path_length(ref.positions[span])
+    path = path_length(ref.positions[j])  # at the frame times: motion-capture jitter at 100-200 Hz would add to it
     drift = None
     duration = (est.timestamps_ns[i[-1]] - est.timestamps_ns[i[0]]) * 1e-9
     if duration >= 2 * window_s:

@@ -34,6 +34,24 @@ app = typer.Typer(
 )
 dataset_app = typer.Typer(help="Inspect EuRoC folders; generate synthetic EuRoC sequences.", no_args_is_help=True)
 app.add_typer(dataset_app, name="dataset")
+config_app = typer.Typer(help="The typed configuration of `run` and `batch`.", no_args_is_help=True)
+app.add_typer(config_app, name="config")
+
+
+@app.callback()
+def main_options(
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="Debug logs on stderr.")] = False,
+) -> None:
+    """Monocular SLAM with IMU-based metric scale recovery on EuRoC MAV sequences."""
+    import logging
+
+    from rich.logging import RichHandler
+
+    level = logging.DEBUG if verbose else logging.WARNING
+    handler = RichHandler(console=err_console, show_path=verbose, rich_tracebacks=False)
+    logging.basicConfig(level=level, format="%(name)s: %(message)s", handlers=[handler], force=True)
+    for noisy in ("matplotlib", "numba", "PIL"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -52,6 +70,8 @@ def handle_errors(fn: F) -> F:
             return fn(*args, **kwargs)
         except (DatasetError, TrajectoryError) as e:
             raise _fail(str(e)) from None
+        except ValueError as e:  # a bad option value that got past typer (e.g. an unknown filter)
+            raise _fail(str(e).splitlines()[0], 2) from None
         except FileExistsError as e:
             raise _fail(str(e)) from None
         except PermissionError as e:
@@ -559,6 +579,41 @@ def ensure_default_sequence() -> Path:
         return ensure(lambda done, total: bar.update(task, completed=done, total=total), err_console.print)
 
 
+@config_app.command("dump")
+@handle_errors
+def config_dump(
+    config: Annotated[Path | None, typer.Option(help="Show this YAML file merged over the defaults.")] = None,
+) -> None:
+    """Print the configuration of `run` as YAML: the defaults, or a file merged over them.
+
+    Example: mono-slam config dump > my.yaml   (edit, then: mono-slam run --config my.yaml)
+    """
+    from mono_slam.config import dump_yaml, load_config
+
+    sys.stdout.write(dump_yaml(load_config(config)))
+
+
+def _run_config(config: Path | None, start: float | None, end: float | None, every: int | None,
+                smoother: bool | None, frontend: str | None) -> Any:  # fmt: skip
+    """The YAML file over the defaults, then the command-line options over both."""
+    from mono_slam.config import load_config
+
+    cfg = load_config(config)
+    if start is not None:
+        cfg.frontend.start_s = start
+    if end is not None:
+        cfg.frontend.end_s = end
+    if every is not None:
+        cfg.frontend.every = every
+    if smoother is not None:
+        cfg.smoother.enabled = smoother
+    if frontend is not None:
+        if frontend not in ("mono", "colmap"):
+            raise _fail(f"--frontend must be mono or colmap, not {frontend!r}", 2)
+        cfg.frontend.source = frontend  # type: ignore[assignment]  # checked just above
+    return cfg
+
+
 @app.command("run")
 @handle_errors
 def run(
@@ -568,26 +623,37 @@ def run(
     out: Annotated[
         Path, typer.Option(help="Runs folder: a timestamped run directory and a 'latest' link go here.")
     ] = Path("runs"),
+    config: Annotated[Path | None, typer.Option(help="YAML config over the defaults (see `config dump`).")] = None,
     poses: Annotated[
-        Path | None, typer.Option(help="Take the up-to-scale trajectory from here instead of our front end.")
+        Path | None, typer.Option(help="Take the up-to-scale trajectory from here instead of a front end.")
     ] = None,
-    smoother: Annotated[bool, typer.Option(help="Also run the GTSAM offline smoother (--no-smoother to skip).")] = True,
+    frontend: Annotated[str | None, typer.Option(help="mono (our MonoSLAM) or colmap (pycolmap SfM).")] = None,
+    smoother: Annotated[
+        bool | None, typer.Option(help="Run the GTSAM offline smoother (default: on; --no-smoother to skip).")
+    ] = None,
     start: Annotated[float | None, typer.Option(help="Front end: start, seconds after the first frame.")] = None,
     end: Annotated[float | None, typer.Option(help="Front end: end, seconds after the first frame.")] = None,
-    every: Annotated[int, typer.Option(min=1, help="Front end: every N-th frame.")] = 1,
+    every: Annotated[int | None, typer.Option(min=1, help="Front end: every N-th frame.")] = None,
 ) -> None:
     """The whole pipeline: front end, scale with the four filters (and the smoother), evaluation, report.
 
-    Writes OUT/<timestamp>/ (report.md, metrics.json, steps.json, trajectories, scale histories,
-    figures) and points OUT/latest at it. A step that fails is reported, the others go on.
+    Writes OUT/<timestamp>/ (report.md, metrics.json, steps.json, config.yaml, run.log,
+    trajectories, scale histories, figures) and points OUT/latest at it. A step that fails is
+    reported, the others go on; the exit status is 1 if any failed.
 
-    Example: mono-slam run ~/euroc/MH_01_easy --out runs
+    Example: mono-slam run ~/euroc/MH_01_easy --out runs --config my.yaml
     """
-    from mono_slam.pipeline import RunOptions, run_pipeline
+    from mono_slam.pipeline import run_pipeline
 
+    cfg = _run_config(config, start, end, every, smoother, frontend)
     seq_path = path if path is not None else ensure_default_sequence()
-    opts = RunOptions(poses=str(poses) if poses else None, start_s=start, end_s=end, every=every, smoother=smoother)
-    result = run_pipeline(seq_path, out, opts, log=lambda m: err_console.print(escape(m)))
+    with err_console.status("running the pipeline") as status:
+
+        def say(msg: str) -> None:
+            err_console.print(escape(msg))
+            status.update(f"running the pipeline: {escape(msg)}")
+
+        result = run_pipeline(seq_path, out, cfg, poses, log=say)
     t = Table(title=f"mono-slam run: {result.run_dir}")
     for col in ("filter", "final scale", "sigma", "scale RMSE (rel.)", "ATE SE(3) (m)", "ATE pos+yaw (m)"):
         t.add_column(col, justify="right" if col != "filter" else "left")
@@ -596,14 +662,8 @@ def run(
         return "-" if x is None else f"{x:.{d}f}"
 
     for r in result.summary:
-        t.add_row(
-            r["filter"],
-            f(r["scale"]),
-            f(r["sigma"]),
-            f(r.get("scale_rmse_rel")),
-            f(r.get("ate_se3"), 3),
-            f(r.get("ate_posyaw"), 3),
-        )
+        t.add_row(r["filter"], f(r["scale"]), f(r["sigma"]), f(r.get("scale_rmse_rel")), f(r.get("ate_se3"), 3),
+                  f(r.get("ate_posyaw"), 3))  # fmt: skip
     console.print(t)
     console.print(f"report: {result.run_dir / 'report.md'}")
     failed = [s for s in result.steps if s.status == "failed"]

@@ -16,6 +16,7 @@ with ``OUT/latest`` pointing at the newest.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import time
 import traceback
@@ -30,18 +31,11 @@ import numpy as np
 from datasets.atomic import atomic_write_text
 from datasets.errors import DatasetError
 from datasets.trajectory import TrajectoryError
+from mono_slam.config import Config, EvaluationConfig, FrontendConfig, SmootherConfig, dump_yaml
+
+logger = logging.getLogger("mono_slam.pipeline")
 
 Log = Callable[[str], Any]
-
-
-@dataclass
-class RunOptions:
-    poses: str | None = None  # an up-to-scale trajectory instead of our front end
-    start_s: float | None = None
-    end_s: float | None = None
-    every: int = 1
-    filters: tuple[str, ...] = ("ekf", "svsf", "svsf-ekf", "asvsf")
-    smoother: bool = True
 
 
 @dataclass
@@ -82,12 +76,26 @@ def new_run_dir(out: Path) -> Path:
     return run_dir
 
 
-def run_pipeline(path: Path, out: Path, opts: RunOptions | None = None, log: Log = print) -> RunResult:
-    opts = opts or RunOptions()
+def run_pipeline(
+    path: Path, out: Path, cfg: Config | None = None, poses: str | Path | None = None, log: Log = print
+) -> RunResult:
+    """Run the recipe on the sequence ``path`` into a new run directory under ``out``.
+
+    ``poses``: an up-to-scale trajectory (TUM or EuRoC CSV) to use instead of a front end.
+    """
+    cfg = cfg or Config()
     run_dir = new_run_dir(out)
     result = RunResult(run_dir, [StepRecord(n) for n in STEPS])
     ctx: dict[str, Any] = {}
-    atomic_write_text(run_dir / "config.json", json.dumps({"sequence": str(path), **asdict(opts)}, indent=2) + "\n")
+    log_lines: list[str] = []
+
+    def say(msg: str) -> None:
+        log_lines.append(f"{datetime.now(UTC).isoformat(timespec='seconds')} {msg}")
+        logger.info(msg)
+        log(msg)
+
+    header = f"# mono-slam run on {path}" + (f" with poses from {poses}" if poses else "") + "\n"
+    atomic_write_text(run_dir / "config.yaml", header + dump_yaml(cfg))
 
     def run(name: str, fn: Callable[[], None], needs: tuple[str, ...] = ()) -> None:
         rec = result.step(name)
@@ -107,19 +115,21 @@ def run_pipeline(path: Path, out: Path, opts: RunOptions | None = None, log: Log
                 raise
             except Exception as e:  # a bug: keep the traceback in the log, go on with the rest
                 rec.status, rec.message = "failed", f"{type(e).__name__}: {e}"
-                (run_dir / "error.log").write_text(traceback.format_exc())
+                log_lines.append(traceback.format_exc())
+                logger.debug("traceback of %s", name, exc_info=True)
             rec.seconds = time.perf_counter() - t0
-        log(f"{name}: {rec.status}{' (' + rec.message + ')' if rec.message else ''} [{rec.seconds:.1f} s]")
+        say(f"{name}: {rec.status}{' (' + rec.message + ')' if rec.message else ''} [{rec.seconds:.1f} s]")
         _write_steps(result)
+        atomic_write_text(run_dir / "run.log", "\n".join(log_lines) + "\n")
 
     run("load", lambda: _load(path, run_dir, ctx))
-    run("frontend", lambda: _frontend(path, run_dir, opts, ctx, log), needs=("load",))
-    run("scale", lambda: _scale(run_dir, opts, ctx), needs=("frontend",))
-    if opts.smoother:
-        run("smoother", lambda: _smoother(run_dir, ctx), needs=("frontend",))
+    run("frontend", lambda: _frontend(path, run_dir, cfg.frontend, poses, ctx), needs=("load",))
+    run("scale", lambda: _scale(run_dir, cfg, ctx), needs=("frontend",))
+    if cfg.smoother.enabled:
+        run("smoother", lambda: _smoother(run_dir, cfg.smoother, ctx), needs=("frontend",))
     else:
-        result.step("smoother").status, result.step("smoother").message = "skipped", "--no-smoother"
-    run("evaluate", lambda: _evaluate(run_dir, ctx, result), needs=("scale",))
+        result.step("smoother").status, result.step("smoother").message = "skipped", "smoother.enabled = false"
+    run("evaluate", lambda: _evaluate(run_dir, cfg.evaluation, ctx, result), needs=("scale",))
     run("report", lambda: _report(run_dir, ctx, result))
     return result
 
@@ -144,69 +154,84 @@ def _load(path: Path, run_dir: Path, ctx: dict[str, Any]) -> None:
     ctx["bTc"] = seq.cam0.sensor.bTc if seq.cam0 is not None else np.eye(4)
 
 
-def _frontend(path: Path, run_dir: Path, opts: RunOptions, ctx: dict[str, Any], log: Log) -> None:
-    if opts.poses:
+def _frontend(path: Path, run_dir: Path, cfg: FrontendConfig, poses: str | Path | None, ctx: dict[str, Any]) -> None:
+    if poses:
         from datasets.trajio import read_trajectory
 
-        ctx["poses"] = read_trajectory(opts.poses)
+        ctx["poses"] = read_trajectory(poses)
+        logger.debug("poses from %s: %d", poses, len(ctx["poses"]))
+        return
+    if cfg.source == "colmap":
+        from eval.colmap import run_colmap
+
+        cres = run_colmap(path, run_dir / "frontend", cfg.every, cfg.start_s, cfg.end_s)
+        ctx["poses"] = cres.trajectory
+        ctx["frontend"] = {"source": "colmap", "frames": cres.frames, "tracked_fraction": cres.registered_fraction,
+                           "reinitialised": cres.reconstructions - 1, "skipped": 0,
+                           "frames_per_s": cres.frames / cres.runtime_s if cres.runtime_s else None}  # fmt: skip
+        from datasets.trajio import write_tum
+
+        write_tum(run_dir / "frontend" / "trajectory.tum", cres.trajectory)
         return
     from mono_slam.slam import run_slam
 
-    res = run_slam(path, run_dir / "frontend", opts.start_s, opts.end_s, opts.every)
+    res = run_slam(path, run_dir / "frontend", cfg.start_s, cfg.end_s, cfg.every, cfg.tracker, cfg.lost_frames)
     if len(res.trajectory) < 20:
         raise ValueError(f"the front end produced {len(res.trajectory)} poses")
     ctx["poses"] = res.trajectory
-    ctx["frontend"] = {"frames": len(res.stats), "tracked_fraction": res.tracked_fraction,
+    ctx["frontend"] = {"source": "mono", "frames": len(res.stats), "tracked_fraction": res.tracked_fraction,
                        "reinitialised": len(res.reinitialised), "skipped": len(res.skipped),
-                       "frames_per_s": len(res.stats) / res.runtime_s if res.runtime_s else None}  # fmt: skip
+                       "frames_per_s": len(res.stats) / res.runtime_s if res.runtime_s else None,
+                       "ms_per_frame": res.time_breakdown()}  # fmt: skip
+    logger.debug("front end: %s", ctx["frontend"])
 
 
-def _scale(run_dir: Path, opts: RunOptions, ctx: dict[str, Any]) -> None:
-    from scale.config import ScaleConfig
+def _scale(run_dir: Path, cfg: Config, ctx: dict[str, Any]) -> None:
     from scale.estimate import estimate_scale
     from scale.io import write_outputs
 
-    cfg = ScaleConfig()
-    cfg.initial.scale_from_motion = True
-    run = estimate_scale(ctx["poses"], ctx["imu"], ctx["bTc"], list(opts.filters), cfg)
+    run = estimate_scale(ctx["poses"], ctx["imu"], ctx["bTc"], list(cfg.filters), cfg.scale)
     write_outputs(run_dir / "scale", run)
     ctx["scale_run"] = run
+    for name, h in run.histories.items():
+        logger.debug("scale %s: final %.4f, sigma %.4f, %d steps", name, h.scale[-1], h.sigma[-1], h.steps)
 
 
-def _smoother(run_dir: Path, ctx: dict[str, Any]) -> None:
+def _smoother(run_dir: Path, cfg: SmootherConfig, ctx: dict[str, Any]) -> None:
     from eval.smoother import smooth_scale
 
-    sm = smooth_scale(ctx["poses"], ctx["imu"], ctx["bTc"])
+    sm = smooth_scale(ctx["poses"], ctx["imu"], ctx["bTc"], keyframe_every=cfg.keyframe_every,
+                      sigma_position_m=cfg.sigma_position_m, sigma_rotation=cfg.sigma_rotation)  # fmt: skip
     ctx["smoother"] = sm
     atomic_write_text(run_dir / "smoother.json", json.dumps(asdict(sm), indent=2) + "\n")
 
 
-def _evaluate(run_dir: Path, ctx: dict[str, Any], result: RunResult) -> None:
+def _evaluate(run_dir: Path, cfg: EvaluationConfig, ctx: dict[str, Any], result: RunResult) -> None:
     from eval.metrics import evaluate
     from eval.scale_metrics import reference_scale
 
     seq, run = ctx["seq"], ctx["scale_run"]
     rows = []
     top_view: dict[str, np.ndarray] = {}
-    metrics: dict[str, Any] = {"frontend": ctx.get("frontend")}
+    metrics: dict[str, Any] = {"frontend": ctx.get("frontend"), "scale_error_after_s": cfg.scale_error_after_s}
     ref = None
     if seq.groundtruth is not None and seq.groundtruth.has_orientation:
         ref = seq.groundtruth.trajectory.transformed(xTy=ctx["bTc"], child="cam0")
-        lam_ref = reference_scale(ctx["poses"], ref, max_diff_s=0.02)
+        lam_ref = reference_scale(ctx["poses"], ref, max_diff_s=cfg.max_diff_s)
         metrics["reference_scale_sim3"] = lam_ref
-        metrics["frontend_ate_sim3"] = evaluate(ctx["poses"], ref, "sim3", max_diff_s=0.02).ate["rmse"]
+        metrics["frontend_ate_sim3"] = evaluate(ctx["poses"], ref, "sim3", max_diff_s=cfg.max_diff_s).ate["rmse"]
     for name, h in run.histories.items():
         row: dict[str, Any] = {"filter": name, "scale": float(h.scale[-1]), "sigma": float(h.sigma[-1]),
                                "converged_s": h.converged_s(None), "steps_per_s": h.steps_per_second}  # fmt: skip
         if ref is not None:
             t = (h.t_ns - h.t_ns[0]) * 1e-9
-            late = t >= 10.0
+            late = t >= cfg.scale_error_after_s
             row["scale_rmse_rel"] = (
                 float(np.sqrt(np.mean((h.scale[late] / lam_ref - 1.0) ** 2))) if late.any() else None
             )
             metric = run.metric(name)
             for mode in ("se3", "posyaw"):
-                e = evaluate(metric, ref, mode, max_diff_s=0.02)  # type: ignore[arg-type]
+                e = evaluate(metric, ref, mode, max_diff_s=cfg.max_diff_s)  # type: ignore[arg-type]
                 row[f"ate_{mode}"] = e.ate["rmse"]
                 if mode == "se3":  # kept for the report's top view
                     top_view.setdefault("truth", e.ref[:, :3, 3])
@@ -243,8 +268,9 @@ def _report(run_dir: Path, ctx: dict[str, Any], result: RunResult) -> None:
             lines += [f"Reference scale (Sim(3) of the up-to-scale trajectory on the ground truth): "
                       f"{m['reference_scale_sim3']:.4f} m per SLAM unit; front-end ATE after Sim(3): "
                       f"{m['frontend_ate_sim3']:.3f} m.", ""]  # fmt: skip
-        header = ["filter", "final scale", "sigma", "converged (s)", "scale RMSE (rel., after 10 s)",
-                  "ATE SE(3) (m)", "ATE pos+yaw (m)", "steps/s"]  # fmt: skip
+        after = f"scale RMSE (rel., after {m['scale_error_after_s']:g} s)"
+        header = ["filter", "final scale", "sigma", "converged (s)", after, "ATE SE(3) (m)", "ATE pos+yaw (m)",
+                  "steps/s"]  # fmt: skip
         rows = [[r["filter"], r["scale"], r["sigma"], r.get("converged_s"), r.get("scale_rmse_rel"), r.get("ate_se3"),
                  r.get("ate_posyaw"), None if r.get("steps_per_s") is None else f"{r['steps_per_s']:,.0f}"]
                 for r in m["filters"]]  # fmt: skip

@@ -26,6 +26,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.linalg import blas, solve_triangular
 
 from datasets.camera import PinholeRadtan
 from mono_slam.geometry import (
@@ -218,23 +219,51 @@ class MonoSlamState:
         return H.reshape(2 * k, -1)
 
     def update(self, residual: np.ndarray, H: np.ndarray, R: np.ndarray) -> float:
-        """EKF update with stacked measurements. Returns the NIS.
-
-        The covariance is the Joseph form expanded,
-        ``P - K H P - (K H P)^T + K S K^T``: equal to ``(I - KH) P (I - KH)^T + K R K^T``
-        for any gain (so it stays right when K is not exactly optimal, as after rounding),
-        but built from ``n x m`` products in ``O(n^2 m)`` instead of the ``O(n^3)`` of the
-        factored form. It is symmetrised after.
-        """
+        """EKF update with stacked measurements and a dense Jacobian ``H``. Returns the NIS."""
         PHt = self.P @ H.T
-        S = H @ PHt + R
-        K = np.linalg.solve(S, PHt.T).T
+        return self._correct(residual, PHt, H @ PHt + R, R)
+
+    def update_features(self, residual: np.ndarray, proj: BatchProjection, sel: np.ndarray, R: np.ndarray) -> float:
+        """:meth:`update` for feature measurements, with ``P H^T`` and ``S`` built from the
+        sparse rows of ``proj`` (13 non-zero columns per feature) instead of a dense ``H``."""
+        J, cols = proj.rows(sel)
+        k = J.shape[0]
+        PHt = np.einsum("nkc,kjc->nkj", self.P[:, cols], J).reshape(self.x.size, 2 * k)
+        S = np.einsum("kic,kcm->kim", J, PHt[cols, :]).reshape(2 * k, 2 * k) + R
+        return self._correct(residual, PHt, 0.5 * (S + S.T), R)
+
+    def _correct(self, residual: np.ndarray, PHt: np.ndarray, S: np.ndarray, R: np.ndarray) -> float:
+        """x += K r and the covariance in the Joseph form, expanded,
+        ``P - K H P - (K H P)^T + K S K^T``: equal to ``(I - KH) P (I - KH)^T + K R K^T`` for
+        any gain (so it stays right when K is not exactly optimal, as after rounding), but
+        built from ``n x m`` products in ``O(n^2 m)`` instead of the ``O(n^3)`` of the
+        factored form; ``K S K^T`` is one symmetric rank-m product (BLAS syrk) of ``K L``
+        with ``S = L L^T``. Returns the NIS."""
+        L = np.linalg.cholesky(S)
+        # K = PHt S^-1 through the Cholesky factor: KL = PHt L^-T, K = KL L^-1
+        KL = solve_triangular(L, PHt.T, lower=True).T
+        K = solve_triangular(L.T, KL.T, lower=False).T
         self.x = self.x + K @ residual
         self.x[3:7] /= np.linalg.norm(self.x[3:7])
         KHP = K @ PHt.T
-        self.P = self.P - KHP - KHP.T + (K @ S) @ K.T
-        self.P = 0.5 * (self.P + self.P.T)
-        return float(residual @ np.linalg.solve(S, residual))
+        KSK = blas.dsyrk(1.0, KL)  # upper triangle of KL KL^T
+        KSK = np.triu(KSK) + np.triu(KSK, 1).T
+        P = self.P - KHP - KHP.T + KSK
+        self.P = 0.5 * (P + P.T)
+        w = solve_triangular(L, residual, lower=True)
+        return float(w @ w)
+
+    def remove_many(self, fids: list[int]) -> None:
+        """:meth:`remove` for several features with one copy of the covariance."""
+        if not fids:
+            return
+        gone = set(fids)
+        drop = [np.arange(f.offset, f.offset + f.size) for f in self.features if f.id in gone]
+        keep = np.setdiff1d(np.arange(self.x.size), np.concatenate(drop))
+        self.x = self.x[keep]
+        self.P = self.P[np.ix_(keep, keep)]
+        self.features = [f for f in self.features if f.id not in gone]
+        self._reindex()
 
 
 @dataclass

@@ -243,15 +243,15 @@ class Tracker:
 
     def _update(self, proj: BatchProjection, rows: np.ndarray, z: np.ndarray, R2: np.ndarray) -> None:
         with self._timed("update"):
-            H = self.state.dense_rows(proj, rows)
             R = np.kron(np.eye(rows.size), R2)
-            self.state.update((z - proj.uv[rows]).ravel(), H, R)
+            self.state.update_features((z - proj.uv[rows]).ravel(), proj, rows, R)
 
     def manage(self, image: np.ndarray, visible: Visible) -> int:
         self._new = []
         in_view = set(visible.ids)
         # delete features that keep failing, or that have been out of view for long
-        for f in list(self.state.features):
+        gone = []
+        for f in self.state.features:
             info = self.info[f.id]
             info.unseen = 0 if f.id in in_view else info.unseen + 1
             failing = (
@@ -259,8 +259,10 @@ class Tracker:
                 and info.matches < (1 - self.cfg.max_failure_ratio) * info.attempts
             )
             if failing or info.unseen > self.cfg.max_unseen_frames:
-                self.state.remove(f.id)
-                del self.info[f.id]
+                gone.append(f.id)
+        self.state.remove_many(gone)
+        for fid in gone:
+            del self.info[fid]
         # convert well-estimated inverse-depth features
         for f in list(self.state.features):
             if f.kind == "inverse_depth":

@@ -9,6 +9,7 @@ chosen from the sensors' noise and documented field by field.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
@@ -118,4 +119,4 @@ class ScaleConfig:
     convergence_tolerance: float = 0.01  # converged: within 1 % from then on
     # "numba": the compiled loop of scale.fast; "reference": the plain-numpy classes of
     # scale.filters (same results, ~10x slower; the readable definition)
-    backend: str = "numba"
+    backend: Literal["numba", "reference"] = "numba"

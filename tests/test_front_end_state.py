@@ -145,3 +145,28 @@ def test_expanded_joseph_update_equals_the_factored_form_for_any_gain() -> None:
     IKH = np.eye(P0.shape[0]) - K @ H
     np.testing.assert_allclose(s.P, IKH @ P0 @ IKH.T + K @ R @ K.T, atol=1e-10)
     assert np.all(np.linalg.eigvalsh(s.P) > -1e-10)
+
+
+def test_sparse_feature_update_equals_the_dense_one_and_remove_many_equals_remove() -> None:
+    a, b = moving_state(), moving_state()
+    for s in (a, b):
+        for uv in ([300.0, 200.0], [500.0, 300.0], [100.0, 380.0]):
+            s.add_feature(np.array(uv), EUROC_CAM0)
+        s.x[s.feature(1).offset + 5] = 0.4
+        s.to_xyz(1)
+    proj = a.project_batch(EUROC_CAM0)
+    sel = np.array([0, 1, 2])
+    R = np.eye(6) * 0.8
+    r = np.array([0.3, -0.2, 0.1, 0.4, -0.5, 0.2])
+    nis_a = a.update_features(r, proj, sel, R)
+    nis_b = b.update(r, b.dense_rows(proj, sel), R)
+    np.testing.assert_allclose(a.x, b.x, atol=1e-12)
+    np.testing.assert_allclose(a.P, b.P, atol=1e-12)
+    assert nis_a == pytest.approx(nis_b, rel=1e-10)
+    b.x, b.P = a.x.copy(), a.P.copy()
+    a.remove_many([0, 2])
+    b.remove(0)
+    b.remove(2)
+    np.testing.assert_array_equal(a.x, b.x)
+    np.testing.assert_array_equal(a.P, b.P)
+    assert [(f.id, f.offset) for f in a.features] == [(f.id, f.offset) for f in b.features]

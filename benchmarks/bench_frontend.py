@@ -1,0 +1,120 @@
+"""Front-end benchmark: frames per second on one core, where the time goes, how the cost grows
+with the number of features, and (with ``--accuracy``) accuracy on rendered MH replays.
+
+Run: ``.venv/bin/python benchmarks/bench_frontend.py [--accuracy] [--data ../shared/data/euroc]``.
+
+- Speed: the built-in 60 s default sequence (752x480, generated on first use), all 1,201
+  frames, one thread for BLAS and OpenCV. Targets (issue 4): >= 20 frames/s, aim 60.
+- Cost vs features: the first 20 s with 25, 50 and 100 visible features wanted.
+- Bounded state: the state size and the rate in the first and the second half of the run.
+- Accuracy: MH_01, MH_03, MH_05 rendered along their real ground truth
+  (``mono-slam dataset synth --trajectory``; cached beside the default sequence, about
+  4 minutes to render all three the first time), ATE after Sim(3), frames tracked, scale
+  drift. Targets: >= 95 % tracked, ATE <= 1 % of the path.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"  # one core, as the target says (before numpy is imported)
+
+import argparse  # noqa: E402
+import tempfile  # noqa: E402
+from dataclasses import replace  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+
+from datasets.euroc import open_sequence  # noqa: E402
+from datasets.synthetic.default import cache_dir, ensure_default_sequence  # noqa: E402
+from eval.frontend import cam0_reference, frontend_accuracy  # noqa: E402
+from mono_slam.slam import SlamResult, run_slam  # noqa: E402
+from mono_slam.tracker import STEPS, TrackerConfig  # noqa: E402
+
+TARGET_FPS, AIM_FPS = 20.0, 60.0
+ANCHORS = {  # ATE (m) of pure monocular systems on the real EuRoC sequences, after Sim(3) (issue 4)
+    "MH_01_easy": (0.017, 0.046),
+    "MH_03_medium": (0.031, 0.172),
+    "MH_05_difficult": (0.044, 0.110),
+}
+
+
+def fps(r: SlamResult) -> float:
+    return len(r.stats) / r.runtime_s
+
+
+def breakdown(r: SlamResult) -> str:
+    t = r.time_breakdown()
+    return " ".join(f"{k} {t[k]:.1f}" for k in (*STEPS, "read")) + f" | total {sum(t.values()):.1f} ms"
+
+
+def speed(seq: Path, out: Path) -> None:
+    r = run_slam(seq, out / "speed")
+    f = fps(r)
+    print(f"speed: {len(r.stats)} frames at 752x480, {f:.1f} frames/s on one core "
+          f"(target {TARGET_FPS:.0f}: {f / TARGET_FPS:.2f}x, aim {AIM_FPS:.0f}: {f / AIM_FPS:.2f}x)")  # fmt: skip
+    vis = np.array([s.visible for s in r.stats])
+    inl = np.array([s.inliers + s.rescued for s in r.stats])
+    print(f"  features visible {vis.mean():.0f} (median {np.median(vis):.0f}), inliers {inl.mean():.0f}; "
+          f"tracked {100 * r.tracked_fraction:.1f} %")  # fmt: skip
+    print(f"  ms per frame: {breakdown(r)}")
+    half = len(r.stats) // 2
+    n = np.array([s.state_size for s in r.stats])
+    per_frame = np.array([sum(s.times.values()) for s in r.stats])
+    print(f"  state size: max {n.max()} (bound 13 + 6 x {TrackerConfig().max_features} = "
+          f"{13 + 6 * TrackerConfig().max_features}); first half mean {n[:half].mean():.0f}, "
+          f"second half {n[half:].mean():.0f}; tracker ms/frame first half {1e3 * per_frame[:half].mean():.1f}, "
+          f"second half {1e3 * per_frame[half:].mean():.1f}")  # fmt: skip
+
+
+def cost_vs_features(seq: Path, out: Path) -> None:
+    print("cost vs features (first 20 s):")
+    print(f"  {'wanted':>6} {'visible':>7} {'state':>5} {'frames/s':>8}  ms per frame")
+    for target in (25, 50, 100):
+        cfg = replace(TrackerConfig(), target_features=target, max_features=2 * target)
+        r = run_slam(seq, out / f"n{target}", end_s=20.0, cfg=cfg)
+        vis = np.mean([s.visible for s in r.stats])
+        n = np.mean([s.state_size for s in r.stats])
+        print(f"  {target:>6} {vis:>7.0f} {n:>5.0f} {fps(r):>8.1f}  {breakdown(r)}")
+
+
+def accuracy(data: Path, out: Path) -> None:
+    from datasets.synthetic.generate import SynthConfig, generate_sequence
+
+    print("accuracy on rendered replays of the real flights (Sim(3) ATE):")
+    print(f"  {'sequence':<16} {'frames':>6} {'tracked':>8} {'path (m)':>8} {'ATE (m)':>8} {'ATE %':>6} "
+          f"{'drift':>6} {'frames/s':>8}  anchors ORB-SLAM3 / DSO (m)")  # fmt: skip
+    for name, (orb, dso) in ANCHORS.items():
+        seq = cache_dir() / f"replay-{name}"
+        if not (seq / "synthetic.yaml").is_file():
+            print(f"  rendering {seq} (first use)", flush=True)
+            generate_sequence(seq, SynthConfig(trajectory=str(data / name), imu="real", workers=2), overwrite=True)
+        r = run_slam(seq, out / name)
+        a = frontend_accuracy(r.trajectory, cam0_reference(open_sequence(seq)), r.tracked_fraction)
+        drift = "-" if a.scale_drift is None else f"{100 * a.scale_drift:.0f} %"
+        ok = "ok" if a.tracked_fraction >= 0.95 and a.ate_percent <= 1.0 else "MISSED"
+        print(f"  {name:<16} {a.frames:>6} {100 * a.tracked_fraction:>7.1f}% {a.path_m:>8.1f} {a.ate_rmse_m:>8.3f} "
+              f"{a.ate_percent:>5.2f}% {drift:>6} {fps(r):>8.1f}  {orb:.3f} / {dso:.3f}  {ok}")  # fmt: skip
+    print("  drift: max / min of the 10 s windowed Sim(3) scale - 1 (windows with >= 1 m of motion)")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--accuracy", action="store_true", help="also the MH_01/03/05 replays")
+    ap.add_argument("--data", type=Path, default=Path(os.environ.get("MONO_SLAM_DATA", "../shared/data/euroc")))
+    args = ap.parse_args()
+    cv2.setNumThreads(1)
+    seq = ensure_default_sequence(log=print)
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp)
+        speed(seq, out)
+        cost_vs_features(seq, out)
+        if args.accuracy:
+            accuracy(args.data, out)
+
+
+if __name__ == "__main__":
+    main()

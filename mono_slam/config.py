@@ -1,0 +1,184 @@
+"""The typed, nested configuration of ``mono-slam run`` (and ``batch``), with a YAML override.
+
+One tree of dataclasses, each with its defaults::
+
+    frontend:    which pose source, which frames, the tracker (mono_slam.tracker.TrackerConfig)
+    scale:       the scale module (scale.config.ScaleConfig: noises, initial state, SVSF
+                 family parameters, safeguards, backend)
+    filters:     which estimators run (scale.filters.FILTERS)
+    smoother:    the GTSAM offline smoother (eval.smoother.smooth_scale)
+    evaluation:  association and scale-error settings
+
+``mono-slam config dump`` prints the defaults as YAML; ``--config FILE`` reads such a file
+(any subset of it) over the defaults. The reader is strict: an unknown key, or a value of
+the wrong type, is one error line naming the file and the dotted key, never a silently
+ignored setting. The config used is saved beside every result (``config.yaml``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+from datasets.errors import ConfigError
+from datasets.yamlio import read_yaml
+from mono_slam.tracker import TrackerConfig
+from scale.config import ScaleConfig
+from scale.filters import FILTERS
+
+
+@dataclass
+class FrontendConfig:
+    source: Literal["mono", "colmap"] = "mono"  # our MonoSLAM, or pycolmap's incremental SfM
+    start_s: float | None = None  # seconds after the first frame
+    end_s: float | None = None
+    every: int = 1  # every N-th frame
+    lost_frames: int = 5  # frames without inliers before the map is re-initialised
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+
+
+@dataclass
+class SmootherConfig:
+    enabled: bool = True
+    keyframe_every: int = 10  # poses between keyframes (2 Hz at EuRoC's 20 Hz)
+    sigma_position_m: float = 0.02
+    sigma_rotation: float = 0.01
+
+
+@dataclass
+class EvaluationConfig:
+    max_diff_s: float = 0.02  # association of estimate and ground-truth stamps
+    scale_error_after_s: float = 10.0  # scale RMSE counted from this time on (the paper's convergence window)
+
+
+@dataclass
+class Config:
+    frontend: FrontendConfig = field(default_factory=FrontendConfig)
+    scale: ScaleConfig = field(default_factory=lambda: _pipeline_scale())
+    filters: list[str] = field(default_factory=lambda: list(FILTERS))
+    smoother: SmootherConfig = field(default_factory=SmootherConfig)
+    evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+
+    def __post_init__(self) -> None:
+        unknown = [f for f in self.filters if f not in FILTERS]
+        if unknown:
+            raise ValueError(f"filters: unknown {unknown}; choose from {list(FILTERS)}")
+
+
+def _pipeline_scale() -> ScaleConfig:
+    cfg = ScaleConfig()
+    cfg.initial.scale_from_motion = True  # an arbitrary pose source: fit lambda_0 to the first motion
+    return cfg
+
+
+# ----------------------------------------------------------------------------- dict <-> dataclass
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """Plain dict of a config tree (tuples as lists), ready for YAML or JSON."""
+
+    def plain(v: Any) -> Any:
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            return {f.name: plain(getattr(v, f.name)) for f in dataclasses.fields(v)}
+        if isinstance(v, list | tuple):
+            return [plain(x) for x in v]
+        return v
+
+    out = plain(cfg)
+    assert isinstance(out, dict)
+    return out
+
+
+def from_dict(cls: type, data: dict[str, Any], source: Path | str = "<config>", prefix: str = "") -> Any:
+    """A ``cls`` with the defaults, overridden by ``data`` (nested dicts for nested configs)."""
+    obj = cls()
+    _apply(obj, data, Path(source), prefix)
+    if hasattr(obj, "__post_init__"):
+        try:
+            obj.__post_init__()
+        except ValueError as e:
+            raise ConfigError(source, str(e)) from None
+    return obj
+
+
+def _apply(obj: Any, data: Any, source: Path, prefix: str) -> None:
+    if not isinstance(data, dict):
+        raise ConfigError(source, f"'{prefix or '<top>'}' must be a mapping, got {type(data).__name__}")
+    hints = typing.get_type_hints(type(obj))
+    names = {f.name for f in dataclasses.fields(obj)}
+    for key, value in data.items():
+        dotted = f"{prefix}{key}"
+        if key not in names:
+            raise ConfigError(source, f"unknown key '{dotted}' (known here: {', '.join(sorted(names))})")
+        current = getattr(obj, key)
+        if dataclasses.is_dataclass(current):
+            _apply(current, value, source, dotted + ".")
+        else:
+            setattr(obj, key, _coerce(value, hints[key], source, dotted))
+
+
+def _coerce(value: Any, tp: Any, source: Path, key: str) -> Any:
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    bad = ConfigError(source, f"'{key}': expected {_name(tp)}, got {value!r}")
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        for a in args:
+            if a is type(None):
+                continue
+            try:
+                return _coerce(value, a, source, key)
+            except ConfigError:
+                continue
+        raise bad
+    if origin is Literal:
+        if value in args:
+            return value
+        raise ConfigError(source, f"'{key}': expected one of {list(args)}, got {value!r}")
+    if origin in (list, tuple):
+        if not isinstance(value, list | tuple):
+            raise bad
+        item = args[0] if args else Any
+        items = [_coerce(v, item, source, f"{key}[{i}]") for i, v in enumerate(value)]
+        return items if origin is list else tuple(items)
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise bad
+    if tp is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise bad
+    if tp is float:
+        if isinstance(value, int | float) and not isinstance(value, bool):
+            if not math.isfinite(value):
+                raise ConfigError(source, f"'{key}': must be finite, got {value!r}")
+            return float(value)
+        raise bad
+    if tp is str:
+        if isinstance(value, str):
+            return value
+        raise bad
+    return value
+
+
+def _name(tp: Any) -> str:
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+# ----------------------------------------------------------------------------- files
+def load_config(path: str | Path | None) -> Config:
+    """The defaults, overridden by the YAML file ``path`` (None: the defaults)."""
+    if path is None:
+        return Config()
+    data = read_yaml(Path(path))
+    return from_dict(Config, data or {}, path)  # type: ignore[no-any-return]
+
+
+def dump_yaml(cfg: Any) -> str:
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False, default_flow_style=False)
