@@ -1,5 +1,6 @@
 # `make run` and `make test` each set themselves up on a fresh machine:
-# create .venv if missing, install the project with its dev extra, then act.
+# create .venv if missing, install the project with its dev and cluster extras
+# (the tests start a local Ray instance), then act.
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
@@ -12,7 +13,7 @@ $(BIN)/python:
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
 $(STAMP): pyproject.toml | $(BIN)/python
-	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,cluster]'
 	touch $(STAMP)
 
 run: $(STAMP)

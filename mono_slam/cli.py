@@ -671,6 +671,57 @@ def run(
         raise _fail(f"{failed[0].name} failed: {failed[0].message}")
 
 
+@app.command("batch")
+@handle_errors
+def batch(
+    paths: Annotated[list[Path], typer.Argument(help="Sequence folders, or folders holding several.")],
+    out: Annotated[Path, typer.Option(help="Batch folder: tasks/<id>/, summary.md/.csv/.tex, batch.json.")],
+    mode: Annotated[str, typer.Option(help="pipeline (the whole run, needs images) or imu (real IMU, SLAM box).")] = (
+        "pipeline"
+    ),
+    seeds: Annotated[int, typer.Option(min=1, help="Seeds per sequence (RANSAC seed / SLAM-box noise).")] = 1,
+    config: Annotated[Path | None, typer.Option(help="YAML config over the defaults (see `config dump`).")] = None,
+    workers: Annotated[int | None, typer.Option(min=1, help="Parallel tasks (default: the cores).")] = None,
+    retries: Annotated[int, typer.Option(min=0, help="Retries of a failing task.")] = 1,
+    ray: Annotated[
+        str | None, typer.Option(help="Run on Ray: a cluster address, 'auto', or 'local' (start one here).")
+    ] = None,
+) -> None:
+    """Many sequences x seeds, locally (a process pool) or on a Ray cluster; results gathered in one table.
+
+    Finished tasks are not recomputed: run the same command again to resume or to retry the failures.
+
+    Example: mono-slam batch ~/euroc --out runs/batch --mode imu --seeds 5 --ray auto
+    """
+    from mono_slam.batch import run_batch
+    from mono_slam.config import load_config
+
+    if mode not in ("pipeline", "imu"):
+        raise _fail(f"--mode must be pipeline or imu, not {mode!r}", 2)
+    cfg = load_config(config)
+    with progress_bar() as bar:
+        task = bar.add_task("tasks", total=None, rate="")
+
+        def update(done: int, total: int, o: Any) -> None:
+            bar.update(task, completed=done, total=total, rate=f"{o.task.id}: {o.status}")
+
+        result = run_batch(paths, out, mode, seeds, cfg, "ray" if ray else "local", ray or "local",  # type: ignore[arg-type]
+                           workers, retries, update)  # fmt: skip
+    t = Table(title=f"batch: {len(result.outcomes) - len(result.failed)} of {len(result.outcomes)} tasks finished")
+    for col in ("sequence", "filter", "runs", "scale", "scale RMSE (rel.)", "ATE SE(3) (m)"):
+        t.add_column(col, justify="left" if col in ("sequence", "filter") else "right")
+    for r in result.table:
+        t.add_row(r["sequence"], r["filter"], str(r["runs"]), _fmt(r["scale_mean"], digits=4),
+                  _fmt(r["scale_rmse_rel_mean"], digits=4), _fmt(r["ate_se3_mean"], digits=3))  # fmt: skip
+    console.print(t)
+    for o in result.failed:
+        err_console.print(f"[red]failed:[/] {escape(o.task.id)}: {escape(o.error)} (after {o.attempts} attempts)",
+                          soft_wrap=True)
+    console.print(f"wrote {out}/summary.md, summary.csv, summary.tex, batch.json")
+    if result.failed:
+        raise typer.Exit(1)
+
+
 def main() -> None:
     app()
 

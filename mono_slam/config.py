@@ -96,8 +96,7 @@ def to_dict(cfg: Any) -> dict[str, Any]:
 
 def from_dict(cls: type, data: dict[str, Any], source: Path | str = "<config>", prefix: str = "") -> Any:
     """A ``cls`` with the defaults, overridden by ``data`` (nested dicts for nested configs)."""
-    obj = cls()
-    _apply(obj, data, Path(source), prefix)
+    obj = _apply(cls(), data, Path(source), prefix)
     if hasattr(obj, "__post_init__"):
         try:
             obj.__post_init__()
@@ -106,20 +105,27 @@ def from_dict(cls: type, data: dict[str, Any], source: Path | str = "<config>", 
     return obj
 
 
-def _apply(obj: Any, data: Any, source: Path, prefix: str) -> None:
+def _apply(obj: Any, data: Any, source: Path, prefix: str) -> Any:
+    """``obj`` with the values of ``data``: mutated in place, or replaced if it is frozen."""
     if not isinstance(data, dict):
-        raise ConfigError(source, f"'{prefix or '<top>'}' must be a mapping, got {type(data).__name__}")
+        raise ConfigError(source, f"'{prefix.rstrip('.') or '<top>'}' must be a mapping, got {type(data).__name__}")
     hints = typing.get_type_hints(type(obj))
     names = {f.name for f in dataclasses.fields(obj)}
+    changes = {}
     for key, value in data.items():
         dotted = f"{prefix}{key}"
         if key not in names:
             raise ConfigError(source, f"unknown key '{dotted}' (known here: {', '.join(sorted(names))})")
         current = getattr(obj, key)
-        if dataclasses.is_dataclass(current):
-            _apply(current, value, source, dotted + ".")
+        if dataclasses.is_dataclass(current) and not isinstance(current, type):
+            changes[key] = _apply(current, value, source, dotted + ".")
         else:
-            setattr(obj, key, _coerce(value, hints[key], source, dotted))
+            changes[key] = _coerce(value, hints[key], source, dotted)
+    if type(obj).__dataclass_params__.frozen:  # type: ignore[attr-defined]
+        return dataclasses.replace(obj, **changes)
+    for key, value in changes.items():
+        setattr(obj, key, value)
+    return obj
 
 
 def _coerce(value: Any, tp: Any, source: Path, key: str) -> Any:

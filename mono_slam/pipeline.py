@@ -146,12 +146,13 @@ def _load(path: Path, run_dir: Path, ctx: dict[str, Any]) -> None:
     seq = open_sequence(path)
     ctx["seq"] = seq
     atomic_write_text(run_dir / "dataset_info.json", json.dumps(sequence_info(seq), indent=2) + "\n")
-    if seq.imu0 is None:
-        raise DatasetError(seq.mav0, "no imu0: the scale cannot be estimated")
-    from scale.estimate import ImuData
+    if seq.imu0 is not None:
+        from scale.estimate import ImuData
 
-    ctx["imu"] = ImuData(seq.imu0.timestamps, seq.imu0.gyro, seq.imu0.accel)
+        ctx["imu"] = ImuData(seq.imu0.timestamps, seq.imu0.gyro, seq.imu0.accel)
     ctx["bTc"] = seq.cam0.sensor.bTc if seq.cam0 is not None else np.eye(4)
+    logger.debug("loaded %s: cam0 %s, imu0 %s, ground truth %s", seq.name, seq.cam0 is not None,
+                 seq.imu0 is not None, seq.groundtruth is not None)  # fmt: skip
 
 
 def _frontend(path: Path, run_dir: Path, cfg: FrontendConfig, poses: str | Path | None, ctx: dict[str, Any]) -> None:
@@ -176,6 +177,8 @@ def _frontend(path: Path, run_dir: Path, cfg: FrontendConfig, poses: str | Path 
     from mono_slam.slam import run_slam
 
     res = run_slam(path, run_dir / "frontend", cfg.start_s, cfg.end_s, cfg.every, cfg.tracker, cfg.lost_frames)
+    if res.interrupted:  # its partial output is written and marked; stop the run here
+        raise KeyboardInterrupt
     if len(res.trajectory) < 20:
         raise ValueError(f"the front end produced {len(res.trajectory)} poses")
     ctx["poses"] = res.trajectory
@@ -186,10 +189,16 @@ def _frontend(path: Path, run_dir: Path, cfg: FrontendConfig, poses: str | Path 
     logger.debug("front end: %s", ctx["frontend"])
 
 
+def _need_imu(ctx: dict[str, Any]) -> None:
+    if "imu" not in ctx:
+        raise DatasetError(ctx["seq"].mav0, "no imu0: the metric scale cannot be estimated")
+
+
 def _scale(run_dir: Path, cfg: Config, ctx: dict[str, Any]) -> None:
     from scale.estimate import estimate_scale
     from scale.io import write_outputs
 
+    _need_imu(ctx)
     run = estimate_scale(ctx["poses"], ctx["imu"], ctx["bTc"], list(cfg.filters), cfg.scale)
     write_outputs(run_dir / "scale", run)
     ctx["scale_run"] = run
@@ -200,6 +209,7 @@ def _scale(run_dir: Path, cfg: Config, ctx: dict[str, Any]) -> None:
 def _smoother(run_dir: Path, cfg: SmootherConfig, ctx: dict[str, Any]) -> None:
     from eval.smoother import smooth_scale
 
+    _need_imu(ctx)
     sm = smooth_scale(ctx["poses"], ctx["imu"], ctx["bTc"], keyframe_every=cfg.keyframe_every,
                       sigma_position_m=cfg.sigma_position_m, sigma_rotation=cfg.sigma_rotation)  # fmt: skip
     ctx["smoother"] = sm
@@ -215,7 +225,10 @@ def _evaluate(run_dir: Path, cfg: EvaluationConfig, ctx: dict[str, Any], result:
     top_view: dict[str, np.ndarray] = {}
     metrics: dict[str, Any] = {"frontend": ctx.get("frontend"), "scale_error_after_s": cfg.scale_error_after_s}
     ref = None
-    if seq.groundtruth is not None and seq.groundtruth.has_orientation:
+    if seq.groundtruth is None or not seq.groundtruth.has_orientation:
+        metrics["note"] = "no ground truth with orientation: the scale and the trajectory are not evaluated"
+        logger.info(metrics["note"])
+    else:
         ref = seq.groundtruth.trajectory.transformed(xTy=ctx["bTc"], child="cam0")
         lam_ref = reference_scale(ctx["poses"], ref, max_diff_s=cfg.max_diff_s)
         metrics["reference_scale_sim3"] = lam_ref
@@ -259,6 +272,8 @@ def _report(run_dir: Path, ctx: dict[str, Any], result: RunResult) -> None:
                  for s in result.steps]  # fmt: skip
     lines += ["## Steps", "", markdown(["step", "status", "seconds", "note"], step_rows)]
     m = ctx.get("metrics")
+    if m and m.get("note"):
+        lines += [f"Note: {m['note']}.", ""]
     if m:
         if m.get("frontend"):
             f = m["frontend"]

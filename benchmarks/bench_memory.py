@@ -1,0 +1,55 @@
+"""Memory over a long run: resident set size of the front end every 200 frames.
+
+Run: ``.venv/bin/python benchmarks/bench_memory.py [SEQUENCE]``. Default: the MH_01 replay
+(182 s, 3,638 frames) that ``bench_frontend.py --accuracy`` renders into the cache, else
+the 60 s default sequence. Target (issue 6): memory flat on a 180 s sequence; the figure
+printed is the growth from the first sample after 20 s to the last, in MB and per minute.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+from datasets.synthetic.default import cache_dir, ensure_default_sequence
+from mono_slam.slam import run_slam
+
+
+def rss_mb() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def main() -> None:
+    seq = Path(sys.argv[1]) if len(sys.argv) > 1 else cache_dir() / "replay-MH_01_easy"
+    if not (seq / "mav0").is_dir():
+        seq = ensure_default_sequence(log=print)
+    samples: list[tuple[int, float, int]] = []
+
+    def progress(done: int, total: int, st) -> None:  # type: ignore[no-untyped-def]
+        if done % 200 == 0 or done == total:
+            samples.append((done, rss_mb(), st.state_size))
+
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        r = run_slam(seq, tmp, progress=progress)
+    print(f"{seq.name}: {len(r.stats)} frames ({len(r.stats) / 20:.0f} s at 20 Hz), {len(r.stats) / r.runtime_s:.1f} "
+          "frames/s")  # fmt: skip
+    print(f"{'frame':>6} {'RSS (MB)':>9} {'state':>6}")
+    for n, mb, size in samples:
+        print(f"{n:>6} {mb:>9.1f} {size:>6}")
+    base = next((s for s in samples if s[0] >= 400), samples[0])
+    minutes = (samples[-1][0] - base[0]) / 20 / 60
+    growth = samples[-1][1] - base[1]
+    rate = growth / max(minutes, 1e-9)
+    print(f"growth after the first 20 s: {growth:+.1f} MB over {minutes:.1f} min ({rate:+.1f} MB/min)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,296 @@
+"""``mono-slam batch``: many sequences x seeds, on a local process pool or a Ray cluster.
+
+A *task* is one (mode, sequence, seed) with one configuration:
+
+- ``pipeline``: the whole of ``mono-slam run`` (front end with RANSAC seed ``seed``, the
+  filters of ``config.filters``, smoother, evaluation) on a sequence with images;
+- ``imu``: the paper's real-IMU study (Table 2): the sequence's real imu0 and ground truth
+  with the simulated SLAM box (noise seed ``seed``); needs no images.
+
+The filters run inside a task (they share its up-to-scale trajectory); the gathered table
+has one row per sequence x filter, averaged over the seeds.
+
+Tasks are idempotent: a task's result lands in ``OUT/tasks/<id>/result.json`` (written
+atomically, last), ``<id>`` names the mode, sequence, seed and a hash of the config, and a
+task whose result exists is not run again, so a batch that was interrupted or had failures
+is resumed by running the same command. A task that raises is retried ``retries`` times;
+if it still fails, its one-line error goes to ``OUT/tasks/<id>/error.txt`` and the summary,
+and the other tasks go on. ``OUT/summary.{md,csv,tex}`` and ``OUT/batch.json`` gather
+everything at the end.
+
+Executors: ``local`` (a process pool over the cores, spawn start method) or ``ray``
+(``pip install mono-slam[cluster]``; an existing cluster's address, ``auto``, or ``local``
+to start a private one).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import traceback
+from collections.abc import Callable, Iterable
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from datasets.atomic import atomic_write_text
+from datasets.errors import MissingPathError
+from mono_slam.config import Config, dump_yaml, from_dict, to_dict
+
+logger = logging.getLogger("mono_slam.batch")
+Mode = Literal["pipeline", "imu"]
+
+
+@dataclass(frozen=True)
+class Task:
+    mode: str
+    sequence: str  # folder path
+    seed: int
+    config_hash: str
+
+    @property
+    def id(self) -> str:
+        return f"{self.mode}-{Path(self.sequence).name}-seed{self.seed}-{self.config_hash}"
+
+
+@dataclass
+class TaskOutcome:
+    task: Task
+    status: str  # "done", "cached", "failed"
+    attempts: int = 0
+    error: str = ""
+    result: dict[str, Any] = field(default_factory=dict)
+
+
+def find_sequences(paths: Iterable[str | Path]) -> list[Path]:
+    """Sequence folders: each path is one (it or its mav0 exists) or holds several."""
+    out: list[Path] = []
+    for p in map(Path, paths):
+        if not p.is_dir():
+            raise MissingPathError(p, "not a folder")
+        if (p / "mav0").is_dir() or p.name == "mav0":
+            out.append(p)
+            continue
+        inner = sorted(q for q in p.iterdir() if (q / "mav0").is_dir())
+        if not inner:
+            raise MissingPathError(p, "no EuRoC sequence here (no mav0/ in it or in its sub-folders)")
+        out.extend(inner)
+    return out
+
+
+def config_hash(cfg: Config) -> str:
+    return hashlib.sha256(dump_yaml(cfg).encode()).hexdigest()[:10]
+
+
+def make_tasks(sequences: list[Path], mode: Mode, seeds: int, cfg: Config) -> list[Task]:
+    h = config_hash(cfg)
+    return [Task(mode, str(s.resolve()), k, h) for s in sequences for k in range(seeds)]
+
+
+# ----------------------------------------------------------------------------- one task
+def run_task(task: Task, out: str, config: dict[str, Any]) -> dict[str, Any]:
+    """Run one task into ``out/tasks/<id>`` and return its result (also written there)."""
+    cfg = from_dict(Config, config, "<batch config>")
+    folder = Path(out) / "tasks" / task.id
+    folder.mkdir(parents=True, exist_ok=True)
+    if task.mode == "pipeline":
+        result = _pipeline_task(task, folder, cfg)
+    elif task.mode == "imu":
+        result = _imu_task(task, cfg)
+    else:
+        raise ValueError(f"unknown batch mode {task.mode!r}")
+    result = {"task": asdict(task), "id": task.id, **result}
+    atomic_write_text(folder / "result.json", json.dumps(result, indent=2, default=float) + "\n")
+    return result
+
+
+def _pipeline_task(task: Task, folder: Path, cfg: Config) -> dict[str, Any]:
+    from mono_slam.pipeline import run_pipeline
+
+    cfg.frontend.tracker.seed = task.seed
+    res = run_pipeline(Path(task.sequence), folder / "runs", cfg, log=lambda m: None)
+    failed = [s for s in res.steps if s.status == "failed"]
+    if failed:
+        raise RuntimeError(f"{failed[0].name} failed: {failed[0].message}")
+    rows = {r["filter"]: {k: r.get(k) for k in ("scale", "sigma", "scale_rmse_rel", "ate_se3", "ate_posyaw")}
+            for r in res.summary}  # fmt: skip
+    return {"filters": rows, "run_dir": str(res.run_dir)}
+
+
+def _imu_task(task: Task, cfg: Config) -> dict[str, Any]:
+    from scale.experiments import real_sequence
+
+    r = real_sequence(task.sequence, seed=task.seed, cfg=cfg.scale, skip_s=cfg.evaluation.scale_error_after_s)
+    rows = {name: {"scale": r.final_scale[name] / r.true_scale, "scale_rmse_rel": r.scale_rmse[name],
+                   "ate_se3": r.ate_se3[name], "converged_s": r.converged_s[name]}
+            for name in r.scale_rmse if name in cfg.filters}  # fmt: skip
+    return {"filters": rows, "length_m": r.length_m, "duration_s": r.duration_s}
+
+
+def attempt(task: Task, out: str, config: dict[str, Any], retries: int) -> TaskOutcome:
+    """``run_task`` with retries; never raises (the error is the outcome)."""
+    err = ""
+    for k in range(1, retries + 2):
+        try:
+            return TaskOutcome(task, "done", k, result=run_task(task, out, config))
+        except Exception as e:  # a task's failure must not take the batch down
+            err = f"{type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}"
+            logger.debug("task %s attempt %d failed\n%s", task.id, k, traceback.format_exc())
+    folder = Path(out) / "tasks" / task.id
+    folder.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(folder / "error.txt", err + "\n")
+    return TaskOutcome(task, "failed", retries + 1, err)
+
+
+# ----------------------------------------------------------------------------- executors
+def cached(task: Task, out: Path) -> TaskOutcome | None:
+    f = out / "tasks" / task.id / "result.json"
+    if not f.is_file():
+        return None
+    try:
+        return TaskOutcome(task, "cached", 0, result=json.loads(f.read_text()))
+    except json.JSONDecodeError:
+        return None  # cannot happen with atomic writes; recompute rather than trust it
+
+
+def run_local(todo: list[Task], out: Path, config: dict[str, Any], retries: int, workers: int,
+              done: Callable[[TaskOutcome], None]) -> list[TaskOutcome]:  # fmt: skip
+    outcomes = []
+    if workers <= 1:
+        for t in todo:
+            outcomes.append(attempt(t, str(out), config, retries))
+            done(outcomes[-1])
+        return outcomes
+    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+        futures = [pool.submit(attempt, t, str(out), config, retries) for t in todo]
+        for fut in as_completed(futures):
+            outcomes.append(fut.result())
+            done(outcomes[-1])
+    return outcomes
+
+
+def run_ray(todo: list[Task], out: Path, config: dict[str, Any], retries: int, address: str, workers: int,
+            done: Callable[[TaskOutcome], None]) -> list[TaskOutcome]:  # fmt: skip
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError("--ray needs Ray: pip install 'mono-slam[cluster]'") from None
+    started = not ray.is_initialized()
+    if started:
+        if address == "local":
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+        else:
+            ray.init(address=address, log_to_driver=False)
+    try:
+        # retries happen inside `attempt` (application errors); Ray's own max_retries
+        # re-runs a task whose worker process died (a crash, a lost node)
+        remote = ray.remote(max_retries=retries)(attempt)
+        pending = {remote.remote(t, str(out), config, retries): t for t in todo}
+        outcomes = []
+        while pending:
+            ready, _ = ray.wait(list(pending), num_returns=1)
+            ref = ready[0]
+            task = pending.pop(ref)
+            try:
+                outcome = ray.get(ref)
+            except Exception as e:  # the worker died more often than max_retries allows
+                outcome = TaskOutcome(task, "failed", retries + 1, f"{type(e).__name__}: worker lost")
+            outcomes.append(outcome)
+            done(outcome)
+        return outcomes
+    finally:
+        if started:
+            ray.shutdown()
+
+
+# ----------------------------------------------------------------------------- the batch
+@dataclass
+class BatchResult:
+    out: Path
+    outcomes: list[TaskOutcome]
+    table: list[dict[str, Any]]
+
+    @property
+    def failed(self) -> list[TaskOutcome]:
+        return [o for o in self.outcomes if o.status == "failed"]
+
+
+def run_batch(
+    paths: Iterable[str | Path], out: str | Path, mode: Mode = "pipeline", seeds: int = 1, cfg: Config | None = None,
+    executor: Literal["local", "ray"] = "local", ray_address: str = "local", workers: int | None = None,
+    retries: int = 1, progress: Callable[[int, int, TaskOutcome], None] | None = None,
+) -> BatchResult:  # fmt: skip
+    cfg = cfg or Config()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    tasks = make_tasks(find_sequences(paths), mode, seeds, cfg)
+    workers = workers or min(len(tasks), os.cpu_count() or 1)
+    config = to_dict(cfg)
+    atomic_write_text(out / "config.yaml", dump_yaml(cfg))
+    outcomes: list[TaskOutcome] = []
+
+    def done(o: TaskOutcome) -> None:
+        outcomes.append(o)
+        if progress:
+            progress(len(outcomes), len(tasks), o)
+
+    todo = []
+    for t in tasks:
+        c = cached(t, out)
+        if c is not None:
+            done(c)
+        else:
+            todo.append(t)
+    if todo:
+        if executor == "ray":
+            run_ray(todo, out, config, retries, ray_address, workers, done)
+        else:
+            run_local(todo, out, config, retries, workers, done)
+    order = {t.id: k for k, t in enumerate(tasks)}
+    outcomes.sort(key=lambda o: order[o.task.id])
+    table = gather(outcomes)
+    _write_summary(out, outcomes, table)
+    return BatchResult(out, outcomes, table)
+
+
+def gather(outcomes: list[TaskOutcome]) -> list[dict[str, Any]]:
+    """One row per sequence x filter: mean and std over the seeds that finished."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for o in outcomes:
+        if o.status == "failed":
+            continue
+        for name, row in o.result.get("filters", {}).items():
+            groups.setdefault((Path(o.task.sequence).name, name), []).append(row)
+    table = []
+    for (seq, name), rows in groups.items():
+        entry: dict[str, Any] = {"sequence": seq, "filter": name, "runs": len(rows)}
+        for key in ("scale", "scale_rmse_rel", "ate_se3"):
+            vals = np.array([r[key] for r in rows if r.get(key) is not None], float)
+            entry[f"{key}_mean"] = float(vals.mean()) if vals.size else None
+            entry[f"{key}_std"] = float(vals.std()) if vals.size > 1 else None
+        table.append(entry)
+    return table
+
+
+def _write_summary(out: Path, outcomes: list[TaskOutcome], table: list[dict[str, Any]]) -> None:
+    from eval.tables import write_table
+
+    header = ["sequence", "filter", "runs", "scale (mean)", "scale RMSE rel. (mean)", "scale RMSE rel. (std)",
+              "ATE SE(3) m (mean)"]  # fmt: skip
+    rows = [[r["sequence"], r["filter"], r["runs"], r["scale_mean"], r["scale_rmse_rel_mean"], r["scale_rmse_rel_std"],
+             r["ate_se3_mean"]] for r in table]  # fmt: skip
+    failed = [o for o in outcomes if o.status == "failed"]
+    caption = f"{len(outcomes) - len(failed)} of {len(outcomes)} tasks finished"
+    if failed:
+        caption += "; failed: " + "; ".join(f"{o.task.id} ({o.error})" for o in failed)
+    write_table(out, "summary", header, rows, caption)
+    atomic_write_text(out / "batch.json", json.dumps({
+        "tasks": [{"id": o.task.id, "status": o.status, "attempts": o.attempts, "error": o.error} for o in outcomes],
+        "table": table,
+    }, indent=2, default=float) + "\n")  # fmt: skip

@@ -1,0 +1,74 @@
+"""The typed nested config: defaults, YAML override, strict errors, CLI."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from datasets.errors import ConfigError
+from mono_slam.cli import app
+from mono_slam.config import Config, dump_yaml, from_dict, load_config, to_dict
+
+
+def test_dump_then_load_gives_the_defaults(tmp_path: Path) -> None:
+    f = tmp_path / "c.yaml"
+    f.write_text(dump_yaml(Config()))
+    assert to_dict(load_config(f)) == to_dict(Config())
+
+
+def test_a_partial_file_overrides_only_what_it_names(tmp_path: Path) -> None:
+    f = tmp_path / "c.yaml"
+    f.write_text("%YAML:1.0\n---\nfrontend:\n  tracker:\n    target_features: 60\nscale:\n  svsf:\n    gamma: 0.3\n"
+                 "filters: [ekf, asvsf]\nsmoother: {enabled: false}\n")  # fmt: skip
+    cfg = load_config(f)
+    assert cfg.frontend.tracker.target_features == 60 and cfg.scale.svsf.gamma == 0.3
+    assert cfg.filters == ["ekf", "asvsf"] and cfg.smoother.enabled is False
+    assert cfg.frontend.tracker.patch == Config().frontend.tracker.patch  # untouched
+    assert cfg.scale.initial.scale_from_motion is True  # the pipeline's default
+
+
+@pytest.mark.parametrize(
+    ("text", "words"),
+    [
+        ("frontend:\n  trackr: {}\n", "unknown key 'frontend.trackr'"),
+        ("frontend:\n  tracker:\n    target_features: many\n", "'frontend.tracker.target_features': expected int"),
+        ("frontend:\n  tracker:\n    sigma_pixel: .nan\n", "must be finite"),
+        ("smoother:\n  enabled: 1\n", "'smoother.enabled': expected bool"),
+        ("frontend:\n  source: orb\n", "expected one of ['mono', 'colmap']"),
+        ("filters: [ekf, kalman]\n", "unknown ['kalman']"),
+        ("scale: 3\n", "'scale' must be a mapping"),
+        ("scale:\n  backend: fortran\n", "'scale.backend'"),
+    ],
+)
+def test_bad_values_name_the_file_and_the_key(tmp_path: Path, text: str, words: str) -> None:
+    f = tmp_path / "bad.yaml"
+    f.write_text(text)
+    with pytest.raises(ConfigError) as e:
+        load_config(f)
+    assert str(e.value).startswith(str(f)) and words in str(e.value)
+
+
+def test_floats_accept_integers_and_none_where_optional() -> None:
+    cfg = from_dict(Config, {"frontend": {"start_s": 5, "end_s": None}, "scale": {"process": {"scale": 1}}})
+    assert cfg.frontend.start_s == 5.0 and isinstance(cfg.frontend.start_s, float) and cfg.frontend.end_s is None
+    assert cfg.scale.process.scale == 1.0
+
+
+def test_config_dump_cli_and_a_bad_config_is_one_line(tmp_path: Path) -> None:
+    r = CliRunner().invoke(app, ["config", "dump"])
+    assert r.exit_code == 0
+    assert yaml.safe_load(r.stdout)["frontend"]["tracker"]["target_features"] == 40
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("evaluation:\n  max_diff: 0.1\n")
+    r = CliRunner().invoke(app, ["run", "--config", str(bad), "--out", str(tmp_path / "runs")])
+    assert r.exit_code == 1
+    assert "unknown key 'evaluation.max_diff'" in r.stderr and "Traceback" not in r.output
+    assert not (tmp_path / "runs").exists()  # failed before anything was written
+
+
+def test_verbose_flag_is_accepted() -> None:
+    r = CliRunner().invoke(app, ["-v", "config", "dump"])
+    assert r.exit_code == 0
