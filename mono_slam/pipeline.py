@@ -186,6 +186,11 @@ def _frontend(path: Path, run_dir: Path, cfg: FrontendConfig, poses: str | Path 
                        "reinitialised": len(res.reinitialised), "skipped": len(res.skipped),
                        "frames_per_s": len(res.stats) / res.runtime_s if res.runtime_s else None,
                        "ms_per_frame": res.time_breakdown()}  # fmt: skip
+    for line in res.skipped[:10]:
+        logger.warning("skipped: %s", line)
+    if len(res.skipped) > 10:
+        logger.warning("skipped %d more frames", len(res.skipped) - 10)
+    ctx["frontend"]["skipped_frames"] = res.skipped[:50]
     logger.debug("front end: %s", ctx["frontend"])
 
 
@@ -279,6 +284,8 @@ def _report(run_dir: Path, ctx: dict[str, Any], result: RunResult) -> None:
             f = m["frontend"]
             lines += [f"Front end: {f['frames']} frames, {100 * f['tracked_fraction']:.0f} % tracked, "
                       f"{f['reinitialised']} re-initialisations, {f['frames_per_s']:.1f} frames/s."]  # fmt: skip
+            if f.get("skipped"):
+                lines += ["", f"Skipped {f['skipped']} frames:", ""] + [f"- {x}" for x in f.get("skipped_frames", [])]
         if "reference_scale_sim3" in m:
             lines += [f"Reference scale (Sim(3) of the up-to-scale trajectory on the ground truth): "
                       f"{m['reference_scale_sim3']:.4f} m per SLAM unit; front-end ATE after Sim(3): "

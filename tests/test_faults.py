@@ -89,9 +89,11 @@ def test_missing_cam0_with_poses_from_elsewhere(seq: Path, tmp_path: Path) -> No
 @pytest.mark.slow
 def test_missing_ground_truth_is_not_an_error(seq: Path, tmp_path: Path) -> None:
     shutil.rmtree(seq / "mav0" / "state_groundtruth_estimate0")
-    code, err, latest = run(seq, tmp_path / "runs")
-    assert steps(latest)["frontend"] == "ok"
-    assert "no ground truth" in (latest / "report.md").read_text() or steps(latest)["scale"] == "failed"
+    _code, _err, latest = run(seq, tmp_path / "runs")
+    s = steps(latest)
+    assert s["frontend"] == "ok" and s["report"] == "ok"
+    if s["scale"] == "ok":  # 1 s of motion: the scale step may refuse it; if it ran, the report says why no metrics
+        assert s["evaluate"] == "ok" and "no ground truth" in (latest / "report.md").read_text()
     assert_no_partial_files(tmp_path / "runs")
 
 
@@ -105,13 +107,13 @@ def _edit_imu(seq: Path, fn) -> Path:  # type: ignore[no-untyped-def]
 @pytest.mark.parametrize(
     ("fault", "needle"),
     [
-        (lambda ls: ls[:40] + [ls[40][:25] + "\n"] + ls[41:], ":41: expected 7 columns"),
-        (lambda ls: ls[:40] + [ls[40].replace(",", ",abc", 1)] + ls[41:], ":41:"),
-        (lambda ls: ls[:40] + [ls[40].rsplit(",", 1)[0] + ",nan\n"] + ls[41:], ":41:"),
-        (lambda ls: ls[:40] + [ls[40].rsplit(",", 1)[0] + ",inf\n"] + ls[41:], ":41:"),
-        (lambda ls: ls[:40] + [ls[39]] + ls[41:], ":41:"),  # duplicate timestamp
-        (lambda ls: ls[:39] + [ls[40], ls[39]] + ls[41:], ":41:"),  # backwards
-        (lambda ls: ls[:-1] + [ls[-1][: len(ls[-1]) // 2]], "truncated"),
+        (lambda ls: [*ls[:40], ls[40][:25] + "\n", *ls[41:]], ":41: expected 7 columns"),
+        (lambda ls: [*ls[:40], ls[40].replace(",", ",abc", 1), *ls[41:]], ":41:"),
+        (lambda ls: [*ls[:40], ls[40].rsplit(",", 1)[0] + ",nan\n", *ls[41:]], ":41:"),
+        (lambda ls: [*ls[:40], ls[40].rsplit(",", 1)[0] + ",inf\n", *ls[41:]], ":41:"),
+        (lambda ls: [*ls[:40], ls[39], *ls[41:]], ":41:"),  # duplicate timestamp
+        (lambda ls: [*ls[:39], ls[40], ls[39], *ls[41:]], ":41:"),  # backwards
+        (lambda ls: [*ls[:-1], ls[-1][:len(ls[-1]) // 2]], "truncated"),
     ],
     ids=["short-row", "garbled", "nan", "inf", "duplicate", "backwards", "truncated-last-row"],
 )
@@ -147,11 +149,11 @@ def test_corrupt_and_wrong_size_images_are_skipped_and_counted(seq: Path, tmp_pa
     images = sorted((seq / "mav0" / "cam0" / "data").iterdir())
     images[10].write_bytes(images[10].read_bytes()[:100])  # truncated PNG
     cv2.imwrite(str(images[20]), np.zeros((240, 376), np.uint8))  # wrong size
-    code, err, latest = run(seq, tmp_path / "runs")
+    _code, err, latest = run(seq, tmp_path / "runs")
     assert steps(latest)["frontend"] == "ok"
-    info = json.loads((latest / "metrics.json").read_text())["frontend"] if (latest / "metrics.json").is_file() else {}
-    if info:
-        assert info["skipped"] == 2
+    rows = (latest / "frontend" / "frames.csv").read_text().splitlines()[1:]
+    assert len(rows) == 41 - 2  # every 2nd of 81 frames; frames 10 and 20 are among them
+    assert "does not decode" in err and "752x480" in err
 
 
 @pytest.mark.parametrize(
