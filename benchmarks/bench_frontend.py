@@ -85,7 +85,7 @@ def accuracy(data: Path, out: Path) -> None:
     from datasets.synthetic.generate import SynthConfig, generate_sequence
 
     print("accuracy on rendered replays of the real flights (Sim(3) ATE):")
-    print(f"  {'sequence':<16} {'frames':>6} {'tracked':>8} {'path (m)':>8} {'ATE (m)':>8} {'ATE %':>6} "
+    print(f"  {'sequence':<16} {'poses':>6} {'tracked':>8} {'path (m)':>8} {'ATE (m)':>8} {'ATE %':>6} "
           f"{'drift':>6} {'frames/s':>8}  anchors ORB-SLAM3 / DSO (m)")  # fmt: skip
     for name, (orb, dso) in ANCHORS.items():
         seq = cache_dir() / f"replay-{name}"

@@ -23,11 +23,24 @@ def scale_vs_time(
     curves: Mapping[str, tuple[np.ndarray, np.ndarray]],
     labels: Mapping[str, str],
     truth: tuple[np.ndarray, np.ndarray] | None = None,
+    truth_label: str = "true scale",
+    zoom_after_s: float | None = None,
 ) -> None:
+    """Scale histories (and the reference); ``zoom_after_s`` fits the y axis to what the
+    curves do after that time, so an initial transient does not flatten the rest."""
     for name, (t, lam) in curves.items():
         ax.plot(t, lam, color=COLORS.get(name), lw=1.2, label=labels.get(name, name))
+    if zoom_after_s is not None:
+        late = [lam[t >= zoom_after_s] for t, lam in curves.values()]
+        if truth is not None:
+            late.append(np.asarray(truth[1]))
+        vals = np.concatenate([v for v in late if v.size]) if any(v.size for v in late) else np.zeros(0)
+        if vals.size:
+            lo, hi = float(vals.min()), float(vals.max())
+            pad = 0.15 * max(hi - lo, 0.02 * abs(hi))
+            ax.set_ylim(lo - pad, hi + pad)
     if truth is not None:
-        ax.plot(truth[0], truth[1], color="black", lw=1.0, ls="--", label="true scale")
+        ax.plot(truth[0], truth[1], color="black", lw=1.0, ls="--", label=truth_label)
     ax.set_xlabel("time (s)")
     ax.set_ylabel("scale $\\lambda$")
     ax.grid(alpha=0.3)

@@ -25,6 +25,7 @@ to start a private one).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import logging
@@ -96,6 +97,9 @@ def make_tasks(sequences: list[Path], mode: Mode, seeds: int, cfg: Config) -> li
 # ----------------------------------------------------------------------------- one task
 def run_task(task: Task, out: str, config: dict[str, Any]) -> dict[str, Any]:
     """Run one task into ``out/tasks/<id>`` and return its result (also written there)."""
+    import cv2
+
+    cv2.setNumThreads(int(os.environ.get("OMP_NUM_THREADS", "0") or 0))  # 0: OpenCV's default
     cfg = from_dict(Config, config, "<batch config>")
     folder = Path(out) / "tasks" / task.id
     folder.mkdir(parents=True, exist_ok=True)
@@ -167,12 +171,44 @@ def run_local(todo: list[Task], out: Path, config: dict[str, Any], retries: int,
             outcomes.append(attempt(t, str(out), config, retries))
             done(outcomes[-1])
         return outcomes
-    with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
-        futures = [pool.submit(attempt, t, str(out), config, retries) for t in todo]
-        for fut in as_completed(futures):
-            outcomes.append(fut.result())
-            done(outcomes[-1])
+    saved = {k: os.environ.get(k) for k in THREAD_VARS}
+    os.environ.update(thread_env(workers))  # spawned workers inherit it before numpy starts
+    try:
+        with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=die_with_parent) as pool:
+            futures = [pool.submit(attempt, t, str(out), config, retries) for t in todo]
+            for fut in as_completed(futures):
+                outcomes.append(fut.result())
+                done(outcomes[-1])
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
     return outcomes
+
+
+def die_with_parent() -> None:
+    """Linux: a pool worker gets SIGTERM when the batch process dies, instead of running its
+    task on as an orphan (a killed batch is resumed by running it again: tasks are idempotent)."""
+    import ctypes
+    import signal
+    import sys
+
+    if sys.platform.startswith("linux"):
+        with contextlib.suppress(OSError):
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+
+
+THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS")
+
+
+def thread_env(workers: int) -> dict[str, str]:
+    """Thread counts for each of ``workers`` processes so that together they fill the cores
+    and no more: BLAS's and OpenCV's own thread pools in every worker would otherwise
+    oversubscribe the machine (measured: a front end 6x slower with 2 workers on 2 cores)."""
+    n = str(max(1, (os.cpu_count() or 1) // max(1, workers)))
+    return dict.fromkeys(THREAD_VARS, n)
 
 
 def run_ray(todo: list[Task], out: Path, config: dict[str, Any], retries: int, address: str, workers: int,
@@ -183,10 +219,12 @@ def run_ray(todo: list[Task], out: Path, config: dict[str, Any], retries: int, a
         raise RuntimeError("--ray needs Ray: pip install 'mono-slam[cluster]'") from None
     started = not ray.is_initialized()
     if started:
+        # each task is a single-threaded process: one CPU per task, BLAS kept to one thread
+        env = {"env_vars": thread_env(os.cpu_count() or 1)}
         if address == "local":
-            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False, runtime_env=env)
         else:
-            ray.init(address=address, log_to_driver=False)
+            ray.init(address=address, log_to_driver=False, runtime_env=env)
     try:
         # retries happen inside `attempt` (application errors); Ray's own max_retries
         # re-runs a task whose worker process died (a crash, a lost node)

@@ -56,6 +56,7 @@ class SmootherConfig:
 class EvaluationConfig:
     max_diff_s: float = 0.02  # association of estimate and ground-truth stamps
     scale_error_after_s: float = 10.0  # scale RMSE counted from this time on (the paper's convergence window)
+    window_s: float = 10.0  # windows of the local (windowed Sim(3)) reference scale
 
 
 @dataclass

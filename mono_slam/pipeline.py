@@ -223,7 +223,7 @@ def _smoother(run_dir: Path, cfg: SmootherConfig, ctx: dict[str, Any]) -> None:
 
 def _evaluate(run_dir: Path, cfg: EvaluationConfig, ctx: dict[str, Any], result: RunResult) -> None:
     from eval.metrics import evaluate
-    from eval.scale_metrics import reference_scale
+    from eval.scale_metrics import reference_scale, windowed_scale
 
     seq, run = ctx["seq"], ctx["scale_run"]
     rows = []
@@ -238,6 +238,13 @@ def _evaluate(run_dir: Path, cfg: EvaluationConfig, ctx: dict[str, Any], result:
         lam_ref = reference_scale(ctx["poses"], ref, max_diff_s=cfg.max_diff_s)
         metrics["reference_scale_sim3"] = lam_ref
         metrics["frontend_ate_sim3"] = evaluate(ctx["poses"], ref, "sim3", max_diff_s=cfg.max_diff_s).ate["rmse"]
+        # the local reference: a drifting front end has a scale of the moment, which is what
+        # a filter with a scale state can follow; Sim(3) over sliding windows measures it
+        tc, sc = windowed_scale(ctx["poses"], ref, cfg.window_s, 1.0, cfg.max_diff_s, min_path_m=1.0)
+        t0_poses = ctx["poses"].timestamps_ns[0]
+        if sc.size >= 2:
+            metrics["windowed_scale"] = {"t_s": tc.tolist(), "scale": sc.tolist(), "window_s": cfg.window_s}
+            metrics["frontend_scale_drift"] = float(sc.max() / sc.min() - 1.0)
     for name, h in run.histories.items():
         row: dict[str, Any] = {"filter": name, "scale": float(h.scale[-1]), "sigma": float(h.sigma[-1]),
                                "converged_s": h.converged_s(None), "steps_per_s": h.steps_per_second}  # fmt: skip
@@ -247,6 +254,13 @@ def _evaluate(run_dir: Path, cfg: EvaluationConfig, ctx: dict[str, Any], result:
             row["scale_rmse_rel"] = (
                 float(np.sqrt(np.mean((h.scale[late] / lam_ref - 1.0) ** 2))) if late.any() else None
             )
+            if "windowed_scale" in metrics:
+                th = (h.t_ns - t0_poses) * 1e-9
+                inside = late & (th >= tc[0]) & (th <= tc[-1])
+                local = np.interp(th[inside], tc, sc)
+                row["scale_rmse_local"] = (
+                    float(np.sqrt(np.mean((h.scale[inside] / local - 1.0) ** 2))) if inside.any() else None
+                )
             metric = run.metric(name)
             for mode in ("se3", "posyaw"):
                 e = evaluate(metric, ref, mode, max_diff_s=cfg.max_diff_s)  # type: ignore[arg-type]
@@ -273,7 +287,7 @@ def _report(run_dir: Path, ctx: dict[str, Any], result: RunResult) -> None:
     from scale.filters import LABELS
 
     lines = [f"# mono-slam run: {ctx['seq'].name if 'seq' in ctx else '?'}", ""]
-    step_rows = [[s.name, "this file" if s.name == "report" else s.status, round(s.seconds, 1), s.message]
+    step_rows = [[s.name, "this file" if s.name == "report" else s.status, f"{s.seconds:.1f}", s.message]
                  for s in result.steps]  # fmt: skip
     lines += ["## Steps", "", markdown(["step", "status", "seconds", "note"], step_rows)]
     m = ctx.get("metrics")
@@ -290,11 +304,17 @@ def _report(run_dir: Path, ctx: dict[str, Any], result: RunResult) -> None:
             lines += [f"Reference scale (Sim(3) of the up-to-scale trajectory on the ground truth): "
                       f"{m['reference_scale_sim3']:.4f} m per SLAM unit; front-end ATE after Sim(3): "
                       f"{m['frontend_ate_sim3']:.3f} m.", ""]  # fmt: skip
-        after = f"scale RMSE (rel., after {m['scale_error_after_s']:g} s)"
-        header = ["filter", "final scale", "sigma", "converged (s)", after, "ATE SE(3) (m)", "ATE pos+yaw (m)",
-                  "steps/s"]  # fmt: skip
-        rows = [[r["filter"], r["scale"], r["sigma"], r.get("converged_s"), r.get("scale_rmse_rel"), r.get("ate_se3"),
-                 r.get("ate_posyaw"), None if r.get("steps_per_s") is None else f"{r['steps_per_s']:,.0f}"]
+        if "frontend_scale_drift" in m:
+            w = m["windowed_scale"]
+            lines += [f"Front-end scale drift: the {w['window_s']:g} s windowed Sim(3) scale spans "
+                      f"{min(w['scale']):.4f}-{max(w['scale']):.4f} ({100 * m['frontend_scale_drift']:.0f} %); "
+                      "'local' errors below are against it.", ""]  # fmt: skip
+        after = f"scale RMSE rel. (after {m['scale_error_after_s']:g} s)"
+        header = ["filter", "final scale", "sigma", "converged (s)", after, "local scale RMSE rel.", "ATE SE(3) (m)",
+                  "ATE pos+yaw (m)", "steps/s"]  # fmt: skip
+        rows = [[r["filter"], r["scale"], r["sigma"], r.get("converged_s"), r.get("scale_rmse_rel"),
+                 r.get("scale_rmse_local"), r.get("ate_se3"), r.get("ate_posyaw"),
+                 None if r.get("steps_per_s") is None else f"{r['steps_per_s']:,.0f}"]
                 for r in m["filters"]]  # fmt: skip
         lines += ["## Scale", "", markdown(header, rows, "Per filter: final scale and sigma; scale RMSE against the "
                                            "reference scale; ATE of the metric trajectory lambda(t) x(t) after SE(3) "
@@ -303,10 +323,16 @@ def _report(run_dir: Path, ctx: dict[str, Any], result: RunResult) -> None:
         fig, ax = plots.figure()
         t0 = min(h.t_ns[0] for h in run.histories.values())
         curves = {n: ((h.t_ns - t0) * 1e-9, h.scale) for n, h in run.histories.items()}
-        truth = None
-        if "reference_scale_sim3" in m:
+        truth, label = None, "true scale"
+        if "windowed_scale" in m:  # on the filters' time axis
+            w = m["windowed_scale"]
+            shift = (ctx["poses"].timestamps_ns[0] - t0) * 1e-9
+            truth = (np.array(w["t_s"]) + shift, np.array(w["scale"]))
+            label = f"Sim(3) scale, {w['window_s']:g} s windows"
+        elif "reference_scale_sim3" in m:
             truth = (np.array([0.0, max(c[0][-1] for c in curves.values())]), np.full(2, m["reference_scale_sim3"]))
-        plots.scale_vs_time(ax, curves, LABELS, truth)
+            label = "Sim(3) scale"
+        plots.scale_vs_time(ax, curves, LABELS, truth, label, zoom_after_s=5.0)
         plots.save(fig, run_dir / "figures" / "scale_vs_time.png")
         if ctx.get("top_view"):
             fig, ax = plots.figure(6, 6)

@@ -1,8 +1,10 @@
 """Run the front end over a EuRoC sequence and write its outputs (the I/O around :mod:`tracker`).
 
 Outputs in ``out``: ``trajectory.tum`` and ``trajectory.csv`` (EuRoC CSV) of cam0 poses in
-the SLAM frame (up to scale), ``frames.csv`` (per-frame statistics), ``map.csv`` (the
-Euclidean points). Every file is written atomically; if the run is interrupted, what was
+the SLAM frame (up to scale) at the tracked frames (``FrameStats.tracked``: enough inliers;
+a pose from a frame without them is a guess that would mislead the scale filters),
+``frames.csv`` (per-frame statistics of every frame, with its ``tracked`` flag), ``map.csv``
+(the Euclidean points). Every file is written atomically; if the run is interrupted, what was
 tracked so far is written and ``frames.csv`` says ``interrupted``. Frames whose image is
 missing or does not decode are skipped and counted. Tracking failure (no inliers among
 visible features for ``lost_frames`` frames) re-initialises the map at the current pose.
@@ -16,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from datasets.atomic import atomic_write_text
 from datasets.errors import ImageError
@@ -47,10 +50,9 @@ class SlamResult:
 
     @property
     def tracked_fraction(self) -> float:
-        """Frames with at least 3 inlier matches; the first frame, which starts the map at the
-        origin (its pose is the SLAM frame's definition), counts as tracked."""
-        ok = [k == 0 or s.inliers + s.rescued >= 3 for k, s in enumerate(self.stats)]
-        return sum(ok) / len(self.stats) if self.stats else 0.0
+        """Frames with enough inliers (``FrameStats.tracked``); the first frame of a map, which
+        defines the SLAM frame's origin, counts as tracked."""
+        return sum(s.tracked for s in self.stats) / len(self.stats) if self.stats else 0.0
 
 
 def run_slam(
@@ -83,6 +85,9 @@ def run_slam(
     if overlay_dir is not None:
         writers.append(ImageSequenceWriter(overlay_dir))
     t0 = time.perf_counter()
+    # The filter's matrices (a few hundred rows) are too small for BLAS threads to pay off:
+    # OpenBLAS's default pool made the front end 2.4x slower on this 2-core machine.
+    limits = threadpool_limits(limits=1, user_api="blas")
     try:
         for n, k in enumerate(idx, start=1):
             t_read = time.perf_counter()
@@ -99,11 +104,12 @@ def run_slam(
                 _reinitialise(tracker)
                 result.reinitialised.append(st.t_ns)
                 lost = 0
-            r, q = tracker.pose()
-            ts.append(st.t_ns)
-            ps.append(r)
-            qs.append(q[[1, 2, 3, 0]])
             result.stats.append(st)
+            if st.tracked:  # the trajectory holds tracked frames only; frames.csv says which
+                r, q = tracker.pose()
+                ts.append(st.t_ns)
+                ps.append(r)
+                qs.append(q[[1, 2, 3, 0]])
             if writers and tracker.view is not None:
                 frame = draw(image, tracker.view, f"{st.inliers}+{st.rescued} inliers of {st.visible} visible")
                 for w in writers:
@@ -113,6 +119,7 @@ def run_slam(
     except KeyboardInterrupt:
         result.interrupted = True
     finally:
+        limits.restore_original_limits()
         for w in writers:
             w.close()
     result.runtime_s = time.perf_counter() - t0
@@ -137,12 +144,12 @@ def _write(out: Path, result: SlamResult, tracker: Tracker) -> None:
         write_tum(out / "trajectory.tum", result.trajectory)
         write_euroc_csv(out / "trajectory.csv", result.trajectory)
     lines = [
-        "# t_ns,visible,matched,inliers,rescued,features,state_size,new,"
+        "# t_ns,tracked,visible,matched,inliers,rescued,features,state_size,new,"
         + ",".join(f"ms_{k}" for k in STEPS)
         + (" (interrupted)" if result.interrupted else "")
     ]
     lines += [
-        f"{s.t_ns},{s.visible},{s.matched},{s.inliers},{s.rescued},{s.features},{s.state_size},{s.new},"
+        f"{s.t_ns},{int(s.tracked)},{s.visible},{s.matched},{s.inliers},{s.rescued},{s.features},{s.state_size},{s.new},"
         + ",".join(f"{1e3 * s.times.get(k, 0.0):.3f}" for k in STEPS)
         for s in result.stats
     ]

@@ -7,8 +7,9 @@ Per frame, as a recipe:
    95 % innovation ellipse (``mono_slam.matching.search``), with its first-view patch
    warped to the predicted view (``mono_slam.patches``);
 3. ``one_point_ransac``: hypotheses from single matches (a state update with that match
-   alone), the one with most matches within ``inlier_px`` of their predictions wins;
-   its inliers make the "low-innovation" update;
+   alone); the one whose predictions fit the matches best wins (MSAC: most matches
+   within ``inlier_px``, and among those the smallest errors); its inliers make the
+   "low-innovation" update;
 4. ``rescue``: the other matches are predicted again from the updated state and kept if
    their Mahalanobis distance passes chi2(2, 0.99); they make a second update;
 5. ``manage``: features that fail too often or fall behind the camera are deleted,
@@ -50,7 +51,7 @@ class TrackerConfig:
     sigma_accel: float = 4.0  # m/s^2 in SLAM units, white linear acceleration
     sigma_alpha: float = 6.0  # rad/s^2, white angular acceleration
     min_ncc: float = 0.8
-    inlier_px: float = 2.0
+    inlier_px: float = 3.0  # px: a low-innovation inlier of a 1-point hypothesis (MSAC threshold)
     hypotheses: int = 30
     max_failure_ratio: float = 0.5
     min_attempts: int = 10
@@ -58,6 +59,12 @@ class TrackerConfig:
     max_features: int = 80  # bounds the state: 13 + 6 * 80 entries at most
     max_unseen_frames: int = 20  # a feature out of view this long leaves the map
     min_corner_distance: int = 25  # px between a new corner and any predicted feature
+    min_corner_quality: float = 0.01  # Shi-Tomasi quality level, relative to the cell's best
+    grid: tuple[int, int] = (8, 6)  # cells (columns, rows) for new corners: one per empty cell
+    # a frame is tracked when its inliers (low-innovation + rescued) number at least
+    # min_tracked_inliers and min_tracked_fraction of the visible features
+    min_tracked_inliers: int = 5
+    min_tracked_fraction: float = 0.2
     seed: int = 0
 
 
@@ -80,6 +87,7 @@ class FrameStats:
     state_size: int
     new: int
     times: dict[str, float] = field(default_factory=dict)  # seconds per step (STEPS)
+    tracked: bool = True  # enough inliers (TrackerConfig.min_tracked_*), or the first frame of a map
 
 
 @dataclass
@@ -138,6 +146,7 @@ class Tracker:
     # ------------------------------------------------------------------------- the recipe
     def process(self, t_ns: int, image: np.ndarray) -> FrameStats:
         self._times = {}
+        first = self.t_last is None or not self.state.features  # a new map: its pose is the origin
         with self._timed("predict"):
             if self.t_last is not None:
                 self.state.predict((t_ns - self.t_last) * 1e-9, self.cfg.sigma_accel, self.cfg.sigma_alpha)
@@ -153,8 +162,12 @@ class Tracker:
         self.view = FrameView(visible.proj.uv[visible.rows], visible.S, visible.ids, matches,
                               self._inliers, self._rescued, self._new)  # fmt: skip
         self._times["ransac"] -= self._times.get("update", 0.0)  # updates are timed on their own
+        n_in = inliers + rescued
+        tracked = (len(visible) == 0 and first) or (
+            n_in >= self.cfg.min_tracked_inliers and n_in >= self.cfg.min_tracked_fraction * len(visible)
+        )
         return FrameStats(t_ns, len(visible), len(matches), inliers, rescued, len(self.state.features),
-                          self.state.x.size, new, dict(self._times))  # fmt: skip
+                          self.state.x.size, new, dict(self._times), tracked)  # fmt: skip
 
     # ------------------------------------------------------------------------- steps
     def predict_visible(self) -> Visible:
@@ -219,8 +232,13 @@ class Tracker:
         y_h = x_h[:, np.minimum(cols, x_h.shape[1] - 1)].reshape(n_hyp * m, 6)
         uv_h, _, _, _ = project_many(y_h, np.tile(inv[rows], n_hyp), np.repeat(x_h[:, 0:3], m, axis=0),
                                      np.repeat(x_h[:, 3:7], m, axis=0), self.cam, jacobians=False)  # fmt: skip
-        inl_h = np.linalg.norm(uv_h.reshape(n_hyp, m, 2) - z, axis=2) < self.cfg.inlier_px
-        best = inl_h[int(np.argmax(inl_h.sum(axis=1)))].copy()  # the first of the most supported
+        err2 = np.sum((uv_h.reshape(n_hyp, m, 2) - z) ** 2, axis=2)
+        t2 = self.cfg.inlier_px**2
+        # MSAC score (Torr & Zisserman 2000): inliers count by their squared error, outliers
+        # by the threshold; among hypotheses with as many inliers it prefers the better fit,
+        # where a plain count would take whichever came first
+        score = np.minimum(err2, t2).sum(axis=1)
+        best = err2[int(np.argmin(score))] < t2
         R2 = np.eye(2) * self.cfg.sigma_pixel**2
         if best.any():
             self._update(visible.proj, rows[best], z[best], R2)
@@ -272,19 +290,24 @@ class Tracker:
                     self.state.to_xyz(f.id)
         # new features in empty regions
         n_visible = len([fid for fid in in_view if fid in self.info])
-        want = min(
-            self.cfg.target_features - n_visible,
-            self.cfg.max_new_per_frame,
-            self.cfg.max_features - len(self.state.features),
-        )
+        want = self.cfg.target_features - n_visible
+        if n_visible >= self.cfg.target_features // 2:  # a healthy map grows a few at a time;
+            want = min(want, self.cfg.max_new_per_frame)  # a new or weak one at once
         if want <= 0:
             return 0
-        mask = np.full(image.shape, 255, np.uint8)
-        half = self.cfg.patch // 2 + 2
-        mask[:half], mask[-half:], mask[:, :half], mask[:, -half:] = 0, 0, 0, 0
-        for uv in visible.proj.uv[visible.rows]:
-            cv2.circle(mask, (int(uv[0]), int(uv[1])), self.cfg.min_corner_distance, 0, -1)
-        corners = cv2.goodFeaturesToTrack(image, want, 0.01, self.cfg.min_corner_distance, mask=mask)
+        # a full map makes room: features out of view go first, the longest unseen first
+        over = len(self.state.features) + want - self.cfg.max_features
+        if over > 0:
+            out_of_view = [f.id for f in self.state.features if f.id not in in_view]
+            out_of_view.sort(key=lambda fid: (-self.info[fid].unseen, self.info[fid].matches))
+            evict = out_of_view[:over]
+            self.state.remove_many(evict)
+            for fid in evict:
+                del self.info[fid]
+            want = min(want, self.cfg.max_features - len(self.state.features))
+            if want <= 0:
+                return 0
+        corners = self.detect(image, visible.proj.uv[visible.rows], want)
         if corners is None:
             return 0
         added = 0
@@ -298,6 +321,46 @@ class Tracker:
             self._new.append(np.array([u, v], float))
             added += 1
         return added
+
+    def detect(self, image: np.ndarray, taken: np.ndarray, want: int) -> np.ndarray | None:
+        """Up to ``want`` Shi-Tomasi corners, one per empty cell of a grid over the image.
+
+        The image is cut into ``grid`` cells; the cells holding the fewest predicted
+        features are searched first (ties in random order), each for its single best corner
+        at least ``min_corner_distance`` from every predicted feature. Searching small
+        regions instead of the whole frame is what keeps detection cheap, and one corner
+        per cell spreads the map over the image (better conditioned pose and scale).
+        """
+        cols, rows = self.cfg.grid
+        H, W = image.shape
+        edges_u = np.linspace(0, W, cols + 1).astype(int)
+        edges_v = np.linspace(0, H, rows + 1).astype(int)
+        count = np.zeros((rows, cols), int)
+        if len(taken):
+            iu = np.clip(np.searchsorted(edges_u, taken[:, 0], side="right") - 1, 0, cols - 1)
+            iv = np.clip(np.searchsorted(edges_v, taken[:, 1], side="right") - 1, 0, rows - 1)
+            np.add.at(count, (iv, iu), 1)
+        cells = [(count[j, i], self.rng.random(), j, i) for j in range(rows) for i in range(cols)]
+        cells.sort()
+        border = self.cfg.patch // 2 + 2
+        d = self.cfg.min_corner_distance
+        found: list[np.ndarray] = []
+        for n, _, j, i in cells:
+            if len(found) >= want or n > 0:
+                break  # only cells with no feature in them
+            u0, u1 = max(edges_u[i], border), min(edges_u[i + 1], W - border)
+            v0, v1 = max(edges_v[j], border), min(edges_v[j + 1], H - border)
+            if u1 - u0 < 3 or v1 - v0 < 3:
+                continue
+            mask = np.full((v1 - v0, u1 - u0), 255, np.uint8)
+            near = taken[(taken[:, 0] > u0 - d) & (taken[:, 0] < u1 + d) & (taken[:, 1] > v0 - d)
+                         & (taken[:, 1] < v1 + d)] if len(taken) else taken  # fmt: skip
+            for uv in list(near) + found:
+                cv2.circle(mask, (int(uv[0]) - u0, int(uv[1]) - v0), d, 0, -1)
+            c = cv2.goodFeaturesToTrack(image[v0:v1, u0:u1], 1, self.cfg.min_corner_quality, d, mask=mask)
+            if c is not None:
+                found.append(c.reshape(2) + np.array([u0, v0]))
+        return np.array(found) if found else None
 
     def pose(self) -> tuple[np.ndarray, np.ndarray]:
         """Camera position and quaternion (w, x, y, z) in the SLAM frame."""

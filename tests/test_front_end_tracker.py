@@ -57,9 +57,10 @@ def test_slam_command_writes_outputs_and_skips_bad_frames(euroc_root: Path, tmp_
 
 
 # Named tolerances for the real moving sequences (issue 4 aims at every frame tracked and
-# ATE < 3 % of the path; measured, 2026-12-13: TUM 7.8 %, KITTI 0.9 %, all frames tracked).
+# ATE < 3 % of the path). Measured 2026-12-13 over RANSAC seeds 0-5: TUM median 3.0 %
+# (2.2-5.3 %, seed 0 the worst), KITTI median 1.1 % (0.6-1.5 %), every frame tracked.
 REAL_TRACKED_MIN = 0.95
-REAL_ATE_MAX_PERCENT = {"TUM_fr2_desk": 12.0, "KITTI_00_f100": 2.0}
+REAL_ATE_MAX_PERCENT = {"TUM_fr2_desk": 8.0, "KITTI_00_f100": 3.0}
 
 
 @pytest.mark.parametrize("name", sorted(REAL_ATE_MAX_PERCENT))
