@@ -76,6 +76,9 @@ class Config:
 def _pipeline_scale() -> ScaleConfig:
     cfg = ScaleConfig()
     cfg.initial.scale_from_motion = True  # an arbitrary pose source: fit lambda_0 to the first motion
+    # gate vision poses with NIS > 200 (6 dof; the largest on our front end's MH_01 run was 53):
+    # a tracking glitch of the front end (MH_03's landing) otherwise doubles the scale
+    cfg.safeguards.vision_gate_nis = 200.0
     return cfg
 
 

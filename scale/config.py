@@ -102,6 +102,13 @@ class Safeguards:
     scale_min: float = 1e-3  # lambda must stay in (scale_min, scale_max) x its initial value
     scale_max: float = 1e3
     check_every: int = 200  # steps between Cholesky (positive-definiteness) checks
+    # A vision pose whose NIS (before the update, 6 dof) exceeds vision_gate_nis is not
+    # used: a front end's tracking glitch (a jump of its pose) would otherwise pull the
+    # scale. 0 turns the gate off (the paper's filters have none). After reanchor_after
+    # gated poses in a row the jump is taken as permanent: position and attitude are
+    # re-anchored on the pose (their covariance reset), velocity and scale kept.
+    vision_gate_nis: float = 0.0
+    reanchor_after: int = 20
 
 
 @dataclass

@@ -25,7 +25,9 @@ REASONS = (
     "covariance lost positive definiteness (non-positive scale variance)",
     "NaN or inf in the covariance",
     "covariance lost positive definiteness (Cholesky failed)",
+    "re-anchored on the vision pose after a run of gated poses",  # scale.fusion.REANCHORED
 )
+REANCHOR_CODE = 6
 
 
 @njit(cache=True)
@@ -132,6 +134,21 @@ def _residual(z: np.ndarray, Y: np.ndarray, rows: np.ndarray, angles: bool) -> n
         for j in range(3, 6):
             e[j] = _wrap(e[j])
     return e
+
+
+@njit(cache=True)
+def _nis(Y: np.ndarray, P: np.ndarray, z: np.ndarray, rows: np.ndarray, R: np.ndarray) -> float:
+    """The vision NIS before the update (for the gate): e^T (H P H^T + R)^-1 e."""
+    e = _residual(z, Y, rows, True)
+    S = np.empty((6, 6))
+    for a in range(6):
+        for b in range(6):
+            S[a, b] = P[rows[a], rows[b]] + R[a, b]
+    sol = _solve_spd(S, e.reshape(6, 1).copy())
+    nis = 0.0
+    for a in range(6):
+        nis += e[a] * sol[a, 0]
+    return nis
 
 
 @njit(cache=True)
@@ -244,6 +261,7 @@ def run_kernel(
     vision_z: np.ndarray, imu_gyro: np.ndarray, imu_accel: np.ndarray,
     q: np.ndarray, R_v: np.ndarray, R_i: np.ndarray, P0: np.ndarray, lam0: float,
     lam_lo: float, lam_hi: float, gamma: float, pi: float, psi_sig: float, check_every: int,
+    gate: float, reanchor_after: int,
 ):  # type: ignore[no-untyped-def]  # fmt: skip
     """The loop of :func:`scale.fusion.run_fusion` (same event order, same safeguards)."""
     n_ev = times.size
@@ -286,6 +304,8 @@ def run_kernel(
     k_vis = 1
     n_sat = 0
     n_comp = 0
+    n_gated = 0
+    run_gated = 0
     for step in range(1, n_ev + 1):
         t = times[step - 1]
         kd = kinds[step - 1]
@@ -294,6 +314,35 @@ def run_kernel(
         if T > 0:
             _predict(Y, P, T, q)
         t_last = t
+        if kd == 0 and gate > 0:
+            nis0 = _nis(Y, P, vision_z[i], rows_v, R_v)
+            if nis0 > gate:
+                n_gated += 1
+                run_gated += 1
+                if run_gated >= reanchor_after:
+                    for a in range(6):
+                        Y[rows_v[a]] = vision_z[i][a]
+                    for a in range(6):
+                        ra = rows_v[a]
+                        for b in range(16):
+                            P[ra, b] = 0.0
+                            P[b, ra] = 0.0
+                    for a in range(6):
+                        for b in range(6):
+                            P[rows_v[a], rows_v[b]] = P0[rows_v[a], rows_v[b]]
+                    e_v = np.zeros(6)
+                    e_i = np.zeros(6)
+                    reset_t[n_resets] = t
+                    reset_code[n_resets] = REANCHOR_CODE
+                    n_resets += 1
+                    run_gated = 0
+                    last_vision = i
+                vis_t[k_vis] = t
+                vis_states[k_vis] = Y
+                nis_vis[k_vis] = nis0
+                k_vis += 1
+                continue
+            run_gated = 0
         if kd == 0:
             Y, P, e_post, s, nis = _correct(kind, Y, P, vision_z[i], rows_v, R_v, True, e_v, gamma, pi, psi_sig)
             if kind != EKF:
@@ -326,4 +375,5 @@ def run_kernel(
             sigma[k_imu] = np.sqrt(max(P[15, 15], 0.0))
             nis_imu[k_imu] = nis
             k_imu += 1
-    return scale, sigma, nis_imu, vis_states, vis_t, nis_vis, n_sat, n_comp, reset_t[:n_resets], reset_code[:n_resets]
+    return (scale, sigma, nis_imu, vis_states, vis_t, nis_vis, n_sat, n_comp, reset_t[:n_resets],
+            reset_code[:n_resets], n_gated)  # fmt: skip

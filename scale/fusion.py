@@ -8,7 +8,9 @@ variance are recorded after every IMU step.
 Safeguards: after each step the state and covariance must be finite, the scale inside
 its bounds, and (every ``check_every`` steps) P must be positive definite (a Cholesky
 factorisation). Otherwise the event is recorded (time, filter, reason) and the filter is
-re-initialised at the last vision pose, rather than carrying on with garbage.
+re-initialised at the last vision pose, rather than carrying on with garbage. Optionally
+(``Safeguards.vision_gate_nis``, off by default) a vision pose whose innovation is
+implausible is gated out, and a jump that persists is re-anchored (:func:`reanchor`).
 """
 
 from __future__ import annotations
@@ -69,6 +71,7 @@ class ScaleHistory:
     runtime_s: float
     resets: list[FilterReset] = field(default_factory=list)
     skipped_imu: int = 0  # IMU samples before the first pose (no state yet)
+    gated_vision: int = 0  # vision poses left out by the gate (Safeguards.vision_gate_nis)
 
     @property
     def steps_per_second(self) -> float:
@@ -92,6 +95,28 @@ def _initial_state(z: np.ndarray, cfg: ScaleConfig) -> np.ndarray:
     Y[9:12] = z[3:6]
     Y[LAM] = cfg.initial.scale
     return Y
+
+
+VISION_ROWS = np.array([0, 1, 2, 9, 10, 11])  # the state entries a vision pose measures (x, phi)
+REANCHORED = "re-anchored on the vision pose after a run of gated poses"
+
+
+def vision_nis(Y: np.ndarray, P: np.ndarray, m: Measurement) -> float:
+    """The NIS of a measurement before the update: e^T (H P H^T + R)^-1 e."""
+    e = m.residual(Y)
+    S = m.H @ P @ m.H.T + m.R
+    return float(e @ np.linalg.solve(S, e))
+
+
+def reanchor(Y: np.ndarray, P: np.ndarray, z: np.ndarray, P0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Position and attitude set to the vision pose ``z``, their rows and columns of P to
+    the initial ones; velocity, acceleration, rates and the scale keep their estimates."""
+    Y, P = Y.copy(), P.copy()
+    Y[VISION_ROWS] = z
+    P[VISION_ROWS, :] = 0.0
+    P[:, VISION_ROWS] = 0.0
+    P[VISION_ROWS, VISION_ROWS] = P0[VISION_ROWS, VISION_ROWS]
+    return Y, P
 
 
 def run_fusion(estimator: Estimator, inputs: FusionInputs, cfg: ScaleConfig | None = None) -> ScaleHistory:
@@ -129,6 +154,8 @@ def run_fusion(estimator: Estimator, inputs: FusionInputs, cfg: ScaleConfig | No
     start = time.perf_counter()
     times_l, kinds_l, index_l = times[order].tolist(), kinds[order].tolist(), index[order].tolist()
     check_every = cfg.safeguards.check_every
+    gate, reanchor_after = cfg.safeguards.vision_gate_nis, cfg.safeguards.reanchor_after
+    gated = run_gated = 0
     for step in range(1, order.size + 1):
         t, kind, i = times_l[step - 1], kinds_l[step - 1], index_l[step - 1]
         T = (t - t_last) * 1e-9
@@ -140,6 +167,22 @@ def run_fusion(estimator: Estimator, inputs: FusionInputs, cfg: ScaleConfig | No
         t_last = t
         if kind == 0:
             m = Measurement("vision", inputs.vision_z[i], H_VISION, R_v, angle_rows)
+            if gate > 0:
+                nis0 = vision_nis(Y, P, m)
+                if nis0 > gate:  # not used; a persistent jump is re-anchored
+                    gated += 1
+                    run_gated += 1
+                    if run_gated >= reanchor_after:
+                        Y, P = reanchor(Y, P, m.z, P0)
+                        estimator.reset()
+                        resets.append(FilterReset(t, estimator.name, REANCHORED))
+                        run_gated = 0
+                        last_vision = i
+                    vis_t.append(t)
+                    vis_states.append(Y.copy())
+                    nis_vis.append(nis0)
+                    continue
+                run_gated = 0
         else:
             z = imu_measurement(Y[9:12], inputs.imu_accel_v[i], inputs.imu_gyro_v[i])
             m = Measurement("imu", z, H_IMU, R_i)
@@ -176,6 +219,7 @@ def run_fusion(estimator: Estimator, inputs: FusionInputs, cfg: ScaleConfig | No
         runtime,
         resets,
         imu_start,
+        gated,
     )
 
 
@@ -199,17 +243,19 @@ def _run_compiled(
         np.ascontiguousarray(inputs.imu_accel_v), cfg.process.diagonal(), cfg.measurement.vision(),
         cfg.measurement.imu(), cfg.initial.covariance(), cfg.initial.scale,
         cfg.safeguards.scale_min * cfg.initial.scale, cfg.safeguards.scale_max * cfg.initial.scale,
-        p.gamma, p.pi, p.psi_sigmas, cfg.safeguards.check_every,
+        p.gamma, p.pi, p.psi_sigmas, cfg.safeguards.check_every, cfg.safeguards.vision_gate_nis,
+        cfg.safeguards.reanchor_after,
     )  # fmt: skip
     start = time.perf_counter()
-    scale, sigma, nis_imu, vis_states, vis_t, nis_vis, n_sat, n_comp, reset_t, reset_code = fast.run_kernel(*args)
+    (scale, sigma, nis_imu, vis_states, vis_t, nis_vis, n_sat, n_comp, reset_t, reset_code,
+     gated) = fast.run_kernel(*args)  # fmt: skip
     runtime = time.perf_counter() - start
     resets = [
         FilterReset(int(t), estimator.name, fast.REASONS[int(c)]) for t, c in zip(reset_t, reset_code, strict=True)
     ]
     return ScaleHistory(
         estimator.name, inputs.imu_t[imu_start:], scale, sigma, vis_t, vis_states, nis_vis, nis_imu,
-        n_sat / max(n_comp, 1), int(times.size), runtime, resets, imu_start,
+        n_sat / max(n_comp, 1), int(times.size), runtime, resets, imu_start, int(gated),
     )  # fmt: skip
 
 
