@@ -86,7 +86,15 @@ def find_sequences(paths: Iterable[str | Path]) -> list[Path]:
 
 
 def config_hash(cfg: Config) -> str:
-    return hashlib.sha256(dump_yaml(cfg).encode()).hexdigest()[:10]
+    """The task key's config part: the config and the package version (a result made by
+    another release is recomputed; within a development version it is reused)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        v = version("mono-slam")
+    except PackageNotFoundError:
+        v = "unknown"
+    return hashlib.sha256(f"{v}\n{dump_yaml(cfg)}".encode()).hexdigest()[:10]
 
 
 def make_tasks(sequences: list[Path], mode: Mode, seeds: int, cfg: Config) -> list[Task]:
@@ -122,8 +130,8 @@ def _pipeline_task(task: Task, folder: Path, cfg: Config) -> dict[str, Any]:
     failed = [s for s in res.steps if s.status == "failed"]
     if failed:
         raise RuntimeError(f"{failed[0].name} failed: {failed[0].message}")
-    rows = {r["filter"]: {k: r.get(k) for k in ("scale", "sigma", "scale_rmse_rel", "ate_se3", "ate_posyaw")}
-            for r in res.summary}  # fmt: skip
+    keys = ("scale", "sigma", "scale_rmse_rel", "scale_rmse_local", "ate_se3", "ate_posyaw")
+    rows = {r["filter"]: {k: r.get(k) for k in keys} for r in res.summary}
     return {"filters": rows, "run_dir": str(res.run_dir)}
 
 
@@ -308,7 +316,7 @@ def gather(outcomes: list[TaskOutcome]) -> list[dict[str, Any]]:
     table = []
     for (seq, name), rows in groups.items():
         entry: dict[str, Any] = {"sequence": seq, "filter": name, "runs": len(rows)}
-        for key in ("scale", "scale_rmse_rel", "ate_se3"):
+        for key in ("scale", "scale_rmse_rel", "scale_rmse_local", "ate_se3"):
             vals = np.array([r[key] for r in rows if r.get(key) is not None], float)
             entry[f"{key}_mean"] = float(vals.mean()) if vals.size else None
             entry[f"{key}_std"] = float(vals.std()) if vals.size > 1 else None
@@ -320,9 +328,9 @@ def _write_summary(out: Path, outcomes: list[TaskOutcome], table: list[dict[str,
     from eval.tables import write_table
 
     header = ["sequence", "filter", "runs", "scale (mean)", "scale RMSE rel. (mean)", "scale RMSE rel. (std)",
-              "ATE SE(3) m (mean)"]  # fmt: skip
+              "local scale RMSE rel. (mean)", "ATE SE(3) m (mean)"]  # fmt: skip
     rows = [[r["sequence"], r["filter"], r["runs"], r["scale_mean"], r["scale_rmse_rel_mean"], r["scale_rmse_rel_std"],
-             r["ate_se3_mean"]] for r in table]  # fmt: skip
+             r["scale_rmse_local_mean"], r["ate_se3_mean"]] for r in table]  # fmt: skip
     failed = [o for o in outcomes if o.status == "failed"]
     caption = f"{len(outcomes) - len(failed)} of {len(outcomes)} tasks finished"
     if failed:

@@ -647,23 +647,34 @@ def run(
 
     cfg = _run_config(config, start, end, every, smoother, frontend)
     seq_path = path if path is not None else ensure_default_sequence()
-    with err_console.status("running the pipeline") as status:
+    import time
 
-        def say(msg: str) -> None:
-            err_console.print(escape(msg))
-            status.update(f"running the pipeline: {escape(msg)}")
+    with progress_bar() as bar:
+        tasks: dict[str, Any] = {}
+        t0 = time.perf_counter()
 
-        result = run_pipeline(seq_path, out, cfg, poses, log=say)
+        def advance(step: str, done: int, total: int) -> None:
+            if step not in tasks:
+                tasks[step] = bar.add_task(step, total=total, rate="")
+                t0_step[step] = time.perf_counter()
+            fps = done / max(time.perf_counter() - t0_step[step], 1e-9)
+            bar.update(tasks[step], completed=done, total=total, rate=f"{fps:.1f} frames/s")
+
+        t0_step: dict[str, float] = {}
+        result = run_pipeline(seq_path, out, cfg, poses, log=lambda m: bar.console.print(escape(m)),
+                              progress=advance)  # fmt: skip
+    err_console.print(f"finished in {time.perf_counter() - t0:.1f} s")
     t = Table(title=f"mono-slam run: {result.run_dir}")
-    for col in ("filter", "final scale", "sigma", "scale RMSE (rel.)", "ATE SE(3) (m)", "ATE pos+yaw (m)"):
+    for col in ("filter", "final scale", "sigma", "scale RMSE (rel.)", "local (rel.)", "ATE SE(3) (m)",
+                "ATE pos+yaw (m)"):  # fmt: skip
         t.add_column(col, justify="right" if col != "filter" else "left")
 
     def f(x: Any, d: int = 4) -> str:
         return "-" if x is None else f"{x:.{d}f}"
 
     for r in result.summary:
-        t.add_row(r["filter"], f(r["scale"]), f(r["sigma"]), f(r.get("scale_rmse_rel")), f(r.get("ate_se3"), 3),
-                  f(r.get("ate_posyaw"), 3))  # fmt: skip
+        t.add_row(r["filter"], f(r["scale"]), f(r["sigma"]), f(r.get("scale_rmse_rel")), f(r.get("scale_rmse_local")),
+                  f(r.get("ate_se3"), 3), f(r.get("ate_posyaw"), 3))  # fmt: skip
     console.print(t)
     console.print(f"report: {result.run_dir / 'report.md'}")
     failed = [s for s in result.steps if s.status == "failed"]

@@ -76,12 +76,17 @@ def new_run_dir(out: Path) -> Path:
     return run_dir
 
 
+Progress = Callable[[str, int, int], Any]  # (step, done, total)
+
+
 def run_pipeline(
-    path: Path, out: Path, cfg: Config | None = None, poses: str | Path | None = None, log: Log = print
-) -> RunResult:
+    path: Path, out: Path, cfg: Config | None = None, poses: str | Path | None = None, log: Log = print,
+    progress: Progress | None = None,
+) -> RunResult:  # fmt: skip
     """Run the recipe on the sequence ``path`` into a new run directory under ``out``.
 
-    ``poses``: an up-to-scale trajectory (TUM or EuRoC CSV) to use instead of a front end.
+    ``poses``: an up-to-scale trajectory (TUM or EuRoC CSV) to use instead of a front end;
+    ``progress`` hears how far the long steps (the front end) are.
     """
     cfg = cfg or Config()
     run_dir = new_run_dir(out)
@@ -123,7 +128,7 @@ def run_pipeline(
         atomic_write_text(run_dir / "run.log", "\n".join(log_lines) + "\n")
 
     run("load", lambda: _load(path, run_dir, ctx))
-    run("frontend", lambda: _frontend(path, run_dir, cfg.frontend, poses, ctx), needs=("load",))
+    run("frontend", lambda: _frontend(path, run_dir, cfg.frontend, poses, ctx, progress), needs=("load",))
     run("scale", lambda: _scale(run_dir, cfg, ctx), needs=("frontend",))
     if cfg.smoother.enabled:
         run("smoother", lambda: _smoother(run_dir, cfg.smoother, ctx), needs=("frontend",))
@@ -155,7 +160,10 @@ def _load(path: Path, run_dir: Path, ctx: dict[str, Any]) -> None:
                  seq.imu0 is not None, seq.groundtruth is not None)  # fmt: skip
 
 
-def _frontend(path: Path, run_dir: Path, cfg: FrontendConfig, poses: str | Path | None, ctx: dict[str, Any]) -> None:
+def _frontend(
+    path: Path, run_dir: Path, cfg: FrontendConfig, poses: str | Path | None, ctx: dict[str, Any],
+    progress: Progress | None = None,
+) -> None:  # fmt: skip
     if poses:
         from datasets.trajio import read_trajectory
 
@@ -176,7 +184,12 @@ def _frontend(path: Path, run_dir: Path, cfg: FrontendConfig, poses: str | Path 
         return
     from mono_slam.slam import run_slam
 
-    res = run_slam(path, run_dir / "frontend", cfg.start_s, cfg.end_s, cfg.every, cfg.tracker, cfg.lost_frames)
+    def frames(done: int, total: int, _: Any) -> None:
+        if progress:
+            progress("frontend", done, total)
+
+    res = run_slam(path, run_dir / "frontend", cfg.start_s, cfg.end_s, cfg.every, cfg.tracker, cfg.lost_frames,
+                   progress=frames)  # fmt: skip
     if res.interrupted:  # its partial output is written and marked; stop the run here
         raise KeyboardInterrupt
     if len(res.trajectory) < 20:

@@ -17,13 +17,32 @@ REGISTERED_MIN = 0.9  # fraction of the frames in the largest reconstruction
 ATE_SIM3_MAX_M = 0.01  # on a 2.4 m path of noiseless renders
 
 
-def test_colmap_registers_most_frames_and_is_accurate(euroc_root: Path, tmp_path: Path) -> None:
-    seq = tmp_path / "mh01"
+@pytest.fixture(scope="module")
+def mh01_window(euroc_root: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    seq = tmp_path_factory.mktemp("colmap") / "mh01"
     generate_sequence(seq, SynthConfig(trajectory=str(euroc_root / "MH_01_easy"), start_s=100.0, duration_s=3.0,
                                        render_images=True, image_noise=False, imu_noise=False))  # fmt: skip
+    return seq
+
+
+def test_colmap_registers_most_frames_and_is_accurate(mh01_window: Path, tmp_path: Path) -> None:
+    seq = mh01_window
     r = CliRunner().invoke(app, ["colmap", str(seq), "--out", str(tmp_path / "out"), "--every", "2", "--json"])
     assert r.exit_code == 0, r.output
     out = json.loads(r.stdout)
     assert out["registered_fraction"] >= REGISTERED_MIN
     assert out["ate_sim3_rmse"] < ATE_SIM3_MAX_M
     assert (tmp_path / "out" / "trajectory.tum").is_file()
+
+
+def test_run_with_the_colmap_front_end(mh01_window: Path, tmp_path: Path) -> None:
+    """`run --frontend colmap`: pycolmap's trajectory goes through the rest of the recipe."""
+    r = CliRunner().invoke(app, ["run", str(mh01_window), "--out", str(tmp_path / "runs"), "--frontend", "colmap",
+                                 "--every", "2", "--no-smoother"])  # fmt: skip
+    latest = tmp_path / "runs" / "latest"
+    steps = {s["name"]: s for s in json.loads((latest / "steps.json").read_text())}
+    assert steps["frontend"]["status"] == "ok", r.output
+    assert (latest / "frontend" / "trajectory.tum").is_file()
+    # 3 s in flight, no rest to align the IMU on: the scale step may refuse; if so, in one line
+    assert steps["scale"]["status"] in ("ok", "failed") and "\n" not in steps["scale"]["message"]
+    assert "source: colmap" in (latest / "config.yaml").read_text()

@@ -217,3 +217,13 @@ def test_a_run_killed_midway_leaves_only_whole_files(seq: Path, tmp_path: Path, 
     if sig == signal.SIGINT:
         assert p.returncode == 130 and b"interrupted" in err
         assert "report" not in s or s["report"] != "ok"
+
+
+@pytest.mark.slow
+def test_gapped_imu_is_reported_and_the_run_goes_on(seq: Path, tmp_path: Path) -> None:
+    f = _edit_imu(seq, lambda ls: ls[:300] + ls[340:])  # 40 samples (0.2 s) missing
+    _, _, latest = run(seq, tmp_path / "runs")
+    assert steps(latest)["load"] == "ok" and steps(latest)["frontend"] == "ok"
+    info = json.loads((latest / "dataset_info.json").read_text())
+    assert info["imu0"]["gaps"] >= 1, info["imu0"]
+    assert f.is_file()
