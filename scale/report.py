@@ -222,7 +222,7 @@ def colmap_report(out: Path, data: Path, log: Log = print) -> str:
     rows: list[list[Any]] = [
         ["pycolmap (SIFT, sequential, incremental)", res.frames, f"{100 * res.registered_fraction:.0f} %",
          res.runtime_s, ate],
-        ["our inverse-depth EKF front end (first version)", len(ours.stats), f"{100 * ours.tracked_fraction:.0f} %",
+        ["our inverse-depth EKF front end (1-point RANSAC)", len(ours.stats), f"{100 * ours.tracked_fraction:.0f} %",
          ours.runtime_s, ate_ours],
     ]  # fmt: skip
     header = ["front end", "frames", "registered / tracked", "runtime (s)", "ATE Sim(3) (m)"]
