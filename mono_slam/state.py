@@ -26,7 +26,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import blas, solve_triangular
+from scipy.linalg import solve_triangular
 
 from datasets.camera import PinholeRadtan
 from mono_slam.geometry import (
@@ -237,8 +237,7 @@ class MonoSlamState:
         ``P - K H P - (K H P)^T + K S K^T``: equal to ``(I - KH) P (I - KH)^T + K R K^T`` for
         any gain (so it stays right when K is not exactly optimal, as after rounding), but
         built from ``n x m`` products in ``O(n^2 m)`` instead of the ``O(n^3)`` of the
-        factored form; ``K S K^T`` is one symmetric rank-m product (BLAS syrk) of ``K L``
-        with ``S = L L^T``. Returns the NIS."""
+        factored form; ``K S K^T = (K L)(K L)^T`` with ``S = L L^T``. Returns the NIS."""
         L = np.linalg.cholesky(S)
         # K = PHt S^-1 through the Cholesky factor: KL = PHt L^-T, K = KL L^-1
         KL = solve_triangular(L, PHt.T, lower=True).T
@@ -246,9 +245,7 @@ class MonoSlamState:
         self.x = self.x + K @ residual
         self.x[3:7] /= np.linalg.norm(self.x[3:7])
         KHP = K @ PHt.T
-        KSK = blas.dsyrk(1.0, KL)  # upper triangle of KL KL^T
-        KSK = np.triu(KSK) + np.triu(KSK, 1).T
-        P = self.P - KHP - KHP.T + KSK
+        P = self.P - KHP - KHP.T + KL @ KL.T
         self.P = 0.5 * (P + P.T)
         w = solve_triangular(L, residual, lower=True)
         return float(w @ w)
