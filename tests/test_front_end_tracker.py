@@ -77,7 +77,7 @@ def test_real_moving_sequences_are_tracked(realseq_root: Path, tmp_path: Path, n
 
 
 SHORT_TRACKED_MIN = 0.95
-SHORT_ATE_MAX_PERCENT = 1.5  # measured 0.58 % (seed 3, 8 s, 8 m of path)
+SHORT_ATE_MAX_PERCENT = 1.5  # measured 0.54 % (seed 3, 8 s, 8 m of path)
 
 
 @pytest.mark.slow
