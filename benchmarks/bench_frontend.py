@@ -7,6 +7,9 @@ Run: ``.venv/bin/python benchmarks/bench_frontend.py [--accuracy] [--data ../sha
   frames, one thread for BLAS and OpenCV. Targets (issue 4): >= 20 frames/s, aim 60.
 - Cost vs features: the first 20 s with 25, 50 and 100 visible features wanted.
 - Bounded state: the state size and the rate in the first and the second half of the run.
+- Real footage (``--real``): TUM fr2_desk and KITTI 00 (``../shared/data/realseq``) over
+  RANSAC seeds 0-5: frames tracked and ATE after Sim(3) in % of the path, median and range.
+  Aim (issue 4): every frame tracked, ATE < 3 %.
 - Accuracy: MH_01, MH_03, MH_05 rendered along their real ground truth
   (``mono-slam dataset synth --trajectory``; cached beside the default sequence, about
   4 minutes to render all three the first time), ATE after Sim(3), frames tracked, scale
@@ -101,9 +104,27 @@ def accuracy(data: Path, out: Path) -> None:
     print("  drift: max / min of the 10 s windowed Sim(3) scale - 1 (windows with >= 1 m of motion)")
 
 
+def real(data: Path, out: Path, seeds: int = 6) -> None:
+    realseq = data.parent / "realseq"
+    print(f"real footage ({realseq}), RANSAC seeds 0-{seeds - 1}: ATE after Sim(3) in % of the path")
+    for name in ("TUM_fr2_desk", "KITTI_00_f100"):
+        seq = realseq / name
+        ref = cam0_reference(open_sequence(seq))
+        ate, tracked = [], []
+        for seed in range(seeds):
+            r = run_slam(seq, out / f"{name}-{seed}", cfg=replace(TrackerConfig(), seed=seed))
+            a = frontend_accuracy(r.trajectory, ref, r.tracked_fraction)
+            ate.append(a.ate_percent)
+            tracked.append(a.tracked_fraction)
+        print(f"  {name:<14} path {a.path_m:.2f} m: ATE median {np.median(ate):.1f} % (range {min(ate):.1f}-"
+              f"{max(ate):.1f} %, seed 0 {ate[0]:.1f} %), tracked >= {100 * min(tracked):.0f} %"
+              "  (aim < 3 %)")  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--accuracy", action="store_true", help="also the MH_01/03/05 replays")
+    ap.add_argument("--real", action="store_true", help="also TUM fr2_desk and KITTI 00 over six seeds")
     ap.add_argument("--data", type=Path, default=Path(os.environ.get("MONO_SLAM_DATA", "../shared/data/euroc")))
     args = ap.parse_args()
     cv2.setNumThreads(1)
@@ -112,6 +133,8 @@ def main() -> None:
         out = Path(tmp)
         speed(seq, out)
         cost_vs_features(seq, out)
+        if args.real:
+            real(args.data, out)
         if args.accuracy:
             accuracy(args.data, out)
 
