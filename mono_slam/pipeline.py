@@ -261,6 +261,10 @@ def _evaluate(run_dir: Path, cfg: EvaluationConfig, ctx: dict[str, Any], result:
     for name, h in run.histories.items():
         row: dict[str, Any] = {"filter": name, "scale": float(h.scale[-1]), "sigma": float(h.sigma[-1]),
                                "converged_s": h.converged_s(None), "steps_per_s": h.steps_per_second}  # fmt: skip
+        nis = h.nis_vision[np.isfinite(h.nis_vision)]
+        if nis.size:  # the vision innovations' consistency (6 dof), and what the gate left out
+            row["nis_vision_median"], row["nis_vision_max"] = float(np.median(nis)), float(nis.max())
+        row["gated_vision"], row["resets"] = h.gated_vision, len(h.resets)
         if ref is not None:
             t = (h.t_ns - h.t_ns[0]) * 1e-9
             late = t >= cfg.scale_error_after_s
@@ -322,6 +326,8 @@ def _report(run_dir: Path, ctx: dict[str, Any], result: RunResult) -> None:
             lines += [f"Front-end scale drift: the {w['window_s']:g} s windowed Sim(3) scale spans "
                       f"{min(w['scale']):.4f}-{max(w['scale']):.4f} ({100 * m['frontend_scale_drift']:.0f} %); "
                       "'local' errors below are against it.", ""]  # fmt: skip
+        nis_rows = [[r["filter"], r.get("nis_vision_median"), r.get("nis_vision_max"), r.get("gated_vision"),
+                     r.get("resets")] for r in m["filters"] if "gated_vision" in r]  # fmt: skip
         after = f"scale RMSE rel. (after {m['scale_error_after_s']:g} s)"
         header = ["filter", "final scale", "sigma", "converged (s)", after, "local scale RMSE rel.", "ATE SE(3) (m)",
                   "ATE pos+yaw (m)", "steps/s"]  # fmt: skip
@@ -332,6 +338,10 @@ def _report(run_dir: Path, ctx: dict[str, Any], result: RunResult) -> None:
         lines += ["## Scale", "", markdown(header, rows, "Per filter: final scale and sigma; scale RMSE against the "
                                            "reference scale; ATE of the metric trajectory lambda(t) x(t) after SE(3) "
                                            "and position+yaw alignments (no scale correction)")]  # fmt: skip
+        if nis_rows:
+            lines += ["", markdown(["filter", "vision NIS median", "vision NIS max", "poses gated", "resets"], nis_rows,
+                                   "Vision innovations (NIS of a 6-dof pose before the update; consistent: about 6)",
+                                   1)]  # fmt: skip
         run = ctx["scale_run"]
         fig, ax = plots.figure()
         t0 = min(h.t_ns[0] for h in run.histories.values())
