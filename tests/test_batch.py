@@ -97,3 +97,15 @@ def test_batch_cli(sequences: Path, tmp_path: Path) -> None:
     assert "MH_01_easy" in r.stdout
     r = CliRunner().invoke(app, ["batch", str(tmp_path / "nothing"), "--out", str(out), "--mode", "imu"])
     assert r.exit_code == 1 and "not a folder" in r.stderr
+
+
+@pytest.mark.slow
+def test_pipeline_mode_runs_the_whole_recipe_per_seed(flight8: Path, tmp_path: Path) -> None:
+    out = tmp_path / "batch"
+    result = run_batch([flight8], out, mode="pipeline", seeds=2, workers=2)
+    assert [o.status for o in result.outcomes] == ["done", "done"], [o.error for o in result.outcomes]
+    runs = {o.result["run_dir"] for o in result.outcomes}
+    assert len(runs) == 2 and all((Path(r) / "report.md").is_file() for r in runs)
+    rows = {r["filter"]: r for r in result.table}
+    assert set(rows) >= {"ekf", "svsf", "svsf-ekf", "asvsf"} and all(r["runs"] == 2 for r in rows.values())
+    assert rows["ekf"]["ate_se3_mean"] is not None

@@ -81,13 +81,11 @@ SHORT_ATE_MAX_PERCENT = 1.5  # measured 0.54 % (seed 3, 8 s, 8 m of path)
 
 
 @pytest.mark.slow
-def test_rendered_flight_matches_ground_truth_after_sim3(tmp_path: Path) -> None:
-    from datasets.synthetic.generate import SynthConfig, generate_sequence
+def test_rendered_flight_matches_ground_truth_after_sim3(flight8: Path, tmp_path: Path) -> None:
     from eval.frontend import cam0_reference, frontend_accuracy
     from mono_slam.slam import run_slam
 
-    seq = tmp_path / "seq"
-    generate_sequence(seq, SynthConfig(seed=3, duration_s=8.0, workers=1))
+    seq = flight8
     r = run_slam(seq, tmp_path / "out")
     acc = frontend_accuracy(r.trajectory, cam0_reference(open_sequence(seq)), r.tracked_fraction)
     assert acc.tracked_fraction >= SHORT_TRACKED_MIN
