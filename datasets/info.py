@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from datasets.euroc import EurocSequence
+from datasets.trajectory import path_length
 
 
 def stream_timing(timestamps: np.ndarray, gap_factor: float = 1.5) -> dict[str, Any]:
@@ -84,7 +85,7 @@ def _gt_info(seq: EurocSequence, g: Any) -> dict[str, Any]:
         "columns": g.columns,
         "has_orientation": g.has_orientation,
         **stream_timing(g.timestamps),
-        "path_length_m": round(float(np.linalg.norm(np.diff(g.positions, axis=0), axis=1).sum()), 3),
+        "path_length_m": round(path_length(g.positions), 3),
         "skipped_lines": vars(g.stats),
     }
     if seq.cam0 is not None and seq.cam0.frames and g.samples:

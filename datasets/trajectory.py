@@ -22,6 +22,11 @@ class TrajectoryError(ValueError):
     """An ill-formed trajectory or a request it cannot answer (no overlap, out of range)."""
 
 
+def path_length(positions: np.ndarray) -> float:
+    """Length of the polyline through ``positions`` (N, 3); 0 for fewer than two."""
+    return float(np.linalg.norm(np.diff(positions, axis=0), axis=1).sum()) if len(positions) > 1 else 0.0
+
+
 @dataclass(frozen=True)
 class Trajectory:
     timestamps_ns: np.ndarray  # (N,) int64, strictly increasing
@@ -99,7 +104,7 @@ class Trajectory:
         return T
 
     def path_length(self) -> float:
-        return float(np.linalg.norm(np.diff(self.positions, axis=0), axis=1).sum()) if len(self) > 1 else 0.0
+        return path_length(self.positions)
 
     # -- editing --------------------------------------------------------------------------
     def subset(self, index: np.ndarray | slice) -> Trajectory:

@@ -11,10 +11,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
-import numpy as np
-
 from datasets.euroc import EurocSequence
-from datasets.trajectory import Trajectory, associate
+from datasets.trajectory import Trajectory, associate, path_length
 from eval.metrics import evaluate
 from eval.scale_metrics import windowed_scale
 
@@ -41,10 +39,6 @@ def cam0_reference(seq: EurocSequence) -> Trajectory:
         raise ValueError(f"{seq.mav0}: no ground truth with orientation")
     ref = seq.groundtruth.trajectory
     return ref.transformed(xTy=seq.cam0.sensor.bTc, child="cam0") if seq.cam0 is not None else ref
-
-
-def path_length(positions: np.ndarray) -> float:
-    return float(np.sum(np.linalg.norm(np.diff(positions, axis=0), axis=1)))
 
 
 def frontend_accuracy(

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from datasets.trajectory import Trajectory, associate
+from datasets.trajectory import Trajectory, associate, path_length
 from eval.align import DegenerateAlignmentError, umeyama
 
 
@@ -37,8 +37,7 @@ def windowed_scale(
         w = (t >= lo) & (t <= lo + window_s)
         if w.sum() < min_poses:
             continue
-        p = ref.positions[j[w]]
-        if min_path_m > 0 and np.sum(np.linalg.norm(np.diff(p, axis=0), axis=1)) < min_path_m:
+        if min_path_m > 0 and path_length(ref.positions[j[w]]) < min_path_m:
             continue
         try:
             scales.append(umeyama(est.positions[i[w]], ref.positions[j[w]], with_scale=True)[2])

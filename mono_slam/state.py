@@ -160,24 +160,19 @@ class MonoSlamState:
 
     # ------------------------------------------------------------------------- measurement
     def predict_pixel(self, fid: int, cam: PinholeRadtan) -> tuple[np.ndarray, np.ndarray]:
-        """Predicted pixel of a feature and d(uv)/dx over the whole state (2 x n)."""
-        uv, H, _ = self.project(fid, cam)
-        return uv, H
-
-    def project(self, fid: int, cam: PinholeRadtan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """As :meth:`predict_pixel`, plus the feature's direction in the camera frame (its z
-        is positive when the feature is in front of the camera)."""
+        """Predicted pixel of a feature and d(uv)/dx over the whole state (2 x n): the
+        per-feature reference that :meth:`project_batch` is tested against."""
         f = self.feature(fid)
         o = f.offset
         H = np.zeros((2, self.x.size))
         if f.kind == "inverse_depth":
-            uv, J_pose, J_y, h_c = project_inverse_depth(self.x[o : o + 6], self.r, self.q, cam)
+            uv, J_pose, J_y, _ = project_inverse_depth(self.x[o : o + 6], self.r, self.q, cam)
             H[:, o : o + 6] = J_y
         else:
-            uv, J_pose, J_y, h_c = project_point(self.x[o : o + 3], self.r, self.q, cam)
+            uv, J_pose, J_y, _ = project_point(self.x[o : o + 3], self.r, self.q, cam)
             H[:, o : o + 3] = J_y
         H[:, 0:7] = J_pose
-        return uv, H, h_c
+        return uv, H
 
     def layout(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Feature ids, offsets and inverse-depth flags as arrays (in list order)."""

@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 
 from datasets.camera import PinholeRadtan
-from mono_slam.geometry import linearity_index, project_many
+from mono_slam.geometry import inverse_depth_to_xyz, linearity_index, project_many
 from mono_slam.matching import search
 from mono_slam.patches import Patch, predict_templates
 from mono_slam.state import BatchProjection, MonoSlamState
@@ -206,8 +206,9 @@ class Tracker:
         y = self.state.x[f.offset : f.offset + f.size]
         if f.kind == "xyz":
             return y.copy()
-        c, theta, phi, rho = y[0:3], y[3], y[4], max(float(y[5]), 1e-3)
-        return c + np.array([np.cos(phi) * np.sin(theta), -np.sin(phi), np.cos(phi) * np.cos(theta)]) / rho
+        y = y.copy()
+        y[5] = max(float(y[5]), 1e-3)
+        return inverse_depth_to_xyz(y)[0]
 
     def one_point_ransac(self, matches: dict[int, np.ndarray], visible: Visible) -> tuple[int, int]:
         self._inliers, self._rescued = set(), set()
