@@ -84,6 +84,21 @@ def handle_errors(fn: F) -> F:
     return wrapper  # type: ignore[return-value]
 
 
+def frames_task(bar: Progress, description: str) -> Callable[..., None]:
+    """A task on ``bar`` and its updater ``(done, total, extra="")`` showing frames/s since
+    the task began (and ``extra`` after it)."""
+    import time
+
+    task = bar.add_task(description, total=None, rate="")
+    t0 = time.perf_counter()
+
+    def update(done: int, total: int, extra: str = "") -> None:
+        fps = done / max(time.perf_counter() - t0, 1e-9)
+        bar.update(task, completed=done, total=total, rate=f"{fps:.1f} frames/s" + (f", {extra}" if extra else ""))
+
+    return update
+
+
 def progress_bar() -> Progress:
     return Progress(
         TextColumn("[bold]{task.description}"),
@@ -227,19 +242,10 @@ def dataset_synth(
 
 
 def _synth_with_progress(out: Path, cfg: Any, force: bool) -> Any:
-    import time
-
     from datasets.synthetic.generate import generate_sequence
 
     with progress_bar() as bar:
-        task = bar.add_task("rendering", total=None, rate="")
-        t0 = time.perf_counter()
-
-        def update(done: int, total: int) -> None:
-            fps = done / max(time.perf_counter() - t0, 1e-9)
-            bar.update(task, completed=done, total=total, rate=f"{fps:.1f} frames/s")
-
-        return generate_sequence(out, cfg, update, overwrite=force)
+        return generate_sequence(out, cfg, frames_task(bar, "rendering"), overwrite=force)
 
 
 # ----------------------------------------------------------------------------- scale
@@ -329,22 +335,13 @@ def slam_cmd(
 
     Example: mono-slam slam ~/euroc/MH_01_easy --out runs/slam --start 0 --end 60
     """
-    import time
-
     from mono_slam.slam import run_slam
 
     with progress_bar() as bar:
-        task = bar.add_task("tracking", total=None, rate="")
-        t0 = time.perf_counter()
+        tick = frames_task(bar, "tracking")
 
         def update(done: int, total: int, st: Any) -> None:
-            fps = done / max(time.perf_counter() - t0, 1e-9)
-            bar.update(
-                task,
-                completed=done,
-                total=total,
-                rate=f"{fps:.1f} frames/s, {st.visible} visible, {st.inliers + st.rescued} inliers",
-            )
+            tick(done, total, f"{st.visible} visible, {st.inliers + st.rescued} inliers")
 
         result = run_slam(path, out, start, end, every, progress=update, video=video, overlay_dir=overlay_dir)
     t = Table(title=f"front end on {path}")
@@ -650,17 +647,14 @@ def run(
     import time
 
     with progress_bar() as bar:
-        tasks: dict[str, Any] = {}
+        ticks: dict[str, Callable[..., None]] = {}
         t0 = time.perf_counter()
 
         def advance(step: str, done: int, total: int) -> None:
-            if step not in tasks:
-                tasks[step] = bar.add_task(step, total=total, rate="")
-                t0_step[step] = time.perf_counter()
-            fps = done / max(time.perf_counter() - t0_step[step], 1e-9)
-            bar.update(tasks[step], completed=done, total=total, rate=f"{fps:.1f} frames/s")
+            if step not in ticks:
+                ticks[step] = frames_task(bar, step)
+            ticks[step](done, total)
 
-        t0_step: dict[str, float] = {}
         result = run_pipeline(seq_path, out, cfg, poses, log=lambda m: bar.console.print(escape(m)),
                               progress=advance)  # fmt: skip
     err_console.print(f"finished in {time.perf_counter() - t0:.1f} s")
