@@ -34,7 +34,8 @@ def row(name: str, value: str, target: str, ratio: float | None) -> None:
 
 
 def bench_reading(data: Path) -> None:
-    from datasets.euroc import open_sequence, read_groundtruth, read_imu
+    from datasets.formats.euroc import read_groundtruth, read_imu
+    from datasets.sequence import open_sequence
 
     mh01 = data / "MH_01_easy" / "mav0"
     t = best_of(lambda: (read_imu(mh01 / "imu0"), read_groundtruth(mh01 / "state_groundtruth_estimate0")))
@@ -52,7 +53,7 @@ def bench_reading(data: Path) -> None:
 
 
 def bench_rendering(data: Path | None) -> None:
-    from datasets.synthetic.calibration import EUROC_CAM0, EUROC_bTc0
+    from datasets.formats.euroc import EUROC_CAM0, EUROC_bTc0
     from datasets.synthetic.generate import png_params
     from datasets.synthetic.motion import generate_flight
     from datasets.synthetic.render import Renderer
@@ -66,7 +67,7 @@ def bench_rendering(data: Path | None) -> None:
     ts = np.arange(flight.start_ns, flight.end_ns, 50_000_000)
     worlds.append(("generated flight (default sequence)", _poses(flight, ts, EUROC_bTc0)))
     if data is not None:
-        from datasets.euroc import open_sequence
+        from datasets.sequence import open_sequence
 
         gt = open_sequence(data / "MH_01_easy").groundtruth.trajectory
         worlds.append(("MH_01 replay", gt.matrices()[::10] @ EUROC_bTc0))

@@ -24,13 +24,14 @@ def main() -> None:
     default = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "euroc"
     ap.add_argument("--data", type=Path, default=Path(os.environ.get("MONO_SLAM_DATA") or default))
     args = ap.parse_args()
-    from datasets.euroc import open_sequence
+    from datasets.sequence import open_sequence
     from datasets.trajio import read_trajectory, write_tum
     from eval.metrics import evaluate
-    from scale.slambox import constant_scale, simulate_slam
+    from eval.paper.slambox import constant_scale, simulate_slam
 
     seq_path = args.data / "MH_01_easy"
-    gt = open_sequence(seq_path).groundtruth.trajectory
+    gt = open_sequence(seq_path).groundtruth_body()
+    assert gt is not None
     stamps = gt.timestamps_ns[5::10][:3600]
     est, _ = simulate_slam(gt, np.eye(4), stamps, constant_scale(1.5), np.random.default_rng(0))
     with tempfile.TemporaryDirectory() as tmp:

@@ -31,11 +31,11 @@ from pathlib import Path  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from datasets.euroc import open_sequence  # noqa: E402
+from datasets.sequence import open_sequence  # noqa: E402
 from datasets.synthetic.default import cache_dir, ensure_default_sequence  # noqa: E402
-from eval.frontend import cam0_reference, frontend_accuracy  # noqa: E402
-from mono_slam.slam import SlamResult, run_slam  # noqa: E402
-from mono_slam.tracker import STEPS, TrackerConfig  # noqa: E402
+from eval.frontend import frontend_accuracy  # noqa: E402
+from mono_slam.frontend.slam import SlamResult, run_slam  # noqa: E402
+from mono_slam.frontend.tracker import STEPS, TrackerConfig  # noqa: E402
 
 TARGET_FPS, AIM_FPS = 20.0, 60.0
 ANCHORS = {  # ATE (m) of pure monocular systems on the real EuRoC sequences, after Sim(3) (issue 4)
@@ -96,7 +96,7 @@ def accuracy(data: Path, out: Path) -> None:
             print(f"  rendering {seq} (first use)", flush=True)
             generate_sequence(seq, SynthConfig(trajectory=str(data / name), imu="real", workers=2), overwrite=True)
         r = run_slam(seq, out / name)
-        a = frontend_accuracy(r.trajectory, cam0_reference(open_sequence(seq)), r.tracked_fraction)
+        a = frontend_accuracy(r.trajectory, open_sequence(seq).groundtruth_cam0(), r.tracked_fraction)
         drift = "-" if a.scale_drift is None else f"{100 * a.scale_drift:.0f} %"
         ok = "ok" if a.tracked_fraction >= 0.95 and a.ate_percent <= 1.0 else "MISSED"
         print(f"  {name:<16} {a.frames:>6} {100 * a.tracked_fraction:>7.1f}% {a.path_m:>8.1f} {a.ate_rmse_m:>8.3f} "
@@ -109,7 +109,7 @@ def real(data: Path, out: Path, seeds: int = 6) -> None:
     print(f"real footage ({realseq}), RANSAC seeds 0-{seeds - 1}: ATE after Sim(3) in % of the path")
     for name in ("TUM_fr2_desk", "KITTI_00_f100"):
         seq = realseq / name
-        ref = cam0_reference(open_sequence(seq))
+        ref = open_sequence(seq).groundtruth_cam0()
         ate, tracked = [], []
         for seed in range(seeds):
             r = run_slam(seq, out / f"{name}-{seed}", cfg=replace(TrackerConfig(), seed=seed))

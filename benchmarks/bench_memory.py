@@ -15,7 +15,7 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from datasets.synthetic.default import cache_dir, ensure_default_sequence
-from mono_slam.slam import run_slam
+from mono_slam.frontend.slam import run_slam
 
 
 def rss_mb() -> float:
@@ -29,16 +29,17 @@ def main() -> None:
     seq = Path(sys.argv[1]) if len(sys.argv) > 1 else cache_dir() / "replay-MH_01_easy"
     if not (seq / "mav0").is_dir():
         seq = ensure_default_sequence(log=print)
-    samples: list[tuple[int, float, int]] = []
+    rss: list[tuple[int, float]] = []
 
-    def progress(done: int, total: int, st) -> None:  # type: ignore[no-untyped-def]
+    def progress(done: int, total: int, _status: str) -> None:
         if done % 200 == 0 or done == total:
-            samples.append((done, rss_mb(), st.state_size))
+            rss.append((done, rss_mb()))
 
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
         r = run_slam(seq, tmp, progress=progress)
+    samples = [(n, mb, r.stats[min(n, len(r.stats)) - 1].state_size) for n, mb in rss]
     print(f"{seq.name}: {len(r.stats)} frames ({len(r.stats) / 20:.0f} s at 20 Hz), {len(r.stats) / r.runtime_s:.1f} "
           "frames/s")  # fmt: skip
     print(f"{'frame':>6} {'RSS (MB)':>9} {'state':>6}")

@@ -8,10 +8,10 @@ Targets (issue 3): >= 20,000 steps/s per filter, so a 180 s sequence takes < 2 s
 
 from __future__ import annotations
 
+from eval.paper.simulation import simulate_run
 from scale.config import ScaleConfig
 from scale.estimate import estimate_scale
 from scale.filters import FILTERS
-from scale.simulation import simulate_run
 
 
 def main() -> None:

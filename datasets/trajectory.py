@@ -58,6 +58,10 @@ class Trajectory:
 
     # -- construction ---------------------------------------------------------------------
     @classmethod
+    def empty(cls, frame: str = "slam", child: str = "cam0") -> Trajectory:
+        return cls(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 4)), frame, child)
+
+    @classmethod
     def from_rotations(
         cls,
         timestamps_ns: np.ndarray,

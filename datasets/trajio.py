@@ -9,6 +9,7 @@ timestamp survives a round trip. Writes are atomic.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -97,18 +98,20 @@ def write_euroc_csv(path: str | Path, traj: Trajectory) -> None:
             f.write(f"{int(t)},{p[0]:.9f},{p[1]:.9f},{p[2]:.9f},{q[3]:.9f},{q[0]:.9f},{q[1]:.9f},{q[2]:.9f}\n")
 
 
-def read_trajectory(path: str | Path) -> Trajectory:
-    """Read a TUM file, a EuRoC CSV, or a EuRoC folder's ground truth (by content)."""
+def read_trajectory(path: str | Path, frame: Literal["body", "cam0"] = "body") -> Trajectory:
+    """Read a TUM file or a EuRoC CSV (by content), or a sequence folder's ground truth
+    as the poses of ``frame`` (a file is read as it is)."""
     path = Path(path)
     if not path.exists():
         raise MissingPathError(path, "not found")
     if path.is_dir():
-        from datasets.euroc import open_sequence
+        from datasets.sequence import open_sequence
 
         seq = open_sequence(path)
-        if seq.groundtruth is None:
-            raise MissingPathError(seq.mav0, "this EuRoC folder has no pose ground truth")
-        return seq.groundtruth.trajectory
+        gt = seq.groundtruth_cam0() if frame == "cam0" else seq.groundtruth_body()
+        if gt is None:
+            raise MissingPathError(seq.root, f"this {seq.label} sequence has no pose ground truth")
+        return gt
     with path.open("rb") as f:
         head = f.read(4096).decode("utf-8", errors="replace")
     first = next((ln for ln in head.splitlines() if ln.strip() and not ln.lstrip().startswith("#")), "")

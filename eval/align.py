@@ -14,7 +14,13 @@ sum ||y_i - (s R x_i + t)||^2:
 
 from __future__ import annotations
 
+from typing import Literal
+
 import numpy as np
+
+# what an estimate may be aligned with before its errors: a similarity, a rigid motion,
+# position and yaw only (a gravity-aligned estimate), or nothing
+AlignMode = Literal["sim3", "se3", "posyaw", "none"]
 
 
 class DegenerateAlignmentError(ValueError):

@@ -18,9 +18,8 @@ from typing import Literal
 import numpy as np
 
 from datasets.trajectory import Trajectory, associate
-from eval.align import umeyama
+from eval.align import AlignMode, umeyama
 
-AlignMode = Literal["sim3", "se3", "posyaw", "none"]
 __all__ = [
     "AlignMode", "Evaluation", "align", "associate", "evaluate", "pairs_by_path",
     "posyaw_alignment", "rpe", "statistics",

@@ -6,6 +6,7 @@ import os
 import tempfile
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -109,3 +110,18 @@ def save(fig: Figure, path: Path) -> None:
         plt.close(fig)
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def ate_figures(ev: Any, folder: Path) -> list[Path]:
+    """An :class:`eval.metrics.Evaluation`'s top view and position error over time."""
+    fig, ax = figure(6, 6)
+    top_view(ax, {"truth": ev.ref[:, :3, 3], "est": ev.est_aligned[:, :3, 3]},
+             {"truth": "reference", "est": f"estimate ({ev.alignment})"})  # fmt: skip
+    save(fig, folder / "top_view.png")
+    fig, ax = figure()
+    ax.plot((ev.t_ns - ev.t_ns[0]) * 1e-9, ev.errors, lw=1)
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel(f"position error after {ev.alignment} (m)")
+    ax.grid(alpha=0.3)
+    save(fig, folder / "error_over_time.png")
+    return [folder / "top_view.png", folder / "error_over_time.png"]

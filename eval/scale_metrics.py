@@ -3,7 +3,8 @@
 - :func:`reference_scale`: the Sim(3) scale that maps the estimate onto the reference
   (metres per estimate unit: our lambda), over the whole run;
 - :func:`windowed_scale`: the same over sliding time windows, which shows scale drift;
-- :func:`scale_rmse`: RMSE of an estimated scale history against a reference;
+- :func:`scale_rmse`: the relative RMSE of a scale history against a reference, over
+  the times from ``after_s`` on (seconds since the history's origin, the first pose);
 - :func:`scale_error`: ``max(s / s_ref, s_ref / s) - 1``, symmetric in over- and under-estimation.
 """
 
@@ -47,11 +48,24 @@ def windowed_scale(
     return np.asarray(centres), np.asarray(scales)
 
 
-def scale_rmse(t: np.ndarray, scale: np.ndarray, t_ref: np.ndarray, scale_ref: np.ndarray | float) -> float:
-    """RMSE of ``scale(t)`` against the reference, interpolated at ``t`` (inside its span)."""
-    ref = np.interp(t, t_ref, scale_ref) if np.ndim(scale_ref) else np.full(t.shape, float(scale_ref))
-    inside = (t >= np.min(t_ref)) & (t <= np.max(t_ref)) if np.ndim(scale_ref) else np.ones(t.shape, bool)
-    return float(np.sqrt(np.mean((scale[inside] - ref[inside]) ** 2)))
+def scale_rmse(
+    t_s: np.ndarray, scale: np.ndarray, reference: float | tuple[np.ndarray, np.ndarray], after_s: float = 0.0
+) -> float | None:
+    """``sqrt(mean((scale / reference - 1)^2))`` over ``t_s >= after_s``.
+
+    ``reference``: a constant scale, or a curve ``(t_ref_s, scale_ref)`` on the same time
+    axis, interpolated and used only inside its span. None when no sample qualifies.
+    """
+    keep = t_s >= after_s
+    if isinstance(reference, tuple):
+        t_ref, s_ref = reference
+        keep &= (t_s >= t_ref[0]) & (t_s <= t_ref[-1])
+        ref = np.interp(t_s[keep], t_ref, s_ref)
+    else:
+        ref = np.full(int(keep.sum()), float(reference))
+    if not keep.any():
+        return None
+    return float(np.sqrt(np.mean((scale[keep] / ref - 1.0) ** 2)))
 
 
 def scale_error(s: float | np.ndarray, s_ref: float | np.ndarray) -> float | np.ndarray:

@@ -11,7 +11,8 @@ from typing import Any
 from datasets.atomic import atomic_write_text
 
 
-def _cell(x: Any, digits: int) -> str:
+def fmt(x: Any, digits: int = 4) -> str:
+    """A table cell: None as '-', floats with ``digits`` decimals (large ones in %g)."""
     if x is None:
         return "-"
     if isinstance(x, float):
@@ -23,7 +24,7 @@ def markdown(header: Sequence[str], rows: Sequence[Sequence[Any]], caption: str 
     out = [f"**{caption}**", ""] if caption else []
     out.append("| " + " | ".join(header) + " |")
     out.append("|" + "|".join("---" for _ in header) + "|")
-    out += ["| " + " | ".join(_cell(c, digits) for c in r) + " |" for r in rows]
+    out += ["| " + " | ".join(fmt(c, digits) for c in r) + " |" for r in rows]
     return "\n".join(out) + "\n"
 
 
@@ -45,7 +46,7 @@ def latex(header: Sequence[str], rows: Sequence[Sequence[Any]], caption: str = "
         "\\hline",
     ]
     lines.append(" & ".join(esc(h) for h in header) + " \\\\ \\hline")
-    lines += [" & ".join(esc(_cell(c, digits)) for c in r) + " \\\\" for r in rows]
+    lines += [" & ".join(esc(fmt(c, digits)) for c in r) + " \\\\" for r in rows]
     lines += ["\\hline", "\\end{tabular}", "\\end{table}"]
     return "\n".join(lines) + "\n"
 

@@ -14,11 +14,12 @@ from typing import Literal
 import numpy as np
 
 from scale.filters.base import SVSFParams
+from scale.model import per_block
 
 
 @dataclass
 class ProcessNoise:
-    """Q = diag(q) * T (Q scales with the prediction interval T, NOTES.md). Densities per second."""
+    """Q = diag(q) * T (Q scales with the prediction interval T of eq. 5). Densities per second."""
 
     position: float = 1e-6  # SLAM units^2 / s: the model is exact kinematics, little slack
     velocity: float = 1e-4  # (m/s)^2 / s
@@ -28,16 +29,8 @@ class ProcessNoise:
     scale: float = 1e-6  # 1 / s: lets lambda follow a slow drift (scenario 4: 2.5 % over a run)
 
     def diagonal(self) -> np.ndarray:
-        return np.concatenate(
-            [
-                np.full(3, self.position),
-                np.full(3, self.velocity),
-                np.full(3, self.acceleration),
-                np.full(3, self.attitude),
-                np.full(3, self.attitude_rate),
-                [self.scale],
-            ]
-        )
+        return per_block(self.position, self.velocity, self.acceleration, self.attitude, self.attitude_rate,
+                         self.scale)  # fmt: skip
 
 
 @dataclass
@@ -84,14 +77,8 @@ class InitialState:
     sigma_attitude_rate: float = 0.05
 
     def covariance(self) -> np.ndarray:
-        s = np.r_[
-            np.full(3, self.sigma_position),
-            np.full(3, self.sigma_velocity),
-            np.full(3, self.sigma_acceleration),
-            np.full(3, self.sigma_attitude),
-            np.full(3, self.sigma_attitude_rate),
-            [self.sigma_scale],
-        ]
+        s = per_block(self.sigma_position, self.sigma_velocity, self.sigma_acceleration, self.sigma_attitude,
+                      self.sigma_attitude_rate, self.sigma_scale)  # fmt: skip
         return np.diag(s**2)
 
 

@@ -13,31 +13,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from datasets.sequence import ImuData
 from datasets.trajectory import Trajectory
 from scale.config import ScaleConfig
 from scale.filters import make_filter
 from scale.frames import FrameAlignment, align_frames
 from scale.fusion import FusionInputs, ScaleHistory, run_fusion
-from scale.model import LAM
-
-
-@dataclass(frozen=True)
-class ImuData:
-    timestamps_ns: np.ndarray
-    gyro: np.ndarray  # body frame, rad/s
-    accel: np.ndarray  # body frame, m/s^2 (specific force)
-
-    def __post_init__(self) -> None:
-        n = self.timestamps_ns.size
-        if self.gyro.shape != (n, 3) or self.accel.shape != (n, 3):
-            raise ValueError(f"imu: {n} timestamps but gyro {self.gyro.shape} and accel {self.accel.shape}")
-        for name, arr in (("gyro", self.gyro), ("accel", self.accel)):
-            bad = ~np.isfinite(arr)
-            if bad.any():
-                raise ValueError(f"imu {name} sample {int(np.argwhere(bad)[0, 0])} is not finite")
-        if n > 1 and np.any(np.diff(self.timestamps_ns) <= 0):
-            k = int(np.flatnonzero(np.diff(self.timestamps_ns) <= 0)[0]) + 1
-            raise ValueError(f"imu timestamps not increasing at sample {k}")
+from scale.model import GRAVITY_N, LAM, PHI, X
 
 
 def motion_onset_ns(
@@ -70,8 +52,8 @@ def fusion_inputs(
 def metric_trajectory(history: ScaleHistory, alignment: FrameAlignment) -> Trajectory:
     """Camera poses in the navigation frame with metric positions lambda(t) x(t) (causal)."""
     Y = history.vision_states
-    positions = Y[:, 0:3] * Y[:, LAM : LAM + 1]
-    rotations = alignment.camera_rotation_nav(Y[:, 9:12])
+    positions = Y[:, X] * Y[:, LAM : LAM + 1]
+    rotations = alignment.camera_rotation_nav(Y[:, PHI])
     return Trajectory(history.vision_t_ns, positions, rotations.as_quat(), "nav", "cam0")
 
 
@@ -79,6 +61,7 @@ def metric_trajectory(history: ScaleHistory, alignment: FrameAlignment) -> Traje
 class ScaleRun:
     alignment: FrameAlignment
     histories: dict[str, ScaleHistory]
+    cfg: ScaleConfig  # as used: with the noises measured from the data and the fitted lambda_0
 
     def metric(self, name: str) -> Trajectory:
         return metric_trajectory(self.histories[name], self.alignment)
@@ -121,7 +104,7 @@ def initial_scale_from_motion(inputs: FusionInputs, window_s: float = 6.0) -> fl
     tv = (inputs.vision_t[v] - t0) * 1e-9
     ti = (inputs.imu_t[i] - t0) * 1e-9
     rot = Slerp(tv, Rotation.from_euler("ZYX", inputs.vision_z[v][:, 5:2:-1]))(np.clip(ti, tv[0], tv[-1]))
-    a_n = rot.apply(inputs.imu_accel_v[i]) + np.array([0.0, 0.0, -9.81])
+    a_n = rot.apply(inputs.imu_accel_v[i]) + GRAVITY_N
     dt = np.diff(ti)[:, None]
     vel = np.vstack([np.zeros(3), np.cumsum(0.5 * (a_n[1:] + a_n[:-1]) * dt, axis=0)])
     pos = np.vstack([np.zeros(3), np.cumsum(0.5 * (vel[1:] + vel[:-1]) * dt, axis=0)])
@@ -166,5 +149,6 @@ def estimate_scale(
             # with a scale in hand, the vision sigma is set in metres (0.02 m = the paper's
             # sigma_v with a margin for the model) and converted to SLAM units
             cfg.measurement.position = max(cfg.measurement.position_metres / guess, measured_position_noise(sTc))
-    histories = {name: run_fusion(make_filter(name, cfg.svsf), inputs, cfg) for name in filters}
-    return ScaleRun(alignment, histories)
+    origin = int(sTc.timestamps_ns[0])  # t = 0 of every reported time: the first pose
+    histories = {name: run_fusion(make_filter(name, cfg.svsf), inputs, cfg, origin) for name in filters}
+    return ScaleRun(alignment, histories, cfg)

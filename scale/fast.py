@@ -16,8 +16,12 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-EKF, SVSF, SVSF_EKF, ASVSF = 0, 1, 2, 3
-KIND = {"ekf": EKF, "svsf": SVSF, "svsf-ekf": SVSF_EKF, "asvsf": ASVSF}
+from datasets.sequence import GRAVITY
+from scale.filters.base import Kernel
+from scale.model import IMU_ROWS, LAM, N_STATES, VISION_ROWS
+
+# the branches of _correct, one per scale.filters.base.Kernel (a filter declares its own)
+EKF, SVSF, SVSF_EKF, ASVSF = (int(k) for k in (Kernel.EKF, Kernel.SVSF, Kernel.SVSF_EKF, Kernel.ASVSF))
 REASONS = (
     "",
     "NaN or inf in the state",
@@ -117,7 +121,7 @@ def _imu_z(phi: np.ndarray, f: np.ndarray, w: np.ndarray) -> np.ndarray:
     z = np.empty(6)
     z[0] = cy * cp * f[0] + (cy * sp * sr - sy * cr) * f[1] + (cy * sp * cr + sy * sr) * f[2]
     z[1] = sy * cp * f[0] + (sy * sp * sr + cy * cr) * f[1] + (sy * sp * cr - cy * sr) * f[2]
-    z[2] = -sp * f[0] + cp * sr * f[1] + cp * cr * f[2] - 9.81
+    z[2] = -sp * f[0] + cp * sr * f[1] + cp * cr * f[2] - GRAVITY
     z[3] = w[0] + sr * tp * w[1] + cr * tp * w[2]
     z[4] = cr * w[1] - sr * w[2]
     z[5] = sr / cp * w[1] + cr / cp * w[2]
@@ -156,7 +160,7 @@ def _correct(
     kind: int, Y: np.ndarray, P: np.ndarray, z: np.ndarray, rows: np.ndarray, R: np.ndarray,
     angles: bool, e_prev: np.ndarray, gamma: float, pi: float, psi_sig: float,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, float]:  # fmt: skip
-    m, n = rows.size, 16
+    m, n = rows.size, N_STATES
     e = _residual(z, Y, rows, angles)
     HP = np.empty((m, n))
     for j in range(m):
@@ -242,9 +246,9 @@ def _correct(
 def _check(Y: np.ndarray, P: np.ndarray, lam_lo: float, lam_hi: float, full: bool) -> int:
     if not np.isfinite(Y.sum()):
         return 1
-    if not (lam_lo < Y[15] < lam_hi):
+    if not (lam_lo < Y[LAM] < lam_hi):
         return 2
-    if P[15, 15] <= 0:
+    if P[LAM, LAM] <= 0:
         return 3
     if full:
         if not np.isfinite(P.sum()):
@@ -272,12 +276,12 @@ def run_kernel(
             n_imu += 1
         else:
             n_vis += 1
-    rows_v = np.array([0, 1, 2, 9, 10, 11])
-    rows_i = np.array([6, 7, 8, 12, 13, 14])
+    rows_v = VISION_ROWS
+    rows_i = IMU_ROWS
     scale = np.empty(n_imu)
     sigma = np.empty(n_imu)
     nis_imu = np.empty(n_imu)
-    vis_states = np.empty((n_vis, 16))
+    vis_states = np.empty((n_vis, N_STATES))
     vis_t = np.empty(n_vis, np.int64)
     nis_vis = np.empty(n_vis)
     reset_t = np.empty(n_ev, np.int64)
@@ -285,10 +289,10 @@ def run_kernel(
     n_resets = 0
 
     def init(z: np.ndarray) -> np.ndarray:
-        Y = np.zeros(16)
-        Y[0:3] = z[0:3]
-        Y[9:12] = z[3:6]
-        Y[15] = lam0
+        Y = np.zeros(N_STATES)
+        for a in range(6):
+            Y[rows_v[a]] = z[a]
+        Y[LAM] = lam0
         return Y
 
     Y = init(vision_z[0])
@@ -324,7 +328,7 @@ def run_kernel(
                         Y[rows_v[a]] = vision_z[i][a]
                     for a in range(6):
                         ra = rows_v[a]
-                        for b in range(16):
+                        for b in range(N_STATES):
                             P[ra, b] = 0.0
                             P[b, ra] = 0.0
                     for a in range(6):
@@ -371,9 +375,26 @@ def run_kernel(
             nis_vis[k_vis] = nis
             k_vis += 1
         else:
-            scale[k_imu] = Y[15]
-            sigma[k_imu] = np.sqrt(max(P[15, 15], 0.0))
+            scale[k_imu] = Y[LAM]
+            sigma[k_imu] = np.sqrt(max(P[LAM, LAM], 0.0))
             nis_imu[k_imu] = nis
             k_imu += 1
     return (scale, sigma, nis_imu, vis_states, vis_t, nis_vis, n_sat, n_comp, reset_t[:n_resets],
             reset_code[:n_resets], n_gated)  # fmt: skip
+
+
+_warm = False
+
+
+def warm_up() -> None:
+    """Compile :func:`run_kernel` (or load it from numba's cache) once per process, on two
+    events with the argument types of a real run, so that a run's steps/s time the filter
+    and not the compiler (in a fresh install the first call compiles for 20-30 s)."""
+    global _warm
+    if _warm:
+        return
+    eye6, eye16 = np.eye(6), np.eye(N_STATES)
+    run_kernel(EKF, np.array([1, 2], np.int64), np.array([1, 0], np.int64), np.array([0, 1], np.int64), 0,
+               np.zeros((2, 6)), np.zeros((1, 3)), np.zeros((1, 3)), np.full(N_STATES, 1e-6), 1e-4 * eye6, 1e-2 * eye6,
+               eye16, 1.0, 1e-3, 1e3, 0.5, 0.9, 3.0, 200, 0.0, 20)  # fmt: skip
+    _warm = True

@@ -9,8 +9,8 @@
 
 At rest the accelerometer reads ``f_b = C_bn (0, 0, +g)``, so its mean direction is "up"
 in the body. Through the first SLAM pose, up in the SLAM frame is ``sRb(0) u_b``; the
-rotation ``R_ns`` maps it to +z (NOTES.md: "estimate R_nav_slam once from the
-accelerometer while the vehicle rests at the start and cam0's T_BS").
+rotation ``R_ns`` maps it to +z: the SLAM-to-navigation rotation is estimated once, from the
+accelerometer while the vehicle rests at the start and cam0's T_BS.
 The gyroscope bias is the mean rate at rest.
 
 Lever arm (a deviation from the paper, which assumes "the same gravity centre"): the
@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from datasets.sequence import GRAVITY
 from datasets.trajectory import Trajectory
 
 
@@ -100,7 +101,7 @@ def align_frames(
     f = accel_b[rest]
     w = gyro_b[rest]
     up_b = f.mean(axis=0)
-    static = bool(np.linalg.norm(f - up_b, axis=1).max() < 1.5 and np.abs(np.linalg.norm(up_b) - 9.81) < 0.5)
+    static = bool(np.linalg.norm(f - up_b, axis=1).max() < 1.5 and np.abs(np.linalg.norm(up_b) - GRAVITY) < 0.5)
     R_vb = rotation_between(up_b, np.array([0.0, 0.0, 1.0]))
     k0 = int(np.argmin(np.abs(sTc.timestamps_ns - t0)))
     sRb0 = sTc.rotations[k0].as_matrix() @ bTc[:3, :3].T

@@ -22,8 +22,18 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from scale.config import ScaleConfig
-from scale.filters.base import Estimator, Measurement
-from scale.model import H_IMU, H_VISION, LAM, N_STATES, imu_measurement, predict_state, process_jacobian
+from scale.filters.base import Estimator, Kernel, Measurement
+from scale.model import (
+    H_IMU,
+    H_VISION,
+    LAM,
+    N_STATES,
+    PHI,
+    VISION_ROWS,
+    imu_measurement,
+    predict_state,
+    process_jacobian,
+)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -72,32 +82,40 @@ class ScaleHistory:
     resets: list[FilterReset] = field(default_factory=list)
     skipped_imu: int = 0  # IMU samples before the first pose (no state yet)
     gated_vision: int = 0  # vision poses left out by the gate (Safeguards.vision_gate_nis)
+    # t = 0 of every time this history reports (times_s, converged_s, figures): the first
+    # pose of the up-to-scale trajectory, whenever the filter itself started
+    origin_ns: int = 0
 
     @property
-    def steps_per_second(self) -> float:
-        return self.steps / self.runtime_s if self.runtime_s > 0 else float("nan")
+    def times_s(self) -> np.ndarray:
+        """Seconds since ``origin_ns`` of each IMU step (each entry of ``scale``)."""
+        return (self.t_ns - self.origin_ns) * 1e-9
+
+    @property
+    def steps_per_second(self) -> float | None:
+        """Filter steps (prediction + correction) per second of the loop, compiler excluded."""
+        return self.steps / self.runtime_s if self.runtime_s > 0 else None
 
     def converged_s(self, reference: float | np.ndarray | None = None, tol: float = 0.01) -> float | None:
-        """Seconds from the first step until lambda stays within ``tol`` (relative) of
-        ``reference`` (default: its own final value) to the end; None if it never does."""
+        """The time (seconds since ``origin_ns``) from which lambda stays within ``tol``
+        (relative) of ``reference`` (default: its own final value) to the end; None if it
+        never does."""
         ref = self.scale[-1] if reference is None else reference
         bad = np.flatnonzero(np.abs(self.scale / ref - 1.0) > tol)
         if bad.size == 0:
-            return 0.0
+            return float(self.times_s[0])
         if bad[-1] == self.scale.size - 1:
             return None
-        return float(self.t_ns[bad[-1] + 1] - self.t_ns[0]) * 1e-9
+        return float(self.times_s[bad[-1] + 1])
 
 
 def _initial_state(z: np.ndarray, cfg: ScaleConfig) -> np.ndarray:
     Y = np.zeros(N_STATES)
-    Y[0:3] = z[0:3]
-    Y[9:12] = z[3:6]
+    Y[VISION_ROWS] = z
     Y[LAM] = cfg.initial.scale
     return Y
 
 
-VISION_ROWS = np.array([0, 1, 2, 9, 10, 11])  # the state entries a vision pose measures (x, phi)
 REANCHORED = "re-anchored on the vision pose after a run of gated poses"
 
 
@@ -119,8 +137,13 @@ def reanchor(Y: np.ndarray, P: np.ndarray, z: np.ndarray, P0: np.ndarray) -> tup
     return Y, P
 
 
-def run_fusion(estimator: Estimator, inputs: FusionInputs, cfg: ScaleConfig | None = None) -> ScaleHistory:
+def run_fusion(
+    estimator: Estimator, inputs: FusionInputs, cfg: ScaleConfig | None = None, origin_ns: int | None = None
+) -> ScaleHistory:
+    """One filter over the merged measurements; ``origin_ns`` (default: the first vision
+    measurement) is t = 0 of the history's times."""
     cfg = cfg or ScaleConfig()
+    origin = int(inputs.vision_t[0]) if origin_ns is None else int(origin_ns)
     estimator.reset()
     q = cfg.process.diagonal()
     R_v, R_i = cfg.measurement.vision(), cfg.measurement.imu()
@@ -138,8 +161,10 @@ def run_fusion(estimator: Estimator, inputs: FusionInputs, cfg: ScaleConfig | No
     index = np.concatenate([np.arange(1, inputs.vision_t.size), np.arange(imu_start, inputs.imu_t.size)])
     order = np.lexsort((kinds, times))
 
-    if cfg.backend == "numba" and _compiled_available(estimator):
-        return _run_compiled(estimator, inputs, cfg, times[order], kinds[order], index[order], t0, imu_start)
+    kernel = estimator.compiled_kernel()
+    if cfg.backend == "numba" and kernel is not None:
+        return _run_compiled(estimator, kernel, inputs, cfg, times[order], kinds[order], index[order], t0, imu_start,
+                             origin)  # fmt: skip
 
     Y, P = _initial_state(inputs.vision_z[0], cfg), P0.copy()
     t_last = t0
@@ -184,7 +209,7 @@ def run_fusion(estimator: Estimator, inputs: FusionInputs, cfg: ScaleConfig | No
                     continue
                 run_gated = 0
         else:
-            z = imu_measurement(Y[9:12], inputs.imu_accel_v[i], inputs.imu_gyro_v[i])
+            z = imu_measurement(Y[PHI], inputs.imu_accel_v[i], inputs.imu_gyro_v[i])
             m = Measurement("imu", z, H_IMU, R_i)
         r = estimator.correct(Y, P, m)
         Y, P = r.Y, r.P
@@ -220,25 +245,21 @@ def run_fusion(estimator: Estimator, inputs: FusionInputs, cfg: ScaleConfig | No
         resets,
         imu_start,
         gated,
+        origin,
     )
 
 
-def _compiled_available(estimator: Estimator) -> bool:
-    from scale.filters import FILTERS
-
-    return type(estimator) is FILTERS.get(estimator.name)
-
-
 def _run_compiled(
-    estimator: Estimator, inputs: FusionInputs, cfg: ScaleConfig, times: np.ndarray, kinds: np.ndarray,
-    index: np.ndarray, t0: int, imu_start: int,
+    estimator: Estimator, kernel: Kernel, inputs: FusionInputs, cfg: ScaleConfig, times: np.ndarray,
+    kinds: np.ndarray, index: np.ndarray, t0: int, imu_start: int, origin: int,
 ) -> ScaleHistory:  # fmt: skip
     """The same loop, compiled (:mod:`scale.fast`)."""
     from scale import fast
 
+    fast.warm_up()  # the compile (or cache load) is not the filter's time
     p = estimator.params
     args = (
-        fast.KIND[estimator.name], times.astype(np.int64), kinds.astype(np.int64), index.astype(np.int64), t0,
+        int(kernel), times.astype(np.int64), kinds.astype(np.int64), index.astype(np.int64), t0,
         np.ascontiguousarray(inputs.vision_z), np.ascontiguousarray(inputs.imu_gyro_v),
         np.ascontiguousarray(inputs.imu_accel_v), cfg.process.diagonal(), cfg.measurement.vision(),
         cfg.measurement.imu(), cfg.initial.covariance(), cfg.initial.scale,
@@ -255,7 +276,7 @@ def _run_compiled(
     ]
     return ScaleHistory(
         estimator.name, inputs.imu_t[imu_start:], scale, sigma, vis_t, vis_states, nis_vis, nis_imu,
-        n_sat / max(n_comp, 1), int(times.size), runtime, resets, imu_start, int(gated),
+        n_sat / max(n_comp, 1), int(times.size), runtime, resets, imu_start, int(gated), origin,
     )  # fmt: skip
 
 

@@ -1,4 +1,4 @@
-"""Inputs and outputs of ``mono-slam scale``: read poses and IMU, write scale histories."""
+"""Inputs and outputs of the scale module: read poses and an IMU, write scale histories."""
 
 from __future__ import annotations
 
@@ -8,45 +8,40 @@ from pathlib import Path
 import numpy as np
 
 from datasets.atomic import atomic_open
-from datasets.camera import read_camera_yaml
-from datasets.errors import MissingPathError
-from datasets.euroc import find_mav0, read_imu
-from datasets.synthetic.calibration import EUROC_bTc0
-from datasets.trajio import ns_to_seconds_str, write_tum
-from scale.estimate import ImuData, ScaleRun
+from datasets.errors import DatasetError, MissingPathError
+from datasets.formats.euroc import EUROC_bTc0, read_imu
+from datasets.sequence import ImuData, formats, open_sequence
+from datasets.trajio import ns_to_seconds_str, read_trajectory, write_tum
+from scale.config import ScaleConfig
+from scale.estimate import ScaleRun, estimate_scale
 
 
 @dataclass(frozen=True)
 class ImuSource:
     imu: ImuData
     bTc: np.ndarray
-    bTc_from: str  # where T_BS came from (a file, or "EuRoC default")
+    bTc_from: str  # where T_BS came from
 
 
 def read_imu_source(path: str | Path) -> ImuSource:
-    """``path``: an imu0/data.csv, an imu0/ folder, or a EuRoC sequence folder.
+    """``path``: a sequence folder of any format with an IMU, or a EuRoC ``imu0/`` folder
+    or its ``data.csv``.
 
-    cam0's T_BS comes from the sequence's cam0/sensor.yaml when there is one, otherwise
-    from EuRoC's published calibration (and the source says so).
+    The camera's ``T_BS`` is the sequence's (:attr:`datasets.sequence.Sequence.bTc`); a lone
+    EuRoC ``imu0/`` outside any sequence folder gets EuRoC's published calibration, and
+    the source says so.
     """
     path = Path(path)
     if not path.exists():
         raise MissingPathError(path, "IMU path not found")
-    if path.is_file():
-        folder = path.parent
-    elif (path / "data.csv").is_file() and path.name.startswith("imu"):
-        folder = path
-    else:
-        folder = find_mav0(path) / "imu0"
-        if not folder.is_dir():
-            raise MissingPathError(folder, "no imu0/ in this sequence")
-    stream = read_imu(folder)
-    cam_yaml = folder.parent / "cam0" / "sensor.yaml"
-    if cam_yaml.is_file():
-        bTc, origin = read_camera_yaml(cam_yaml).bTc, str(cam_yaml)
-    else:
-        bTc, origin = EUROC_bTc0, "EuRoC default (no cam0/sensor.yaml beside imu0)"
-    return ImuSource(ImuData(stream.timestamps, stream.gyro, stream.accel), bTc, origin)
+    if any(cls.detect(path) for cls in formats().values()):
+        seq = open_sequence(path)
+        if seq.imu is None:
+            raise MissingPathError(seq.root, f"no IMU in this {seq.label} sequence")
+        return ImuSource(seq.imu, seq.bTc, seq.bTc_from)
+    stream = read_imu(path.parent if path.is_file() else path)
+    imu = ImuData(stream.timestamps, stream.gyro, stream.accel)
+    return ImuSource(imu, EUROC_bTc0, "EuRoC's published cam0 calibration (no sequence folder around imu0)")
 
 
 def write_scale_csv(path: Path, t_ns: np.ndarray, scale: np.ndarray, sigma: np.ndarray) -> None:
@@ -64,3 +59,16 @@ def write_outputs(out: Path, run: ScaleRun) -> list[Path]:
         write_tum(folder / "trajectory.tum", run.metric(name))
         written += [folder / "scale.csv", folder / "trajectory.tum"]
     return written
+
+
+def run_scale(poses: Path, imu: Path, out: Path, filters: list[str], cfg: ScaleConfig) -> tuple[ScaleRun, ImuSource]:
+    """``mono-slam scale``: the poses file and the IMU in, each filter's scale history and
+    metric trajectory out (``out/<filter>/``)."""
+    traj = read_trajectory(poses)
+    source = read_imu_source(imu)
+    try:
+        run = estimate_scale(traj, source.imu, source.bTc, filters, cfg)
+    except ValueError as e:  # the poses do not fit the IMU (no overlap, too few, ...)
+        raise DatasetError(poses, str(e)) from None
+    write_outputs(out, run)
+    return run, source

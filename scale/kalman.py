@@ -46,7 +46,7 @@ def kalman_gain(P: np.ndarray, H: np.ndarray, R: np.ndarray) -> tuple[np.ndarray
 
 
 def weighted_pinv(P: np.ndarray, H: np.ndarray) -> np.ndarray:
-    """H+ = P H^T (H P H^T)^-1: the covariance-weighted pseudo-inverse (NOTES.md).
+    """H+ = P H^T (H P H^T)^-1: the covariance-weighted pseudo-inverse (docs/scale.md 5).
 
     It equals H^-1 when H is square, and it corrects the unmeasured states (v, lambda)
     through their correlation with the measured ones.

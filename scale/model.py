@@ -13,7 +13,7 @@ slice      name   meaning
 15         lam    scale lambda, metres per SLAM unit
 =========  =====  ==========================================================
 
-Euler convention (NOTES.md: "use ZYX and say so"): ``C_n^v = Rz(yaw) Ry(pitch)
+Euler convention (ZYX, our reading of the paper, which does not name one; docs/scale.md 8): ``C_n^v = Rz(yaw) Ry(pitch)
 Rx(roll)`` and ``dphi = E(phi) w_v`` with ``w_v`` the angular rate in the vehicle frame.
 The *vehicle* frame is the IMU body frame turned once so that its at-rest "up" is +z
 (see :mod:`scale.frames`); EuRoC's IMU x axis points up, which would put ZYX pitch only
@@ -26,15 +26,25 @@ import math
 
 import numpy as np
 
+from datasets.sequence import GRAVITY
+
 N_STATES = 16
 X, V, A, PHI, DPHI = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15)
 LAM = 15
-GRAVITY_N = np.array([0.0, 0.0, -9.81])
+GRAVITY_N = np.array([0.0, 0.0, -GRAVITY])  # g in the navigation frame (z up)
 
 # rows of Y that each sensor measures (eq. 7 and eq. 10): a measurement holds only
-# what the sensor measures (NOTES.md erratum 4: no zero-filled measurement vectors)
+# what the sensor measures: the paper's eqs. (8), (11), (20) fill the other slots with zeros,
+# which with H = I16 would be read as measurements of v, a, lambda = 0 (docs/scale.md 4)
 VISION_ROWS = np.array([0, 1, 2, 9, 10, 11])
 IMU_ROWS = np.array([6, 7, 8, 12, 13, 14])
+
+
+def per_block(x: float, v: float, a: float, phi: float, dphi: float, lam: float) -> np.ndarray:
+    """A 16-vector with one value per block of the layout above (diagonals of Q, P0)."""
+    out = np.empty(N_STATES)
+    out[X], out[V], out[A], out[PHI], out[DPHI], out[LAM] = x, v, a, phi, dphi, lam
+    return out
 
 
 def selection_matrix(rows: np.ndarray) -> np.ndarray:
@@ -97,12 +107,11 @@ def euler_rate_matrix(phi: np.ndarray) -> np.ndarray:
 def imu_measurement(phi: np.ndarray, accel_v: np.ndarray, gyro_v: np.ndarray) -> np.ndarray:
     """Eqs. (12)-(13): nav-frame acceleration from specific force, Euler rates from gyro.
 
-    With EuRoC's sign (at rest the accelerometer reads +9.81 m/s^2 up), ``a_n = C f + g``
-    with ``g = (0, 0, -9.81)`` (NOTES.md).
+    With EuRoC's sign (at rest the accelerometer reads +g up), ``a_n = C f + g_n`` with
+    ``g_n = (0, 0, -g)`` pointing down.
     """
     z = np.empty(6)
-    z[0:3] = rotation_nv(phi) @ accel_v
-    z[2] -= 9.81  # + g_n, g_n = (0, 0, -9.81)
+    z[0:3] = rotation_nv(phi) @ accel_v + GRAVITY_N
     z[3:6] = euler_rate_matrix(phi) @ gyro_v
     return z
 

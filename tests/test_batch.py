@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from mono_slam.batch import run_batch
-from mono_slam.cli import app
+from mono_slam.app.batch import run_batch
+from mono_slam.app.cli import app
 
 pytestmark = pytest.mark.realdata
 
@@ -45,7 +45,9 @@ def check_outcome(out: Path, result, seeds: int) -> None:  # type: ignore[no-unt
     filters = ("ekf", "svsf", "svsf-ekf", "asvsf")
     assert set(rows) == {(s, f) for s in ("MH_01_easy", "MH_05_difficult") for f in filters}
     for r in rows.values():
-        assert r["runs"] == seeds and r["scale_rmse_rel_mean"] < 0.1  # the real-IMU study: within 10 %
+        assert r["runs"] == seeds and r["scale_rmse_mean"] < 0.1  # the real-IMU study: within 10 %
+        # the same definition in both modes: the final scale over the reference (here the box's true 2.0)
+        assert r["scale_ratio_mean"] == pytest.approx(1.0, abs=0.1) and r["scale_mean"] == pytest.approx(2.0, rel=0.1)
     summary = (out / "summary.md").read_text()
     assert "MH_bad" in summary and f"{2 * seeds} of {3 * seeds} tasks finished" in summary
     assert (out / "summary.csv").is_file() and (out / "summary.tex").is_file()
@@ -64,7 +66,7 @@ def test_local_batch_is_idempotent_and_survives_a_failing_task(sequences: Path, 
 
 
 def test_a_changed_config_is_a_new_task(sequences: Path, tmp_path: Path) -> None:
-    from mono_slam.config import Config
+    from mono_slam.app.config import Config
 
     out = tmp_path / "batch"
     a = run_batch([sequences / "MH_01_easy"], out, mode="imu", workers=1)

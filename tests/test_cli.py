@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from mono_slam.cli import app
+from mono_slam.app.cli import app
 
 runner = CliRunner()
 

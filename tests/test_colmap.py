@@ -9,7 +9,7 @@ import pytest
 from typer.testing import CliRunner
 
 from datasets.synthetic.generate import SynthConfig, generate_sequence
-from mono_slam.cli import app
+from mono_slam.app.cli import app
 
 pytestmark = [pytest.mark.realdata, pytest.mark.slow]
 
@@ -30,7 +30,7 @@ def test_colmap_registers_most_frames_and_is_accurate(mh01_window: Path, tmp_pat
     r = CliRunner().invoke(app, ["colmap", str(seq), "--out", str(tmp_path / "out"), "--every", "2", "--json"])
     assert r.exit_code == 0, r.output
     out = json.loads(r.stdout)
-    assert out["registered_fraction"] >= REGISTERED_MIN
+    assert out["source"] == "colmap" and out["tracked_fraction"] >= REGISTERED_MIN  # registered: the tracked frames
     assert out["ate_sim3_rmse"] < ATE_SIM3_MAX_M
     assert (tmp_path / "out" / "trajectory.tum").is_file()
 
@@ -46,3 +46,13 @@ def test_run_with_the_colmap_front_end(mh01_window: Path, tmp_path: Path) -> Non
     # 3 s in flight, no rest to align the IMU on: the scale step may refuse; if so, in one line
     assert steps["scale"]["status"] in ("ok", "failed") and "\n" not in steps["scale"]["message"]
     assert "source: colmap" in (latest / "config.yaml").read_text()
+    assert steps["report"]["status"] == "ok" and "Front end (colmap)" in (latest / "report.md").read_text()
+
+
+def test_the_report_line_of_a_source_without_a_rate() -> None:
+    """A pose source that cannot time itself (frames_per_s None) once crashed the report."""
+    from eval.run_report import frontend_line
+
+    line = frontend_line({"source": "colmap", "frames": 40, "tracked_fraction": 1.0, "reinitialised": 0,
+                          "frames_per_s": None})  # fmt: skip
+    assert "- frames/s" in line

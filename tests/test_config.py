@@ -9,8 +9,8 @@ import yaml
 from typer.testing import CliRunner
 
 from datasets.errors import ConfigError
-from mono_slam.cli import app
-from mono_slam.config import Config, dump_yaml, from_dict, load_config, to_dict
+from mono_slam.app.cli import app
+from mono_slam.app.config import Config, dump_yaml, from_dict, load_config, to_dict
 
 
 def test_dump_then_load_gives_the_defaults(tmp_path: Path) -> None:
@@ -37,7 +37,7 @@ def test_a_partial_file_overrides_only_what_it_names(tmp_path: Path) -> None:
         ("frontend:\n  tracker:\n    target_features: many\n", "'frontend.tracker.target_features': expected int"),
         ("frontend:\n  tracker:\n    sigma_pixel: .nan\n", "must be finite"),
         ("smoother:\n  enabled: 1\n", "'smoother.enabled': expected bool"),
-        ("frontend:\n  source: orb\n", "expected one of ['mono', 'colmap']"),
+        ("frontend:\n  source: orb\n", "expected one of ['mono', 'colmap', 'file']"),
         ("filters: [ekf, kalman]\n", "unknown ['kalman']"),
         ("scale: 3\n", "'scale' must be a mapping"),
         ("scale:\n  backend: fortran\n", "'scale.backend'"),

@@ -11,8 +11,8 @@ import pytest
 from typer.testing import CliRunner
 
 from datasets.errors import ConfigError, ImageError, MissingPathError, NonFiniteError, ParseError, TimestampError
-from datasets.euroc import open_sequence
-from mono_slam.cli import app
+from datasets.sequence import open_sequence
+from mono_slam.app.cli import app
 
 pytestmark = pytest.mark.realdata
 runner = CliRunner()
@@ -86,9 +86,8 @@ def test_gapped_timestamps_are_reported_not_refused(v101_copy: Path) -> None:
     lines = p.read_text().split("\n")
     del lines[300:340]  # a 0.2 s hole
     p.write_text("\n".join(lines))
-    from datasets.info import sequence_info
 
-    info = sequence_info(open_sequence(v101_copy))
+    info = open_sequence(v101_copy).describe()
     assert info["imu0"]["gaps"] == 1 and info["imu0"]["max_gap_s"] == pytest.approx(0.205, abs=1e-3)
 
 
@@ -100,12 +99,12 @@ def test_missing_and_corrupt_images(v101_copy: Path) -> None:
     cv2.imwrite(str(names[7]), np.zeros((100, 100), np.uint8))  # wrong size
     seq = open_sequence(v101_copy)
     assert seq.cam0.frames == 95 and seq.cam0.frames_on_disk == 94 and seq.cam0.missing == 1
-    assert 3 not in seq.cam0.available
+    assert 3 not in seq.cam0.select(on_disk=True)
     with pytest.raises(ImageError, match="not on disk"):
         seq.cam0.image(3)
     with pytest.raises(ImageError, match=r"does not decode"):
         seq.cam0.image(5)
-    with pytest.raises(ImageError, match=r"100x100, sensor.yaml says 752x480"):
+    with pytest.raises(ImageError, match=r"100x100, the calibration says 752x480"):
         seq.cam0.image(7)
     assert seq.cam0.image(8).shape == (480, 752)
 

@@ -9,9 +9,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from datasets.euroc import open_sequence
-from datasets.info import sequence_info
-from mono_slam.cli import app
+from datasets.sequence import open_sequence
+from mono_slam.app.cli import app
 
 pytestmark = pytest.mark.realdata
 runner = CliRunner()
@@ -87,7 +86,7 @@ def test_seventeen_column_fields(euroc_root: Path) -> None:
 @pytest.mark.parametrize(("name", "size", "dist"), [("TUM_fr2_desk", (640, 480), 5), ("KITTI_00_f100", (1241, 376), 4)])
 def test_real_moving_sequences(realseq_root: Path, name: str, size: tuple[int, int], dist: int) -> None:
     seq = open_sequence(realseq_root / name)
-    info = sequence_info(seq)
+    info = seq.describe()
     assert info["cam0"]["frames_on_disk"] == 20 and info["cam0"]["resolution"] == list(size)
     assert seq.imu0 is None and "imu0" not in info
     img = seq.cam0.image(19)

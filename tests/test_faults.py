@@ -23,7 +23,7 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from mono_slam.cli import app
+from mono_slam.app.cli import app
 
 runner = CliRunner()
 FAST = ["--no-smoother", "--every", "2"]
@@ -61,17 +61,19 @@ def error_lines(stderr: str) -> list[str]:
 def test_missing_imu_runs_the_front_end_and_says_the_scale_was_skipped(seq: Path, tmp_path: Path) -> None:
     shutil.rmtree(seq / "mav0" / "imu0")
     code, err, latest = run(seq, tmp_path / "runs")
-    assert code == 1 and len(error_lines(err)) == 1 and "no imu0" in err
+    assert code == 1 and len(error_lines(err)) == 1 and "no IMU" in err
     s = steps(latest)
-    assert s["load"] == "ok" and s["frontend"] == "ok" and s["scale"] == "failed" and s["evaluate"] == "skipped"
+    # the front end's evaluation needs no IMU: only what depends on the scale is lost
+    assert s["load"] == "ok" and s["frontend"] == "ok" and s["scale"] == "failed" and s["evaluate"] == "ok"
     assert (latest / "frontend" / "trajectory.tum").is_file()
-    assert "no imu0" in (latest / "report.md").read_text()
+    assert "no IMU" in (latest / "report.md").read_text()
+    assert json.loads((latest / "metrics.json").read_text())["frontend_ate_sim3"] > 0
     assert_no_partial_files(tmp_path / "runs")
 
 
 @pytest.mark.slow
 def test_missing_cam0_with_poses_from_elsewhere(seq: Path, tmp_path: Path) -> None:
-    from datasets.euroc import open_sequence
+    from datasets.sequence import open_sequence
     from datasets.trajio import write_tum
 
     gt = open_sequence(seq).groundtruth
@@ -80,7 +82,7 @@ def test_missing_cam0_with_poses_from_elsewhere(seq: Path, tmp_path: Path) -> No
     write_tum(poses, gt.trajectory)
     shutil.rmtree(seq / "mav0" / "cam0")
     code, err, latest = run(seq, tmp_path / "a")
-    assert code == 1 and "no cam0" in err and steps(latest)["frontend"] == "failed"
+    assert code == 1 and "no camera" in err and steps(latest)["frontend"] == "failed"
     code, err, latest = run(seq, tmp_path / "b", "--poses", str(poses))
     assert steps(latest)["frontend"] == "ok" and steps(latest)["scale"] in ("ok", "failed")
     assert_no_partial_files(tmp_path)
@@ -203,7 +205,7 @@ def test_unwritable_output_folder(seq: Path, tmp_path: Path) -> None:
 def test_a_run_killed_midway_leaves_only_whole_files(seq: Path, tmp_path: Path, sig: int) -> None:
     out = tmp_path / "runs"
     env = {**os.environ, "MPLBACKEND": "Agg"}
-    p = subprocess.Popen([sys.executable, "-m", "mono_slam.cli", "run", str(seq), "--out", str(out), "--no-smoother"],
+    p = subprocess.Popen([sys.executable, "-m", "mono_slam", "run", str(seq), "--out", str(out), "--no-smoother"],
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env)  # fmt: skip
     deadline = time.time() + 120
     while time.time() < deadline and not list(out.glob("*/steps.json")):

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from datasets.synthetic.calibration import EUROC_CAM0
-from mono_slam.geometry import (
+from datasets.formats.euroc import EUROC_CAM0
+from mono_slam.frontend.geometry import (
     d_rotate_dq,
     init_from_pixel,
     inverse_depth_to_xyz,
@@ -101,7 +101,7 @@ def test_linearity_index_falls_with_parallax() -> None:
 
 
 def test_motion_model_against_scipy_and_finite_differences() -> None:
-    from mono_slam.geometry import constant_velocity, quat_from_rotvec, quat_multiply
+    from mono_slam.frontend.geometry import constant_velocity, quat_from_rotvec, quat_multiply
 
     r, q = pose(4)
     x = np.concatenate([r, q, [0.3, -0.2, 0.1], [0.4, -0.6, 0.9]])

@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from mono_slam.matching import search
+from mono_slam.frontend.matching import search
 
 SUBPIXEL_TOL = 0.15  # px, on a smooth, shifted texture
 

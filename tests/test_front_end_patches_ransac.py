@@ -6,9 +6,9 @@ import cv2
 import numpy as np
 
 from datasets.camera import PinholeRadtan
-from mono_slam.patches import Patch
-from mono_slam.state import MonoSlamState
-from mono_slam.tracker import FeatureInfo, Tracker, TrackerConfig
+from mono_slam.frontend.patches import Patch
+from mono_slam.frontend.state import MonoSlamState
+from mono_slam.frontend.tracker import FeatureInfo, Tracker, TrackerConfig
 
 CAM = PinholeRadtan(400.0, 400.0, 320.0, 240.0, 640, 480)
 ROLL_DEG = 30.0

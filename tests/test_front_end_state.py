@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datasets.synthetic.calibration import EUROC_CAM0
-from mono_slam.geometry import constant_velocity, init_from_pixel, inverse_depth_to_xyz
-from mono_slam.state import CAMERA, MonoSlamState
+from datasets.formats.euroc import EUROC_CAM0
+from mono_slam.frontend.geometry import constant_velocity, init_from_pixel, inverse_depth_to_xyz
+from mono_slam.frontend.state import CAMERA, MonoSlamState
 
 
 def moving_state() -> MonoSlamState:

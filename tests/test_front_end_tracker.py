@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datasets.euroc import open_sequence
-from mono_slam.tracker import Tracker
+from datasets.sequence import open_sequence
+from mono_slam.frontend.tracker import Tracker
 
 pytestmark = pytest.mark.realdata
 
@@ -37,7 +37,7 @@ def test_slam_command_writes_outputs_and_skips_bad_frames(euroc_root: Path, tmp_
     from typer.testing import CliRunner
 
     from datasets.trajio import read_tum
-    from mono_slam.cli import app
+    from mono_slam.app.cli import app
 
     seq = tmp_path / "v101"
     shutil.copytree(euroc_root / "V1_01_easy_micro", seq)
@@ -65,12 +65,12 @@ REAL_ATE_MAX_PERCENT = {"TUM_fr2_desk": 8.0, "KITTI_00_f100": 3.0}
 
 @pytest.mark.parametrize("name", sorted(REAL_ATE_MAX_PERCENT))
 def test_real_moving_sequences_are_tracked(realseq_root: Path, tmp_path: Path, name: str) -> None:
-    from eval.frontend import cam0_reference, frontend_accuracy
-    from mono_slam.slam import run_slam
+    from eval.frontend import frontend_accuracy
+    from mono_slam.frontend.slam import run_slam
 
     path = realseq_root / name
     r = run_slam(path, tmp_path / "out")
-    acc = frontend_accuracy(r.trajectory, cam0_reference(open_sequence(path)), r.tracked_fraction)
+    acc = frontend_accuracy(r.trajectory, open_sequence(path).groundtruth_cam0(), r.tracked_fraction)
     assert acc.matched == 20 and not r.reinitialised
     assert acc.tracked_fraction >= REAL_TRACKED_MIN
     assert acc.ate_percent <= REAL_ATE_MAX_PERCENT[name], acc
@@ -82,12 +82,12 @@ SHORT_ATE_MAX_PERCENT = 1.5  # measured 0.54 % (seed 3, 8 s, 8 m of path)
 
 @pytest.mark.slow
 def test_rendered_flight_matches_ground_truth_after_sim3(flight8: Path, tmp_path: Path) -> None:
-    from eval.frontend import cam0_reference, frontend_accuracy
-    from mono_slam.slam import run_slam
+    from eval.frontend import frontend_accuracy
+    from mono_slam.frontend.slam import run_slam
 
     seq = flight8
     r = run_slam(seq, tmp_path / "out")
-    acc = frontend_accuracy(r.trajectory, cam0_reference(open_sequence(seq)), r.tracked_fraction)
+    acc = frontend_accuracy(r.trajectory, open_sequence(seq).groundtruth_cam0(), r.tracked_fraction)
     assert acc.tracked_fraction >= SHORT_TRACKED_MIN
     assert acc.ate_percent <= SHORT_ATE_MAX_PERCENT, acc
 
@@ -95,7 +95,7 @@ def test_rendered_flight_matches_ground_truth_after_sim3(flight8: Path, tmp_path
 def test_overlay_images_and_video(euroc_root: Path, tmp_path: Path) -> None:
     import cv2
 
-    from mono_slam.slam import run_slam
+    from mono_slam.frontend.slam import run_slam
 
     r = run_slam(euroc_root / "V1_01_easy_micro", tmp_path / "out", end_s=0.5, video=tmp_path / "v.mp4",
                  overlay_dir=tmp_path / "ov")  # fmt: skip

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from datasets.euroc import open_sequence
+from datasets.sequence import open_sequence
 from datasets.trajectory import Trajectory
 from eval.metrics import associate, evaluate, posyaw_alignment
-from scale.slambox import constant_scale, simulate_slam
+from eval.paper.slambox import constant_scale, simulate_slam
 
 evo_sync = pytest.importorskip("evo.core.sync")
 from evo.core import metrics as evo_metrics  # noqa: E402
@@ -83,7 +83,7 @@ def test_evaluate_command_json(euroc_root: Path, tmp_path: Path) -> None:
     from typer.testing import CliRunner
 
     from datasets.trajio import write_tum
-    from mono_slam.cli import app
+    from mono_slam.app.cli import app
 
     seq = open_sequence(euroc_root / "MH_05_difficult")
     gt = seq.groundtruth.trajectory
@@ -136,7 +136,8 @@ def test_scale_metrics_recover_a_known_drift() -> None:
     # each 4 s window holds a 2 % scale change, so the window's single scale is good to ~2 %
     np.testing.assert_allclose(s, 2.0 * (1 + 0.005 * centres), rtol=2e-2)
     assert np.corrcoef(centres, s)[0, 1] > 0.95  # the drift is seen
-    assert scale_rmse(t, lam, t, lam) == 0.0 and scale_rmse(t, lam * 1.01, t, lam) > 0
+    assert scale_rmse(t, lam, (t, lam)) == 0.0 and scale_rmse(t, lam * 1.01, (t, lam)) == pytest.approx(0.01)
+    assert scale_rmse(t, lam, 2.0, after_s=t[-1] + 1) is None
     assert scale_error(1.1, 1.0) == pytest.approx(0.1) and scale_error(1 / 1.1, 1.0) == pytest.approx(0.1)
 
 

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from datasets.synthetic.calibration import EUROC_CAM0
+from datasets.formats.euroc import EUROC_CAM0
 from datasets.synthetic.imu import ADIS16448
 from datasets.synthetic.writer import camera_yaml, imu_yaml, write_imu_csv
 from datasets.trajio import read_tum, write_tum
-from mono_slam.cli import app
-from scale.simulation import simulate_run
-from scale.slambox import constant_scale
+from eval.paper.simulation import simulate_run
+from eval.paper.slambox import constant_scale
+from mono_slam.app.cli import app
 
 runner = CliRunner()
 
@@ -30,6 +30,8 @@ def inputs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, object
     write_imu_csv(seq / "imu0" / "data.csv", sim.imu.timestamps_ns, sim.imu.gyro, sim.imu.accel)
     (seq / "imu0" / "sensor.yaml").write_text(imu_yaml(ADIS16448, 200, "test"))
     (seq / "cam0" / "sensor.yaml").write_text(camera_yaml(EUROC_CAM0, 20, sim.bTc, "test"))
+    (seq / "cam0" / "data.csv").write_text("#timestamp [ns],filename\n" + "".join(
+        f"{t},{t}.png\n" for t in sim.poses.timestamps_ns))  # fmt: skip
     poses = root / "poses.tum"
     write_tum(poses, sim.poses)
     return poses, root / "seq", sim
@@ -82,11 +84,11 @@ def test_scale_command_bad_input_is_one_line(inputs, tmp_path: Path) -> None:  #
     r = runner.invoke(
         app, ["scale", "--poses", str(poses), "--imu", str(seq), "--out", str(tmp_path / "o"), "--filters", "ukf"]
     )
-    assert r.exit_code == 2 and "unknown filter" in r.stderr
+    assert r.exit_code == 2 and "ukf is not one of ekf, svsf" in r.stderr.replace("\n", " ")
 
 
 def test_monte_carlo_pieces_on_a_coarse_grid() -> None:
-    from scale.experiments import accuracy, robustness
+    from eval.paper.experiments import accuracy, robustness
 
     rob = robustness(trials=1, seed=0, step=0.5, workers=1)
     assert rob.contaminations.tolist() == [0.0, 0.5, 1.0]
@@ -100,11 +102,12 @@ def test_monte_carlo_pieces_on_a_coarse_grid() -> None:
 @pytest.mark.realdata
 def test_real_imu_table2_layout(euroc_root: Path) -> None:
     """MH_05 (the shortest): Length and Duration as the paper's; scale RMSE below the paper's."""
-    from scale.experiments import real_sequence
-    from scale.report import PAPER_TABLE2
+    from eval.paper.experiments import real_sequence
+    from eval.paper.reference import TABLE2_SCALE_RMSE
 
     r = real_sequence(str(euroc_root / "MH_05_difficult"))
     assert round(r.length_m, 1) == 97.6 and round(r.duration_s) == 111
-    for name, rmse in r.scale_rmse.items():
-        assert rmse < PAPER_TABLE2[name][2], (name, rmse)
-        assert r.ate_se3[name] < 1.0
+    for name, paper in TABLE2_SCALE_RMSE.items():
+        row = r.row(name)
+        assert row["scale_rmse"] < paper[2], (name, row["scale_rmse"])
+        assert row["ate_se3"] < 1.0

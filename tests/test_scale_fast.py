@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from eval.paper.experiments import scenario_profile
+from eval.paper.simulation import simulate_run
 from scale.config import ScaleConfig
 from scale.estimate import estimate_scale
-from scale.experiments import scenario_profile
 from scale.filters import FILTERS
-from scale.simulation import simulate_run
 
 AGREE = 1e-9  # the two formulations differ only by floating-point rounding
 

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from scale.filters import EKF, FILTERS, Measurement, SVSFParams, make_filter
+from scale.filters import FILTERS, Measurement, SVSFParams, make_filter
 from scale.filters.asvsf import ASVSF
+from scale.filters.ekf import EKF
 from scale.filters.svsf import SVSF
 from scale.filters.svsf_ekf import SVSFEKF
 from scale.kalman import weighted_pinv

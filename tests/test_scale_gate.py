@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 from datasets.trajectory import Trajectory
+from eval.paper.simulation import simulate_run
 from scale.config import ScaleConfig
 from scale.estimate import estimate_scale
 from scale.filters import FILTERS
 from scale.fusion import REANCHORED
-from scale.simulation import simulate_run
 
 GATE = 200.0  # NIS of a 6-dof pose; on a real run of our front end the ungated maximum was 53
 SCALE_TOL = 0.02  # relative, at the end

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from eval.smoother import smooth_scale
-from scale.simulation import simulate_run
-from scale.slambox import constant_scale
+from eval.paper.simulation import simulate_run
+from eval.paper.slambox import constant_scale
+from scale.smoother import smooth_scale
 
 SCALE_TOL = 0.005  # relative, on a 40 s simulated flight
 

@@ -10,9 +10,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from datasets.euroc import open_sequence
-from datasets.info import sequence_info
-from datasets.synthetic.calibration import EUROC_CAM0, EUROC_bTc0
+from datasets.formats.euroc import EUROC_CAM0, EUROC_bTc0
+from datasets.sequence import open_sequence
 from datasets.synthetic.generate import SynthConfig, generate_sequence
 from datasets.synthetic.motion import GRAVITY
 from datasets.synthetic.render import Renderer, SensorModel
@@ -208,7 +207,7 @@ def test_real_imu_is_copied_verbatim(euroc_root: Path, tmp_path: Path) -> None:
 
 def test_generated_sequence_loads_back(short_synth: Path) -> None:
     seq = open_sequence(short_synth)
-    info = sequence_info(seq)
+    info = seq.describe()
     assert info["cam0"]["frames"] == 81 and info["cam0"]["frames_on_disk"] == 81
     assert info["cam0"]["rate_hz"] == 20.0 and info["imu0"]["rate_hz"] == 200.0
     assert info["groundtruth"]["columns"] == 17 and info["imu0"]["samples"] == 801

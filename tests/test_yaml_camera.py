@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 
 from datasets.camera import PinholeRadtan, read_camera_yaml
 from datasets.errors import ConfigError, DatasetError, ParseError
-from datasets.synthetic.calibration import EUROC_CAM0, EUROC_bTc0
+from datasets.formats.euroc import EUROC_CAM0, EUROC_bTc0
 from datasets.synthetic.writer import camera_yaml
 from datasets.yamlio import read_yaml
 

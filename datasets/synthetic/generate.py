@@ -22,7 +22,7 @@ import multiprocessing as mp
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import cv2
 import numpy as np
@@ -31,8 +31,8 @@ from datasets.atomic import atomic_directory, atomic_write_text, check_output_fo
 from datasets.camera import PinholeRadtan
 from datasets.csvio import read_data_lines
 from datasets.errors import DatasetError, MissingPathError, ParseError
-from datasets.euroc import find_mav0, read_camera, read_groundtruth, read_imu
-from datasets.synthetic.calibration import EUROC_CAM0, EUROC_bTc0
+from datasets.formats.euroc import EUROC_CAM0, EUROC_bTc0, find_mav0, read_camera, read_groundtruth, read_imu
+from datasets.synthetic import ImuKind
 from datasets.synthetic.imu import ADIS16448, synthesize_imu
 from datasets.synthetic.motion import SplineTrajectory, generate_flight
 from datasets.synthetic.render import Renderer, SensorModel
@@ -63,7 +63,7 @@ class SynthConfig:
     camera_rate_hz: float = 20.0  # used when the source has no cam0 timestamps
     imu_rate_hz: float = 200.0
     trajectory: str | None = None  # ground-truth CSV (or EuRoC folder) to replay
-    imu: Literal["synthetic", "real"] = "synthetic"
+    imu: ImuKind = "synthetic"
     image_noise: bool = True
     imu_noise: bool = True
     exposure_changes: bool = False

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from datasets.euroc import ImuNoise
+from datasets.formats.euroc import ImuNoise
 from datasets.synthetic.motion import SplineTrajectory
 
 ADIS16448 = ImuNoise(

@@ -23,7 +23,9 @@ from scipy.interpolate import BSpline, make_interp_spline, make_lsq_spline
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial.transform import Rotation, RotationSpline
 
-GRAVITY = np.array([0.0, 0.0, -9.81])  # world frame, m/s^2
+from datasets.sequence import GRAVITY as STANDARD_GRAVITY
+
+GRAVITY = np.array([0.0, 0.0, -STANDARD_GRAVITY])  # world frame, m/s^2
 
 
 @dataclass(frozen=True)

@@ -8,7 +8,7 @@ import numpy as np
 
 from datasets.atomic import atomic_write_text
 from datasets.camera import PinholeRadtan
-from datasets.euroc import GT_COLUMNS, IMU_COLUMNS, ImuNoise
+from datasets.formats.euroc import GT_COLUMNS, IMU_COLUMNS, ImuNoise
 
 
 def _matrix_yaml(T: np.ndarray, indent: str = "  ") -> str:

@@ -1,4 +1,8 @@
-"""The four estimators behind one interface, in a plain registry.
+"""The estimators behind one interface, in a registry that fills itself.
+
+Every module of this package is imported here; each :class:`Estimator` subclass with a
+``name`` that it defines registers itself in :data:`FILTERS` (a new filter is one new
+file). The built-in four, in the paper's order: ekf, svsf, svsf-ekf, asvsf.
 
 >>> from scale.filters import make_filter
 >>> make_filter("asvsf").name
@@ -7,14 +11,20 @@
 
 from __future__ import annotations
 
-from scale.filters.asvsf import ASVSF
-from scale.filters.base import Estimator, Measurement, StepResult, SVSFParams
-from scale.filters.ekf import EKF
-from scale.filters.svsf import SVSF
-from scale.filters.svsf_ekf import SVSFEKF
+import importlib
+import pkgutil
 
-FILTERS: dict[str, type[Estimator]] = {"ekf": EKF, "svsf": SVSF, "svsf-ekf": SVSFEKF, "asvsf": ASVSF}
-LABELS = {"ekf": "EKF", "svsf": "SVSF", "svsf-ekf": "Combined SVSF-EKF", "asvsf": "ASVSF"}
+from scale.filters.base import FILTERS, Estimator, Kernel, Measurement, StepResult, SVSFParams
+
+for _module in ("ekf", "svsf", "svsf_ekf", "asvsf"):  # the paper's order first
+    importlib.import_module(f"{__name__}.{_module}")
+for _info in pkgutil.iter_modules(__path__):
+    importlib.import_module(f"{__name__}.{_info.name}")
+
+
+def labels() -> dict[str, str]:
+    """name -> label of every registered filter."""
+    return {name: cls.label or name for name, cls in FILTERS.items()}
 
 
 def make_filter(name: str, params: SVSFParams | None = None) -> Estimator:
@@ -24,4 +34,14 @@ def make_filter(name: str, params: SVSFParams | None = None) -> Estimator:
         raise ValueError(f"unknown filter {name!r}; choose from {', '.join(FILTERS)}") from None
 
 
-__all__ = ["FILTERS", "LABELS", "Estimator", "Measurement", "SVSFParams", "StepResult", "make_filter"]
+def parse_filter_names(text: str) -> list[str]:
+    """``"ekf, asvsf"`` -> ``["ekf", "asvsf"]``; ValueError naming what is unknown."""
+    names = [f.strip() for f in text.split(",") if f.strip()]
+    unknown = [n for n in names if n not in FILTERS]
+    if unknown or not names:
+        raise ValueError(f"unknown filter(s) {', '.join(unknown) or '(none)'}; choose from {', '.join(FILTERS)}")
+    return names
+
+
+__all__ = ["FILTERS", "Estimator", "Kernel", "Measurement", "SVSFParams", "StepResult", "labels", "make_filter",
+           "parse_filter_names"]  # fmt: skip

@@ -1,4 +1,5 @@
-"""The adaptive SVSF correction (Gadsden & Habibi 2010/2011), eqs. (34)-(43), as NOTES.md adopts it.
+"""The adaptive SVSF correction (Gadsden & Habibi 2010/2011), eqs. (34)-(43), as we read
+them (docs/scale.md 7).
 
 The optimal boundary layer, from d trace(P) / d Psi = 0 (eq. 34), is the full matrix
 
@@ -7,19 +8,22 @@ The optimal boundary layer, from d trace(P) / d Psi = 0 (eq. 34), is the full ma
 and the correction is ``H+ (A o sat(Psi_opt^-1 e))``. Inside the layer
 (``|Psi_opt^-1 e| <= 1``) it equals ``H+ H P H^T S^-1 e = K_kf e``: the Kalman gain; outside,
 the saturated components are bounded by ``A``. The covariance uses the Joseph form
-(eqs. 42-43 with the transpose restored, NOTES.md erratum 3).
+(eqs. 42-43 print ``(I - K H) P (I - K H) + K R K^T``: the transpose of the second factor
+is restored, docs/scale.md 3).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from scale.filters.base import Estimator, Measurement, Prior, gain_from_correction, weighted_pinv_from
+from scale.filters.base import Estimator, Kernel, Measurement, Prior, gain_from_correction, weighted_pinv_from
 from scale.kalman import sat, solve_spd
 
 
 class ASVSF(Estimator):
     name = "asvsf"
+    label = "ASVSF"
+    kernel = Kernel.ASVSF
 
     def gain_step(self, P: np.ndarray, m: Measurement, prior: Prior):  # type: ignore[no-untyped-def]
         e = prior.e

@@ -4,13 +4,16 @@ Each estimator turns a prior (``Y``, ``P``) and one sensor's measurement into a
 posterior and a :class:`StepResult` with read-only diagnostics. The prediction is
 shared (eqs. 1-4, in :mod:`scale.fusion`); only the correction differs. The SVSF
 family keeps, per sensor, the previous posterior error ``E_{k-1|k-1}`` that its gain
-uses (``gamma |e_post|``, NOTES.md erratum 2).
+uses (``gamma |e_post|``). That error is the measurement-space residual after the update,
+``z - h(Y+)``; eqs. (24) and (28) write it with the sign of erratum 1 (docs/scale.md 2).
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from enum import IntEnum
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -29,7 +32,8 @@ class Measurement:
     angle_rows: np.ndarray | None = None  # bool per measurement row, or None
 
     def residual(self, Y: np.ndarray) -> np.ndarray:
-        """e = z - h(Y) (NOTES.md erratum 1: the paper prints the opposite sign)."""
+        """e = z - h(Y). Eqs. (15), (18), (21), (25) print ``Y_hat - Y_m``, which with
+        ``Y+ = Y + K e`` would drive the state away from the measurement (docs/scale.md 1)."""
         e = self.z - self.H @ Y
         if self.angle_rows is not None:
             e[self.angle_rows] = wrap_angle(e[self.angle_rows])
@@ -67,18 +71,54 @@ class StepResult:
 class SVSFParams:
     """SVSF family parameters: gamma (eq. 22; paper 0.5), Pi (eq. 30; paper 0.9), and the
     boundary-layer width psi per measurement component, in units of that component's
-    measurement sigma (the paper does not give psi; NOTES.md: "a few sigma of R")."""
+    measurement sigma (the paper does not give psi; we take 3 sigma of R, docs/scale.md)."""
 
     gamma: float = 0.5
     pi: float = 0.9
     psi_sigmas: float = 3.0
 
 
-class Estimator(ABC):
-    """Base class: the correction step of one estimator (stateful only in e_post)."""
+class Kernel(IntEnum):
+    """The corrections the compiled loop (:func:`scale.fast.run_kernel`) has a branch for."""
 
-    name: str = ""
-    uses_posterior_error: bool = True  # the SVSF family needs e_post of the previous step
+    EKF = 0
+    SVSF = 1
+    SVSF_EKF = 2
+    ASVSF = 3
+
+
+FILTERS: dict[str, type[Estimator]] = {}  # name -> class, in the order they were defined
+
+
+class Estimator(ABC):
+    """Base class: the correction step of one estimator (stateful only in e_post).
+
+    The contract of a filter, all of it in its own file:
+
+    - ``name`` (the key in configs, tables, output folders) and ``label`` (for figures);
+      defining a subclass with a ``name`` registers it in :data:`FILTERS`;
+    - :meth:`gain_step`: the correction, in numpy (the readable definition);
+    - ``kernel``: the branch of the compiled loop that computes exactly the same
+      correction, or None. A filter that declares none runs in the numpy loop; a subclass
+      that changes the correction of a filter with a kernel must declare its own (it
+      does not inherit one: :meth:`compiled_kernel`).
+    """
+
+    name: ClassVar[str] = ""
+    label: ClassVar[str] = ""
+    kernel: ClassVar[Kernel | None] = None
+    uses_posterior_error: ClassVar[bool] = True  # the SVSF family needs e_post of the previous step
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if cls.__dict__.get("name"):
+            FILTERS[cls.name] = cls
+
+    @classmethod
+    def compiled_kernel(cls) -> Kernel | None:
+        """The kernel this very class declares (never one inherited from a parent)."""
+        kernel: Kernel | None = cls.__dict__.get("kernel")
+        return kernel
 
     def __init__(self, params: SVSFParams | None = None) -> None:
         self.params = params or SVSFParams()
@@ -123,7 +163,7 @@ def gain_from_correction(Hp: np.ndarray, delta: np.ndarray, e: np.ndarray, limit
     """K = H+ diag(delta / e): the gain that maps ``e`` to the correction ``H+ delta``.
 
     Where ``e_j`` is (numerically) zero the ratio is replaced by its limit ``limit_j``
-    (NOTES.md: "use the limit A_j / psi_j instead of dividing by zero").
+    (for the SVSF, ``A_j / psi_j``: the ratio of eq. 22 as ``e_j -> 0``, instead of 0 / 0).
     """
     small = np.abs(e) < 1e-12
     ratio = np.where(small, limit, delta / np.where(small, 1.0, e))

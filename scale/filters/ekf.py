@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from scale.filters.base import Estimator, Measurement, Prior
+from scale.filters.base import Estimator, Kernel, Measurement, Prior
 
 
 class EKF(Estimator):
     name = "ekf"
+    label = "EKF"
+    kernel = Kernel.EKF
     uses_posterior_error = False
 
     def gain_step(self, P: np.ndarray, m: Measurement, prior: Prior):  # type: ignore[no-untyped-def]

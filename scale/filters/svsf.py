@@ -1,4 +1,5 @@
-"""The smooth variable structure filter correction, eqs. (21)-(29), as NOTES.md adopts it.
+"""The smooth variable structure filter correction, eqs. (21)-(29), as we read
+them (docs/scale.md 5).
 
     K = H+ diag(A o sat(Psi^-1 e)) diag(e)^-1,   A = |e| + gamma |e_post,prev|
 
@@ -12,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from scale.filters.base import Estimator, Measurement, Prior, gain_from_correction, weighted_pinv_from
+from scale.filters.base import Estimator, Kernel, Measurement, Prior, gain_from_correction, weighted_pinv_from
 from scale.kalman import sat
 
 
@@ -26,6 +27,8 @@ def svsf_correction(
 
 class SVSF(Estimator):
     name = "svsf"
+    label = "SVSF"
+    kernel = Kernel.SVSF
 
     def gain_step(self, P: np.ndarray, m: Measurement, prior: Prior):  # type: ignore[no-untyped-def]
         psi = self.psi(m)

@@ -1,4 +1,5 @@
-"""The combined SVSF-EKF correction (Habibi 2008), eqs. (30)-(33) as NOTES.md adopts it.
+"""The combined SVSF-EKF correction (Habibi 2008), eqs. (30)-(33) as we read them
+(docs/scale.md 6).
 
 The printed gain (30) is not dimensionally consistent. Per measurement component j:
 
@@ -15,12 +16,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from scale.filters.base import Estimator, Measurement, Prior, gain_from_correction, weighted_pinv_from
+from scale.filters.base import Estimator, Kernel, Measurement, Prior, gain_from_correction, weighted_pinv_from
 from scale.filters.svsf import svsf_correction
 
 
 class SVSFEKF(Estimator):
     name = "svsf-ekf"
+    label = "Combined SVSF-EKF"
+    kernel = Kernel.SVSF_EKF
 
     def gain_step(self, P: np.ndarray, m: Measurement, prior: Prior):  # type: ignore[no-untyped-def]
         psi = self.psi(m)

@@ -15,8 +15,8 @@ import cv2
 import numpy as np
 
 from datasets.atomic import atomic_write_bytes
-from mono_slam.matching import CHI2_2_95
-from mono_slam.tracker import FrameView
+from mono_slam.frontend.matching import CHI2_2_95
+from mono_slam.frontend.tracker import FrameView
 
 GREEN, YELLOW, RED, GREY, BLUE = (60, 200, 60), (0, 220, 255), (40, 40, 230), (150, 150, 150), (255, 140, 0)
 

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from datasets.camera import PinholeRadtan
-from mono_slam.geometry import quat_to_matrix
+from mono_slam.frontend.geometry import quat_to_matrix
 
 CORNERS = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
 

@@ -4,8 +4,8 @@ Per frame, as a recipe:
 
 1. ``predict``: constant-velocity camera motion (``MonoSlamState.predict``);
 2. ``search``: every feature predicted to be in view is looked for by NCC inside its
-   95 % innovation ellipse (``mono_slam.matching.search``), with its first-view patch
-   warped to the predicted view (``mono_slam.patches``);
+   95 % innovation ellipse (``mono_slam.frontend.matching.search``), with its first-view patch
+   warped to the predicted view (``mono_slam.frontend.patches``);
 3. ``one_point_ransac``: hypotheses from single matches (a state update with that match
    alone); the one whose predictions fit the matches best wins (MSAC: most matches
    within ``inlier_px``, and among those the smallest errors); its inliers make the
@@ -32,10 +32,10 @@ import cv2
 import numpy as np
 
 from datasets.camera import PinholeRadtan
-from mono_slam.geometry import inverse_depth_to_xyz, linearity_index, project_many
-from mono_slam.matching import search
-from mono_slam.patches import Patch, predict_templates
-from mono_slam.state import BatchProjection, MonoSlamState
+from mono_slam.frontend.geometry import inverse_depth_to_xyz, linearity_index, project_many
+from mono_slam.frontend.matching import search
+from mono_slam.frontend.patches import Patch, predict_templates
+from mono_slam.frontend.state import BatchProjection, MonoSlamState
 
 CHI2_2_99 = 9.21
 STEPS = ("predict", "project", "match", "ransac", "update", "manage")

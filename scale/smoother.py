@@ -24,8 +24,9 @@ from functools import partial
 import gtsam
 import numpy as np
 
+from datasets.sequence import GRAVITY, ImuData
 from datasets.trajectory import Trajectory
-from scale.estimate import ImuData, fusion_inputs, initial_scale_from_motion, measured_imu_noise
+from scale.estimate import fusion_inputs, initial_scale_from_motion, measured_imu_noise
 from scale.frames import align_frames
 
 X = partial(gtsam.symbol, "x")
@@ -125,7 +126,7 @@ def smooth_scale(
         gtsam.PriorFactorConstantBias(B(0), gtsam.imuBias.ConstantBias(np.zeros(3), alignment.gyro_bias), bias_prior)
     )
 
-    params = gtsam.PreintegrationCombinedParams.MakeSharedU(9.81)
+    params = gtsam.PreintegrationCombinedParams.MakeSharedU(GRAVITY)
     params.setAccelerometerCovariance(np.eye(3) * accel_density**2)
     params.setGyroscopeCovariance(np.eye(3) * gyro_density**2)
     params.setIntegrationCovariance(np.eye(3) * 1e-8)

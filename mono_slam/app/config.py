@@ -1,13 +1,18 @@
 """The typed, nested configuration of ``mono-slam run`` (and ``batch``), with a YAML override.
 
-One tree of dataclasses, each with its defaults::
+One tree of dataclasses, each with its defaults, each defined by the layer it configures::
 
-    frontend:    which pose source, which frames, the tracker (mono_slam.tracker.TrackerConfig)
+    frontend:    which pose source, which frames, the tracker (mono_slam.frontend.sources.FrontendConfig)
     scale:       the scale module (scale.config.ScaleConfig: noises, initial state, SVSF
                  family parameters, safeguards, backend)
     filters:     which estimators run (scale.filters.FILTERS)
-    smoother:    the GTSAM offline smoother (eval.smoother.smooth_scale)
-    evaluation:  association and scale-error settings
+    smoother:    the GTSAM offline smoother (scale.smoother.smooth_scale)
+    evaluation:  association and scale-error settings (eval.scale_results.EvaluationConfig)
+
+The application's scale settings differ from the scale module's own defaults (which are
+the paper's filter) in two ways, used alike by ``run``, ``scale`` and ``batch``: lambda_0
+is fitted to the first motion (a pose source's unit is arbitrary), and vision poses
+with an implausible innovation are gated (:func:`application_scale`).
 
 ``mono-slam config dump`` prints the defaults as YAML; ``--config FILE`` reads such a file
 (any subset of it) over the defaults. The reader is strict: an unknown key, or a value of
@@ -29,19 +34,10 @@ import yaml
 
 from datasets.errors import ConfigError
 from datasets.yamlio import read_yaml
-from mono_slam.tracker import TrackerConfig
+from eval.scale_results import EvaluationConfig
+from mono_slam.frontend.sources import FrontendConfig
 from scale.config import ScaleConfig
 from scale.filters import FILTERS
-
-
-@dataclass
-class FrontendConfig:
-    source: Literal["mono", "colmap"] = "mono"  # our MonoSLAM, or pycolmap's incremental SfM
-    start_s: float | None = None  # seconds after the first frame
-    end_s: float | None = None
-    every: int = 1  # every N-th frame
-    lost_frames: int = 5  # frames without inliers before the map is re-initialised
-    tracker: TrackerConfig = field(default_factory=TrackerConfig)
 
 
 @dataclass
@@ -53,27 +49,21 @@ class SmootherConfig:
 
 
 @dataclass
-class EvaluationConfig:
-    max_diff_s: float = 0.02  # association of estimate and ground-truth stamps
-    scale_error_after_s: float = 10.0  # scale RMSE counted from this time on (the paper's convergence window)
-    window_s: float = 10.0  # windows of the local (windowed Sim(3)) reference scale
-
-
-@dataclass
 class Config:
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
-    scale: ScaleConfig = field(default_factory=lambda: _pipeline_scale())
+    scale: ScaleConfig = field(default_factory=lambda: application_scale())
     filters: list[str] = field(default_factory=lambda: list(FILTERS))
     smoother: SmootherConfig = field(default_factory=SmootherConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
 
     def __post_init__(self) -> None:
         unknown = [f for f in self.filters if f not in FILTERS]
-        if unknown:
-            raise ValueError(f"filters: unknown {unknown}; choose from {list(FILTERS)}")
+        if unknown or not self.filters:
+            raise ValueError(f"filters: unknown {unknown or '(none given)'}; choose from {list(FILTERS)}")
 
 
-def _pipeline_scale() -> ScaleConfig:
+def application_scale() -> ScaleConfig:
+    """The scale settings of the application (run, scale, batch)."""
     cfg = ScaleConfig()
     cfg.initial.scale_from_motion = True  # an arbitrary pose source: fit lambda_0 to the first motion
     # gate vision poses with NIS > 200 (6 dof; the largest on our front end's MH_01 run was 53):
@@ -101,12 +91,21 @@ def to_dict(cfg: Any) -> dict[str, Any]:
 def from_dict(cls: type, data: dict[str, Any], source: Path | str = "<config>", prefix: str = "") -> Any:
     """A ``cls`` with the defaults, overridden by ``data`` (nested dicts for nested configs)."""
     obj = _apply(cls(), data, Path(source), prefix)
+    _validate(obj, source)
+    return obj
+
+
+def _validate(obj: Any, source: Path | str) -> None:
+    """Run every nested dataclass's own checks (``__post_init__``) on the merged values."""
+    for f in dataclasses.fields(obj):
+        v = getattr(obj, f.name)
+        if dataclasses.is_dataclass(v) and not isinstance(v, type):
+            _validate(v, source)
     if hasattr(obj, "__post_init__"):
         try:
             obj.__post_init__()
         except ValueError as e:
             raise ConfigError(source, str(e)) from None
-    return obj
 
 
 def _apply(obj: Any, data: Any, source: Path, prefix: str) -> Any:
@@ -188,6 +187,23 @@ def load_config(path: str | Path | None) -> Config:
         return Config()
     data = read_yaml(Path(path))
     return from_dict(Config, data or {}, path)  # type: ignore[no-any-return]
+
+
+def with_overrides(cfg: Config, overrides: dict[str, Any], source: str = "the command line") -> Config:
+    """``cfg`` with dotted keys set (``{"frontend.start_s": 2.0}``); None values are left
+    out. Checked like a YAML file: an unknown key or a bad value is a ConfigError."""
+    tree: dict[str, Any] = {}
+    for dotted, value in overrides.items():
+        if value is None:
+            continue
+        *parents, leaf = dotted.split(".")
+        node = tree
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    cfg = _apply(cfg, tree, Path(source), "")
+    _validate(cfg, source)
+    return cfg
 
 
 def dump_yaml(cfg: Any) -> str:

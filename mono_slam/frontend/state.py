@@ -29,7 +29,7 @@ import numpy as np
 from scipy.linalg import solve_triangular
 
 from datasets.camera import PinholeRadtan
-from mono_slam.geometry import (
+from mono_slam.frontend.geometry import (
     constant_velocity,
     init_from_pixel,
     inverse_depth_to_xyz,

@@ -13,12 +13,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from datasets.synthetic.calibration import EUROC_bTc0
+from datasets.formats.euroc import EUROC_bTc0
+from datasets.sequence import ImuData
 from datasets.synthetic.imu import ADIS16448, synthesize_imu
 from datasets.synthetic.motion import generate_flight
 from datasets.trajectory import Trajectory
-from scale.estimate import ImuData
-from scale.slambox import ScaleProfile, constant_scale, simulate_slam
+from eval.paper.slambox import ScaleProfile, constant_scale, simulate_slam
 
 
 @dataclass(frozen=True)

@@ -42,9 +42,10 @@ import numpy as np
 
 from datasets.atomic import atomic_write_text
 from datasets.errors import MissingPathError
-from mono_slam.config import Config, dump_yaml, from_dict, to_dict
+from datasets.sequence import formats
+from mono_slam.app.config import Config, dump_yaml, from_dict, to_dict
 
-logger = logging.getLogger("mono_slam.batch")
+logger = logging.getLogger("mono_slam.app.batch")
 Mode = Literal["pipeline", "imu"]
 
 
@@ -69,19 +70,25 @@ class TaskOutcome:
     result: dict[str, Any] = field(default_factory=dict)
 
 
+def is_sequence(path: Path) -> bool:
+    """Whether some registered format recognises ``path`` as a sequence folder."""
+    return any(cls.detect(path) for cls in formats().values())
+
+
 def find_sequences(paths: Iterable[str | Path]) -> list[Path]:
-    """Sequence folders: each path is one (it or its mav0 exists) or holds several."""
+    """Sequence folders: each path is one (some format recognises it) or holds several."""
     out: list[Path] = []
     for p in map(Path, paths):
         if not p.is_dir():
             raise MissingPathError(p, "not a folder")
-        if (p / "mav0").is_dir() or p.name == "mav0":
+        if is_sequence(p):
             out.append(p)
             continue
-        inner = sorted(q for q in p.iterdir() if (q / "mav0").is_dir())
-        if not inner:
-            raise MissingPathError(p, "no EuRoC sequence here (no mav0/ in it or in its sub-folders)")
-        out.extend(inner)
+        inner = sorted(q for q in p.iterdir() if q.is_dir() and is_sequence(q))
+        if inner:
+            out.extend(inner)
+        else:
+            raise MissingPathError(p, "no sequence here (no known format in it or in its sub-folders)")
     return out
 
 
@@ -123,26 +130,32 @@ def run_task(task: Task, out: str, config: dict[str, Any]) -> dict[str, Any]:
 
 
 def _pipeline_task(task: Task, folder: Path, cfg: Config) -> dict[str, Any]:
-    from mono_slam.pipeline import run_pipeline
+    from mono_slam.app.pipeline import run_pipeline
 
     cfg.frontend.tracker.seed = task.seed
     res = run_pipeline(Path(task.sequence), folder / "runs", cfg, log=lambda m: None)
     failed = [s for s in res.steps if s.status == "failed"]
     if failed:
         raise RuntimeError(f"{failed[0].name} failed: {failed[0].message}")
-    keys = ("scale", "sigma", "scale_rmse_rel", "scale_rmse_local", "ate_se3", "ate_posyaw")
-    rows = {r["filter"]: {k: r.get(k) for k in keys} for r in res.summary}
-    return {"filters": rows, "run_dir": str(res.run_dir)}
+    return {"filters": {r["filter"]: _kept(r) for r in res.summary}, "run_dir": str(res.run_dir)}
 
 
 def _imu_task(task: Task, cfg: Config) -> dict[str, Any]:
-    from scale.experiments import real_sequence
+    from eval.paper.experiments import real_sequence
 
-    r = real_sequence(task.sequence, seed=task.seed, cfg=cfg.scale, skip_s=cfg.evaluation.scale_error_after_s)
-    rows = {name: {"scale": r.final_scale[name] / r.true_scale, "scale_rmse_rel": r.scale_rmse[name],
-                   "ate_se3": r.ate_se3[name], "converged_s": r.converged_s[name]}
-            for name in r.scale_rmse if name in cfg.filters}  # fmt: skip
-    return {"filters": rows, "length_m": r.length_m, "duration_s": r.duration_s}
+    r = real_sequence(task.sequence, seed=task.seed, cfg=cfg.scale, evaluation=cfg.evaluation, filters=cfg.filters)
+    return {"filters": {row["filter"]: _kept(row) for row in r.rows}, "length_m": r.length_m,
+            "duration_s": r.duration_s}  # fmt: skip
+
+
+# the figures of eval.scale_results that a task keeps, and what the summary averages
+KEPT = ("label", "scale", "sigma", "scale_ratio", "final_scale_error", "scale_rmse", "scale_rmse_local", "ate_se3",
+        "ate_posyaw", "converged_s")  # fmt: skip
+AVERAGED = ("scale", "scale_ratio", "final_scale_error", "scale_rmse", "scale_rmse_local", "ate_se3")
+
+
+def _kept(row: dict[str, Any]) -> dict[str, Any]:
+    return {k: row.get(k) for k in KEPT}
 
 
 def attempt(task: Task, out: str, config: dict[str, Any], retries: int) -> TaskOutcome:
@@ -301,7 +314,7 @@ def run_batch(
     order = {t.id: k for k, t in enumerate(tasks)}
     outcomes.sort(key=lambda o: order[o.task.id])
     table = gather(outcomes)
-    _write_summary(out, outcomes, table)
+    _write_summary(out, outcomes, table, cfg)
     return BatchResult(out, outcomes, table)
 
 
@@ -315,8 +328,9 @@ def gather(outcomes: list[TaskOutcome]) -> list[dict[str, Any]]:
             groups.setdefault((Path(o.task.sequence).name, name), []).append(row)
     table = []
     for (seq, name), rows in groups.items():
-        entry: dict[str, Any] = {"sequence": seq, "filter": name, "runs": len(rows)}
-        for key in ("scale", "scale_rmse_rel", "scale_rmse_local", "ate_se3"):
+        entry: dict[str, Any] = {"sequence": seq, "filter": name, "label": rows[0].get("label", name),
+                                 "runs": len(rows)}  # fmt: skip
+        for key in AVERAGED:
             vals = np.array([r[key] for r in rows if r.get(key) is not None], float)
             entry[f"{key}_mean"] = float(vals.mean()) if vals.size else None
             entry[f"{key}_std"] = float(vals.std()) if vals.size > 1 else None
@@ -324,15 +338,31 @@ def gather(outcomes: list[TaskOutcome]) -> list[dict[str, Any]]:
     return table
 
 
-def _write_summary(out: Path, outcomes: list[TaskOutcome], table: list[dict[str, Any]]) -> None:
+def summary_titles(cfg: Config) -> dict[str, str]:
+    """Column titles of the gathered table: eval.scale_results' titles with (mean) or (std)."""
+    from eval.scale_results import column_titles
+
+    titles = column_titles(cfg.evaluation, cfg.scale.convergence_tolerance)
+    out = {"sequence": "sequence", "filter": "filter", "label": "estimator", "runs": "runs"}
+    for k in AVERAGED:
+        out[f"{k}_mean"], out[f"{k}_std"] = f"{titles[k]} (mean)", f"{titles[k]} (std)"
+    return out
+
+
+SUMMARY_COLUMNS = ("sequence", "label", "runs", "scale_ratio_mean", "scale_rmse_mean", "scale_rmse_std",
+                   "scale_rmse_local_mean", "final_scale_error_mean", "ate_se3_mean")  # fmt: skip
+
+
+def _write_summary(out: Path, outcomes: list[TaskOutcome], table: list[dict[str, Any]], cfg: Config) -> None:
     from eval.tables import write_table
 
-    header = ["sequence", "filter", "runs", "scale (mean)", "scale RMSE rel. (mean)", "scale RMSE rel. (std)",
-              "local scale RMSE rel. (mean)", "ATE SE(3) m (mean)"]  # fmt: skip
-    rows = [[r["sequence"], r["filter"], r["runs"], r["scale_mean"], r["scale_rmse_rel_mean"], r["scale_rmse_rel_std"],
-             r["scale_rmse_local_mean"], r["ate_se3_mean"]] for r in table]  # fmt: skip
+    titles = summary_titles(cfg)
+    header = [titles[k] for k in SUMMARY_COLUMNS]
+    rows = [[r.get(k) for k in SUMMARY_COLUMNS] for r in table]
     failed = [o for o in outcomes if o.status == "failed"]
-    caption = f"{len(outcomes) - len(failed)} of {len(outcomes)} tasks finished"
+    caption = (f"{len(outcomes) - len(failed)} of {len(outcomes)} tasks finished. Scale / reference: the reference "
+               "is the Sim(3) scale of the poses on the ground truth (pipeline) or the SLAM box's true scale (imu); "
+               "times since the first pose")  # fmt: skip
     if failed:
         caption += "; failed: " + "; ".join(f"{o.task.id} ({o.error})" for o in failed)
     write_table(out, "summary", header, rows, caption)

@@ -14,15 +14,16 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
-from datasets.camera import CameraSensor, read_camera_yaml
+from datasets.camera import PinholeRadtan, read_camera_yaml
 from datasets.csvio import LineStats, check_column_count, check_timestamps, read_data_lines, read_timestamped_table
-from datasets.errors import ImageError, MissingPathError, ParseError
+from datasets.errors import MissingPathError, ParseError
+from datasets.sequence import CameraStream, ImuData, Sequence
 from datasets.trajectory import Trajectory
 from datasets.yamlio import get_float, get_transform, read_yaml
 
@@ -45,62 +46,6 @@ GROUNDTRUTH_FOLDERS = ("state_groundtruth_estimate0", "vicon0", "leica0")
 
 
 # --------------------------------------------------------------------------- streams
-@dataclass
-class CameraStream:
-    """cam0: frame timestamps, file names, calibration; images decoded on request."""
-
-    folder: Path
-    sensor: CameraSensor
-    timestamps: np.ndarray
-    filenames: list[str]
-    on_disk: np.ndarray  # bool per listed frame
-    stats: LineStats
-
-    @property
-    def frames(self) -> int:
-        return int(self.timestamps.size)
-
-    @property
-    def frames_on_disk(self) -> int:
-        return int(self.on_disk.sum())
-
-    @property
-    def missing(self) -> int:
-        return self.frames - self.frames_on_disk
-
-    @property
-    def available(self) -> np.ndarray:
-        """Indices of the listed frames whose image file exists."""
-        return np.flatnonzero(self.on_disk)
-
-    def image_path(self, index: int) -> Path:
-        return self.folder / "data" / self.filenames[index]
-
-    def image(self, index: int) -> np.ndarray:
-        """Decode frame ``index`` as an 8-bit grey (H, W) array; ImageError if bad or missing."""
-        path = self.image_path(index)
-        if not self.on_disk[index]:
-            raise ImageError(path, "image listed in data.csv is not on disk")
-        return load_grey_image(path, (self.sensor.model.width, self.sensor.model.height))
-
-
-def load_grey_image(path: Path, size: tuple[int, int] | None = None) -> np.ndarray:
-    """Read an 8-bit grey image (colour is converted to grey); check its size."""
-    buf = np.fromfile(path, dtype=np.uint8) if path.is_file() else None
-    if buf is None:
-        raise ImageError(path, "image file not found")
-    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if buf.size else None
-    if img is None:
-        raise ImageError(path, "image does not decode (corrupt or truncated file?)")
-    if img.dtype != np.uint8:
-        raise ImageError(path, f"image has {img.dtype} pixels, expected 8-bit")
-    if img.ndim == 3:
-        img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
-    if size is not None and (img.shape[1], img.shape[0]) != tuple(size):
-        raise ImageError(path, f"image is {img.shape[1]}x{img.shape[0]}, sensor.yaml says {size[0]}x{size[1]}")
-    return img
-
-
 @dataclass(frozen=True)
 class ImuNoise:
     """Continuous-time noise densities of imu0/sensor.yaml (ADIS16448 for EuRoC)."""
@@ -160,18 +105,84 @@ class GroundTruth:
 
 
 @dataclass
-class EurocSequence:
+class EurocSequence(Sequence):
+    """A EuRoC ASL sequence. ``groundtruth`` is the preferred ground-truth source with
+    orientation (``state_groundtruth_estimate0``, then ``vicon0``); the others, and a
+    positions-only ``leica0``, are in ``extra_groundtruth``."""
+
+    format = "euroc"
+    label = "EuRoC ASL"
+    expects = "not a EuRoC sequence (no mav0/ folder in or above it)"
+
     root: Path  # the sequence folder (parent of mav0)
     mav0: Path
     cam0: CameraStream | None
     imu0: ImuStream | None
-    groundtruth: GroundTruth | None  # the preferred pose source
+    groundtruth: GroundTruth | None
     extra_groundtruth: dict[str, GroundTruth]
     body: dict[str, Any] | None
 
+    @classmethod
+    def detect(cls, path: Path) -> bool:
+        try:
+            find_mav0(path)
+        except MissingPathError:
+            return False
+        return True
+
+    @classmethod
+    def open(cls, path: Path) -> EurocSequence:
+        return open_euroc(path)
+
     @property
-    def name(self) -> str:
-        return self.root.name
+    def camera(self) -> CameraStream | None:
+        return self.cam0
+
+    @cached_property
+    def imu(self) -> ImuData | None:  # type: ignore[override]  # a cached property is a property
+        if self.imu0 is None:
+            return None
+        return ImuData(self.imu0.timestamps, self.imu0.gyro, self.imu0.accel)
+
+    @property
+    def bTc(self) -> np.ndarray:
+        """cam0's ``T_BS``; EuRoC's published one when the folder has no cam0."""
+        return self.cam0.sensor.bTc if self.cam0 is not None else EUROC_bTc0
+
+    @property
+    def bTc_from(self) -> str:
+        if self.cam0 is not None:
+            return str(self.cam0.folder / "sensor.yaml")
+        return "EuRoC's published cam0 calibration (no cam0/ in this sequence)"
+
+    def groundtruth_cam0(self) -> Trajectory | None:
+        """The body ground truth ``wTb`` moved to cam0 through its ``T_BS``: ``wTc = wTb bTc``."""
+        if self.groundtruth is None:
+            return None
+        return self.groundtruth.trajectory.transformed(xTy=self.bTc, child="cam0")
+
+    def groundtruth_body(self) -> Trajectory | None:
+        return None if self.groundtruth is None else self.groundtruth.trajectory
+
+    def describe(self) -> dict[str, Any]:
+        """The generic summary, with EuRoC's own: ground-truth kinds and columns, noise
+        densities, skipped lines, body.yaml."""
+        info = super().describe()
+        info["mav0"] = str(self.mav0)
+        if self.imu0 is not None:
+            info["imu0"].update(nominal_rate_hz=self.imu0.rate_hz, noise=vars(self.imu0.noise),
+                                skipped_lines=vars(self.imu0.stats))  # fmt: skip
+        sensors: list[str] = [k for k in ("cam0", "imu0") if k in info]
+        for key, g in (("groundtruth", self.groundtruth), *self.extra_groundtruth.items()):
+            if g is None:
+                continue
+            info[key] = {"kind": g.kind, "samples": g.samples, "columns": g.columns,
+                         "has_orientation": g.has_orientation, **self.groundtruth_timing(g.timestamps, g.positions),
+                         "skipped_lines": vars(g.stats)}  # fmt: skip
+            sensors.append(g.kind)
+        info["sensors"] = sensors
+        info["body"] = self.body
+        return info
 
 
 # --------------------------------------------------------------------------- locating
@@ -217,7 +228,7 @@ def read_camera(folder: Path) -> CameraStream:
     image_dir = folder / "data"
     present = set(os.listdir(image_dir)) if image_dir.is_dir() else set()
     on_disk = np.fromiter((n in present for n in names), bool, len(names))
-    return CameraStream(folder, sensor, ts, names, on_disk, data.stats)
+    return CameraStream(folder, image_dir, sensor, ts, names, on_disk, data.stats)
 
 
 def read_imu(folder: Path) -> ImuStream:
@@ -258,7 +269,7 @@ def read_groundtruth(folder: Path) -> GroundTruth:
     return gt
 
 
-def open_sequence(path: str | Path) -> EurocSequence:
+def open_euroc(path: str | Path) -> EurocSequence:
     """Open a EuRoC ASL sequence; sensors that are absent are ``None``.
 
     Raises a :class:`~datasets.errors.DatasetError` subclass for any bad file.
@@ -275,3 +286,28 @@ def open_sequence(path: str | Path) -> EurocSequence:
     extra = {k: v for k, v in gts.items() if v is not primary}
     body = read_yaml(mav0 / "body.yaml") if (mav0 / "body.yaml").is_file() else None
     return EurocSequence(root, mav0, cam0, imu0, primary, extra, body)
+
+
+# --------------------------------------------------------------------------- published calibration
+# EuRoC's published cam0 calibration: the values of every EuRoC mav0/cam0/sensor.yaml (the
+# same VI-Sensor for all sequences). The synthetic generator renders with it.
+
+EUROC_CAM0 = PinholeRadtan(
+    fx=458.654,
+    fy=457.296,
+    cx=367.215,
+    cy=248.375,
+    width=752,
+    height=480,
+    distortion=(-0.28340811, 0.07395907, 0.00019359, 1.76187114e-05, 0.0),
+)
+
+# body (IMU) <- cam0
+EUROC_bTc0 = np.array(
+    [
+        [0.0148655429818, -0.999880929698, 0.00414029679422, -0.0216401454975],
+        [0.999557249008, 0.0149672133247, 0.025715529948, -0.064676986768],
+        [-0.0257744366974, 0.00375618835797, 0.999660727178, 0.00981073058949],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
+)

@@ -5,7 +5,7 @@
 - :func:`accuracy`: Fig. 7 / Table 1, mean RMSE of lambda vs the fraction of outliers;
 - :func:`real_sequences`: Table 2's layout on the real EuRoC IMU + simulated SLAM box.
 
-Definitions where the paper is silent (NOTES.md, and the docs):
+Definitions where the paper is silent (docs/scale.md says why):
 - scenario 2's "atypical scale 0.8" is one SLAM pose at mid-run generated with lambda = 0.8;
 - robustness: one pose at ``t_c`` carries the scale lambda / (1 + c) (its position is
   scaled by 1 + c); lambda_i is the estimate of trial i from t_c on, lambda_Ref the same
@@ -19,6 +19,7 @@ Definitions where the paper is silent (NOTES.md, and the docs):
 
 from __future__ import annotations
 
+import copy
 import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -27,16 +28,14 @@ from typing import Any
 
 import numpy as np
 
+from eval.paper.simulation import simulate_run
+from eval.scale_metrics import scale_rmse
+from eval.scale_results import EvaluationConfig, ScaleReference, estimator_rows
 from scale.config import ScaleConfig
 from scale.estimate import estimate_scale
 from scale.filters import FILTERS
-from scale.simulation import simulate_run
 
-FILTER_NAMES = tuple(FILTERS)
-
-
-def _profile(values: Callable[[np.ndarray], np.ndarray]) -> Callable[[np.ndarray], np.ndarray]:
-    return values
+FILTER_NAMES = tuple(FILTERS)  # every registered filter: the paper's four first
 
 
 def scenario_profile(k: int, duration_s: float, seed: int) -> Callable[[np.ndarray], np.ndarray]:
@@ -73,25 +72,25 @@ class ScenarioResult:
 
 
 def run_scenario(k: int, duration_s: float = 60.0, seed: int = 0, cfg: ScaleConfig | None = None) -> ScenarioResult:
-    cfg = cfg or ScaleConfig()
+    """Scenario ``k``; times (and ``converged_s``) in seconds since the first pose."""
+    cfg = copy.deepcopy(cfg or ScaleConfig())
     cfg.initial.scale = 0.5  # the paper's bad initialisation lambda0 = 0.5
     sim = simulate_run(duration_s, seed, scenario_profile(k, duration_s, seed))
     res = estimate_scale(sim.poses, sim.imu, sim.bTc, list(FILTER_NAMES), cfg)
     t_true = sim.poses.times_s
     out = ScenarioResult(k, np.zeros(0), t_true, sim.true_scale, {}, {}, {}, {}, {})
     for name, h in res.histories.items():
-        t = (h.t_ns - sim.poses.timestamps_ns[0]) * 1e-9
+        t = h.times_s
         truth = np.interp(t, t_true, sim.true_scale) if k != 2 else np.ones_like(t)
         out.t = t
         out.scale[name], out.sigma[name] = h.scale, h.sigma
         conv = h.converged_s(truth, cfg.convergence_tolerance)
         out.converged_s[name] = conv
-        t_filter = (h.t_ns - h.t_ns[0]) * 1e-9  # converged_s counts from the filter's start
-        after = t_filter >= (conv if conv is not None else t_filter[-1])
+        after = t >= (conv if conv is not None else t[-1])
         out.error_after[name] = (
             float(np.mean(np.abs(h.scale[after] / truth[after] - 1.0))) if after.any() else float("nan")
         )
-        out.steps_per_second[name] = h.steps_per_second
+        out.steps_per_second[name] = h.steps_per_second or float("nan")
     return out
 
 
@@ -134,7 +133,7 @@ def _robust_trial(job: tuple[int, tuple[float, ...]]) -> dict[str, list[float]]:
             continue
         for name in FILTER_NAMES:
             h, h0 = res.histories[name], ref.histories[name]
-            after = (h.t_ns - sim.poses.timestamps_ns[0]) * 1e-9 >= ROBUST_T_C - 1e-6
+            after = h.times_s >= ROBUST_T_C - 1e-6
             out[name].append(float(np.max(np.abs(h.scale[after] - h0.scale[after]))))
     return out
 
@@ -183,8 +182,7 @@ def _accuracy_trial(job: tuple[int, tuple[float, ...]]) -> dict[str, list[float]
         res = estimate_scale(sim.poses, sim.imu, sim.bTc, list(FILTER_NAMES), cfg)
         for name in FILTER_NAMES:
             h = res.histories[name]
-            late = (h.t_ns - sim.poses.timestamps_ns[0]) * 1e-9 >= ACCURACY_FROM_S
-            out[name].append(float(np.sqrt(np.mean((h.scale[late] - 1.0) ** 2))))
+            out[name].append(scale_rmse(h.times_s, h.scale, 1.0, ACCURACY_FROM_S) or float("nan"))
     return out
 
 
@@ -216,56 +214,47 @@ class RealResult:
     length_m: float
     duration_s: float
     true_scale: float
-    scale_rmse: dict[str, float]  # relative: lambda_hat / lambda_ref - 1, after the first 10 s
-    ate_se3: dict[str, float]  # metres, metric trajectory vs ground truth camera positions
-    final_scale: dict[str, float]
-    converged_s: dict[str, float | None]
-    smoother_error: float | None = None  # relative error of the GTSAM smoother's scale
-    smoother_sigma: float | None = None  # its marginal sigma, relative
-    curves: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
-    metric_xy: dict[str, np.ndarray] = field(default_factory=dict)
+    rows: list[dict[str, Any]]  # eval.scale_results rows: one per filter, then the smoother's
+    curves: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # t since the first pose
+    metric_xy: dict[str, np.ndarray] = field(default_factory=dict)  # after SE(3), for the figures
     truth_xy: np.ndarray | None = None
+
+    def row(self, name: str) -> dict[str, Any]:
+        return next(r for r in self.rows if r["filter"] == name)
 
 
 def real_sequence(
-    path: str, true_scale: float = 2.0, seed: int = 0, skip_s: float = 10.0, cfg: ScaleConfig | None = None,
-    smoother: bool = False,
+    path: str, true_scale: float = 2.0, seed: int = 0, cfg: ScaleConfig | None = None,
+    evaluation: EvaluationConfig | None = None, smoother: bool = False, filters: Sequence[str] = FILTER_NAMES,
 ) -> RealResult:  # fmt: skip
-    """The real imu0 + ground truth of a EuRoC folder, with the simulated SLAM box."""
-    from datasets.euroc import open_sequence
-    from eval.align import apply, umeyama
-    from scale.estimate import ImuData
-    from scale.slambox import constant_scale, simulate_slam
+    """The real IMU and ground truth of a sequence, with the simulated SLAM box at
+    ``true_scale``: the reference scale is exact, the errors are the estimators' alone."""
+    from datasets.sequence import open_sequence
+    from eval.metrics import evaluate
+    from eval.paper.slambox import constant_scale, simulate_slam
 
     seq = open_sequence(path)
-    if seq.groundtruth is None or seq.imu0 is None or seq.cam0 is None:
-        raise ValueError(f"{path}: needs cam0 timestamps, imu0 and a pose ground truth")
-    gt = seq.groundtruth.trajectory
-    bTc = seq.cam0.sensor.bTc
-    cam_t = seq.cam0.timestamps[
-        (seq.cam0.timestamps >= gt.timestamps_ns[0]) & (seq.cam0.timestamps <= gt.timestamps_ns[-1])
-    ]
+    gt = seq.groundtruth_body()
+    if gt is None or seq.imu is None or seq.camera is None:
+        raise ValueError(f"{path}: needs camera timestamps, an IMU and a pose ground truth")
+    evaluation = evaluation or EvaluationConfig()
+    bTc, cam_t = seq.bTc, seq.camera.timestamps
+    cam_t = cam_t[(cam_t >= gt.timestamps_ns[0]) & (cam_t <= gt.timestamps_ns[-1])]
     sTc, _ = simulate_slam(gt, bTc, cam_t, constant_scale(true_scale), np.random.default_rng([seed, 5]))
-    imu = ImuData(seq.imu0.timestamps, seq.imu0.gyro, seq.imu0.accel)
-    res = estimate_scale(sTc, imu, bTc, list(FILTER_NAMES), cfg)
-    out = RealResult(seq.name, gt.path_length(), gt.duration_s, true_scale, {}, {}, {}, {})
-    for name, h in res.histories.items():
-        t = (h.t_ns - cam_t[0]) * 1e-9
-        keep = t >= skip_s
-        out.scale_rmse[name] = float(np.sqrt(np.mean((h.scale[keep] / true_scale - 1.0) ** 2)))
-        metric = res.metric(name)
-        if out.truth_xy is None or len(out.truth_xy) != len(metric):  # the poses the filters ran over
-            out.truth_xy = (gt.interpolate(metric.timestamps_ns).matrices() @ bTc)[:, :3, 3]
-        R, tt, s = umeyama(metric.positions, out.truth_xy, with_scale=False)
-        out.metric_xy[name] = apply(R, tt, s, metric.positions)
-        out.ate_se3[name] = float(np.sqrt(np.mean(np.sum((out.metric_xy[name] - out.truth_xy) ** 2, axis=1))))
-        out.final_scale[name] = float(h.scale[-1])
-        out.converged_s[name] = h.converged_s(true_scale)
-        out.curves[name] = (t, h.scale)
+    res = estimate_scale(sTc, seq.imu, bTc, list(filters), cfg)
+    sm = None
     if smoother:
-        from eval.smoother import smooth_scale
+        from scale.smoother import smooth_scale
 
-        sm = smooth_scale(sTc, imu, bTc)
-        out.smoother_error = sm.scale / true_scale - 1.0
-        out.smoother_sigma = sm.sigma / true_scale
+        sm = smooth_scale(sTc, seq.imu, bTc)
+    gt_cam0 = seq.groundtruth_cam0()
+    reference = ScaleReference(true_scale, gt_cam0, source="the SLAM box's true scale")
+    out = RealResult(seq.name, gt.path_length(), gt.duration_s, true_scale,
+                     estimator_rows(res, reference, evaluation, sm))  # fmt: skip
+    assert gt_cam0 is not None
+    for name, h in res.histories.items():
+        out.curves[name] = (h.times_s, h.scale)
+        e = evaluate(res.metric(name), gt_cam0, "se3", max_diff_s=evaluation.max_diff_s)
+        out.metric_xy[name] = e.est_aligned[:, :3, 3]
+        out.truth_xy = e.ref[:, :3, 3]
     return out

@@ -1,0 +1,279 @@
+"""One interface for every sequence format: a camera stream, an IMU, a ground truth.
+
+The rest of the product sees a recorded sequence only through :class:`Sequence`:
+
+- ``camera``: a :class:`CameraStream` (frame timestamps, calibration, images decoded on
+  request, frame selection), or None;
+- ``imu``: :class:`ImuData` (timestamps, angular rate and specific force in the body
+  frame), or None;
+- ``groundtruth_cam0()``: the camera's poses in the world frame, i.e. the ground truth
+  moved through the camera's calibration (written once, per format), or None;
+- ``describe()``: the summary that ``mono-slam dataset info`` prints.
+
+A format is one file in ``datasets/formats/``: a subclass of :class:`Sequence` with a
+``format`` name and the class methods ``detect(path)`` and ``open(path)``. Defining the
+subclass registers it; :func:`open_sequence` imports every module of
+``datasets.formats`` and opens the path with the first format that recognises it.
+
+Frames: ``world`` is the ground truth's frame, ``body`` the IMU's, and a camera's
+``bTc`` maps camera coordinates into the body frame.
+"""
+
+from __future__ import annotations
+
+import importlib
+import pkgutil
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+import cv2
+import numpy as np
+
+from datasets.camera import CameraSensor
+from datasets.csvio import LineStats
+from datasets.errors import ImageError, MissingPathError
+from datasets.trajectory import Trajectory, path_length
+
+
+# --------------------------------------------------------------------------- streams
+@dataclass
+class CameraStream:
+    """One camera: frame timestamps, image files in one folder, calibration; images are
+    decoded on request, one frame at a time. Frames listed but absent from the folder are
+    counted (:attr:`missing`), never hidden."""
+
+    folder: Path  # where the format keeps the camera (its sensor.yaml, data.csv, ...)
+    image_dir: Path  # the image files
+    sensor: CameraSensor
+    timestamps: np.ndarray  # int64 ns
+    filenames: list[str]  # inside image_dir, one per timestamp
+    on_disk: np.ndarray  # bool per listed frame
+    stats: LineStats = field(default_factory=LineStats)
+
+    @property
+    def frames(self) -> int:
+        return int(self.timestamps.size)
+
+    @property
+    def frames_on_disk(self) -> int:
+        return int(self.on_disk.sum())
+
+    @property
+    def missing(self) -> int:
+        return self.frames - self.frames_on_disk
+
+    def image_path(self, index: int) -> Path:
+        return self.image_dir / self.filenames[index]
+
+    def image(self, index: int) -> np.ndarray:
+        """Decode frame ``index`` as an 8-bit grey (H, W) array; ImageError if bad or missing."""
+        path = self.image_path(index)
+        if not self.on_disk[index]:
+            raise ImageError(path, "image listed in the frame list is not on disk")
+        return load_grey_image(path, (self.sensor.model.width, self.sensor.model.height))
+
+    def select(
+        self, start_s: float | None = None, end_s: float | None = None, every: int = 1, on_disk: bool = False
+    ) -> np.ndarray:
+        """Indices of the frames from ``start_s`` to ``end_s`` (seconds after the first
+        frame, both included), every ``every``-th; with ``on_disk``, only those whose image
+        file exists (counted before taking every N-th)."""
+        t = (self.timestamps - self.timestamps[0]) * 1e-9 if self.frames else np.zeros(0)
+        keep = self.on_disk.copy() if on_disk else np.ones(self.frames, bool)
+        if start_s is not None:
+            keep &= t >= start_s
+        if end_s is not None:
+            keep &= t <= end_s
+        return np.flatnonzero(keep)[:: max(1, every)]
+
+
+def load_grey_image(path: Path, size: tuple[int, int] | None = None) -> np.ndarray:
+    """Read an 8-bit grey image (colour is converted to grey); check its size."""
+    buf = np.fromfile(path, dtype=np.uint8) if path.is_file() else None
+    if buf is None:
+        raise ImageError(path, "image file not found")
+    img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if buf.size else None
+    if img is None:
+        raise ImageError(path, "image does not decode (corrupt or truncated file?)")
+    if img.dtype != np.uint8:
+        raise ImageError(path, f"image has {img.dtype} pixels, expected 8-bit")
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
+    if size is not None and (img.shape[1], img.shape[0]) != tuple(size):
+        raise ImageError(path, f"image is {img.shape[1]}x{img.shape[0]}, the calibration says {size[0]}x{size[1]}")
+    return img
+
+
+GRAVITY = 9.81  # m/s^2: the magnitude of gravity, everywhere in the product
+
+
+@dataclass(frozen=True)
+class ImuData:
+    """An IMU's samples: ``gyro`` (rad/s) and ``accel`` (specific force, m/s^2), body
+    frame. At rest the accelerometer reads about ``GRAVITY`` along the body's "up"."""
+
+    timestamps_ns: np.ndarray
+    gyro: np.ndarray
+    accel: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = self.timestamps_ns.size
+        if self.gyro.shape != (n, 3) or self.accel.shape != (n, 3):
+            raise ValueError(f"imu: {n} timestamps but gyro {self.gyro.shape} and accel {self.accel.shape}")
+        for name, arr in (("gyro", self.gyro), ("accel", self.accel)):
+            bad = ~np.isfinite(arr)
+            if bad.any():
+                raise ValueError(f"imu {name} sample {int(np.argwhere(bad)[0, 0])} is not finite")
+        if n > 1 and np.any(np.diff(self.timestamps_ns) <= 0):
+            k = int(np.flatnonzero(np.diff(self.timestamps_ns) <= 0)[0]) + 1
+            raise ValueError(f"imu timestamps not increasing at sample {k}")
+
+
+# --------------------------------------------------------------------------- the interface
+FORMATS: dict[str, type[Sequence]] = {}
+
+
+class Sequence(ABC):
+    """A recorded sequence, whatever its layout on disk. Subclasses register themselves."""
+
+    format: ClassVar[str] = ""  # short name: "euroc"
+    label: ClassVar[str] = ""  # for messages: "EuRoC ASL"
+    expects: ClassVar[str] = ""  # what a folder of this format holds, for the 'not recognised' error
+
+    root: Path
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if cls.__dict__.get("format"):
+            FORMATS[cls.format] = cls
+
+    @classmethod
+    @abstractmethod
+    def detect(cls, path: Path) -> bool:
+        """Whether ``path`` (an existing file or folder) is, or is inside, a sequence of this format."""
+
+    @classmethod
+    @abstractmethod
+    def open(cls, path: Path) -> Sequence:
+        """Open and validate; a :class:`~datasets.errors.DatasetError` names the bad file and row."""
+
+    @property
+    @abstractmethod
+    def camera(self) -> CameraStream | None: ...
+
+    @property
+    @abstractmethod
+    def imu(self) -> ImuData | None: ...
+
+    @abstractmethod
+    def groundtruth_cam0(self) -> Trajectory | None:
+        """The camera's poses ``wTc`` in the ground truth's world frame (None: no ground
+        truth with orientation)."""
+
+    def groundtruth_body(self) -> Trajectory | None:
+        """The body's (IMU's) poses ``wTb = wTc cTb``; a format that records the body's
+        ground truth returns it as recorded."""
+        gt = self.groundtruth_cam0()
+        return None if gt is None else gt.transformed(xTy=np.linalg.inv(self.bTc), child="body")
+
+    @property
+    def name(self) -> str:
+        return self.root.name
+
+    @property
+    def bTc(self) -> np.ndarray:
+        """body (IMU) <- camera; the identity without a camera (a format may know better)."""
+        return self.camera.sensor.bTc if self.camera is not None else np.eye(4)
+
+    @property
+    def bTc_from(self) -> str:
+        """Where :attr:`bTc` comes from, for reports."""
+        return f"the camera calibration of {self.root}" if self.camera is not None else "identity (no camera)"
+
+    def missing_sensors(self) -> list[str]:
+        return [name for name, s in (("camera", self.camera), ("imu", self.imu)) if s is None] + (
+            ["ground truth"] if self.groundtruth_cam0() is None else []
+        )
+
+    def describe(self) -> dict[str, Any]:
+        """Sensors, counts, time spans, rates, gaps: what ``dataset info`` prints."""
+        info: dict[str, Any] = {"name": self.name, "format": self.format, "path": str(self.root)}
+        if self.camera is not None:
+            c, m = self.camera, self.camera.sensor.model
+            info["cam0"] = {
+                "frames": c.frames, "frames_on_disk": c.frames_on_disk, "missing_images": c.missing,
+                **stream_timing(c.timestamps), "nominal_rate_hz": c.sensor.rate_hz,
+                "resolution": [m.width, m.height], "intrinsics": [m.fx, m.fy, m.cx, m.cy],
+                "distortion": list(m.distortion), "skipped_lines": vars(c.stats),
+            }  # fmt: skip
+        if self.imu is not None:
+            info["imu0"] = {"samples": int(self.imu.timestamps_ns.size), **stream_timing(self.imu.timestamps_ns)}
+        gt = self.groundtruth_cam0()
+        if gt is not None:
+            info["groundtruth"] = {"kind": "groundtruth", "samples": len(gt), "has_orientation": True,
+                                   **self.groundtruth_timing(gt.timestamps_ns, gt.positions)}  # fmt: skip
+        else:
+            info["groundtruth"] = {"kind": None, "samples": 0, "columns": 0}
+        info["sensors"] = [k for k in ("cam0", "imu0") if k in info] + (["groundtruth"] if gt is not None else [])
+        info["missing"] = self.missing_sensors()
+        return info
+
+    def groundtruth_timing(self, timestamps: np.ndarray, positions: np.ndarray) -> dict[str, Any]:
+        """Timing and path length of a ground-truth stream, and how it lines up with the camera."""
+        out: dict[str, Any] = {**stream_timing(timestamps), "path_length_m": round(path_length(positions), 3)}
+        if self.camera is not None and self.camera.frames and timestamps.size:
+            t0 = self.camera.timestamps[0]
+            out["starts_after_first_frame_s"] = round(max(0.0, float(timestamps[0] - t0) * 1e-9), 6)
+            out["frames_before_groundtruth"] = int(np.sum(self.camera.timestamps < timestamps[0]))
+        return out
+
+
+def stream_timing(timestamps: np.ndarray, gap_factor: float = 1.5) -> dict[str, Any]:
+    """Start, end, duration, measured rate and gaps (intervals > gap_factor x median)."""
+    n = int(timestamps.size)
+    out: dict[str, Any] = {"start_ns": int(timestamps[0]) if n else None, "end_ns": int(timestamps[-1]) if n else None}
+    if n < 2:
+        out.update(duration_s=0.0, rate_hz=None, gaps=0, max_gap_s=None)
+        return out
+    d = np.diff(timestamps)
+    median = float(np.median(d))
+    gaps = np.flatnonzero(d > gap_factor * median)
+    out.update(
+        duration_s=round(float(timestamps[-1] - timestamps[0]) * 1e-9, 6),
+        rate_hz=round(1e9 / median, 3),
+        gaps=int(gaps.size),
+        max_gap_s=round(float(d.max()) * 1e-9, 6),
+    )
+    if gaps.size:
+        out["first_gap_at_ns"] = int(timestamps[gaps[0]])
+    return out
+
+
+# --------------------------------------------------------------------------- the factory
+def _import_formats() -> None:
+    """Import every module of ``datasets.formats``: each defines (and so registers) a format."""
+    package = importlib.import_module("datasets.formats")
+    for module in pkgutil.iter_modules(package.__path__):
+        importlib.import_module(f"datasets.formats.{module.name}")
+
+
+def formats() -> dict[str, type[Sequence]]:
+    """The registered formats, built-in ones first."""
+    _import_formats()
+    return dict(FORMATS)
+
+
+def open_sequence(path: str | Path) -> Sequence:
+    """Open ``path`` with the first format that recognises it."""
+    path = Path(path)
+    if not path.exists():
+        raise MissingPathError(path, "no such file or folder")
+    known = formats()
+    for cls in known.values():
+        if cls.detect(path):
+            return cls.open(path)
+    what = "is a file, not a sequence folder" if path.is_file() else "not a sequence folder"
+    hints = "; ".join(f"{cls.label}: {cls.expects}" for cls in known.values())
+    raise MissingPathError(path, f"{what} of any known format ({hints})")

@@ -1,0 +1,147 @@
+"""The results of a scale run, one definition per figure, used by every table.
+
+``mono-slam run``, ``mono-slam scale``, ``mono-slam batch`` and the paper's real-IMU
+table all build their rows here, so that a column means the same everywhere:
+
+===================  ===========================================================================
+key                  definition
+===================  ===========================================================================
+scale, sigma         the estimate lambda and its sigma at the last IMU step (metres per SLAM unit)
+converged_s          the time from which lambda stays within ``tolerance`` of its own final value
+scale_ratio          final scale / reference scale (1 is right)
+final_scale_error    scale_ratio - 1, signed; the only error an offline estimator (the smoother) has
+scale_rmse           relative RMSE of lambda(t) against the reference scale over t >= after_s
+scale_rmse_local     the same against the windowed Sim(3) scale of the moment (a drifting front end)
+ate_se3, ate_posyaw  ATE RMSE (m) of the metric trajectory lambda(t) x(t) after SE(3) / position+yaw
+steps_per_s          filter steps (one prediction + one correction) per second, compiler excluded
+saturated_fraction   measurement components outside the SVSF family's boundary layer
+===================  ===========================================================================
+
+Every time is in seconds since the first pose of the up-to-scale trajectory (the
+history's ``origin_ns``), whenever the filter itself started: the scale RMSE's
+``after_s``, ``converged_s`` and the figures' time axes share that origin.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from datasets.trajectory import Trajectory, associate
+from eval.metrics import evaluate
+from eval.scale_metrics import reference_scale, scale_rmse, windowed_scale
+from scale.estimate import ScaleRun
+from scale.filters import labels
+from scale.fusion import ScaleHistory
+
+if TYPE_CHECKING:  # gtsam is imported only where the smoother runs
+    from scale.smoother import SmootherResult
+
+
+@dataclass
+class EvaluationConfig:
+    max_diff_s: float = 0.02  # association of estimate and ground-truth stamps
+    scale_error_after_s: float = 10.0  # scale RMSE over t >= this, t from the first pose
+    window_s: float = 10.0  # windows of the local (windowed Sim(3)) reference scale
+
+
+@dataclass
+class ScaleReference:
+    """What a scale estimate is held against: a global scale, optionally a windowed one
+    (seconds since the first pose), and the camera's metric ground truth for the ATE."""
+
+    scale: float
+    groundtruth_cam0: Trajectory | None = None
+    windowed: tuple[np.ndarray, np.ndarray] | None = None  # (t_s, scale)
+    window_s: float | None = None
+    source: str = ""  # how the reference was had, for captions
+
+    @property
+    def drift(self) -> float | None:
+        """max / min of the windowed scale - 1: the scale drift of the pose source."""
+        if self.windowed is None:
+            return None
+        return float(self.windowed[1].max() / self.windowed[1].min() - 1.0)
+
+
+def reference_from_groundtruth(sTc: Trajectory, gt_cam0: Trajectory, cfg: EvaluationConfig) -> ScaleReference:
+    """The Sim(3) scale of the up-to-scale trajectory on the ground truth, and the same
+    over sliding windows: a drifting front end has a scale of the moment, which is what a
+    filter with a scale state can follow."""
+    lam = reference_scale(sTc, gt_cam0, max_diff_s=cfg.max_diff_s)
+    windowed = None
+    i, _ = associate(sTc, gt_cam0, cfg.max_diff_s)
+    if (sTc.timestamps_ns[i[-1]] - sTc.timestamps_ns[i[0]]) * 1e-9 >= 2 * cfg.window_s:  # a drift needs two windows
+        tc, sc = windowed_scale(sTc, gt_cam0, cfg.window_s, 1.0, cfg.max_diff_s, min_path_m=1.0)
+        windowed = (tc, sc) if sc.size >= 2 else None
+    return ScaleReference(lam, gt_cam0, windowed, cfg.window_s, "Sim(3) of the poses on the ground truth")
+
+
+def filter_row(
+    h: ScaleHistory, run: ScaleRun, reference: ScaleReference | None, cfg: EvaluationConfig,
+) -> dict[str, Any]:  # fmt: skip
+    row: dict[str, Any] = {
+        "filter": h.filter, "label": labels().get(h.filter, h.filter), "scale": float(h.scale[-1]),
+        "sigma": float(h.sigma[-1]), "converged_s": h.converged_s(None, run.cfg.convergence_tolerance),
+        "steps_per_s": h.steps_per_second, "saturated_fraction": h.saturated_fraction,
+        "gated_vision": h.gated_vision, "resets": len(h.resets),
+    }  # fmt: skip
+    nis = h.nis_vision[np.isfinite(h.nis_vision)]
+    if nis.size:  # the vision innovations' consistency (6 dof)
+        row["nis_vision_median"], row["nis_vision_max"] = float(np.median(nis)), float(nis.max())
+    if reference is None:
+        return row
+    row["scale_ratio"] = row["scale"] / reference.scale
+    row["final_scale_error"] = row["scale_ratio"] - 1.0
+    row["scale_rmse"] = scale_rmse(h.times_s, h.scale, reference.scale, cfg.scale_error_after_s)
+    if reference.windowed is not None:
+        row["scale_rmse_local"] = scale_rmse(h.times_s, h.scale, reference.windowed, cfg.scale_error_after_s)
+    if reference.groundtruth_cam0 is not None:
+        metric = run.metric(h.filter)
+        for mode in ("se3", "posyaw"):
+            e = evaluate(metric, reference.groundtruth_cam0, mode, max_diff_s=cfg.max_diff_s)  # type: ignore[arg-type]
+            row[f"ate_{mode}"] = e.ate["rmse"]
+    return row
+
+
+def smoother_row(sm: SmootherResult, reference: ScaleReference | None) -> dict[str, Any]:
+    row: dict[str, Any] = {"filter": "smoother", "label": "GTSAM smoother (offline)", "scale": sm.scale,
+                           "sigma": sm.sigma}  # fmt: skip
+    if reference is not None:
+        row["scale_ratio"] = sm.scale / reference.scale
+        row["final_scale_error"] = row["scale_ratio"] - 1.0
+    return row
+
+
+def estimator_rows(
+    run: ScaleRun | None, reference: ScaleReference | None, cfg: EvaluationConfig | None = None,
+    smoother: SmootherResult | None = None,
+) -> list[dict[str, Any]]:  # fmt: skip
+    """One row per filter of ``run`` (and the smoother's, if given)."""
+    cfg = cfg or EvaluationConfig()
+    rows = [filter_row(h, run, reference, cfg) for h in run.histories.values()] if run is not None else []
+    if smoother is not None:
+        rows.append(smoother_row(smoother, reference))
+    return rows
+
+
+def column_titles(cfg: EvaluationConfig | None = None, tolerance: float = 0.01) -> dict[str, str]:
+    """The header of each column, with the definition's parameters in it."""
+    cfg = cfg or EvaluationConfig()
+    after = f"{cfg.scale_error_after_s:g}"
+    return {
+        "filter": "filter", "label": "estimator", "scale": "final scale", "sigma": "sigma",
+        "converged_s": f"converged to {100 * tolerance:g} % (s)", "scale_ratio": "scale / reference",
+        "final_scale_error": "final scale error (rel.)", "scale_rmse": f"scale RMSE rel. (t >= {after} s)",
+        "scale_rmse_local": f"local scale RMSE rel. (t >= {after} s)", "ate_se3": "ATE SE(3) (m)",
+        "ate_posyaw": "ATE pos+yaw (m)", "steps_per_s": "steps/s", "saturated_fraction": "saturated",
+        "nis_vision_median": "vision NIS median", "nis_vision_max": "vision NIS max", "gated_vision": "poses gated",
+        "resets": "resets",
+    }  # fmt: skip
+
+
+def table(rows: list[dict[str, Any]], keys: tuple[str, ...], titles: dict[str, str]) -> tuple[list[str], list[list]]:
+    """(header, rows) of the ``keys`` columns, ready for :mod:`eval.tables`."""
+    return [titles[k] for k in keys], [[r.get(k) for k in keys] for r in rows]

@@ -1,0 +1,5 @@
+"""``python -m mono_slam``: the same command line as ``mono-slam``."""
+
+from mono_slam.app.cli import main
+
+main()

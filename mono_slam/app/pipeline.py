@@ -1,0 +1,249 @@
+"""``mono-slam run``: one command from a sequence folder to a report, as a recipe of named steps.
+
+    load      open and validate the sequence (any format)          -> dataset_info.json
+    frontend  the configured pose source (frontend.source)         -> frontend/trajectory.tum ...
+    scale     the filters on the up-to-scale poses + the IMU       -> scale/<filter>/scale.csv ...
+    smoother  the GTSAM offline scale (unless --no-smoother)       -> smoother.json
+    evaluate  against the ground truth, when the sequence has one  -> metrics.json
+    report    summary table and figures                            -> report.md, figures/*.png
+
+Each step's status and time go to ``steps.json``; a step that fails is recorded with its
+one-line error, the steps that need its output are skipped, and the report is written
+with what finished. Every file is written atomically; runs go to ``OUT/<timestamp>/``
+with ``OUT/latest`` pointing at the newest.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+import traceback
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from datasets.atomic import atomic_write_text
+from datasets.errors import DatasetError
+from datasets.sequence import Sequence, open_sequence
+from datasets.trajectory import Trajectory, TrajectoryError
+from eval.frontend import frontend_accuracy
+from eval.scale_results import ScaleReference, estimator_rows, reference_from_groundtruth
+from mono_slam.app.config import Config, dump_yaml
+from mono_slam.frontend.sources import PoseSourceResult, make_source, write_outputs
+from scale.estimate import ScaleRun, estimate_scale
+from scale.io import write_outputs as write_scale_outputs
+
+logger = logging.getLogger("mono_slam.app.pipeline")
+
+Log = Callable[[str], Any]
+
+
+@dataclass
+class StepRecord:
+    name: str
+    status: str = "pending"  # ok, failed, skipped
+    seconds: float = 0.0
+    message: str = ""
+
+
+@dataclass
+class RunResult:
+    run_dir: Path
+    steps: list[StepRecord] = field(default_factory=list)
+    summary: list[dict[str, Any]] = field(default_factory=list)
+
+    def step(self, name: str) -> StepRecord:
+        return next(s for s in self.steps if s.name == name)
+
+
+STEPS = ("load", "frontend", "scale", "smoother", "evaluate", "report")
+
+
+def new_run_dir(out: Path) -> Path:
+    stamp = datetime.now(UTC).strftime("%Y%m%d-%H%M%S")
+    run_dir = out / stamp
+    k = 1
+    while run_dir.exists():
+        run_dir = out / f"{stamp}-{k}"
+        k += 1
+    run_dir.mkdir(parents=True)
+    latest = out / "latest"
+    tmp = out / f".latest.{os.getpid()}"
+    if tmp.is_symlink() or tmp.exists():
+        tmp.unlink()
+    tmp.symlink_to(run_dir.name)
+    os.replace(tmp, latest)
+    return run_dir
+
+
+Progress = Callable[[str, int, int], Any]  # (step, done, total)
+
+
+@dataclass
+class RunState:
+    """What the steps hand on to each other."""
+
+    seq: Sequence | None = None
+    frontend: PoseSourceResult | None = None
+    scale: ScaleRun | None = None
+    smoother: Any = None  # scale.smoother.SmootherResult
+    reference: ScaleReference | None = None
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def poses(self) -> Trajectory:
+        assert self.frontend is not None
+        return self.frontend.trajectory
+
+
+def run_pipeline(
+    path: Path, out: Path, cfg: Config | None = None, log: Log = print, progress: Progress | None = None,
+) -> RunResult:  # fmt: skip
+    """Run the recipe on the sequence ``path`` into a new run directory under ``out``;
+    ``progress`` hears how far the long steps (the front end) are. The pose source is
+    ``cfg.frontend.source`` (``file`` with ``cfg.frontend.poses``: poses made elsewhere)."""
+    cfg = cfg or Config()
+    run_dir = new_run_dir(out)
+    result = RunResult(run_dir, [StepRecord(n) for n in STEPS])
+    st = RunState()
+    log_lines: list[str] = []
+
+    def say(msg: str) -> None:
+        log_lines.append(f"{datetime.now(UTC).isoformat(timespec='seconds')} {msg}")
+        logger.info(msg)
+        log(msg)
+
+    poses = cfg.frontend.poses if cfg.frontend.source == "file" else None
+    header = f"# mono-slam run on {path}" + (f" with poses from {poses}" if poses else "") + "\n"
+    atomic_write_text(run_dir / "config.yaml", header + dump_yaml(cfg))
+
+    def run(name: str, fn: Callable[[], None], needs: tuple[str, ...] = ()) -> None:
+        rec = result.step(name)
+        missing = [n for n in needs if result.step(n).status != "ok"]
+        if missing:
+            rec.status, rec.message = "skipped", f"needs {', '.join(missing)}"
+        else:
+            t0 = time.perf_counter()
+            try:
+                fn()
+                rec.status = "ok"
+            except (DatasetError, TrajectoryError, ValueError) as e:
+                rec.status, rec.message = "failed", str(e).splitlines()[0]
+            except KeyboardInterrupt:
+                rec.status, rec.message = "failed", "interrupted"
+                _write_steps(result)
+                raise
+            except Exception as e:  # a bug: keep the traceback in the log, go on with the rest
+                rec.status, rec.message = "failed", f"{type(e).__name__}: {e}"
+                log_lines.append(traceback.format_exc())
+                logger.debug("traceback of %s", name, exc_info=True)
+            rec.seconds = time.perf_counter() - t0
+        say(f"{name}: {rec.status}{' (' + rec.message + ')' if rec.message else ''} [{rec.seconds:.1f} s]")
+        _write_steps(result)
+        atomic_write_text(run_dir / "run.log", "\n".join(log_lines) + "\n")
+
+    run("load", lambda: _load(path, run_dir, st))
+    run("frontend", lambda: _frontend(run_dir, cfg, st, progress), needs=("load",))
+    run("scale", lambda: _scale(run_dir, cfg, st), needs=("frontend",))
+    if cfg.smoother.enabled:
+        run("smoother", lambda: _smoother(run_dir, cfg, st), needs=("frontend",))
+    else:
+        result.step("smoother").status, result.step("smoother").message = "skipped", "smoother.enabled = false"
+    run("evaluate", lambda: _evaluate(run_dir, cfg, st, result), needs=("frontend",))
+    run("report", lambda: _report(run_dir, cfg, st, result))
+    return result
+
+
+def _write_steps(result: RunResult) -> None:
+    atomic_write_text(result.run_dir / "steps.json", json.dumps([asdict(s) for s in result.steps], indent=2) + "\n")
+
+
+# ----------------------------------------------------------------------------- steps
+def _load(path: Path, run_dir: Path, st: RunState) -> None:
+    st.seq = open_sequence(path)
+    atomic_write_text(run_dir / "dataset_info.json", json.dumps(st.seq.describe(), indent=2) + "\n")
+    logger.debug("loaded %s (%s): missing %s", st.seq.name, st.seq.format, st.seq.missing_sensors() or "nothing")
+
+
+def _frontend(run_dir: Path, cfg: Config, st: RunState, progress: Progress | None) -> None:
+    assert st.seq is not None
+
+    def frames(done: int, total: int, _: str) -> None:
+        if progress:
+            progress("frontend", done, total)
+
+    res = make_source(cfg.frontend, run_dir / "frontend").run(st.seq, frames)
+    write_outputs(run_dir / "frontend", res)
+    if res.interrupted:  # its partial output is written and marked; stop the run here
+        raise KeyboardInterrupt
+    if len(res.trajectory) < 20:
+        raise ValueError(f"the front end ({res.source}) produced {len(res.trajectory)} poses")
+    st.frontend = res
+    for line in res.skipped[:10]:
+        logger.warning("skipped: %s", line)
+    if len(res.skipped) > 10:
+        logger.warning("skipped %d more frames", len(res.skipped) - 10)
+    logger.debug("front end: %s", res.summary())
+
+
+def _imu(st: RunState) -> Any:
+    assert st.seq is not None
+    if st.seq.imu is None:
+        raise DatasetError(st.seq.root, f"no IMU in this {st.seq.label} sequence: the metric scale cannot be estimated")
+    return st.seq.imu
+
+
+def _scale(run_dir: Path, cfg: Config, st: RunState) -> None:
+    assert st.seq is not None
+    st.scale = estimate_scale(st.poses, _imu(st), st.seq.bTc, list(cfg.filters), cfg.scale)
+    write_scale_outputs(run_dir / "scale", st.scale)
+    for name, h in st.scale.histories.items():
+        logger.debug("scale %s: final %.4f, sigma %.4f, %d steps", name, h.scale[-1], h.sigma[-1], h.steps)
+
+
+def _smoother(run_dir: Path, cfg: Config, st: RunState) -> None:
+    from scale.smoother import smooth_scale
+
+    assert st.seq is not None
+    s = cfg.smoother
+    st.smoother = smooth_scale(st.poses, _imu(st), st.seq.bTc, keyframe_every=s.keyframe_every,
+                               sigma_position_m=s.sigma_position_m, sigma_rotation=s.sigma_rotation)  # fmt: skip
+    atomic_write_text(run_dir / "smoother.json", json.dumps(asdict(st.smoother), indent=2) + "\n")
+
+
+def _evaluate(run_dir: Path, cfg: Config, st: RunState, result: RunResult) -> None:
+    """The front end against the ground truth (when there is one), then every estimator
+    that finished (eval.scale_results: one definition per figure)."""
+    assert st.seq is not None and st.frontend is not None
+    ev = cfg.evaluation
+    m: dict[str, Any] = {"frontend": st.frontend.summary(), "scale_error_after_s": ev.scale_error_after_s,
+                         "time_origin": "seconds since the first pose of the up-to-scale trajectory"}  # fmt: skip
+    gt = st.seq.groundtruth_cam0()
+    if gt is None:
+        m["note"] = "no ground truth with orientation: the scale and the trajectory are not evaluated"
+        logger.info(m["note"])
+    else:
+        st.reference = reference_from_groundtruth(st.poses, gt, ev)
+        acc = frontend_accuracy(st.poses, gt, st.frontend.tracked_fraction, ev, st.reference)
+        m["reference_scale_sim3"] = st.reference.scale
+        m["frontend_ate_sim3"] = acc.ate_rmse_m
+        if st.reference.windowed is not None:
+            t, s = st.reference.windowed
+            m["windowed_scale"] = {"t_s": t.tolist(), "scale": s.tolist(), "window_s": ev.window_s}
+            m["frontend_scale_drift"] = st.reference.drift
+    if st.scale is not None or st.smoother is not None:
+        m["filters"] = estimator_rows(st.scale, st.reference, ev, st.smoother)
+    result.summary = m.get("filters", [])
+    st.metrics = m
+    atomic_write_text(run_dir / "metrics.json", json.dumps(m, indent=2, default=float) + "\n")
+
+
+def _report(run_dir: Path, cfg: Config, st: RunState, result: RunResult) -> None:
+    from eval.run_report import write_run_report
+
+    write_run_report(run_dir, st.seq.name if st.seq else "?", result.steps, st.metrics, st.scale, st.reference,
+                     cfg.evaluation, cfg.scale.convergence_tolerance)  # fmt: skip

@@ -1,0 +1,112 @@
+"""The ``colmap`` pose source: pycolmap's incremental SfM over the same camera frames.
+
+Recipe (pycolmap 4.x API: options objects; ``Image.cam_from_world()`` is a method):
+
+1. select the frames (time window, every N-th, only those on disk);
+2. SIFT extraction into a fresh database, one shared OPENCV camera with the sequence's
+   intrinsics and radial-tangential distortion (``CameraMode.SINGLE``);
+3. sequential matching (``frontend.colmap.overlap``, 10). Loop detection needs a vocabulary-tree file, which
+   cannot be fetched here; pass one with ``frontend.colmap.vocab_tree`` to enable it;
+4. incremental mapping with the calibration held fixed; the largest reconstruction wins;
+5. image names are ns timestamps: each registered image gives ``world_from_cam`` at its
+   time. The result is up to scale, in COLMAP's frame, like any monocular SLAM output,
+   so it feeds ``mono-slam scale`` and ``mono-slam evaluate`` unchanged.
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from datasets.camera import PinholeRadtan
+from datasets.errors import DatasetError
+from datasets.sequence import Sequence
+from datasets.trajectory import Trajectory
+from mono_slam.frontend.sources import FrameTable, PoseSource, PoseSourceResult, Progress
+
+
+class Colmap(PoseSource):
+    """SIFT, sequential matching, incremental mapping with the calibration held fixed;
+    the largest reconstruction's registered images are the tracked frames. COLMAP's
+    database and sparse model go to ``work_dir/colmap`` (a temporary folder without one)."""
+
+    name = "colmap"
+
+    def run(self, seq: Sequence, progress: Progress | None = None) -> PoseSourceResult:
+        idx = self.frames(seq, on_disk=True)
+        cam = seq.camera
+        assert cam is not None
+        if idx.size < 3:
+            raise DatasetError(cam.folder, f"only {idx.size} frames in the selection; COLMAP needs at least 3")
+        names = [cam.filenames[i] for i in idx]
+        stamps = cam.timestamps[idx]
+        if self.work_dir is not None:
+            return self._reconstruct(cam.image_dir, names, stamps, cam.sensor.model, self.work_dir / "colmap")
+        with tempfile.TemporaryDirectory() as tmp:
+            return self._reconstruct(cam.image_dir, names, stamps, cam.sensor.model, Path(tmp))
+
+    def _reconstruct(
+        self, image_dir: Path, names: list[str], stamps: np.ndarray, model: PinholeRadtan, work: Path
+    ) -> PoseSourceResult:
+        import pycolmap
+
+        c = self.cfg.colmap
+        if work.exists():
+            shutil.rmtree(work)
+        (work / "sparse").mkdir(parents=True)
+        db = work / "database.db"
+        t0 = time.perf_counter()
+        reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = "OPENCV"
+        intrinsics = (model.fx, model.fy, model.cx, model.cy, *model.distortion[:4])
+        reader.camera_params = ",".join(f"{v:.9g}" for v in intrinsics)
+        extraction = pycolmap.FeatureExtractionOptions()
+        extraction.sift.max_num_features = c.max_features
+        extraction.num_threads = c.threads
+        pycolmap.extract_features(
+            db, image_dir, image_names=names, camera_mode=pycolmap.CameraMode.SINGLE,
+            reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu,
+        )  # fmt: skip
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = c.overlap
+        pairing.num_threads = c.threads
+        if c.vocab_tree:
+            pairing.loop_detection = True
+            pairing.vocab_tree_path = c.vocab_tree
+        matching = pycolmap.FeatureMatchingOptions()
+        matching.num_threads = c.threads
+        pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu)
+        options = pycolmap.IncrementalPipelineOptions()
+        options.num_threads = c.threads
+        options.ba_refine_focal_length = False  # the camera is calibrated
+        options.ba_refine_principal_point = False
+        options.ba_refine_extra_params = False
+        recs = pycolmap.incremental_mapping(db, image_dir, work / "sparse", options)
+        runtime = time.perf_counter() - t0
+        if not recs:
+            raise DatasetError(image_dir, f"COLMAP reconstructed nothing from {len(names)} frames")
+        best = max(recs.values(), key=lambda r: r.num_reg_images())
+        by_name = dict(zip(names, stamps, strict=True))
+        rows = []
+        for image in best.images.values():
+            if not image.has_pose:
+                continue
+            wTc = image.cam_from_world().inverse()
+            rows.append((int(by_name[image.name]), np.asarray(wTc.translation), np.asarray(wTc.rotation.matrix())))
+        rows.sort(key=lambda r: r[0])
+        traj = Trajectory(
+            np.array([r[0] for r in rows], np.int64), np.array([r[1] for r in rows]).reshape(-1, 3),
+            Rotation.from_matrix(np.array([r[2] for r in rows]).reshape(-1, 3, 3)).as_quat().reshape(-1, 4),
+            "colmap", "cam0",
+        )  # fmt: skip
+        registered = set(traj.timestamps_ns.tolist())
+        table = FrameTable(("t_ns", "tracked"), [(int(t), int(t) in registered) for t in stamps])
+        # each further reconstruction is a map of its own, begun at its first image
+        others = [r for r in recs.values() if r is not best]
+        starts = sorted(min(int(by_name[im.name]) for im in r.images.values()) for r in others if r.images)
+        return PoseSourceResult(self.name, traj, table, reinitialised=starts, runtime_s=runtime)

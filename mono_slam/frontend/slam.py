@@ -1,0 +1,158 @@
+"""The ``mono`` pose source: the tracker (:mod:`mono_slam.frontend.tracker`) over a sequence.
+
+Poses are those of the tracked frames (``FrameStats.tracked``: enough inliers; a pose
+from a frame without them is a guess that would mislead the scale filters); the frame
+table holds every frame, with its ``tracked`` flag and the milliseconds of each step. If
+the run is interrupted (Ctrl-C), what was tracked so far is returned and marked. Frames
+whose image is missing or does not decode are skipped and counted. Tracking failure (no
+inliers among visible features for ``lost_frames`` frames) re-initialises the map at the
+current pose.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+from datasets.errors import ImageError
+from datasets.sequence import Sequence
+from datasets.trajectory import Trajectory
+from mono_slam.frontend.overlay import ImageSequenceWriter, VideoWriter, draw
+from mono_slam.frontend.sources import (
+    FrameTable,
+    FrontendConfig,
+    PoseSource,
+    PoseSourceResult,
+    Progress,
+    run_source,
+)
+from mono_slam.frontend.state import MonoSlamState
+from mono_slam.frontend.tracker import STEPS, FrameStats, Tracker, TrackerConfig
+
+FRAME_COLUMNS = ("t_ns", "tracked", "visible", "matched", "inliers", "rescued", "features", "state_size", "new",
+                 *(f"ms_{k}" for k in STEPS))  # fmt: skip
+
+
+@dataclass
+class SlamResult(PoseSourceResult):
+    """A :class:`PoseSourceResult` with the tracker's own statistics of every frame."""
+
+    stats: list[FrameStats] = field(default_factory=list)
+    read_s: float = 0.0  # time spent reading and decoding images
+
+    def time_breakdown(self) -> dict[str, float]:
+        """Mean milliseconds per frame of each tracker step, plus image reading."""
+        if not self.stats:
+            return {}
+        out = {k: 1e3 * float(np.mean([s.times.get(k, 0.0) for s in self.stats])) for k in STEPS}
+        out["read"] = 1e3 * self.read_s / len(self.stats)
+        return out
+
+
+def frame_row(s: FrameStats) -> tuple[Any, ...]:
+    return (s.t_ns, s.tracked, s.visible, s.matched, s.inliers, s.rescued, s.features, s.state_size, s.new,
+            *(1e3 * s.times.get(k, 0.0) for k in STEPS))  # fmt: skip
+
+
+class MonoSlam(PoseSource):
+    """The inverse-depth EKF MonoSLAM with 1-point RANSAC; ``video`` (MP4) and
+    ``overlay_dir`` (PNG per frame) get pictures of the tracked features."""
+
+    name = "mono"
+
+    def __init__(
+        self, cfg: FrontendConfig, work_dir: Path | None = None, video: Path | None = None,
+        overlay_dir: Path | None = None,
+    ) -> None:  # fmt: skip
+        super().__init__(cfg, work_dir)
+        self.video, self.overlay_dir = video, overlay_dir
+
+    def run(self, seq: Sequence, progress: Progress | None = None) -> SlamResult:
+        idx = self.frames(seq)
+        cam = seq.camera
+        assert cam is not None  # self.frames checked it
+        tracker = Tracker(cam.sensor.model, self.cfg.tracker)
+        result = SlamResult(self.name, Trajectory.empty(), FrameTable(FRAME_COLUMNS))
+        ts, ps, qs = [], [], []
+        lost = 0
+        writers: list[ImageSequenceWriter | VideoWriter] = []
+        if self.video is not None:
+            size = (cam.sensor.model.width, cam.sensor.model.height)
+            writers.append(VideoWriter(self.video, cam.sensor.rate_hz / max(1, self.cfg.every), size))
+        if self.overlay_dir is not None:
+            writers.append(ImageSequenceWriter(self.overlay_dir))
+        t0 = time.perf_counter()
+        # The filter's matrices (a few hundred rows) are too small for BLAS threads to pay off:
+        # OpenBLAS's default pool made the front end 2.4x slower on this 2-core machine.
+        limits = threadpool_limits(limits=1, user_api="blas")
+        try:
+            for n, k in enumerate(idx, start=1):
+                t_read = time.perf_counter()
+                try:
+                    image = cam.image(int(k))
+                except ImageError as e:
+                    result.skipped.append(str(e))
+                    continue
+                finally:
+                    result.read_s += time.perf_counter() - t_read
+                st = tracker.process(int(cam.timestamps[k]), image)
+                lost = lost + 1 if st.visible >= 5 and st.inliers + st.rescued == 0 else 0
+                if lost >= self.cfg.lost_frames:
+                    _reinitialise(tracker)
+                    result.reinitialised.append(st.t_ns)
+                    lost = 0
+                result.stats.append(st)
+                result.frames.rows.append(frame_row(st))
+                if st.tracked:  # the trajectory holds tracked frames only; the frame table says which
+                    r, q = tracker.pose()
+                    ts.append(st.t_ns)
+                    ps.append(r)
+                    qs.append(q[[1, 2, 3, 0]])
+                if writers and tracker.view is not None:
+                    frame = draw(image, tracker.view, f"{st.inliers}+{st.rescued} inliers of {st.visible} visible")
+                    for w in writers:
+                        w.write(st.t_ns, frame)
+                if progress:
+                    progress(n, idx.size, f"{st.visible} visible, {st.inliers + st.rescued} inliers")
+        except KeyboardInterrupt:
+            result.interrupted = True
+        finally:
+            limits.restore_original_limits()
+            for w in writers:
+                w.close()
+        result.runtime_s = time.perf_counter() - t0
+        if ts:
+            result.trajectory = Trajectory(np.array(ts, np.int64), np.array(ps), np.array(qs), "slam", "cam0")
+        state = tracker.state
+        result.map_points = np.array([state.x[f.offset : f.offset + 3] for f in state.features if f.kind == "xyz"])
+        result.map_points = result.map_points.reshape(-1, 3)
+        result.ms_per_frame = result.time_breakdown()
+        return result
+
+
+def _reinitialise(tracker: Tracker) -> None:
+    """A new map at the current pose (at rest, no features): the trajectory continues."""
+    r, q = tracker.pose()
+    state = MonoSlamState.at_rest()
+    state.x[0:3], state.x[3:7] = r, q
+    tracker.state = state
+    tracker.info.clear()
+
+
+def run_slam(
+    path: str | Path, out: str | Path, start_s: float | None = None, end_s: float | None = None, every: int = 1,
+    cfg: TrackerConfig | None = None, lost_frames: int = 5, progress: Progress | None = None,
+    video: Path | None = None, overlay_dir: Path | None = None,
+) -> SlamResult:  # fmt: skip
+    """Open ``path``, track its frames (``start_s``..``end_s`` after the first, every N-th)
+    and write the outputs (:func:`~mono_slam.frontend.sources.write_outputs`) into ``out``."""
+    fe = replace(FrontendConfig(), start_s=start_s, end_s=end_s, every=every, lost_frames=lost_frames,
+                 tracker=cfg or TrackerConfig())  # fmt: skip
+    result = run_source(path, out, fe, progress, video=video, overlay_dir=overlay_dir)
+    assert isinstance(result, SlamResult)
+    return result

@@ -1,0 +1,212 @@
+"""Pose sources: whatever turns a sequence into up-to-scale camera poses ``sTc``.
+
+One interface (:class:`PoseSource`), one result type (:class:`PoseSourceResult`), one
+registry (:data:`SOURCES`) that the configuration's choices, the pipeline and the
+command line all read:
+
+=========  ============================================  ==========================
+name       what                                          where
+=========  ============================================  ==========================
+mono       the inverse-depth EKF MonoSLAM (the paper's)  mono_slam.frontend.slam
+colmap     pycolmap's incremental SfM                    mono_slam.frontend.colmap
+file       a trajectory file (TUM or EuRoC CSV)          this file
+=========  ============================================  ==========================
+
+A new pose source is one file with a :class:`PoseSource` subclass and one entry here
+(``"name": "module:Class"``, imported only when that source is used, so that an optional
+dependency costs nothing to the others). The outputs of every source are written by
+:func:`write_outputs`: ``trajectory.tum`` and ``trajectory.csv`` (the poses, SLAM frame,
+up to scale), ``frames.csv`` (one row per frame, with its ``tracked`` flag), and
+``map.csv`` when the source has a map.
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+from abc import ABC, abstractmethod
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+
+from datasets.atomic import atomic_write_text
+from datasets.errors import DatasetError
+from datasets.sequence import Sequence, open_sequence
+from datasets.trajectory import Trajectory
+from datasets.trajio import read_trajectory, write_euroc_csv, write_tum
+from mono_slam.frontend.tracker import TrackerConfig
+
+SOURCES: dict[str, str] = {
+    "mono": "mono_slam.frontend.slam:MonoSlam",
+    "colmap": "mono_slam.frontend.colmap:Colmap",
+    "file": "mono_slam.frontend.sources:TrajectoryFile",
+}
+
+Progress = Callable[[int, int, str], Any]  # (frames done, frames in all, a short status)
+
+
+@dataclass
+class ColmapConfig:
+    max_features: int = 2048  # SIFT features per image
+    overlap: int = 10  # sequential matching: each image with the next N
+    vocab_tree: str | None = None  # a COLMAP vocabulary-tree file enables loop detection
+    threads: int = 2
+
+
+@dataclass
+class FrontendConfig:
+    source: str = "mono"  # a key of SOURCES
+    start_s: float | None = None  # seconds after the first frame
+    end_s: float | None = None
+    every: int = 1  # every N-th frame
+    lost_frames: int = 5  # mono: frames without inliers before the map is re-initialised
+    poses: str | None = None  # file: the trajectory file
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    colmap: ColmapConfig = field(default_factory=ColmapConfig)
+
+    def __post_init__(self) -> None:
+        if self.source not in SOURCES:
+            raise ValueError(f"'frontend.source': expected one of {list(SOURCES)}, got {self.source!r}")
+
+
+# ----------------------------------------------------------------------------- the result
+@dataclass
+class FrameTable:
+    """One row per frame the source looked at; ``t_ns`` and ``tracked`` always, then the
+    source's own columns (inliers, milliseconds per step, ...)."""
+
+    columns: tuple[str, ...]
+    rows: list[tuple[Any, ...]] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        if self.columns[:2] != ("t_ns", "tracked"):
+            raise ValueError(f"a frame table starts with t_ns, tracked; got {self.columns[:2]}")
+
+    def __len__(self) -> int:
+        return len(self.rows)
+
+    @property
+    def tracked(self) -> np.ndarray:
+        return np.array([bool(r[1]) for r in self.rows], bool)
+
+    def csv(self, note: str = "") -> str:
+        def cell(x: Any) -> str:
+            return f"{x:.3f}" if isinstance(x, float) else str(int(x) if isinstance(x, bool) else x)
+
+        lines = ["# " + ",".join(self.columns) + (f" ({note})" if note else "")]
+        lines += [",".join(cell(x) for x in r) for r in self.rows]
+        return "\n".join(lines) + "\n"
+
+
+@dataclass
+class PoseSourceResult:
+    """What every pose source returns."""
+
+    source: str
+    trajectory: Trajectory  # sTc at the tracked frames: SLAM frame, up to scale
+    frames: FrameTable
+    reinitialised: list[int] = field(default_factory=list)  # timestamps (ns) at which a new map began
+    runtime_s: float = 0.0
+    skipped: list[str] = field(default_factory=list)  # "<file>: <why>" of frames that could not be read
+    interrupted: bool = False  # stopped by Ctrl-C: what is here is what was done
+    map_points: np.ndarray | None = None  # (N, 3) SLAM frame, when the source keeps a map
+    ms_per_frame: dict[str, float] = field(default_factory=dict)  # where the time goes, if measured
+
+    @property
+    def tracked_fraction(self) -> float:
+        """Tracked (or registered) frames over the frames looked at."""
+        return float(self.frames.tracked.mean()) if len(self.frames) else 0.0
+
+    @property
+    def frames_per_s(self) -> float | None:
+        return len(self.frames) / self.runtime_s if self.runtime_s > 0 and len(self.frames) else None
+
+    def summary(self) -> dict[str, Any]:
+        """The figures a report shows of a pose source (JSON-ready)."""
+        return {"source": self.source, "frames": len(self.frames), "tracked_fraction": self.tracked_fraction,
+                "reinitialised": len(self.reinitialised), "skipped": len(self.skipped),
+                "runtime_s": self.runtime_s, "frames_per_s": self.frames_per_s, "ms_per_frame": self.ms_per_frame,
+                "interrupted": self.interrupted, "skipped_frames": self.skipped[:50]}  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- the interface
+class PoseSource(ABC):
+    """Turns an opened sequence into a :class:`PoseSourceResult`."""
+
+    name: ClassVar[str] = ""
+    needs_images: ClassVar[bool] = True  # a camera stream with images on disk
+
+    def __init__(self, cfg: FrontendConfig, work_dir: Path | None = None) -> None:
+        self.cfg = cfg
+        self.work_dir = work_dir  # where the source may keep files of its own (COLMAP's database)
+
+    def frames(self, seq: Sequence, on_disk: bool = False) -> np.ndarray:
+        """The camera frames the configuration selects."""
+        if seq.camera is None:
+            raise DatasetError(seq.root, f"no camera in this sequence: the {self.name} front end needs one")
+        return seq.camera.select(self.cfg.start_s, self.cfg.end_s, self.cfg.every, on_disk=on_disk)
+
+    @abstractmethod
+    def run(self, seq: Sequence, progress: Progress | None = None) -> PoseSourceResult: ...
+
+
+def source_class(name: str) -> type[PoseSource]:
+    try:
+        module, cls = SOURCES[name].split(":")
+    except KeyError:
+        raise ValueError(f"unknown pose source {name!r}; choose from {', '.join(SOURCES)}") from None
+    found: type[PoseSource] = getattr(importlib.import_module(module), cls)
+    return found
+
+
+def make_source(cfg: FrontendConfig, work_dir: Path | None = None, **options: Any) -> PoseSource:
+    """The configured pose source; ``options`` go to its constructor (``video=`` for mono)."""
+    return source_class(cfg.source)(cfg, work_dir, **options)
+
+
+def run_source(
+    path: str | Path, out: str | Path, cfg: FrontendConfig, progress: Progress | None = None, **options: Any
+) -> PoseSourceResult:
+    """Open the sequence at ``path``, run the configured pose source (its work files in
+    ``out``) and write its outputs into ``out``."""
+    out = Path(out)
+    result = make_source(cfg, out, **options).run(open_sequence(path), progress)
+    write_outputs(out, result)
+    return result
+
+
+def write_outputs(out: Path, result: PoseSourceResult) -> list[Path]:
+    """trajectory.tum / .csv, frames.csv, map.csv (atomically); the paths written."""
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    if len(result.trajectory):
+        write_tum(out / "trajectory.tum", result.trajectory)
+        write_euroc_csv(out / "trajectory.csv", result.trajectory)
+        written += [out / "trajectory.tum", out / "trajectory.csv"]
+    atomic_write_text(out / "frames.csv", result.frames.csv("interrupted" if result.interrupted else ""))
+    written.append(out / "frames.csv")
+    if result.map_points is not None:
+        pts = result.map_points
+        atomic_write_text(out / "map.csv", "# x,y,z (SLAM frame)\n" + "".join(
+            f"{p[0]:.6f},{p[1]:.6f},{p[2]:.6f}\n" for p in pts))  # fmt: skip
+        written.append(out / "map.csv")
+    return written
+
+
+# ----------------------------------------------------------------------------- the file source
+class TrajectoryFile(PoseSource):
+    """Poses that some other system made: a TUM file or EuRoC CSV (``frontend.poses``)."""
+
+    name = "file"
+    needs_images = False
+
+    def run(self, seq: Sequence, progress: Progress | None = None) -> PoseSourceResult:
+        if not self.cfg.poses:
+            raise ValueError("frontend.source 'file' needs frontend.poses (a TUM file or EuRoC CSV)")
+        t0 = time.perf_counter()
+        traj = read_trajectory(self.cfg.poses)
+        table = FrameTable(("t_ns", "tracked"), [(int(t), True) for t in traj.timestamps_ns])
+        return PoseSourceResult(self.name, traj, table, runtime_s=time.perf_counter() - t0)
