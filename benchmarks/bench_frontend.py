@@ -101,7 +101,8 @@ def accuracy(data: Path, out: Path) -> None:
         ok = "ok" if a.tracked_fraction >= 0.95 and a.ate_percent <= 1.0 else "MISSED"
         print(f"  {name:<16} {a.frames:>6} {100 * a.tracked_fraction:>7.1f}% {a.path_m:>8.1f} {a.ate_rmse_m:>8.3f} "
               f"{a.ate_percent:>5.2f}% {drift:>6} {fps(r):>8.1f}  {orb:.3f} / {dso:.3f}  {ok}")  # fmt: skip
-    print("  drift: max / min of the 10 s windowed Sim(3) scale - 1 (windows with >= 1 m of motion)")
+    print("  drift: max / min of the 10 s windowed Sim(3) scale - 1 (windows every 1 s with >= 1 m of motion; the "
+          "definition of eval.scale_results, which mono-slam run reports)")
 
 
 def real(data: Path, out: Path, seeds: int = 6) -> None:

@@ -42,10 +42,6 @@ class PinholeRadtan:
     def K(self) -> np.ndarray:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
-    @property
-    def has_distortion(self) -> bool:
-        return any(c != 0.0 for c in self.distortion)
-
     # -- distortion in normalised coordinates -------------------------------------------
     def distort(self, xy: np.ndarray) -> np.ndarray:
         """Undistorted normalised (N, 2) -> distorted normalised (N, 2)."""
@@ -108,6 +104,7 @@ class PinholeRadtan:
         return np.concatenate([xy, np.ones((*xy.shape[:-1], 1))], axis=-1)
 
     def in_image(self, uv: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """Whether pixels lie inside the image (``margin`` pixels in). Used by the tests."""
         u, v = uv[..., 0], uv[..., 1]
         return (
             (u >= -0.5 + margin)

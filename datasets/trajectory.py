@@ -117,6 +117,7 @@ class Trajectory:
         )
 
     def between(self, start_ns: int, end_ns: int) -> Trajectory:
+        """The poses from ``start_ns`` to ``end_ns`` (both included)."""
         keep = (self.timestamps_ns >= start_ns) & (self.timestamps_ns <= end_ns)
         return self.subset(keep)
 

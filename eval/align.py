@@ -57,7 +57,9 @@ def apply(R: np.ndarray, t: np.ndarray, s: float, x: np.ndarray) -> np.ndarray:
 
 
 def ate_rmse(est: np.ndarray, ref: np.ndarray, with_scale: bool = False) -> tuple[float, float]:
-    """RMSE of the aligned estimate's position errors, and the alignment's scale."""
+    """RMSE of the aligned estimate's position errors, and the alignment's scale.
+
+    For the tests: a second, minimal formulation of :func:`eval.metrics.evaluate`'s ATE."""
     R, t, s = umeyama(est, ref, with_scale)
     err = np.linalg.norm(apply(R, t, s, est) - ref, axis=1)
     return float(np.sqrt(np.mean(err**2))), s

@@ -9,7 +9,7 @@ over its smallest value, minus one).
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 
 from datasets.trajectory import Trajectory, associate, path_length
 from eval.metrics import evaluate
@@ -27,9 +27,6 @@ class FrontendAccuracy:
     scale: float  # the Sim(3) scale (metres per SLAM unit)
     scale_drift: float | None  # max / min of the windowed scale - 1 (None: shorter than two windows)
     window_s: float
-
-    def as_dict(self) -> dict[str, float | int | None]:
-        return asdict(self)
 
 
 def frontend_accuracy(

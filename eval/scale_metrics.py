@@ -69,4 +69,5 @@ def scale_rmse(
 
 
 def scale_error(s: float | np.ndarray, s_ref: float | np.ndarray) -> float | np.ndarray:
+    """``max(s / s_ref, s_ref / s) - 1``. A metric for library users; no table of ours uses it."""
     return np.maximum(np.asarray(s) / s_ref, s_ref / np.asarray(s)) - 1.0

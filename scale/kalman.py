@@ -38,15 +38,11 @@ def joseph_update(P: np.ndarray, K: np.ndarray, H: np.ndarray, R: np.ndarray) ->
     return 0.5 * (out + out.T)
 
 
-def kalman_gain(P: np.ndarray, H: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Eq. (14)/(17): K = P H^T S^-1 with S = H P H^T + R. Returns (K, S)."""
-    HP = H @ P
-    S = HP @ H.T + R
-    return solve_spd(S, HP).T, S
-
-
 def weighted_pinv(P: np.ndarray, H: np.ndarray) -> np.ndarray:
     """H+ = P H^T (H P H^T)^-1: the covariance-weighted pseudo-inverse (docs/scale.md 5).
+
+    The filters compute it from the prior they already hold
+    (:func:`scale.filters.base.weighted_pinv_from`); this standalone form is for the tests.
 
     It equals H^-1 when H is square, and it corrects the unmeasured states (v, lambda)
     through their correlation with the measured ones.

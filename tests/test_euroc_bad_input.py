@@ -145,4 +145,4 @@ def test_vicon_ground_truth_is_used_when_there_is_no_state_estimate(v101_copy: P
     (mav0 / "vicon0/data.csv").write_text("\n".join(pose_only) + "\n")
     shutil.rmtree(mav0 / "state_groundtruth_estimate0")
     seq = open_sequence(v101_copy)
-    assert seq.groundtruth.kind == "vicon0" and seq.groundtruth.columns == 8 and seq.groundtruth.samples == 999
+    assert seq.groundtruth.kind == "vicon0" and seq.groundtruth.columns == 8 and seq.groundtruth.timestamps.size == 999

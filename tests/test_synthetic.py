@@ -165,7 +165,7 @@ def test_replay_keeps_timestamps_and_poses(mh01_replay: Path, euroc_root: Path) 
     gt_src, gt_out = src.groundtruth, out.groundtruth
     i = np.searchsorted(gt_src.timestamps, gt_out.timestamps)
     np.testing.assert_array_equal(gt_src.timestamps[i], gt_out.timestamps)  # the source's own timestamps
-    assert gt_out.samples == 4001 and gt_out.columns == 17
+    assert gt_out.timestamps.size == 4001 and gt_out.columns == 17
     rms = np.sqrt(np.mean(np.sum((gt_src.positions[i] - gt_out.positions) ** 2, axis=1)))
     ang = np.rad2deg(
         (Rotation.from_quat(gt_src.quaternions[i]).inv() * Rotation.from_quat(gt_out.quaternions)).magnitude()
@@ -202,7 +202,7 @@ def test_real_imu_is_copied_verbatim(euroc_root: Path, tmp_path: Path) -> None:
     lo, hi = seq.groundtruth.timestamps[[0, -1]]
     t = src_seq.imu0.timestamps
     np.testing.assert_array_equal(seq.imu0.timestamps, t[(t >= lo) & (t <= hi)])
-    assert seq.groundtruth.samples == 601
+    assert seq.groundtruth.timestamps.size == 601
 
 
 def test_generated_sequence_loads_back(short_synth: Path) -> None:

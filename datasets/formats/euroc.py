@@ -69,10 +69,6 @@ class ImuStream:
     bTs: np.ndarray = field(repr=False)
     stats: LineStats = field(default_factory=LineStats)
 
-    @property
-    def samples(self) -> int:
-        return int(self.timestamps.size)
-
 
 @dataclass
 class GroundTruth:
@@ -88,10 +84,6 @@ class GroundTruth:
     gyro_bias: np.ndarray | None = None
     accel_bias: np.ndarray | None = None
     stats: LineStats = field(default_factory=LineStats)
-
-    @property
-    def samples(self) -> int:
-        return int(self.timestamps.size)
 
     @property
     def has_orientation(self) -> bool:
@@ -176,7 +168,7 @@ class EurocSequence(Sequence):
         for key, g in (("groundtruth", self.groundtruth), *self.extra_groundtruth.items()):
             if g is None:
                 continue
-            info[key] = {"kind": g.kind, "samples": g.samples, "columns": g.columns,
+            info[key] = {"kind": g.kind, "samples": int(g.timestamps.size), "columns": g.columns,
                          "has_orientation": g.has_orientation, **self.groundtruth_timing(g.timestamps, g.positions),
                          "skipped_lines": vars(g.stats)}  # fmt: skip
             sensors.append(g.kind)

@@ -238,7 +238,7 @@ def generate_sequence(
                 hi,
                 whole=cfg.start_s == 0 and cfg.end_s is None and cfg.duration_s is None,
             )
-            imu_n = read_imu(mav0 / "imu0").samples
+            imu_n = read_imu(mav0 / "imu0").timestamps.size
             gt_gyro_bias = source.gt_biases[0] if source.gt_biases else np.zeros((gt_ts.size, 3))
             gt_accel_bias = source.gt_biases[1] if source.gt_biases else np.zeros((gt_ts.size, 3))
         else:

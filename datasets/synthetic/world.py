@@ -48,9 +48,6 @@ class World:
     hall_max: np.ndarray
     boxes: list[tuple[np.ndarray, np.ndarray]]  # (min corner, max corner) of each box
 
-    def contains_point_in_box(self, p: np.ndarray, margin: float = 0.0) -> bool:
-        return any(np.all(p >= lo - margin) and np.all(p <= hi + margin) for lo, hi in self.boxes)
-
 
 _LIGHT = np.array([0.35, 0.25, 0.9]) / np.linalg.norm([0.35, 0.25, 0.9])
 

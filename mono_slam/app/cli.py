@@ -41,6 +41,14 @@ app.add_typer(paper_app, name="paper")
 F = TypeVar("F", bound=Callable[..., Any])
 WORKERS = max(1, min(2, os.cpu_count() or 1))
 
+# options that several commands share, declared once
+ImageSequence = Annotated[Path, typer.Argument(help="A sequence folder with camera images.")]
+Start = Annotated[float | None, typer.Option(help="Front end: start, seconds after the first frame.")]
+End = Annotated[float | None, typer.Option(help="Front end: end, seconds after the first frame.")]
+Every = Annotated[int, typer.Option(min=1, help="Front end: every N-th frame.")]
+ConfigFile = Annotated[Path | None, typer.Option(help="YAML config over the defaults (see `config dump`).")]
+JsonOut = Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")]
+
 
 @app.callback()
 def main_options(
@@ -209,8 +217,8 @@ def scale_cmd(
         float | None,
         typer.Option(help="Initial scale lambda_0 (metres per SLAM unit); default: fitted to the first motion."),
     ] = None,
-    config: Annotated[Path | None, typer.Option(help="YAML config over the defaults (see `config dump`).")] = None,
-    json_out: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
+    config: ConfigFile = None,
+    json_out: JsonOut = False,
 ) -> None:
     """Recover the metric scale of an up-to-scale trajectory from the IMU, with each filter.
 
@@ -265,11 +273,11 @@ def _print_frontend(path: Path, result: Any, summary: dict[str, Any], why_no_ate
 @app.command("slam")
 @handle_errors
 def slam_cmd(
-    path: Annotated[Path, typer.Argument(help="A sequence folder with camera images.")],
+    path: ImageSequence,
     out: Annotated[Path, typer.Option(help="Output folder: trajectory.tum/.csv, frames.csv, map.csv.")],
-    start: Annotated[float | None, typer.Option(help="Start, seconds after the first frame.")] = None,
-    end: Annotated[float | None, typer.Option(help="End, seconds after the first frame.")] = None,
-    every: Annotated[int, typer.Option(min=1, help="Use every N-th frame.")] = 1,
+    start: Start = None,
+    end: End = None,
+    every: Every = 1,
     video: Annotated[Path | None, typer.Option(help="Write an MP4 of the tracked features.")] = None,
     overlay_dir: Annotated[Path | None, typer.Option(help="Write a PNG of the tracked features per frame.")] = None,
 ) -> None:
@@ -292,13 +300,13 @@ def slam_cmd(
 @app.command("colmap")
 @handle_errors
 def colmap_cmd(
-    path: Annotated[Path, typer.Argument(help="A sequence folder with camera images.")],
+    path: ImageSequence,
     out: Annotated[Path, typer.Option(help="Output folder: trajectory.tum, colmap.json, colmap/ (database, model).")],
-    every: Annotated[int, typer.Option(min=1, help="Use every N-th frame.")] = 1,
-    start: Annotated[float | None, typer.Option(help="Window start, seconds after the first frame.")] = None,
-    end: Annotated[float | None, typer.Option(help="Window end, seconds after the first frame.")] = None,
+    every: Every = 1,
+    start: Start = None,
+    end: End = None,
     vocab_tree: Annotated[str | None, typer.Option(help="A COLMAP vocabulary tree file: loop detection.")] = None,
-    json_out: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
+    json_out: JsonOut = False,
 ) -> None:
     """Reconstruct the camera frames with pycolmap (SIFT, sequential matching, incremental mapping).
 
@@ -339,7 +347,7 @@ def evaluate_cmd(
         typer.Option(help="Whose poses the estimate holds: a sequence folder's ground truth is taken in that frame."),
     ] = "cam0",
     plots: Annotated[Path | None, typer.Option(help="Folder for PNG figures (top view, error over time).")] = None,
-    json_out: Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")] = False,
+    json_out: JsonOut = False,
 ) -> None:
     """ATE (and RPE over 1 frame) of a trajectory against a reference, computed as evo computes them.
 
@@ -464,7 +472,7 @@ def run(
     out: Annotated[
         Path, typer.Option(help="Runs folder: a timestamped run directory and a 'latest' link go here.")
     ] = Path("runs"),
-    config: Annotated[Path | None, typer.Option(help="YAML config over the defaults (see `config dump`).")] = None,
+    config: ConfigFile = None,
     poses: Annotated[
         Path | None, typer.Option(help="Take the up-to-scale trajectory from here (the 'file' pose source).")
     ] = None,
@@ -474,8 +482,8 @@ def run(
     smoother: Annotated[
         bool | None, typer.Option(help="Run the GTSAM offline smoother (default: on; --no-smoother to skip).")
     ] = None,
-    start: Annotated[float | None, typer.Option(help="Front end: start, seconds after the first frame.")] = None,
-    end: Annotated[float | None, typer.Option(help="Front end: end, seconds after the first frame.")] = None,
+    start: Start = None,
+    end: End = None,
     every: Annotated[int | None, typer.Option(min=1, help="Front end: every N-th frame.")] = None,
 ) -> None:
     """The whole pipeline: front end, scale with the filters (and the smoother), evaluation, report.
@@ -529,7 +537,7 @@ def batch(
                           callback=one_of(_batch_modes))
     ] = "pipeline",
     seeds: Annotated[int, typer.Option(min=1, help="Seeds per sequence (RANSAC seed / SLAM-box noise).")] = 1,
-    config: Annotated[Path | None, typer.Option(help="YAML config over the defaults (see `config dump`).")] = None,
+    config: ConfigFile = None,
     workers: Annotated[int | None, typer.Option(min=1, help="Parallel tasks (default: the cores).")] = None,
     retries: Annotated[int, typer.Option(min=0, help="Retries of a failing task.")] = 1,
     ray: Annotated[

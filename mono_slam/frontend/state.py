@@ -205,7 +205,8 @@ class MonoSlamState:
         return np.einsum("nkc,kjc->knj", self.P[:, cols], J)
 
     def dense_rows(self, proj: BatchProjection, sel: np.ndarray) -> np.ndarray:
-        """The stacked measurement Jacobian (2k, n) of the selected features."""
+        """The stacked measurement Jacobian (2k, n) of the selected features: the dense
+        form that the sparse update avoids, kept for the tests that compare the two."""
         J, cols = proj.rows(sel)
         k = J.shape[0]
         H = np.zeros((k, 2, self.x.size))

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from scale.filters.base import Estimator, Kernel, Measurement, Prior, gain_from_correction, weighted_pinv_from
+from scale.filters.base import Estimator, Kernel, Measurement, Prior, kalman_step, through_pseudo_inverse
 from scale.kalman import sat, solve_spd
 
 
@@ -33,8 +33,5 @@ class ASVSF(Estimator):
         y = (prior.HPHt @ prior.S_inv_e) / A
         saturated = np.abs(y) > 1.0
         if not saturated.any():
-            return prior.K_kf @ e, prior.K_kf, psi_opt, saturated  # inside: the Kalman gain
-        delta = A * sat(y)
-        Hp = weighted_pinv_from(prior)
-        K = gain_from_correction(Hp, delta, e, np.diag(m.H @ prior.K_kf))
-        return Hp @ delta, K, psi_opt, saturated
+            return (*kalman_step(prior), psi_opt, saturated)  # inside: the Kalman gain
+        return (*through_pseudo_inverse(prior, A * sat(y), np.diag(m.H @ prior.K_kf)), psi_opt, saturated)

@@ -170,6 +170,19 @@ def gain_from_correction(Hp: np.ndarray, delta: np.ndarray, e: np.ndarray, limit
     return Hp * ratio[None, :]
 
 
+def through_pseudo_inverse(prior: Prior, delta: np.ndarray, limit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The SVSF family's last step: the measurement-space correction ``delta`` mapped into
+    the state by H+ (:func:`weighted_pinv_from`), and the gain that does it
+    (:func:`gain_from_correction`, ``limit`` where ``e_j`` vanishes)."""
+    Hp = weighted_pinv_from(prior)
+    return Hp @ delta, gain_from_correction(Hp, delta, prior.e, limit)
+
+
+def kalman_step(prior: Prior) -> tuple[np.ndarray, np.ndarray]:
+    """The EKF's correction and gain, ``K_kf e`` and ``K_kf`` (eqs. 14/17)."""
+    return prior.K_kf @ prior.e, prior.K_kf
+
+
 def weighted_pinv_from(prior: Prior) -> np.ndarray:
     """H+ = P H^T (H P H^T)^-1 from the prior's H P (see :func:`scale.kalman.weighted_pinv`)."""
     return solve_spd(prior.HPHt, prior.HP).T

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from scale.filters.base import Estimator, Kernel, Measurement, Prior
+from scale.filters.base import Estimator, Kernel, Measurement, Prior, kalman_step
 
 
 class EKF(Estimator):
@@ -14,5 +14,5 @@ class EKF(Estimator):
     uses_posterior_error = False
 
     def gain_step(self, P: np.ndarray, m: Measurement, prior: Prior):  # type: ignore[no-untyped-def]
-        K = prior.K_kf  # eq. (14)/(17): P H^T (H P H^T + R)^-1
-        return K @ prior.e, K, None, np.zeros(prior.e.size, bool)
+        # eq. (14)/(17): K = P H^T (H P H^T + R)^-1
+        return (*kalman_step(prior), None, np.zeros(prior.e.size, bool))

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from scale.filters.base import Estimator, Kernel, Measurement, Prior, gain_from_correction, weighted_pinv_from
+from scale.filters.base import Estimator, Kernel, Measurement, Prior, through_pseudo_inverse
 from scale.kalman import sat
 
 
@@ -31,8 +31,6 @@ class SVSF(Estimator):
     kernel = Kernel.SVSF
 
     def gain_step(self, P: np.ndarray, m: Measurement, prior: Prior):  # type: ignore[no-untyped-def]
-        psi = self.psi(m)
-        delta, A = svsf_correction(prior.e, self.previous_posterior_error(m), psi, self.params.gamma)
-        Hp = weighted_pinv_from(prior)
-        K = gain_from_correction(Hp, delta, prior.e, A / psi)
-        return Hp @ delta, K, psi, np.abs(prior.e) > psi
+        e, psi = prior.e, self.psi(m)
+        delta, A = svsf_correction(e, self.previous_posterior_error(m), psi, self.params.gamma)  # eq. (22)
+        return (*through_pseudo_inverse(prior, delta, A / psi), psi, np.abs(e) > psi)

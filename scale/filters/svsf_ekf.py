@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from scale.filters.base import Estimator, Kernel, Measurement, Prior, gain_from_correction, weighted_pinv_from
+from scale.filters.base import Estimator, Kernel, Measurement, Prior, kalman_step, through_pseudo_inverse
 from scale.filters.svsf import svsf_correction
 
 
@@ -27,15 +27,11 @@ class SVSFEKF(Estimator):
 
     def gain_step(self, P: np.ndarray, m: Measurement, prior: Prior):  # type: ignore[no-untyped-def]
         psi = self.psi(m)
-        e = prior.e
-        outside = np.abs(e) > psi
+        outside = np.abs(prior.e) > psi
         if not outside.any():
-            return prior.K_kf @ e, prior.K_kf, psi, outside
+            return (*kalman_step(prior), psi, outside)
         d_kf = prior.HPHt @ prior.S_inv_e  # H K_kf e
-        d_svsf, A = svsf_correction(e, self.previous_posterior_error(m), psi, self.params.gamma)
-        pi = self.params.pi
-        mixed = np.clip(pi * d_kf + (1.0 - pi) * d_svsf, -A, A)
+        d_svsf, A = svsf_correction(prior.e, self.previous_posterior_error(m), psi, self.params.gamma)
+        mixed = np.clip(self.params.pi * d_kf + (1.0 - self.params.pi) * d_svsf, -A, A)
         delta = np.where(outside, mixed, d_kf)
-        Hp = weighted_pinv_from(prior)
-        K = gain_from_correction(Hp, delta, e, np.diag(m.H @ prior.K_kf))
-        return Hp @ delta, K, psi, outside
+        return (*through_pseudo_inverse(prior, delta, np.diag(m.H @ prior.K_kf)), psi, outside)
