@@ -94,7 +94,8 @@ def accuracy(data: Path, out: Path) -> None:
         seq = cache_dir() / f"replay-{name}"
         if not (seq / "synthetic.yaml").is_file():
             print(f"  rendering {seq} (first use)", flush=True)
-            generate_sequence(seq, SynthConfig(trajectory=str(data / name), imu="real", workers=2), overwrite=True)
+            generate_sequence(seq, SynthConfig(trajectory=str(data / name), duration_s=None, imu="real", workers=2),
+                              overwrite=True)  # the whole flight
         r = run_slam(seq, out / name)
         a = frontend_accuracy(r.trajectory, open_sequence(seq).groundtruth_cam0(), r.tracked_fraction)
         drift = "-" if a.scale_drift is None else f"{100 * a.scale_drift:.0f} %"
