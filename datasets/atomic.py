@@ -16,6 +16,18 @@ from pathlib import Path
 from typing import IO
 
 
+def current_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def follow_umask(path: str | Path, directory: bool = False) -> None:
+    """Give a temporary file (0600) or folder (0700) the mode a plain ``open`` or ``mkdir``
+    would have given it: 0666 or 0777 less the umask, like every other tool."""
+    os.chmod(path, (0o777 if directory else 0o666) & ~current_umask())
+
+
 @contextlib.contextmanager
 def atomic_open(path: str | Path, mode: str = "w", newline: str | None = "\n") -> Iterator[IO]:
     """Open ``path`` for writing through a temporary sibling; rename on success only."""
@@ -28,6 +40,7 @@ def atomic_open(path: str | Path, mode: str = "w", newline: str | None = "\n") -
             yield f
             f.flush()
             os.fsync(f.fileno())
+        follow_umask(tmp)
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -52,8 +65,20 @@ def check_output_folder(path: str | Path, overwrite: bool = False) -> None:
     path = Path(path)
     if path.exists() and not overwrite:
         raise DatasetError(path, "output folder already exists (use --force to replace it)")
-    if path.exists() and not path.is_dir():
-        raise DatasetError(path, "exists and is not a folder")
+    check_output_path(path)
+
+
+def check_output_path(path: str | Path, folder: bool = True) -> None:
+    """Fail early, with one line naming ``path``, if it cannot be written: a folder (new or
+    existing) to write into, or a file (``folder=False``). Missing parents are fine: the
+    writers make them."""
+    from datasets.errors import DatasetError
+
+    path = Path(path)
+    if path.exists() and path.is_dir() != folder:
+        raise DatasetError(path, "exists and is not a folder" if folder else "is a folder, not a file")
+    if path.is_dir() and not os.access(path, os.W_OK | os.X_OK):
+        raise DatasetError(path, "is not writable")
     parent = path.parent
     while not parent.exists():
         parent = parent.parent
@@ -76,6 +101,7 @@ def atomic_directory(path: str | Path, overwrite: bool = False) -> Iterator[Path
         raise FileExistsError(f"{path}: already exists (pass overwrite to replace it)")
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
+    follow_umask(tmp, directory=True)
     try:
         yield tmp
         if path.exists():

@@ -139,6 +139,12 @@ def read_camera_yaml(path: str | Path) -> CameraSensor:
     res = get_vector(doc, "resolution", path, (2,))
     if np.any(res <= 0) or np.any(res != np.round(res)):
         raise ConfigError(path, f"'resolution' must be two positive integers, got {list(res)}")
+    if max(fx, fy) > 100 * max(res):  # a 100x telephoto: a unit or typing error, never a real camera here
+        raise ConfigError(path, f"'intrinsics' focal length {max(fx, fy):g} px is implausible for a "
+                          f"{int(res[0])}x{int(res[1])} image (more than 100 times its size)")  # fmt: skip
+    if not (0 <= cx <= res[0] and 0 <= cy <= res[1]):
+        raise ConfigError(path, f"'intrinsics' principal point ({cx:g}, {cy:g}) lies outside the "
+                          f"{int(res[0])}x{int(res[1])} image")  # fmt: skip
     d = get_vector(doc, "distortion_coefficients", path, (4, 5)) if "distortion_coefficients" in doc else np.zeros(4)
     d5 = tuple(float(x) for x in np.concatenate([d, np.zeros(5 - d.size)]))
     rate = get_float(doc, "rate_hz", path, positive=True)

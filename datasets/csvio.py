@@ -40,6 +40,10 @@ class DataLines:
     lines: list[str]
     line_numbers: np.ndarray
     stats: LineStats
+    header: tuple[str, int] | None = None  # the last comment or header line before the data, and its row
+
+
+INT64_MAX = 2**63 - 1  # the largest timestamp an int64 nanosecond clock holds (year 2262)
 
 
 def _is_number(token: str) -> bool:
@@ -73,6 +77,7 @@ def read_data_lines(path: str | Path, delimiter: str | None = ",") -> DataLines:
     lines: list[str] = []
     numbers: list[int] = []
     comments = headers = blanks = 0
+    header: tuple[str, int] | None = None
     for i, line in enumerate(text.split("\n"), start=1):
         s = line.strip()  # also removes the \r of CRLF files
         if not s:
@@ -80,6 +85,8 @@ def read_data_lines(path: str | Path, delimiter: str | None = ",") -> DataLines:
             continue
         if s[0] == "#" or s[0] == "%":
             comments += 1
+            if not lines:
+                header = (s, i)
             continue
         if not lines:
             first = s.split(delimiter, 1)[0].strip() if delimiter else s.split(None, 1)[0]
@@ -87,13 +94,14 @@ def read_data_lines(path: str | Path, delimiter: str | None = ",") -> DataLines:
                 headers += 1
                 if headers > 1:
                     raise ParseError(path, f"unexpected text before the first data row: {s[:40]!r}", row=i)
+                header = (s, i)
                 continue
         lines.append(s)
         numbers.append(i)
     # a final newline makes one empty trailing "line": it is not a blank line of the file
     if text.endswith("\n"):
         blanks -= 1
-    return DataLines(path, lines, np.asarray(numbers, dtype=np.int64), LineStats(comments, headers, blanks))
+    return DataLines(path, lines, np.asarray(numbers, dtype=np.int64), LineStats(comments, headers, blanks), header)
 
 
 def _split(line: str, delimiter: str | None) -> list[str]:
@@ -128,6 +136,8 @@ def _locate_bad_token(data: DataLines, delimiter: str | None, first_is_int: bool
             if j == 0 and first_is_int:
                 if not (tok.isdigit() or (tok[:1] in "+-" and tok[1:].isdigit())):
                     raise ParseError(data.path, f"{name}: {tok[:30]!r} is not an integer timestamp", row=int(row))
+                if abs(int(tok)) > INT64_MAX:
+                    raise ParseError(data.path, f"{name}: {tok[:30]} does not fit int64 nanoseconds", row=int(row))
             elif not _is_number(tok):
                 raise ParseError(data.path, f"{name}: {tok[:30]!r} is not a number", row=int(row))
 
@@ -206,4 +216,38 @@ def read_timestamped_table(
     n = check_column_count(data, n_columns, ",")
     ts, values = parse_numeric(data, n, ",", names)
     check_timestamps(data.path, ts, data.line_numbers)
+    order = column_order(data, n, names) if names else None
+    if order is not None:
+        values = values[:, order]
     return Table(data.path, ts, values, data.line_numbers, data.stats, n)
+
+
+def _column_name(token: str) -> str:
+    """A header token as compared: no leading '#', single spaces, lower case, and the
+    timestamp's unit optional (EuRoC writes both ``#timestamp`` and ``#timestamp [ns]``)."""
+    name = " ".join(token.strip().lstrip("#%").split()).lower()
+    return "timestamp" if name in ("timestamp", "timestamp [ns]") else name
+
+
+def column_order(data: DataLines, n: int, names: Sequence[str]) -> np.ndarray | None:
+    """Where each expected value column (``names[1:n]``) stands in the file, read from its
+    header; None when the file has no column header (the columns are then positional).
+
+    A header is a line before the data with ``n`` comma-separated names, the first a
+    timestamp. One whose names are not the expected ones (another unit, another quantity)
+    is refused with a ParseError naming the header's row, never read by position.
+    """
+    if data.header is None:
+        return None
+    text, row = data.header
+    tokens = [_column_name(t) for t in text.split(",")]
+    if len(tokens) != n or tokens[0] != "timestamp":
+        return None  # a comment, not a column header
+    expected = [_column_name(t) for t in names[:n]]
+    unknown = [t for t in tokens if t not in expected]
+    if unknown or len(set(tokens)) != n:
+        what = f"column {unknown[0]!r}" if unknown else "a repeated column"
+        raise ParseError(data.path, f"header has {what}; expected the columns {', '.join(names[:n])} "
+                         "(in any order, with these units)", row=row)  # fmt: skip
+    order = np.array([tokens.index(name) for name in expected[1:]]) - 1
+    return None if np.array_equal(order, np.arange(n - 1)) else order

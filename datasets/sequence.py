@@ -155,6 +155,12 @@ class Sequence(ABC):
         """Whether ``path`` (an existing file or folder) is, or is inside, a sequence of this format."""
 
     @classmethod
+    def locate(cls, path: Path) -> Path:
+        """The sequence's own folder for a ``path`` this format detects (the same
+        sequence reached by two paths locates to one folder)."""
+        return path.resolve()
+
+    @classmethod
     @abstractmethod
     def open(cls, path: Path) -> Sequence:
         """Open and validate; a :class:`~datasets.errors.DatasetError` names the bad file and row."""
@@ -263,6 +269,17 @@ def formats() -> dict[str, type[Sequence]]:
     """The registered formats, built-in ones first."""
     _import_formats()
     return dict(FORMATS)
+
+
+def locate_sequence(path: str | Path) -> Path | None:
+    """The resolved folder of the sequence at ``path``, or None if no format detects one."""
+    path = Path(path)
+    if not path.exists():
+        return None
+    for cls in formats().values():
+        if cls.detect(path):
+            return cls.locate(path)
+    return None
 
 
 def open_sequence(path: str | Path) -> Sequence:

@@ -8,6 +8,7 @@ timestamp survives a round trip. Writes are atomic.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Literal
 
@@ -22,11 +23,19 @@ TUM_COLUMNS = ("timestamp", "tx", "ty", "tz", "qx", "qy", "qz", "qw")
 EUROC_COLUMNS = ("#timestamp [ns]", "p_x [m]", "p_y [m]", "p_z [m]", "q_w []", "q_x []", "q_y []", "q_z []")
 
 
+# Seconds since 1970 stay below 1e10 until the year 2286; a TUM time above 1e11 is no time
+# in seconds (nanoseconds written as seconds are about 1.4e18) and would overflow int64 ns.
+MAX_TUM_SECONDS = 1e11
+
+
 def seconds_to_ns(token: str) -> int:
     """Parse a decimal seconds string exactly into integer nanoseconds."""
     s = token.strip()
     if "e" in s or "E" in s:
-        return round(float(s) * 1e9)
+        seconds = float(s)
+        if not math.isfinite(seconds) or abs(seconds) > MAX_TUM_SECONDS:
+            raise ValueError(token)  # inf, or beyond any int64 ns clock
+        return round(seconds * 1e9)
     neg = s.startswith("-")
     s = s.lstrip("+-")
     whole, _, frac = s.partition(".")
@@ -53,10 +62,15 @@ def read_tum(path: str | Path, frame: str = "world", child: str = "cam0") -> Tra
     _, values = parse_numeric(data, 8, None, TUM_COLUMNS, first_is_int=False)
     ts = np.empty(len(data.lines), np.int64)
     for k, (line, row) in enumerate(zip(data.lines, data.line_numbers, strict=True)):
+        token = line.split(None, 1)[0]
         try:
-            ts[k] = seconds_to_ns(line.split(None, 1)[0])
+            ns = seconds_to_ns(token)
         except ValueError:
-            raise ParseError(data.path, f"timestamp {line.split(None, 1)[0]!r} is not a number", row=int(row)) from None
+            raise ParseError(data.path, f"timestamp {token!r} is not a number", row=int(row)) from None
+        if abs(ns) >= MAX_TUM_SECONDS * 1_000_000_000:
+            hint = " (nanoseconds? a TUM file holds seconds)" if abs(ns) >= 1e9 * 1e17 else ""
+            raise ParseError(data.path, f"timestamp {token} s is not a plausible time in seconds{hint}", row=int(row))
+        ts[k] = ns
     check_timestamps(data.path, ts, data.line_numbers)
     _check_quaternions(data.path, values[:, 3:7], data.line_numbers)
     return Trajectory(ts, values[:, 0:3], values[:, 3:7], frame, child)

@@ -126,5 +126,18 @@ def get_transform(doc: dict[str, Any], key: str, path: Path) -> np.ndarray:
     return T
 
 
+class _Dumper(yaml.SafeDumper):
+    """Block mappings, flow lists: what PyYAML and OpenCV's FileStorage both read (OpenCV
+    refuses block sequences of sequences, ``- - [...]``)."""
+
+
+def _flow_list(dumper: yaml.SafeDumper, data: list[Any]) -> yaml.Node:
+    return dumper.represent_sequence("tag:yaml.org,2002:seq", data, flow_style=True)
+
+
+_Dumper.add_representer(list, _flow_list)
+_Dumper.add_representer(tuple, _flow_list)
+
+
 def dump_yaml_text(doc: dict[str, Any]) -> str:
-    return yaml.safe_dump(doc, sort_keys=False, default_flow_style=None)
+    return yaml.dump(doc, Dumper=_Dumper, sort_keys=False, default_flow_style=False)

@@ -6,11 +6,9 @@ the inputs, names the figures in a JSON-ready summary, and writes it.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Any, Literal
 
-from datasets.atomic import atomic_write_text
 from datasets.sequence import Sequence
 from datasets.trajio import read_trajectory
 from eval.frontend import frontend_accuracy
@@ -57,7 +55,3 @@ def source_summary(
         return out, str(e)
     out.update(ate_sim3_rmse=acc.ate_rmse_m, ate_percent=acc.ate_percent, scale_drift=acc.scale_drift)
     return out, None
-
-
-def write_json(path: Path, data: Any) -> None:
-    atomic_write_text(path, json.dumps(data, indent=2, default=float) + "\n")

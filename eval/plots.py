@@ -16,6 +16,8 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
+from datasets.atomic import follow_umask
+
 COLORS = {"ekf": "tab:blue", "svsf": "tab:orange", "svsf-ekf": "tab:green", "asvsf": "tab:red", "truth": "black"}
 
 
@@ -105,6 +107,7 @@ def save(fig: Figure, path: Path) -> None:
     try:
         fig.tight_layout()
         fig.savefig(tmp, format="png")
+        follow_umask(tmp)
         os.replace(tmp, path)
     finally:
         plt.close(fig)

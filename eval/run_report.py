@@ -91,11 +91,15 @@ def _figures(run_dir: Path, run: ScaleRun, reference: ScaleReference | None, cfg
     if reference is not None and reference.groundtruth_cam0 is not None:
         top: dict[str, np.ndarray] = {}
         for n in run.histories:
-            e = evaluate(run.metric(n), reference.groundtruth_cam0, "se3", max_diff_s=cfg.max_diff_s)
+            try:
+                e = evaluate(run.metric(n), reference.groundtruth_cam0, "se3", max_diff_s=cfg.max_diff_s)
+            except ValueError:  # too few matched poses: this filter is left out of the top view
+                continue
             top.setdefault("truth", e.ref[:, :3, 3])
             top[n] = e.est_aligned[:, :3, 3]
-        fig, ax = plots.figure(6, 6)
-        plots.top_view(ax, top, {"truth": "ground truth", **names})
-        plots.save(fig, run_dir / "figures" / "top_view.png")
-        out += ["![top view](figures/top_view.png)", ""]
+        if top:
+            fig, ax = plots.figure(6, 6)
+            plots.top_view(ax, top, {"truth": "ground truth", **names})
+            plots.save(fig, run_dir / "figures" / "top_view.png")
+            out += ["![top view](figures/top_view.png)", ""]
     return [*out, "![scale](figures/scale_vs_time.png)", ""]

@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from datasets.ranges import bounded
 from datasets.trajectory import Trajectory, associate
 from eval.metrics import evaluate
 from eval.scale_metrics import reference_scale, scale_rmse, windowed_scale
@@ -43,7 +44,7 @@ if TYPE_CHECKING:  # gtsam is imported only where the smoother runs
 @dataclass
 class EvaluationConfig:
     max_diff_s: float = 0.02  # association of estimate and ground-truth stamps
-    scale_error_after_s: float = 10.0  # scale RMSE over t >= this, t from the first pose
+    scale_error_after_s: float = bounded(10.0, 0.0)  # scale RMSE over t >= this, t from the first pose
     window_s: float = 10.0  # windows of the local (windowed Sim(3)) reference scale
 
 
@@ -101,8 +102,12 @@ def filter_row(
     if reference.groundtruth_cam0 is not None:
         metric = run.metric(h.filter)
         for mode in ("se3", "posyaw"):
-            e = evaluate(metric, reference.groundtruth_cam0, mode, max_diff_s=cfg.max_diff_s)  # type: ignore[arg-type]
-            row[f"ate_{mode}"] = e.ate["rmse"]
+            try:
+                e = evaluate(metric, reference.groundtruth_cam0, mode, max_diff_s=cfg.max_diff_s)  # type: ignore[arg-type]
+            except ValueError:  # too few metric poses matched: no ATE, the rest of the row stands
+                row[f"ate_{mode}"] = None
+            else:
+                row[f"ate_{mode}"] = e.ate["rmse"]
     return row
 
 

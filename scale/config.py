@@ -13,6 +13,7 @@ from typing import Literal
 
 import numpy as np
 
+from datasets.ranges import bounded
 from scale.filters.base import SVSFParams
 from scale.model import per_block
 
@@ -94,8 +95,20 @@ class Safeguards:
     # scale. 0 turns the gate off (the paper's filters have none). After reanchor_after
     # gated poses in a row the jump is taken as permanent: position and attitude are
     # re-anchored on the pose (their covariance reset), velocity and scale kept.
-    vision_gate_nis: float = 0.0
+    vision_gate_nis: float = bounded(0.0, 0.0)  # 0: off
     reanchor_after: int = 20
+    # The IMU must cover the poses: no gap longer than this (s) between the filter's start
+    # and the last pose, and no pose more than this after the IMU's last sample. A 2 s gap
+    # in flight made the scale 5.6x too small with no sign of it; 0.2-0.5 s gaps did not.
+    max_imu_gap_s: float = 0.5
+    # The poses must move: their extent over the fused window must exceed this many times
+    # their own noise (measured from second differences), or the scale is unobservable.
+    min_excitation: float = 20.0
+
+    def __post_init__(self) -> None:
+        if not self.scale_min < 1.0 < self.scale_max:
+            raise ValueError(f"'scale.safeguards': scale_min < 1 < scale_max, got {self.scale_min:g} and "
+                             f"{self.scale_max:g}")  # fmt: skip
 
 
 @dataclass
@@ -109,8 +122,8 @@ class ScaleConfig:
     # Start the fusion at motion onset (minus a lead): at rest lambda is unobservable and
     # a filter started there only wanders on noise (a deviation: the paper is silent)
     start_at_motion: bool = True
-    start_lead_s: float = 0.5
-    convergence_tolerance: float = 0.01  # converged: within 1 % from then on
+    start_lead_s: float = bounded(0.5, 0.0)
+    convergence_tolerance: float = bounded(0.01, 0.0, 1.0, low_open=True)  # converged: within 1 % from then on
     # "numba": the compiled loop of scale.fast; "reference": the plain-numpy classes of
     # scale.filters (same results, ~10x slower; the readable definition)
     backend: Literal["numba", "reference"] = "numba"

@@ -17,7 +17,7 @@ from datasets.sequence import ImuData
 from datasets.trajectory import Trajectory
 from scale.config import ScaleConfig
 from scale.filters import make_filter
-from scale.frames import FrameAlignment, align_frames
+from scale.frames import FrameAlignment, ImuError, align_frames
 from scale.fusion import FusionInputs, ScaleHistory, run_fusion
 from scale.model import GRAVITY_N, LAM, PHI, X
 
@@ -121,6 +121,39 @@ def initial_scale_from_motion(inputs: FusionInputs, window_s: float = 6.0) -> fl
     return lam if np.isfinite(lam) and lam > 0 else None
 
 
+class UnobservableScaleError(ValueError):
+    """The poses do not move enough for the scale to be observable."""
+
+
+def check_coverage(imu: ImuData, sTc: Trajectory, start_ns: int, max_gap_s: float) -> None:
+    """The IMU covers the poses from ``start_ns`` on: an ImuError names the first gap over
+    ``max_gap_s`` (or the poses past the IMU's end), in seconds since the first pose."""
+    t0, end = int(sTc.timestamps_ns[0]), int(sTc.timestamps_ns[-1])
+    t = imu.timestamps_ns
+    if (end - int(t[-1])) * 1e-9 > max_gap_s:
+        raise ImuError(f"the IMU ends {(end - int(t[-1])) * 1e-9:.2f} s before the last pose: the scale cannot be "
+                       f"estimated where there is no IMU (safeguards.max_imu_gap_s = {max_gap_s:g})")  # fmt: skip
+    inside = (t >= start_ns) & (t <= end)
+    span = np.concatenate([[start_ns], t[inside], [end]])
+    gaps = np.diff(span) * 1e-9
+    k = int(np.argmax(gaps)) if gaps.size else 0
+    if gaps.size and gaps[k] > max_gap_s:
+        at = (span[k] - t0) * 1e-9
+        raise ImuError(f"the IMU has a {gaps[k]:.2f} s gap at {at:.2f} s after the first pose: the scale cannot "
+                       f"be estimated across it (safeguards.max_imu_gap_s = {max_gap_s:g})")  # fmt: skip
+
+
+def check_excitation(sTc: Trajectory, start_ns: int, min_excitation: float) -> None:
+    """The poses move: their extent from ``start_ns`` on is over ``min_excitation`` times
+    their noise; otherwise the scale is not observable, whatever the IMU says."""
+    p = sTc.positions[sTc.timestamps_ns >= start_ns]
+    extent = float(np.max(np.ptp(p, axis=0))) if len(p) else 0.0
+    noise = measured_position_noise(sTc) if len(sTc) > 2 else 0.0
+    if extent <= min_excitation * noise or extent == 0.0:
+        raise UnobservableScaleError(f"the poses move {extent:.3g} SLAM units (their noise is {noise:.3g}): the "
+                                     "scale is not observable from them; nothing was estimated")  # fmt: skip
+
+
 def estimate_scale(
     sTc: Trajectory, imu: ImuData, bTc: np.ndarray, filters: list[str], cfg: ScaleConfig | None = None
 ) -> ScaleRun:
@@ -140,6 +173,8 @@ def estimate_scale(
         start = max(int(sTc.timestamps_ns[0]), onset - int(cfg.start_lead_s * 1e9))
         if np.sum(sTc.timestamps_ns >= start) < 2:
             start = None  # never moves: run over everything
+    check_coverage(imu, sTc, start or int(sTc.timestamps_ns[0]), cfg.safeguards.max_imu_gap_s)
+    check_excitation(sTc, start or int(sTc.timestamps_ns[0]), cfg.safeguards.min_excitation)
     inputs = fusion_inputs(alignment, sTc, imu, start)
     if cfg.initial.scale_from_motion:
         guess = initial_scale_from_motion(inputs)

@@ -36,6 +36,11 @@ class AlignmentError(ValueError):
     """The inputs cannot be aligned (no overlap in time, no resting IMU samples...)."""
 
 
+class ImuError(AlignmentError):
+    """The IMU's own data cannot give a scale (no gravity at rest, gaps, too short): a
+    reader names the IMU's file, not the poses'."""
+
+
 def rotation_between(u: np.ndarray, w: np.ndarray) -> np.ndarray:
     """The smallest rotation R with R u parallel to w (both non-zero)."""
     u = u / np.linalg.norm(u)
@@ -101,6 +106,9 @@ def align_frames(
     f = accel_b[rest]
     w = gyro_b[rest]
     up_b = f.mean(axis=0)
+    if np.linalg.norm(up_b) < 0.5 * GRAVITY:
+        raise ImuError(f"the accelerometer reads {np.linalg.norm(up_b):.2f} m/s^2 at rest, not about {GRAVITY:g}: "
+                       "no specific force in m/s^2 (an all-zero, or a mis-scaled, IMU)")  # fmt: skip
     static = bool(np.linalg.norm(f - up_b, axis=1).max() < 1.5 and np.abs(np.linalg.norm(up_b) - GRAVITY) < 0.5)
     R_vb = rotation_between(up_b, np.array([0.0, 0.0, 1.0]))
     k0 = int(np.argmin(np.abs(sTc.timestamps_ns - t0)))

@@ -14,6 +14,7 @@ from datasets.sequence import ImuData, formats, open_sequence
 from datasets.trajio import ns_to_seconds_str, read_trajectory, write_tum
 from scale.config import ScaleConfig
 from scale.estimate import ScaleRun, estimate_scale
+from scale.frames import ImuError
 
 
 @dataclass(frozen=True)
@@ -21,6 +22,7 @@ class ImuSource:
     imu: ImuData
     bTc: np.ndarray
     bTc_from: str  # where T_BS came from
+    path: Path  # the IMU's file (or its sequence folder), for messages
 
 
 def read_imu_source(path: str | Path) -> ImuSource:
@@ -38,10 +40,11 @@ def read_imu_source(path: str | Path) -> ImuSource:
         seq = open_sequence(path)
         if seq.imu is None:
             raise MissingPathError(seq.root, f"no IMU in this {seq.label} sequence")
-        return ImuSource(seq.imu, seq.bTc, seq.bTc_from)
+        return ImuSource(seq.imu, seq.bTc, seq.bTc_from, seq.root)
     stream = read_imu(path.parent if path.is_file() else path)
     imu = ImuData(stream.timestamps, stream.gyro, stream.accel)
-    return ImuSource(imu, EUROC_bTc0, "EuRoC's published cam0 calibration (no sequence folder around imu0)")
+    return ImuSource(imu, EUROC_bTc0, "EuRoC's published cam0 calibration (no sequence folder around imu0)",
+                     stream.folder / "data.csv")  # fmt: skip
 
 
 def write_scale_csv(path: Path, t_ns: np.ndarray, scale: np.ndarray, sigma: np.ndarray) -> None:
@@ -68,7 +71,9 @@ def run_scale(poses: Path, imu: Path, out: Path, filters: list[str], cfg: ScaleC
     source = read_imu_source(imu)
     try:
         run = estimate_scale(traj, source.imu, source.bTc, filters, cfg)
-    except ValueError as e:  # the poses do not fit the IMU (no overlap, too few, ...)
+    except ImuError as e:  # the IMU's own data: name its file
+        raise DatasetError(source.path, str(e)) from None
+    except ValueError as e:  # the poses do not fit the IMU (no overlap, too few, no motion, ...)
         raise DatasetError(poses, str(e)) from None
     write_outputs(out, run)
     return run, source

@@ -46,11 +46,16 @@ def steps(run_dir: Path) -> dict[str, str]:
 
 
 def assert_no_partial_files(root: Path) -> None:
-    """Atomic writes leave no temporaries, and every JSON file that exists parses."""
+    """Atomic writes leave no temporaries, and every JSON file that exists parses by the
+    standard (no NaN or Infinity token)."""
+
+    def refuse(token: str) -> None:
+        raise AssertionError(f"{token} in a JSON file")
+
     for p in root.rglob("*"):
         assert not (p.name.startswith(".") and p.is_file()), f"temporary left behind: {p}"
         if p.suffix == ".json":
-            json.loads(p.read_text())
+            json.loads(p.read_text(), parse_constant=refuse)
 
 
 def error_lines(stderr: str) -> list[str]:
@@ -201,7 +206,7 @@ def test_unwritable_output_folder(seq: Path, tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL], ids=["ctrl-c", "kill"])
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGKILL], ids=["ctrl-c", "term", "kill"])
 def test_a_run_killed_midway_leaves_only_whole_files(seq: Path, tmp_path: Path, sig: int) -> None:
     out = tmp_path / "runs"
     env = {**os.environ, "MPLBACKEND": "Agg"}
@@ -216,9 +221,10 @@ def test_a_run_killed_midway_leaves_only_whole_files(seq: Path, tmp_path: Path, 
     assert_no_partial_files(out)
     s = steps(out / "latest")
     assert s["load"] == "ok"
-    if sig == signal.SIGINT:
+    if sig in (signal.SIGINT, signal.SIGTERM):  # SIGTERM is Ctrl-C: the frames tracked so far are kept
         assert p.returncode == 130 and b"interrupted" in err
         assert "report" not in s or s["report"] != "ok"
+        assert s["frontend"] == "failed" and (out / "latest" / "frontend" / "frames.csv").is_file()
 
 
 @pytest.mark.slow

@@ -21,7 +21,14 @@ from typing import Any
 import numpy as np
 
 from datasets.camera import PinholeRadtan, read_camera_yaml
-from datasets.csvio import LineStats, check_column_count, check_timestamps, read_data_lines, read_timestamped_table
+from datasets.csvio import (
+    INT64_MAX,
+    LineStats,
+    check_column_count,
+    check_timestamps,
+    read_data_lines,
+    read_timestamped_table,
+)
 from datasets.errors import MissingPathError, ParseError
 from datasets.sequence import CameraStream, ImuData, Sequence
 from datasets.trajectory import Trajectory
@@ -123,6 +130,11 @@ class EurocSequence(Sequence):
         return True
 
     @classmethod
+    def locate(cls, path: Path) -> Path:
+        mav0 = find_mav0(path)
+        return mav0.parent if mav0.name == "mav0" else mav0
+
+    @classmethod
     def open(cls, path: Path) -> EurocSequence:
         return open_euroc(path)
 
@@ -212,6 +224,8 @@ def read_camera(folder: Path) -> CameraStream:
         t, name = (s.strip() for s in line.split(",", 1))
         if not t.isdigit():
             raise ParseError(data.path, f"timestamp {t[:30]!r} is not an integer", row=int(row))
+        if int(t) > INT64_MAX:
+            raise ParseError(data.path, f"timestamp {t[:30]} does not fit int64 nanoseconds", row=int(row))
         if not name or "/" in name or "\\" in name:
             raise ParseError(data.path, f"bad image file name {name[:40]!r}", row=int(row))
         ts[k] = int(t)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -9,6 +10,12 @@ import numpy as np
 from datasets.atomic import atomic_write_text
 from datasets.camera import PinholeRadtan
 from datasets.formats.euroc import GT_COLUMNS, IMU_COLUMNS, ImuNoise
+
+
+def _quoted(text: str) -> str:
+    """A YAML double-quoted scalar (a comment with a colon in it stays a string): a JSON
+    string is one, and OpenCV's FileStorage reads it too."""
+    return json.dumps(text)
 
 
 def _matrix_yaml(T: np.ndarray, indent: str = "  ") -> str:
@@ -22,7 +29,7 @@ def camera_yaml(cam: PinholeRadtan, rate_hz: float, bTc: np.ndarray, comment: st
     return (
         "# General sensor definitions.\n"
         "sensor_type: camera\n"
-        f"comment: {comment}\n\n"
+        f"comment: {_quoted(comment)}\n\n"
         "# Sensor extrinsics wrt. the body-frame.\n"
         f"T_BS:\n{_matrix_yaml(bTc)}\n"
         "# Camera specific definitions.\n"
@@ -39,7 +46,7 @@ def imu_yaml(noise: ImuNoise, rate_hz: float, comment: str) -> str:
     return (
         "#Default imu sensor yaml file\n"
         "sensor_type: imu\n"
-        f"comment: {comment}\n\n"
+        f"comment: {_quoted(comment)}\n\n"
         "# Sensor extrinsics wrt. the body-frame.\n"
         f"T_BS:\n{_matrix_yaml(np.eye(4))}"
         f"rate_hz: {rate_hz:g}\n\n"
@@ -55,14 +62,14 @@ def groundtruth_yaml(comment: str) -> str:
     return (
         "# General sensor definitions.\n"
         "sensor_type: visual-inertial\n"
-        f"comment: {comment}\n\n"
+        f"comment: {_quoted(comment)}\n\n"
         "# Sensor extrinsics wrt. the body-frame.\n"
         f"T_BS:\n{_matrix_yaml(np.eye(4))}"
     )
 
 
 def body_yaml(comment: str) -> str:
-    return f"comment: {comment}\n"
+    return f"comment: {_quoted(comment)}\n"
 
 
 def write_table(

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -10,6 +9,7 @@ from typing import Any
 import numpy as np
 
 from datasets.atomic import atomic_write_text
+from datasets.jsonio import write_json
 from eval import plots
 from eval.paper import reference as paper
 from eval.paper.experiments import FILTER_NAMES, accuracy, real_sequence, robustness, run_scenario
@@ -97,7 +97,7 @@ def simulate_report(
                           "Table 3: estimation rate (one step = one prediction + one correction; the compiled loop "
                           "timed warm, without the JIT compile; median over the four scenarios)", 0))  # fmt: skip
     results["table3_steps_per_second"] = {n: float(np.median(rates[n])) for n in FILTER_NAMES}
-    atomic_write_text(out / "simulate.json", json.dumps(results, indent=2, default=_json) + "\n")
+    write_json(out / "simulate.json", results)
     text = "\n".join(md)
     atomic_write_text(out / "simulate.md", text)
     return text
@@ -156,17 +156,9 @@ def real_report(out: Path, data: Path, seed: int = 0, log: Log = print) -> str:
     ax.set_title("MH_01 trajectory RMSE per estimator (paper Fig. 11)")
     plots.save(fig, figures / "fig11_mh01_rmse.png")
     summary = {r.sequence: {"length_m": r.length_m, "duration_s": r.duration_s, "rows": r.rows} for r in res}
-    atomic_write_text(out / "real.json", json.dumps(summary, indent=2, default=_json) + "\n")
+    write_json(out / "real.json", summary)
     atomic_write_text(out / "real.md", md)
     return md
-
-
-def _json(x: Any) -> Any:
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    raise TypeError(type(x))
 
 
 def tables_report(

@@ -42,7 +42,8 @@ import numpy as np
 
 from datasets.atomic import atomic_write_text
 from datasets.errors import MissingPathError
-from datasets.sequence import formats
+from datasets.jsonio import write_json
+from datasets.sequence import locate_sequence
 from mono_slam.app.config import Config, dump_yaml, from_dict, to_dict
 
 logger = logging.getLogger("mono_slam.app.batch")
@@ -58,7 +59,10 @@ class Task:
 
     @property
     def id(self) -> str:
-        return f"{self.mode}-{Path(self.sequence).name}-seed{self.seed}-{self.config_hash}"
+        """Mode, the sequence's name and a hash of its resolved path (two sequences with one
+        folder name are two tasks), seed, config."""
+        where = hashlib.sha256(self.sequence.encode()).hexdigest()[:6]
+        return f"{self.mode}-{Path(self.sequence).name}-{where}-seed{self.seed}-{self.config_hash}"
 
 
 @dataclass
@@ -70,25 +74,18 @@ class TaskOutcome:
     result: dict[str, Any] = field(default_factory=dict)
 
 
-def is_sequence(path: Path) -> bool:
-    """Whether some registered format recognises ``path`` as a sequence folder."""
-    return any(cls.detect(path) for cls in formats().values())
-
-
 def find_sequences(paths: Iterable[str | Path]) -> list[Path]:
-    """Sequence folders: each path is one (some format recognises it) or holds several."""
+    """Sequence folders, resolved and each once: each path is one (some format recognises
+    it; ``X/mav0`` is the sequence ``X``) or holds several."""
     out: list[Path] = []
     for p in map(Path, paths):
         if not p.is_dir():
             raise MissingPathError(p, "not a folder")
-        if is_sequence(p):
-            out.append(p)
-            continue
-        inner = sorted(q for q in p.iterdir() if q.is_dir() and is_sequence(q))
-        if inner:
-            out.extend(inner)
-        else:
+        here = locate_sequence(p)
+        found = [here] if here is not None else [q for q in map(locate_sequence, sorted(p.iterdir())) if q]
+        if not found:
             raise MissingPathError(p, "no sequence here (no known format in it or in its sub-folders)")
+        out.extend(q for q in found if q not in out)
     return out
 
 
@@ -106,7 +103,7 @@ def config_hash(cfg: Config) -> str:
 
 def make_tasks(sequences: list[Path], mode: Mode, seeds: int, cfg: Config) -> list[Task]:
     h = config_hash(cfg)
-    return [Task(mode, str(s.resolve()), k, h) for s in sequences for k in range(seeds)]
+    return [Task(mode, str(s), k, h) for s in sequences for k in range(seeds)]
 
 
 # ----------------------------------------------------------------------------- one task
@@ -125,7 +122,7 @@ def run_task(task: Task, out: str, config: dict[str, Any]) -> dict[str, Any]:
     else:
         raise ValueError(f"unknown batch mode {task.mode!r}")
     result = {"task": asdict(task), "id": task.id, **result}
-    atomic_write_text(folder / "result.json", json.dumps(result, indent=2, default=float) + "\n")
+    write_json(folder / "result.json", result)
     return result
 
 
@@ -325,10 +322,13 @@ def gather(outcomes: list[TaskOutcome]) -> list[dict[str, Any]]:
         if o.status == "failed":
             continue
         for name, row in o.result.get("filters", {}).items():
-            groups.setdefault((Path(o.task.sequence).name, name), []).append(row)
+            groups.setdefault((o.task.sequence, name), []).append(row)
+    names = [Path(p).name for p in dict.fromkeys(p for p, _ in groups)]
     table = []
-    for (seq, name), rows in groups.items():
-        entry: dict[str, Any] = {"sequence": seq, "filter": name, "label": rows[0].get("label", name),
+    for (path, name), rows in groups.items():
+        # the folder's name, or its last two parts where two sequences share a name
+        shown = Path(path).name if names.count(Path(path).name) == 1 else str(Path(*Path(path).parts[-2:]))
+        entry: dict[str, Any] = {"sequence": shown, "path": path, "filter": name, "label": rows[0].get("label", name),
                                  "runs": len(rows)}  # fmt: skip
         for key in AVERAGED:
             vals = np.array([r[key] for r in rows if r.get(key) is not None], float)
@@ -343,14 +343,14 @@ def summary_titles(cfg: Config) -> dict[str, str]:
     from eval.scale_results import column_titles
 
     titles = column_titles(cfg.evaluation, cfg.scale.convergence_tolerance)
-    out = {"sequence": "sequence", "filter": "filter", "label": "estimator", "runs": "runs"}
+    out = {"sequence": "sequence", "path": "path", "filter": "filter", "label": "estimator", "runs": "runs"}
     for k in AVERAGED:
         out[f"{k}_mean"], out[f"{k}_std"] = f"{titles[k]} (mean)", f"{titles[k]} (std)"
     return out
 
 
 SUMMARY_COLUMNS = ("sequence", "label", "runs", "scale_ratio_mean", "scale_rmse_mean", "scale_rmse_std",
-                   "scale_rmse_local_mean", "final_scale_error_mean", "ate_se3_mean")  # fmt: skip
+                   "scale_rmse_local_mean", "final_scale_error_mean", "ate_se3_mean", "path")  # fmt: skip
 
 
 def _write_summary(out: Path, outcomes: list[TaskOutcome], table: list[dict[str, Any]], cfg: Config) -> None:
@@ -366,7 +366,8 @@ def _write_summary(out: Path, outcomes: list[TaskOutcome], table: list[dict[str,
     if failed:
         caption += "; failed: " + "; ".join(f"{o.task.id} ({o.error})" for o in failed)
     write_table(out, "summary", header, rows, caption)
-    atomic_write_text(out / "batch.json", json.dumps({
-        "tasks": [{"id": o.task.id, "status": o.status, "attempts": o.attempts, "error": o.error} for o in outcomes],
+    write_json(out / "batch.json", {
+        "tasks": [{"id": o.task.id, "sequence": o.task.sequence, "status": o.status, "attempts": o.attempts,
+                   "error": o.error} for o in outcomes],
         "table": table,
-    }, indent=2, default=float) + "\n")  # fmt: skip
+    })  # fmt: skip

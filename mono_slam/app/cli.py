@@ -9,7 +9,7 @@ error (exit 2, from typer); Ctrl-C exits with 130.
 from __future__ import annotations
 
 import functools
-import json
+import math
 import os
 import sys
 import time
@@ -41,13 +41,6 @@ app.add_typer(paper_app, name="paper")
 F = TypeVar("F", bound=Callable[..., Any])
 WORKERS = max(1, min(2, os.cpu_count() or 1))
 
-# options that several commands share, declared once
-ImageSequence = Annotated[Path, typer.Argument(help="A sequence folder with camera images.")]
-Start = Annotated[float | None, typer.Option(help="Front end: start, seconds after the first frame.")]
-End = Annotated[float | None, typer.Option(help="Front end: end, seconds after the first frame.")]
-Every = Annotated[int, typer.Option(min=1, help="Front end: every N-th frame.")]
-ConfigFile = Annotated[Path | None, typer.Option(help="YAML config over the defaults (see `config dump`).")]
-JsonOut = Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")]
 
 
 @app.callback()
@@ -106,6 +99,30 @@ def one_of(registry: Callable[[], Any]) -> Callable[[Any], Any]:
     return check
 
 
+def within(low: float = 0.0, high: float = math.inf, low_open: bool = True) -> Callable[[Any], Any]:
+    """An option callback: a finite number in the range (default: positive); None passes."""
+    from datasets.ranges import range_error
+
+    def check(value: Any) -> Any:
+        why = None if value is None else range_error(value, low, high, low_open)
+        if why:
+            raise typer.BadParameter(why)
+        return value
+
+    return check
+
+
+# options that several commands share, declared once
+ImageSequence = Annotated[Path, typer.Argument(help="A sequence folder with camera images.")]
+Start = Annotated[
+    float | None, typer.Option(help="Front end: start, seconds after the first frame.", callback=within(low_open=False))
+]
+End = Annotated[float | None, typer.Option(help="Front end: end, seconds after the first frame.", callback=within())]
+Every = Annotated[int, typer.Option(min=1, help="Front end: every N-th frame.")]
+ConfigFile = Annotated[Path | None, typer.Option(help="YAML config over the defaults (see `config dump`).")]
+JsonOut = Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")]
+
+
 def _sources() -> Any:
     from mono_slam.frontend.sources import SOURCES
 
@@ -126,8 +143,19 @@ def _batch_modes() -> Any:
     return get_args(Mode)
 
 
+def check_outputs(*paths: tuple[Path | None, bool]) -> None:
+    """Before the work: each (path, is_folder) can be written, or one line says why."""
+    from datasets.atomic import check_output_path
+
+    for path, folder in paths:
+        if path is not None:
+            check_output_path(path, folder)
+
+
 def _write_json(data: Any) -> None:
-    sys.stdout.write(json.dumps(data, indent=2, default=float) + "\n")
+    from datasets.jsonio import json_text
+
+    sys.stdout.write(json_text(data))
 
 
 # ----------------------------------------------------------------------------- dataset
@@ -163,13 +191,20 @@ def dataset_synth(
     ] = "synthetic",
     seed: Annotated[int, typer.Option(help="Seed of the world, the flight, and every noise.")] = 0,
     duration: Annotated[
-        float | None, typer.Option(help="Seconds to generate (default 60 for generated flights, all for replay).")
+        float | None, typer.Option(help="Seconds to generate (default 60 for generated flights, all for replay).",
+                                   callback=within(high=24 * 3600.0))
     ] = None,
-    start: Annotated[float, typer.Option(help="Replay: window start, seconds after the ground truth starts.")] = 0.0,
+    start: Annotated[
+        float, typer.Option(help="Replay: window start, seconds after the ground truth starts.",
+                            callback=within(low_open=False))
+    ] = 0.0,
     end: Annotated[
-        float | None, typer.Option(help="Replay: window end, seconds after the ground truth starts.")
+        float | None, typer.Option(help="Replay: window end, seconds after the ground truth starts.", callback=within())
     ] = None,
-    rate: Annotated[float, typer.Option(help="Camera rate (Hz) when the source has no cam0 timestamps.")] = 20.0,
+    rate: Annotated[
+        float, typer.Option(help="Camera rate (Hz) when the source has no cam0 timestamps.",
+                            callback=within(high=1000.0))
+    ] = 20.0,
     exposure_changes: Annotated[bool, typer.Option(help="Vary the exposure slowly, like auto-exposure.")] = False,
     noise: Annotated[bool, typer.Option(help="Image and IMU noise (--no-noise for ideal data).")] = True,
     workers: Annotated[int, typer.Option(help="Rendering processes.")] = WORKERS,
@@ -215,7 +250,8 @@ def scale_cmd(
     ] = None,
     scale0: Annotated[
         float | None,
-        typer.Option(help="Initial scale lambda_0 (metres per SLAM unit); default: fitted to the first motion."),
+        typer.Option(help="Initial scale lambda_0 (metres per SLAM unit); default: fitted to the first motion.",
+                     callback=within()),
     ] = None,
     config: ConfigFile = None,
     json_out: JsonOut = False,
@@ -236,6 +272,7 @@ def scale_cmd(
     if scale0 is not None:
         cfg.scale.initial.scale, cfg.scale.initial.scale_from_motion = scale0, False
     names = parse_filter_names(filters) if filters else list(cfg.filters)
+    check_outputs((out, True))
     run, source = run_scale(poses, imu, out, names, cfg.scale)
     rows = estimator_rows(run, None)
     if json_out:
@@ -287,11 +324,12 @@ def slam_cmd(
     """
     from datasets.sequence import open_sequence
     from eval.io import source_summary
-    from mono_slam.frontend.slam import run_slam
+    from mono_slam.frontend.sources import FrontendConfig, run_source
 
+    cfg = FrontendConfig(source="mono", start_s=start, end_s=end, every=every)
+    check_outputs((out, True), (video, False), (overlay_dir, True))
     with progress_bar() as bar:
-        result = run_slam(path, out, start, end, every, progress=frames_task(bar, "tracking"), video=video,
-                          overlay_dir=overlay_dir)  # fmt: skip
+        result = run_source(path, out, cfg, frames_task(bar, "tracking"), video=video, overlay_dir=overlay_dir)
     summary, why = source_summary(result, open_sequence(path))
     _print_frontend(path, result, summary, why)
     console.print(f"wrote {out}/trajectory.tum, trajectory.csv, frames.csv, map.csv")
@@ -315,12 +353,14 @@ def colmap_cmd(
 
     Example: mono-slam colmap ~/euroc/MH_01_easy --out runs/colmap --every 5 --start 60 --end 120
     """
+    from datasets.jsonio import write_json
     from datasets.sequence import open_sequence
-    from eval.io import source_summary, write_json
+    from eval.io import source_summary
     from mono_slam.frontend.sources import ColmapConfig, FrontendConfig, run_source
 
     cfg = FrontendConfig(source="colmap", start_s=start, end_s=end, every=every,
                          colmap=ColmapConfig(vocab_tree=vocab_tree))  # fmt: skip
+    check_outputs((out, True))
     with err_console.status("pycolmap: features, matching, mapping"):
         result = run_source(path, out, cfg)
     summary, why = source_summary(result, open_sequence(path))
@@ -340,8 +380,12 @@ def evaluate_cmd(
     gt: Annotated[Path, typer.Option(help="Reference: TUM file, EuRoC CSV, or a sequence folder (its ground truth).")],
     align: Annotated[AlignMode, typer.Option(help="Alignment before the errors.")] = "sim3",
     n: Annotated[int, typer.Option(help="Align on the first N matched poses (-1: all).")] = -1,
-    max_diff: Annotated[float, typer.Option(help="Max. time difference for association (s).")] = 0.01,
-    offset: Annotated[float, typer.Option(help="Time offset added to the reference's stamps (s).")] = 0.0,
+    max_diff: Annotated[
+        float, typer.Option(help="Max. time difference for association (s).", callback=within(low_open=False))
+    ] = 0.01,
+    offset: Annotated[
+        float, typer.Option(help="Time offset added to the reference's stamps (s).", callback=within(-math.inf))
+    ] = 0.0,
     est_frame: Annotated[
         Literal["cam0", "body"],
         typer.Option(help="Whose poses the estimate holds: a sequence folder's ground truth is taken in that frame."),
@@ -356,6 +400,7 @@ def evaluate_cmd(
     from eval.io import evaluate_files, evaluation_summary
     from eval.plots import ate_figures
 
+    check_outputs((plots, True))
     result = evaluate_files(est, gt, align, n, max_diff, offset, est_frame)
     summary = evaluation_summary(result)
     if plots is not None:
@@ -375,7 +420,9 @@ def paper_simulate(
     out: Annotated[Path, typer.Option(help="Output folder for tables/ and figures/.")],
     trials: Annotated[int, typer.Option(min=1, help="Monte-Carlo trials per robustness and accuracy point.")] = 10,
     seed: Annotated[int, typer.Option(help="Base seed.")] = 0,
-    duration: Annotated[float, typer.Option(help="Seconds per scenario run (Figs. 2-5).")] = 60.0,
+    duration: Annotated[
+        float, typer.Option(help="Seconds per scenario run (Figs. 2-5).", callback=within(5.0, 3600.0))
+    ] = 60.0,
     workers: Annotated[int, typer.Option(min=1, help="Processes for the Monte-Carlo trials.")] = WORKERS,
 ) -> None:
     """The simulation study (Sect. 4): scenarios 1-4, robustness, accuracy, rates.
@@ -503,6 +550,7 @@ def run(
         "frontend.source": "file" if poses is not None else frontend,
         "frontend.poses": str(poses) if poses is not None else None,
     })  # fmt: skip
+    check_outputs((out, True))
     seq_path = path if path is not None else ensure_default_sequence()
     t0 = time.perf_counter()
     with progress_bar() as bar:
@@ -554,6 +602,7 @@ def batch(
     from mono_slam.app.config import load_config
 
     cfg = load_config(config)
+    check_outputs((out, True))
     with progress_bar() as bar:
         task = bar.add_task("tasks", total=None, rate="")
 
@@ -575,7 +624,14 @@ def batch(
         raise typer.Exit(1)
 
 
+def _terminate(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt  # SIGTERM (timeout, docker stop, SLURM) is handled as Ctrl-C
+
+
 def main() -> None:
+    import signal
+
+    signal.signal(signal.SIGTERM, _terminate)
     app()
 
 

@@ -30,10 +30,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
-
 from datasets.errors import ConfigError
-from datasets.yamlio import read_yaml
+from datasets.ranges import out_of_range
+from datasets.yamlio import dump_yaml_text, read_yaml
 from eval.scale_results import EvaluationConfig
 from mono_slam.frontend.sources import FrontendConfig
 from scale.config import ScaleConfig
@@ -113,7 +112,8 @@ def _apply(obj: Any, data: Any, source: Path, prefix: str) -> Any:
     if not isinstance(data, dict):
         raise ConfigError(source, f"'{prefix.rstrip('.') or '<top>'}' must be a mapping, got {type(data).__name__}")
     hints = typing.get_type_hints(type(obj))
-    names = {f.name for f in dataclasses.fields(obj)}
+    fields = {f.name: f for f in dataclasses.fields(obj)}
+    names = set(fields)
     changes = {}
     for key, value in data.items():
         dotted = f"{prefix}{key}"
@@ -124,6 +124,9 @@ def _apply(obj: Any, data: Any, source: Path, prefix: str) -> Any:
             changes[key] = _apply(current, value, source, dotted + ".")
         else:
             changes[key] = _coerce(value, hints[key], source, dotted)
+            why = out_of_range(changes[key], fields[key])
+            if why:
+                raise ConfigError(source, f"'{dotted}': {why}")
     if type(obj).__dataclass_params__.frozen:  # type: ignore[attr-defined]
         return dataclasses.replace(obj, **changes)
     for key, value in changes.items():
@@ -207,4 +210,4 @@ def with_overrides(cfg: Config, overrides: dict[str, Any], source: str = "the co
 
 
 def dump_yaml(cfg: Any) -> str:
-    return yaml.safe_dump(to_dict(cfg), sort_keys=False, default_flow_style=False)
+    return dump_yaml_text(to_dict(cfg))

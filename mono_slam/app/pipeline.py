@@ -15,7 +15,6 @@ with ``OUT/latest`` pointing at the newest.
 
 from __future__ import annotations
 
-import json
 import logging
 import os
 import time
@@ -28,6 +27,7 @@ from typing import Any
 
 from datasets.atomic import atomic_write_text
 from datasets.errors import DatasetError
+from datasets.jsonio import write_json
 from datasets.sequence import Sequence, open_sequence
 from datasets.trajectory import Trajectory, TrajectoryError
 from eval.frontend import frontend_accuracy
@@ -159,13 +159,13 @@ def run_pipeline(
 
 
 def _write_steps(result: RunResult) -> None:
-    atomic_write_text(result.run_dir / "steps.json", json.dumps([asdict(s) for s in result.steps], indent=2) + "\n")
+    write_json(result.run_dir / "steps.json", [asdict(s) for s in result.steps])
 
 
 # ----------------------------------------------------------------------------- steps
 def _load(path: Path, run_dir: Path, st: RunState) -> None:
     st.seq = open_sequence(path)
-    atomic_write_text(run_dir / "dataset_info.json", json.dumps(st.seq.describe(), indent=2) + "\n")
+    write_json(run_dir / "dataset_info.json", st.seq.describe())
     logger.debug("loaded %s (%s): missing %s", st.seq.name, st.seq.format, st.seq.missing_sensors() or "nothing")
 
 
@@ -212,7 +212,7 @@ def _smoother(run_dir: Path, cfg: Config, st: RunState) -> None:
     s = cfg.smoother
     st.smoother = smooth_scale(st.poses, _imu(st), st.seq.bTc, keyframe_every=s.keyframe_every,
                                sigma_position_m=s.sigma_position_m, sigma_rotation=s.sigma_rotation)  # fmt: skip
-    atomic_write_text(run_dir / "smoother.json", json.dumps(asdict(st.smoother), indent=2) + "\n")
+    write_json(run_dir / "smoother.json", st.smoother)
 
 
 def _evaluate(run_dir: Path, cfg: Config, st: RunState, result: RunResult) -> None:
@@ -227,19 +227,25 @@ def _evaluate(run_dir: Path, cfg: Config, st: RunState, result: RunResult) -> No
         m["note"] = "no ground truth with orientation: the scale and the trajectory are not evaluated"
         logger.info(m["note"])
     else:
-        st.reference = reference_from_groundtruth(st.poses, gt, ev)
-        acc = frontend_accuracy(st.poses, gt, st.frontend.tracked_fraction, ev, st.reference)
-        m["reference_scale_sim3"] = st.reference.scale
-        m["frontend_ate_sim3"] = acc.ate_rmse_m
-        if st.reference.windowed is not None:
-            t, s = st.reference.windowed
-            m["windowed_scale"] = {"t_s": t.tolist(), "scale": s.tolist(), "window_s": ev.window_s}
-            m["frontend_scale_drift"] = st.reference.drift
+        try:
+            st.reference = reference_from_groundtruth(st.poses, gt, ev)
+            acc = frontend_accuracy(st.poses, gt, st.frontend.tracked_fraction, ev, st.reference)
+        except ValueError as e:  # too little overlap with the ground truth: the rest still stands
+            st.reference = None
+            m["note"] = f"the poses cannot be aligned with the ground truth ({e}): nothing is compared with it"
+            logger.warning(m["note"])
+        else:
+            m["reference_scale_sim3"] = st.reference.scale
+            m["frontend_ate_sim3"] = acc.ate_rmse_m
+            if st.reference.windowed is not None:
+                t, s = st.reference.windowed
+                m["windowed_scale"] = {"t_s": t.tolist(), "scale": s.tolist(), "window_s": ev.window_s}
+                m["frontend_scale_drift"] = st.reference.drift
     if st.scale is not None or st.smoother is not None:
         m["filters"] = estimator_rows(st.scale, st.reference, ev, st.smoother)
     result.summary = m.get("filters", [])
     st.metrics = m
-    atomic_write_text(run_dir / "metrics.json", json.dumps(m, indent=2, default=float) + "\n")
+    write_json(run_dir / "metrics.json", m)
 
 
 def _report(run_dir: Path, cfg: Config, st: RunState, result: RunResult) -> None:

@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from datasets.atomic import atomic_write_bytes
+from datasets.atomic import atomic_write_bytes, follow_umask
 from mono_slam.frontend.matching import CHI2_2_95
 from mono_slam.frontend.tracker import FrameView
 
@@ -78,7 +78,5 @@ class VideoWriter:
 
     def close(self, complete: bool = True) -> None:
         self.writer.release()
-        umask = os.umask(0)
-        os.umask(umask)
-        self.tmp.chmod(0o666 & ~umask)  # mkstemp makes it private; a video is for sharing
+        follow_umask(self.tmp)  # mkstemp makes it private; a video is for sharing
         os.replace(self.tmp, self.path)

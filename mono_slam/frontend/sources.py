@@ -34,6 +34,7 @@ import numpy as np
 
 from datasets.atomic import atomic_write_text
 from datasets.errors import DatasetError
+from datasets.ranges import bounded
 from datasets.sequence import Sequence, open_sequence
 from datasets.trajectory import Trajectory
 from datasets.trajio import read_trajectory, write_euroc_csv, write_tum
@@ -59,8 +60,8 @@ class ColmapConfig:
 @dataclass
 class FrontendConfig:
     source: str = "mono"  # a key of SOURCES
-    start_s: float | None = None  # seconds after the first frame
-    end_s: float | None = None
+    start_s: float | None = bounded(None, 0.0)  # seconds after the first frame
+    end_s: float | None = bounded(None, 0.0)
     every: int = 1  # every N-th frame
     lost_frames: int = 5  # mono: frames without inliers before the map is re-initialised
     poses: str | None = None  # file: the trajectory file
@@ -70,6 +71,9 @@ class FrontendConfig:
     def __post_init__(self) -> None:
         if self.source not in SOURCES:
             raise ValueError(f"'frontend.source': expected one of {list(SOURCES)}, got {self.source!r}")
+        if self.start_s is not None and self.end_s is not None and self.end_s <= self.start_s:
+            raise ValueError(f"'frontend.end_s' ({self.end_s:g} s) must come after 'frontend.start_s' "
+                             f"({self.start_s:g} s)")  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- the result
@@ -147,7 +151,14 @@ class PoseSource(ABC):
         """The camera frames the configuration selects."""
         if seq.camera is None:
             raise DatasetError(seq.root, f"no camera in this sequence: the {self.name} front end needs one")
-        return seq.camera.select(self.cfg.start_s, self.cfg.end_s, self.cfg.every, on_disk=on_disk)
+        idx = seq.camera.select(self.cfg.start_s, self.cfg.end_s, self.cfg.every, on_disk=on_disk)
+        if idx.size == 0:
+            cam = seq.camera
+            span = (cam.timestamps[-1] - cam.timestamps[0]) * 1e-9 if cam.frames else 0.0
+            raise DatasetError(cam.folder, f"no frames to track: the selection (start {self.cfg.start_s}, end "
+                               f"{self.cfg.end_s}, every {self.cfg.every}) is empty; the camera has "
+                               f"{cam.frames} frames over {span:.1f} s")  # fmt: skip
+        return idx
 
     @abstractmethod
     def run(self, seq: Sequence, progress: Progress | None = None) -> PoseSourceResult: ...

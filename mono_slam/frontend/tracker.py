@@ -32,6 +32,7 @@ import cv2
 import numpy as np
 
 from datasets.camera import PinholeRadtan
+from datasets.ranges import bounded
 from mono_slam.frontend.geometry import inverse_depth_to_xyz, linearity_index, project_many
 from mono_slam.frontend.matching import search
 from mono_slam.frontend.patches import Patch, predict_templates
@@ -50,22 +51,27 @@ class TrackerConfig:
     sigma_pixel: float = 1.0
     sigma_accel: float = 4.0  # m/s^2 in SLAM units, white linear acceleration
     sigma_alpha: float = 6.0  # rad/s^2, white angular acceleration
-    min_ncc: float = 0.8
+    min_ncc: float = bounded(0.8, 0.0, 1.0, low_open=True)
     inlier_px: float = 3.0  # px: a low-innovation inlier of a 1-point hypothesis (MSAC threshold)
     hypotheses: int = 30
-    max_failure_ratio: float = 0.5
+    max_failure_ratio: float = bounded(0.5, 0.0, 1.0, low_open=True)
     min_attempts: int = 10
     linearity_threshold: float = 0.1
     max_features: int = 80  # bounds the state: 13 + 6 * 80 entries at most
     max_unseen_frames: int = 20  # a feature out of view this long leaves the map
     min_corner_distance: int = 25  # px between a new corner and any predicted feature
-    min_corner_quality: float = 0.01  # Shi-Tomasi quality level, relative to the cell's best
+    # Shi-Tomasi quality level, relative to the cell's best
+    min_corner_quality: float = bounded(0.01, 0.0, 1.0, low_open=True)
     grid: tuple[int, int] = (8, 6)  # cells (columns, rows) for new corners: one per empty cell
     # a frame is tracked when its inliers (low-innovation + rescued) number at least
     # min_tracked_inliers and min_tracked_fraction of the visible features
     min_tracked_inliers: int = 5
-    min_tracked_fraction: float = 0.2
-    seed: int = 0
+    min_tracked_fraction: float = bounded(0.2, 0.0, 1.0)
+    seed: int = bounded(0, 0)
+
+    def __post_init__(self) -> None:
+        if self.patch < 3 or self.patch % 2 == 0:
+            raise ValueError(f"'frontend.tracker.patch': an odd number of pixels >= 3, got {self.patch}")
 
 
 @dataclass
@@ -163,7 +169,9 @@ class Tracker:
                               self._inliers, self._rescued, self._new)  # fmt: skip
         self._times["ransac"] -= self._times.get("update", 0.0)  # updates are timed on their own
         n_in = inliers + rescued
-        tracked = (len(visible) == 0 and first) or (
+        # evidence: a new map's first frame must start one (enough corners), any other frame
+        # must match enough of what it sees; a blank image is never tracked
+        tracked = (len(visible) == 0 and first and new >= self.cfg.min_tracked_inliers) or (
             n_in >= self.cfg.min_tracked_inliers and n_in >= self.cfg.min_tracked_fraction * len(visible)
         )
         return FrameStats(t_ns, len(visible), len(matches), inliers, rescued, len(self.state.features),

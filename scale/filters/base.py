@@ -17,6 +17,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
+from datasets.ranges import bounded
 from scale.kalman import joseph_update, solve_spd
 from scale.model import wrap_angle
 
@@ -73,8 +74,8 @@ class SVSFParams:
     boundary-layer width psi per measurement component, in units of that component's
     measurement sigma (the paper does not give psi; we take 3 sigma of R, docs/scale.md)."""
 
-    gamma: float = 0.5
-    pi: float = 0.9
+    gamma: float = bounded(0.5, 0.0)
+    pi: float = bounded(0.9, 0.0, 1.0)
     psi_sigmas: float = 3.0
 
 
