@@ -16,7 +16,9 @@ def fmt(x: Any, digits: int = 4) -> str:
     if x is None:
         return "-"
     if isinstance(x, float):
-        return f"{x:.{digits}f}" if abs(x) < 1e5 else f"{x:.3g}"
+        if abs(x) < 1e5:
+            return f"{x:.{digits}f}"
+        return f"{x:,.0f}" if abs(x) < 1e9 else f"{x:.3g}"
     return str(x)
 
 

@@ -41,6 +41,16 @@ def test_a_partial_file_overrides_only_what_it_names(tmp_path: Path) -> None:
         ("filters: [ekf, kalman]\n", "unknown ['kalman']"),
         ("scale: 3\n", "'scale' must be a mapping"),
         ("scale:\n  backend: fortran\n", "'scale.backend'"),
+        # every value has a range (issue 14): positive and finite unless the field says otherwise
+        ("scale:\n  process:\n    velocity: -1.0e-4\n", "'scale.process.velocity': must be in (0, inf]"),
+        ("smoother:\n  keyframe_every: 0\n", "'smoother.keyframe_every': must be in (0, inf]"),
+        ("filters: []\n", "filters: unknown (none given)"),
+        ("frontend:\n  tracker:\n    min_ncc: 1.5\n", "'frontend.tracker.min_ncc': must be in (0, 1]"),
+        ("frontend:\n  start_s: 5\n  end_s: 2\n", "'frontend.end_s' (2 s) must come after"),
+        ("scale:\n  svsf:\n    pi: 2\n", "'scale.svsf.pi': must be in [0, 1]"),
+        ("frontend:\n  tracker:\n    grid: [8, 0]\n", "'frontend.tracker.grid': must be in (0, inf]"),
+        ("frontend:\n  tracker:\n    patch: 10\n", "an odd number of pixels"),
+        ("scale:\n  safeguards:\n    scale_max: 0.5\n", "scale_min < 1 < scale_max"),
     ],
 )
 def test_bad_values_name_the_file_and_the_key(tmp_path: Path, text: str, words: str) -> None:

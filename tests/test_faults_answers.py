@@ -23,7 +23,7 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from datasets.errors import ConfigError, ParseError
+from datasets.errors import ParseError
 from datasets.trajectory import Trajectory
 from datasets.trajio import read_tum, write_tum
 from eval.paper.simulation import simulate_run
@@ -229,26 +229,7 @@ def test_sigterm_stops_a_synth_like_ctrl_c(tmp_path: Path) -> None:
 
 
 # ----------------------------------------------------------------------------- 10. config ranges
-@pytest.mark.parametrize(
-    ("text", "words"),
-    [
-        ("scale:\n  process:\n    velocity: -1.0e-4\n", "'scale.process.velocity': must be in (0, inf]"),
-        ("smoother:\n  keyframe_every: 0\n", "'smoother.keyframe_every': must be in (0, inf]"),
-        ("filters: []\n", "filters: unknown (none given)"),
-        ("frontend:\n  tracker:\n    min_ncc: 1.5\n", "'frontend.tracker.min_ncc': must be in (0, 1]"),
-        ("frontend:\n  start_s: 5\n  end_s: 2\n", "'frontend.end_s' (2 s) must come after"),
-        ("scale:\n  svsf:\n    pi: 2\n", "'scale.svsf.pi': must be in [0, 1]"),
-        ("frontend:\n  tracker:\n    grid: [8, 0]\n", "'frontend.tracker.grid': must be in (0, inf]"),
-    ],
-)
-def test_every_config_value_has_a_range(tmp_path: Path, text: str, words: str) -> None:
-    from mono_slam.app.config import load_config
-
-    f = tmp_path / "c.yaml"
-    f.write_text(text)
-    with pytest.raises(ConfigError) as e:
-        load_config(f)
-    assert str(e.value).startswith(str(f)) and words in str(e.value), str(e.value)
+# in tests/test_config.py::test_bad_values_name_the_file_and_the_key, beside the other config errors
 
 
 # ----------------------------------------------------------------------------- 11. numeric options

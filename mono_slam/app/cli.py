@@ -333,6 +333,8 @@ def slam_cmd(
     summary, why = source_summary(result, open_sequence(path))
     _print_frontend(path, result, summary, why)
     console.print(f"wrote {out}/trajectory.tum, trajectory.csv, frames.csv, map.csv")
+    if result.interrupted:  # Ctrl-C or SIGTERM: what was tracked is written, and marked in frames.csv
+        raise _fail("interrupted; the frames tracked so far are written", 130)
 
 
 @app.command("colmap")
