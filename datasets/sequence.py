@@ -132,6 +132,14 @@ class ImuData:
 
 
 # --------------------------------------------------------------------------- the interface
+@dataclass
+class SequenceOptions:
+    """What a user may add to a folder as downloaded (``--calib``, ``--gt``)."""
+
+    calib: str | None = None  # a camera sensor.yaml (EuRoC's layout) over the format's own calibration
+    groundtruth: str | None = None  # a ground-truth file where the format's own place has none
+
+
 FORMATS: dict[str, type[Sequence]] = {}
 
 
@@ -162,7 +170,7 @@ class Sequence(ABC):
 
     @classmethod
     @abstractmethod
-    def open(cls, path: Path) -> Sequence:
+    def open(cls, path: Path, options: SequenceOptions) -> Sequence:
         """Open and validate; a :class:`~datasets.errors.DatasetError` names the bad file and row."""
 
     @property
@@ -197,6 +205,10 @@ class Sequence(ABC):
     def bTc_from(self) -> str:
         """Where :attr:`bTc` comes from, for reports."""
         return f"the camera calibration of {self.root}" if self.camera is not None else "identity (no camera)"
+
+    def why_no_imu(self) -> str:
+        """Why :attr:`imu` is None, in a few words (for the scale step's one line)."""
+        return "no IMU"
 
     def missing_sensors(self) -> list[str]:
         return [name for name, s in (("camera", self.camera), ("imu", self.imu)) if s is None] + (
@@ -282,7 +294,7 @@ def locate_sequence(path: str | Path) -> Path | None:
     return None
 
 
-def open_sequence(path: str | Path) -> Sequence:
+def open_sequence(path: str | Path, options: SequenceOptions | None = None) -> Sequence:
     """Open ``path`` with the first format that recognises it."""
     path = Path(path)
     if not path.exists():
@@ -290,7 +302,7 @@ def open_sequence(path: str | Path) -> Sequence:
     known = formats()
     for cls in known.values():
         if cls.detect(path):
-            return cls.open(path)
+            return cls.open(path, options or SequenceOptions())
     what = "is a file, not a sequence folder" if path.is_file() else "not a sequence folder"
     hints = "; ".join(f"{cls.label}: {cls.expects}" for cls in known.values())
     raise MissingPathError(path, f"{what} of any known format ({hints})")

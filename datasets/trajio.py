@@ -76,6 +76,24 @@ def read_tum(path: str | Path, frame: str = "world", child: str = "cam0") -> Tra
     return Trajectory(ts, values[:, 0:3], values[:, 3:7], frame, child)
 
 
+def read_kitti_poses(path: str | Path, timestamps_ns: np.ndarray, frame: str = "world") -> Trajectory:
+    """A KITTI odometry ground truth: one 3x4 row-major pose of camera 0 per frame, on
+    the frames' ``timestamps_ns`` (the file has no times of its own)."""
+    data = read_data_lines(path, None)
+    check_column_count(data, 12, None)
+    first, rest = parse_numeric(data, 12, None, first_is_int=False)
+    if len(data.lines) != timestamps_ns.size:
+        raise ParseError(data.path, f"{len(data.lines)} poses for {timestamps_ns.size} frame times")
+    T = np.tile(np.eye(4), (len(data.lines), 1, 1))
+    T[:, :3, :] = np.hstack([first[:, None], rest]).reshape(-1, 3, 4)
+    det = np.linalg.det(T[:, :3, :3])
+    bad = np.flatnonzero(np.abs(det - 1.0) > 1e-3)
+    if bad.size:
+        raise ParseError(data.path, f"rotation with determinant {det[bad[0]]:.4f} is not a rotation",
+                         row=int(data.line_numbers[bad[0]]))  # fmt: skip
+    return Trajectory.from_matrices(timestamps_ns, T, frame, "cam0")
+
+
 def read_euroc_csv(path: str | Path, frame: str = "world", child: str = "body") -> Trajectory:
     data = read_data_lines(path, ",")
     if not data.lines:
@@ -129,4 +147,11 @@ def read_trajectory(path: str | Path, frame: Literal["body", "cam0"] = "body") -
     with path.open("rb") as f:
         head = f.read(4096).decode("utf-8", errors="replace")
     first = next((ln for ln in head.splitlines() if ln.strip() and not ln.lstrip().startswith("#")), "")
+    if "," not in first and len(first.split()) == 12:  # KITTI poses: the times are the sequence's
+        times = path.parent.parent / "sequences" / path.stem / "times.txt"
+        if not times.is_file():
+            raise MissingPathError(path, f"a KITTI poses file has no times of its own, and {times} is not there")
+        from datasets.formats.kitti import read_times
+
+        return read_kitti_poses(path, read_times(times)[0])
     return read_euroc_csv(path) if "," in first else read_tum(path)

@@ -19,7 +19,7 @@ from typer.testing import CliRunner
 
 from datasets.errors import MissingPathError
 from datasets.formats.euroc import EUROC_CAM0
-from datasets.sequence import FORMATS, CameraStream, ImuData, Sequence, open_sequence
+from datasets.sequence import FORMATS, CameraStream, ImuData, Sequence, SequenceOptions, open_sequence
 from datasets.trajectory import Trajectory
 from datasets.trajio import read_tum, write_tum
 from mono_slam.app.cli import app
@@ -150,7 +150,7 @@ class PngFolder(Sequence):
         return (path / "images").is_dir() and (path / "groundtruth.tum").is_file()
 
     @classmethod
-    def open(cls, path: Path) -> PngFolder:
+    def open(cls, path: Path, options: SequenceOptions) -> PngFolder:
         return cls(path)
 
     @property

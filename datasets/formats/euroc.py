@@ -30,7 +30,7 @@ from datasets.csvio import (
     read_timestamped_table,
 )
 from datasets.errors import MissingPathError, ParseError
-from datasets.sequence import CameraStream, ImuData, Sequence
+from datasets.sequence import CameraStream, ImuData, Sequence, SequenceOptions
 from datasets.trajectory import Trajectory
 from datasets.yamlio import get_float, get_transform, read_yaml
 
@@ -135,7 +135,10 @@ class EurocSequence(Sequence):
         return mav0.parent if mav0.name == "mav0" else mav0
 
     @classmethod
-    def open(cls, path: Path) -> EurocSequence:
+    def open(cls, path: Path, options: SequenceOptions) -> EurocSequence:
+        if options.calib or options.groundtruth:
+            raise MissingPathError(path, "a EuRoC folder carries its own calibration and ground truth "
+                                   "(no --calib, no --gt)")  # fmt: skip
         return open_euroc(path)
 
     @property

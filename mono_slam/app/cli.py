@@ -120,6 +120,12 @@ Start = Annotated[
 End = Annotated[float | None, typer.Option(help="Front end: end, seconds after the first frame.", callback=within())]
 Every = Annotated[int, typer.Option(min=1, help="Front end: every N-th frame.")]
 ConfigFile = Annotated[Path | None, typer.Option(help="YAML config over the defaults (see `config dump`).")]
+Calib = Annotated[
+    Path | None, typer.Option(help="A camera sensor.yaml over the folder's own calibration (TUM, KITTI).")
+]
+GroundTruth = Annotated[
+    Path | None, typer.Option("--gt", help="A ground-truth file where the folder has none in its place (TUM, KITTI).")
+]
 JsonOut = Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")]
 
 
@@ -152,6 +158,10 @@ def check_outputs(*paths: tuple[Path | None, bool]) -> None:
             check_output_path(path, folder)
 
 
+def _str(path: Path | None) -> str | None:
+    return None if path is None else str(path)
+
+
 def _write_json(data: Any) -> None:
     from datasets.jsonio import json_text
 
@@ -164,14 +174,17 @@ def _write_json(data: Any) -> None:
 def dataset_info(
     path: Annotated[Path, typer.Argument(help="A sequence folder (EuRoC: the root, its mav0/, or a path inside it).")],
     json_out: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON instead of a table.")] = False,
+    calib: Calib = None,
+    gt: GroundTruth = None,
 ) -> None:
-    """Summarise a sequence: sensors, counts, time spans, rates, gaps, missing images.
+    """Summarise a sequence (EuRoC, TUM RGB-D or KITTI odometry, as downloaded): sensors,
+    counts, time spans, rates, gaps, missing images, missing sensors.
 
     Example: mono-slam dataset info ~/euroc/MH_01_easy --json
     """
-    from datasets.sequence import open_sequence
+    from datasets.sequence import SequenceOptions, open_sequence
 
-    info = open_sequence(path).describe()
+    info = open_sequence(path, SequenceOptions(_str(calib), _str(gt))).describe()
     if json_out:
         _write_json(info)
     else:
@@ -317,20 +330,24 @@ def slam_cmd(
     every: Every = 1,
     video: Annotated[Path | None, typer.Option(help="Write an MP4 of the tracked features.")] = None,
     overlay_dir: Annotated[Path | None, typer.Option(help="Write a PNG of the tracked features per frame.")] = None,
+    calib: Calib = None,
+    gt: GroundTruth = None,
 ) -> None:
     """Track the camera with the inverse-depth EKF MonoSLAM and 1-point RANSAC.
 
     Example: mono-slam slam ~/euroc/MH_01_easy --out runs/slam --start 0 --end 60
     """
-    from datasets.sequence import open_sequence
+    from datasets.sequence import SequenceOptions, open_sequence
     from eval.io import source_summary
     from mono_slam.frontend.sources import FrontendConfig, run_source
 
     cfg = FrontendConfig(source="mono", start_s=start, end_s=end, every=every)
+    options = SequenceOptions(_str(calib), _str(gt))
     check_outputs((out, True), (video, False), (overlay_dir, True))
     with progress_bar() as bar:
-        result = run_source(path, out, cfg, frames_task(bar, "tracking"), video=video, overlay_dir=overlay_dir)
-    summary, why = source_summary(result, open_sequence(path))
+        result = run_source(path, out, cfg, frames_task(bar, "tracking"), options, video=video,
+                            overlay_dir=overlay_dir)  # fmt: skip
+    summary, why = source_summary(result, open_sequence(path, options))
     _print_frontend(path, result, summary, why)
     console.print(f"wrote {out}/trajectory.tum, trajectory.csv, frames.csv, map.csv")
     if result.interrupted:  # Ctrl-C or SIGTERM: what was tracked is written, and marked in frames.csv
@@ -534,6 +551,8 @@ def run(
     start: Start = None,
     end: End = None,
     every: Annotated[int | None, typer.Option(min=1, help="Front end: every N-th frame.")] = None,
+    calib: Calib = None,
+    gt: GroundTruth = None,
 ) -> None:
     """The whole pipeline: front end, scale with the filters (and the smoother), evaluation, report.
 
@@ -551,6 +570,7 @@ def run(
         "frontend.start_s": start, "frontend.end_s": end, "frontend.every": every, "smoother.enabled": smoother,
         "frontend.source": "file" if poses is not None else frontend,
         "frontend.poses": str(poses) if poses is not None else None,
+        "sequence.calib": _str(calib), "sequence.groundtruth": _str(gt),
     })  # fmt: skip
     check_outputs((out, True))
     seq_path = path if path is not None else ensure_default_sequence()

@@ -32,6 +32,7 @@ from typing import Any, Literal
 
 from datasets.errors import ConfigError
 from datasets.ranges import out_of_range
+from datasets.sequence import SequenceOptions
 from datasets.yamlio import dump_yaml_text, read_yaml
 from eval.scale_results import EvaluationConfig
 from mono_slam.frontend.sources import FrontendConfig
@@ -49,6 +50,7 @@ class SmootherConfig:
 
 @dataclass
 class Config:
+    sequence: SequenceOptions = field(default_factory=SequenceOptions)  # --calib, --gt
     frontend: FrontendConfig = field(default_factory=FrontendConfig)
     scale: ScaleConfig = field(default_factory=lambda: application_scale())
     filters: list[str] = field(default_factory=lambda: list(FILTERS))

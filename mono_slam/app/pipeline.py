@@ -146,7 +146,7 @@ def run_pipeline(
         _write_steps(result)
         atomic_write_text(run_dir / "run.log", "\n".join(log_lines) + "\n")
 
-    run("load", lambda: _load(path, run_dir, st))
+    run("load", lambda: _load(path, run_dir, cfg, st))
     run("frontend", lambda: _frontend(run_dir, cfg, st, progress), needs=("load",))
     run("scale", lambda: _scale(run_dir, cfg, st), needs=("frontend",))
     if cfg.smoother.enabled:
@@ -163,8 +163,8 @@ def _write_steps(result: RunResult) -> None:
 
 
 # ----------------------------------------------------------------------------- steps
-def _load(path: Path, run_dir: Path, st: RunState) -> None:
-    st.seq = open_sequence(path)
+def _load(path: Path, run_dir: Path, cfg: Config, st: RunState) -> None:
+    st.seq = open_sequence(path, cfg.sequence)
     write_json(run_dir / "dataset_info.json", st.seq.describe())
     logger.debug("loaded %s (%s): missing %s", st.seq.name, st.seq.format, st.seq.missing_sensors() or "nothing")
 
@@ -193,7 +193,8 @@ def _frontend(run_dir: Path, cfg: Config, st: RunState, progress: Progress | Non
 def _imu(st: RunState) -> Any:
     assert st.seq is not None
     if st.seq.imu is None:
-        raise DatasetError(st.seq.root, f"no IMU in this {st.seq.label} sequence: the metric scale cannot be estimated")
+        raise DatasetError(st.seq.root, f"no IMU in this {st.seq.label} sequence ({st.seq.why_no_imu()}): the metric "
+                           "scale cannot be estimated")  # fmt: skip
     return st.seq.imu
 
 

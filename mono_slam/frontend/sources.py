@@ -35,7 +35,7 @@ import numpy as np
 from datasets.atomic import atomic_write_text
 from datasets.errors import DatasetError
 from datasets.ranges import bounded
-from datasets.sequence import Sequence, open_sequence
+from datasets.sequence import Sequence, SequenceOptions, open_sequence
 from datasets.trajectory import Trajectory
 from datasets.trajio import read_trajectory, write_euroc_csv, write_tum
 from mono_slam.frontend.tracker import TrackerConfig
@@ -179,12 +179,13 @@ def make_source(cfg: FrontendConfig, work_dir: Path | None = None, **options: An
 
 
 def run_source(
-    path: str | Path, out: str | Path, cfg: FrontendConfig, progress: Progress | None = None, **options: Any
-) -> PoseSourceResult:
+    path: str | Path, out: str | Path, cfg: FrontendConfig, progress: Progress | None = None,
+    sequence: SequenceOptions | None = None, **options: Any,
+) -> PoseSourceResult:  # fmt: skip
     """Open the sequence at ``path``, run the configured pose source (its work files in
     ``out``) and write its outputs into ``out``."""
     out = Path(out)
-    result = make_source(cfg, out, **options).run(open_sequence(path), progress)
+    result = make_source(cfg, out, **options).run(open_sequence(path, sequence), progress)
     write_outputs(out, result)
     return result
 

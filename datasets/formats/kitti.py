@@ -1,0 +1,126 @@
+"""KITTI odometry sequences as downloaded (Geiger et al., CVPR 2012).
+
+``sequences/NN/`` holds ``image_0/`` (left grey; or ``image_2/``, left colour, read as grey)
+with ``000000.png``, ``000001.png``, ...; ``times.txt`` (one time in seconds per frame);
+``calib.txt`` (``P0:`` .. ``P3:``, 3x4 row-major projections of the rectified cameras: the
+images have no distortion). The ground truth, ``poses/NN.txt`` beside the ``sequences``
+folder (or ``--gt FILE``), holds one 3x4 row-major pose of camera 0 per frame; the colour
+camera's is moved through its baseline. There is no IMU in the odometry benchmark.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from datasets.camera import CameraSensor, PinholeRadtan, read_camera_yaml
+from datasets.csvio import check_column_count, read_data_lines
+from datasets.errors import MissingPathError, ParseError
+from datasets.sequence import CameraStream, ImuData, Sequence, SequenceOptions
+from datasets.trajectory import Trajectory
+from datasets.trajio import read_kitti_poses, seconds_to_ns
+
+
+def read_projections(path: Path) -> dict[str, np.ndarray]:
+    """``calib.txt``: name -> 3x4 matrix, for every ``NAME: 12 numbers`` row."""
+    if not path.is_file():
+        raise MissingPathError(path, "file not found")
+    out: dict[str, np.ndarray] = {}
+    for row, line in enumerate(path.read_text(errors="replace").splitlines(), start=1):
+        if not line.strip():
+            continue
+        name, _, rest = line.partition(":")
+        try:
+            values = np.array([float(v) for v in rest.split()])
+        except ValueError:
+            raise ParseError(path, f"{name.strip()}: not 12 numbers", row=int(row)) from None
+        if values.size != 12 or not np.all(np.isfinite(values)):
+            raise ParseError(path, f"{name.strip()}: expected 12 finite numbers, found {values.size}", row=int(row))
+        out[name.strip()] = values.reshape(3, 4)
+    return out
+
+
+def read_times(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """``times.txt``: int64 ns per frame, and the rows they came from."""
+    data = read_data_lines(path, None)
+    if not data.lines:
+        raise ParseError(path, "no frame times")
+    check_column_count(data, 1, None)
+    stamps = np.empty(len(data.lines), np.int64)
+    for k, (line, row) in enumerate(zip(data.lines, data.line_numbers, strict=True)):
+        try:
+            stamps[k] = seconds_to_ns(line)
+        except ValueError:
+            raise ParseError(path, f"time {line[:30]!r} is not a number of seconds", row=int(row)) from None
+    bad = np.flatnonzero(np.diff(stamps) <= 0)
+    if bad.size:
+        raise ParseError(path, "times must increase", row=int(data.line_numbers[bad[0] + 1]))
+    return stamps, data.line_numbers
+
+
+class KittiOdometry(Sequence):
+    format = "kitti"
+    label = "KITTI odometry"
+    expects = "image_0/ (or image_2/), times.txt and calib.txt"
+
+    def __init__(self, root: Path, camera: CameraStream, groundtruth: Trajectory | None) -> None:
+        self.root, self._camera, self._gt = root, camera, groundtruth
+
+    @classmethod
+    def detect(cls, path: Path) -> bool:
+        return path.is_dir() and (path / "times.txt").is_file() and (path / "calib.txt").is_file() and any(
+            (path / d).is_dir() for d in ("image_0", "image_2"))  # fmt: skip
+
+    @classmethod
+    def open(cls, path: Path, options: SequenceOptions) -> KittiOdometry:
+        root = path.resolve()
+        folder, key = (root / "image_0", "P0") if (root / "image_0").is_dir() else (root / "image_2", "P2")
+        stamps, _ = read_times(root / "times.txt")
+        names = [f"{k:06d}.png" for k in range(stamps.size)]
+        present = {p.name for p in folder.iterdir()}
+        on_disk = np.fromiter((n in present for n in names), bool, len(names))
+        P = read_projections(root / "calib.txt")
+        if key not in P:
+            raise ParseError(root / "calib.txt", f"no {key}: line for the camera of {folder.name}/")
+        if options.calib:
+            sensor = read_camera_yaml(options.calib)
+        else:
+            first = next((folder / n for n, ok in zip(names, on_disk, strict=True) if ok), None)
+            image = cv2.imread(str(first), cv2.IMREAD_UNCHANGED) if first is not None else None
+            if image is None:
+                raise MissingPathError(folder, "no readable image to take the resolution from")
+            K = P[key][:, :3]
+            rate = 1e9 / float(np.median(np.diff(stamps))) if stamps.size > 1 else 10.0
+            model = PinholeRadtan(K[0, 0], K[1, 1], K[0, 2], K[1, 2], image.shape[1], image.shape[0])
+            sensor = CameraSensor(model, rate, np.eye(4))
+        camera = CameraStream(folder, folder, sensor, stamps, names, on_disk)
+        default_gt = root.parent.parent / "poses" / f"{root.name}.txt"
+        gt_file = Path(options.groundtruth) if options.groundtruth else default_gt
+        if options.groundtruth and not gt_file.is_file():
+            raise MissingPathError(gt_file, "ground-truth file not found")
+        gt = read_kitti_poses(gt_file, stamps) if gt_file.is_file() else None
+        if gt is not None and key != "P0":  # camera 2 sits at its baseline from camera 0, along x
+            c0Tc = np.eye(4)
+            c0Tc[0, 3] = -P[key][0, 3] / P[key][0, 0] + P["P0"][0, 3] / P["P0"][0, 0] if "P0" in P else 0.0
+            gt = gt.transformed(xTy=c0Tc, child="cam0")
+        return cls(root, camera, gt)
+
+    @property
+    def camera(self) -> CameraStream | None:
+        return self._camera
+
+    @property
+    def imu(self) -> ImuData | None:
+        return None
+
+    def why_no_imu(self) -> str:
+        return "the odometry benchmark has none"
+
+    def groundtruth_cam0(self) -> Trajectory | None:
+        return self._gt
+
+    @property
+    def bTc_from(self) -> str:
+        return "identity: KITTI's ground truth is camera 0's"

@@ -1,0 +1,142 @@
+"""TUM RGB-D and KITTI odometry folders, as downloaded: the shared real clips rewritten into
+their original layouts (in a temporary folder) give the same trajectory as their EuRoC
+copies; bad input is one line naming the file and row."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from datasets.errors import ConfigError, ParseError
+from datasets.sequence import open_sequence
+from datasets.trajio import ns_to_seconds_str, read_trajectory, read_tum, write_tum
+from mono_slam.app.cli import app
+
+runner = CliRunner()
+pytestmark = pytest.mark.realdata
+
+
+def as_tum(euroc: Path, root: Path) -> Path:
+    """A TUM RGB-D folder (rgb.txt, rgb/, groundtruth.txt, accelerometer.txt) from a EuRoC copy."""
+    seq = open_sequence(euroc)
+    cam, gt = seq.camera, seq.groundtruth_cam0()
+    assert cam is not None and gt is not None
+    root.mkdir(parents=True)
+    (root / "rgb").mkdir()
+    lines = ["# color images", "# file: 'rgbd_dataset_freiburg2_desk.bag'", "# timestamp filename"]
+    for k, t in enumerate(cam.timestamps):
+        s = ns_to_seconds_str(int(t))
+        shutil.copy(cam.image_path(k), root / "rgb" / f"{s}.png")
+        lines.append(f"{s} rgb/{s}.png")
+    (root / "rgb.txt").write_text("\n".join(lines) + "\n")
+    write_tum(root / "groundtruth.txt", gt)
+    (root / "accelerometer.txt").write_text("# accelerometer data\n" + "".join(
+        f"{ns_to_seconds_str(int(t))} 0.0 -9.8 0.1\n" for t in cam.timestamps))  # fmt: skip
+    return root
+
+
+def as_kitti(euroc: Path, dataset: Path) -> Path:
+    """``dataset/sequences/00`` (image_0/, times.txt, calib.txt) and ``dataset/poses/00.txt``."""
+    seq = open_sequence(euroc)
+    cam, gt = seq.camera, seq.groundtruth_cam0()
+    assert cam is not None and gt is not None
+    root = dataset / "sequences" / "00"
+    (root / "image_0").mkdir(parents=True)
+    for k in range(cam.frames):
+        shutil.copy(cam.image_path(k), root / "image_0" / f"{k:06d}.png")
+    (root / "times.txt").write_text("".join(f"{ns_to_seconds_str(int(t))}\n" for t in cam.timestamps))
+    m = cam.sensor.model
+    P = f"{m.fx:.6e} 0 {m.cx:.6e} 0 0 {m.fy:.6e} {m.cy:.6e} 0 0 0 1 0"
+    (root / "calib.txt").write_text("".join(f"P{i}: {P}\n" for i in range(4)))
+    T = gt.interpolate(cam.timestamps).matrices()[:, :3, :]
+    (dataset / "poses").mkdir()
+    (dataset / "poses" / "00.txt").write_text("".join(" ".join(f"{v:.12e}" for v in t.ravel()) + "\n" for t in T))
+    return root
+
+
+def same_trajectory(a: Path, b: Path) -> None:
+    ta, tb = read_tum(a), read_tum(b)
+    np.testing.assert_array_equal(ta.timestamps_ns, tb.timestamps_ns)
+    np.testing.assert_allclose(ta.positions, tb.positions, atol=1e-9)
+
+
+def test_tum_rgbd_as_downloaded(realseq_root: Path, tmp_path: Path) -> None:
+    euroc = realseq_root / "TUM_fr2_desk"
+    tum = as_tum(euroc, tmp_path / "rgbd_dataset_freiburg2_desk")
+    seq = open_sequence(tum)
+    assert seq.format == "tum" and seq.camera is not None and seq.camera.frames == 20
+    assert seq.camera.sensor.model == open_sequence(euroc).camera.sensor.model  # the published fr2 calibration
+    info = seq.describe()
+    assert "imu" in info["missing"] and info["groundtruth"]["samples"] > 0
+    for src, out in ((tum, "t"), (euroc, "e")):
+        r = runner.invoke(app, ["slam", str(src), "--out", str(tmp_path / out)])
+        assert r.exit_code == 0, r.output
+    same_trajectory(tmp_path / "t" / "trajectory.tum", tmp_path / "e" / "trajectory.tum")
+    r = runner.invoke(app, ["run", str(tum), "--out", str(tmp_path / "runs"), "--no-smoother"])
+    assert r.exit_code == 1 and "accelerometer.txt has no gyroscope" in r.stderr  # the scale step, in one line
+    m = json.loads((tmp_path / "runs" / "latest" / "metrics.json").read_text())
+    assert m["frontend_ate_sim3"] < 0.05  # evaluated against groundtruth.txt
+    ev = runner.invoke(app, ["evaluate", "--est", str(tmp_path / "t" / "trajectory.tum"), "--gt",
+                             str(tum / "groundtruth.txt"), "--max-diff", "0.02", "--json"])  # fmt: skip
+    assert ev.exit_code == 0 and json.loads(ev.stdout)["matched"] >= 19
+
+
+def test_tum_needs_to_know_its_camera(realseq_root: Path, tmp_path: Path) -> None:
+    tum = as_tum(realseq_root / "TUM_fr2_desk", tmp_path / "my_desk")
+    with pytest.raises(ConfigError, match="cannot tell the Kinect"):
+        open_sequence(tum)
+    r = runner.invoke(app, ["dataset", "info", str(tum), "--calib",
+                            str(realseq_root / "TUM_fr2_desk" / "mav0" / "cam0" / "sensor.yaml")])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    lines = (tum / "rgb.txt").read_text().splitlines()
+    lines[5] = "12x.5 rgb/nothing.png"
+    (tum / "rgb.txt").write_text("\n".join(lines) + "\n")
+    r = runner.invoke(app, ["dataset", "info", str(tum), "--calib",
+                            str(realseq_root / "TUM_fr2_desk" / "mav0" / "cam0" / "sensor.yaml")])  # fmt: skip
+    assert r.exit_code == 1 and f"{tum.resolve() / 'rgb.txt'}:6:" in r.stderr
+
+
+def test_kitti_odometry_as_downloaded(realseq_root: Path, tmp_path: Path) -> None:
+    euroc = realseq_root / "KITTI_00_f100"
+    kitti = as_kitti(euroc, tmp_path / "dataset")
+    seq = open_sequence(kitti)
+    assert seq.format == "kitti" and seq.camera is not None and seq.camera.frames == 20
+    m, e = seq.camera.sensor.model, open_sequence(euroc).camera.sensor.model
+    assert (m.width, m.height) == (e.width, e.height) and m.fx == pytest.approx(e.fx)
+    gt, gt_euroc = seq.groundtruth_cam0(), open_sequence(euroc).groundtruth_cam0()
+    assert gt is not None and gt_euroc is not None
+    np.testing.assert_allclose(gt.positions, gt_euroc.interpolate(gt.timestamps_ns).positions, atol=1e-9)
+    for src, out in ((kitti, "k"), (euroc, "e")):
+        r = runner.invoke(app, ["slam", str(src), "--out", str(tmp_path / out)])
+        assert r.exit_code == 0, r.output
+    same_trajectory(tmp_path / "k" / "trajectory.tum", tmp_path / "e" / "trajectory.tum")
+    poses = tmp_path / "dataset" / "poses" / "00.txt"
+    ref = read_trajectory(poses)  # a KITTI poses file finds its times beside it
+    np.testing.assert_array_equal(ref.timestamps_ns, seq.camera.timestamps)
+    ev = runner.invoke(app, ["evaluate", "--est", str(tmp_path / "k" / "trajectory.tum"), "--gt", str(poses),
+                             "--json"])  # fmt: skip
+    assert ev.exit_code == 0 and json.loads(ev.stdout)["matched"] == 20
+    batch = runner.invoke(app, ["batch", str(tmp_path / "dataset" / "sequences"), "--out", str(tmp_path / "b"),
+                                "--workers", "1", "--retries", "0"])  # fmt: skip
+    assert "00" in batch.output  # found as a sequence; it has no IMU, so its task fails in one line
+    assert "no IMU in this KITTI odometry sequence" in batch.stderr
+
+
+def test_kitti_bad_input_names_file_and_row(realseq_root: Path, tmp_path: Path) -> None:
+    kitti = as_kitti(realseq_root / "KITTI_00_f100", tmp_path / "dataset")
+    calib = kitti / "calib.txt"
+    lines = calib.read_text().splitlines()
+    calib.write_text("\n".join([lines[0].rsplit(" ", 2)[0], *lines[1:]]) + "\n")
+    with pytest.raises(ParseError, match=r"calib.txt:1: P0: expected 12 finite numbers, found 10"):
+        open_sequence(kitti)
+    calib.write_text("\n".join(lines) + "\n")
+    poses = tmp_path / "dataset" / "poses" / "00.txt"
+    rows = poses.read_text().splitlines()
+    poses.write_text("\n".join(rows[:-1]) + "\n")
+    with pytest.raises(ParseError, match="19 poses for 20 frame times"):
+        open_sequence(kitti)
