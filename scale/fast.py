@@ -13,6 +13,9 @@ the state (eqs. 7 and 10), so ``H P = P[rows]`` and ``K H`` scatters K's columns
 
 from __future__ import annotations
 
+import logging
+import os
+
 import numpy as np
 from numba import njit
 
@@ -386,6 +389,15 @@ def run_kernel(
 _warm = False
 
 
+def _compiled_before() -> bool:
+    """Whether numba's on-disk cache holds the kernel already (in the package's
+    ``__pycache__``, or a user-wide cache when site-packages is read-only)."""
+    try:
+        return os.path.exists(run_kernel._cache._cache_file._index_path)  # type: ignore[attr-defined]
+    except AttributeError:  # another numba's internals: say nothing rather than guess
+        return True
+
+
 def warm_up() -> None:
     """Compile :func:`run_kernel` (or load it from numba's cache) once per process, on two
     events with the argument types of a real run, so that a run's steps/s time the filter
@@ -393,6 +405,10 @@ def warm_up() -> None:
     global _warm
     if _warm:
         return
+    if not _compiled_before():
+        logging.getLogger("scale").warning(
+            "compiling the scale filters' loop (numba; first use only, about 30 s; cached in %s)",
+            run_kernel._cache.cache_path)  # type: ignore[attr-defined]  # fmt: skip
     eye6, eye16 = np.eye(6), np.eye(N_STATES)
     run_kernel(EKF, np.array([1, 2], np.int64), np.array([1, 0], np.int64), np.array([0, 1], np.int64), 0,
                np.zeros((2, 6)), np.zeros((1, 3)), np.zeros((1, 3)), np.full(N_STATES, 1e-6), 1e-4 * eye6, 1e-2 * eye6,

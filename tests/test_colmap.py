@@ -31,6 +31,8 @@ def test_colmap_registers_most_frames_and_is_accurate(mh01_window: Path, tmp_pat
     assert r.exit_code == 0, r.output
     out = json.loads(r.stdout)
     assert out["source"] == "colmap" and out["tracked_fraction"] >= REGISTERED_MIN  # registered: the tracked frames
+    assert "feature_extraction.cc" not in r.stderr and not r.stderr.strip()  # COLMAP's log is quiet by default
+    assert list((tmp_path / "out" / "colmap").glob("colmap.log.*"))  # and kept
     assert out["ate_sim3_rmse"] < ATE_SIM3_MAX_M
     assert (tmp_path / "out" / "trajectory.tum").is_file()
 
@@ -47,6 +49,30 @@ def test_run_with_the_colmap_front_end(mh01_window: Path, tmp_path: Path) -> Non
     assert steps["scale"]["status"] in ("ok", "failed") and "\n" not in steps["scale"]["message"]
     assert "source: colmap" in (latest / "config.yaml").read_text()
     assert steps["report"]["status"] == "ok" and "Front end (colmap)" in (latest / "report.md").read_text()
+    log = (latest / "run.log").read_text()
+    assert "colmap: COLMAP mapper: defaults" in log and "feature_extraction.cc" in log  # COLMAP's lines, in run.log
+
+
+def test_a_mapper_that_fails_is_tried_again_and_the_attempts_are_named(
+    mh01_window: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import pycolmap
+
+    from datasets.errors import DatasetError
+    from datasets.sequence import open_sequence
+    from mono_slam.frontend.colmap import MAPPER_ATTEMPTS, Colmap
+    from mono_slam.frontend.sources import FrontendConfig
+
+    seen: list[float] = []
+
+    def nothing(db, images, out, options):  # type: ignore[no-untyped-def]
+        seen.append(options.mapper.init_min_tri_angle)
+        return {}
+
+    monkeypatch.setattr(pycolmap, "incremental_mapping", nothing)
+    with pytest.raises(DatasetError, match=r"tried the mapper defaults; then for forward motion .*; then relaxed"):
+        Colmap(FrontendConfig(source="colmap", every=4), tmp_path).run(open_sequence(mh01_window))
+    assert seen == [16.0, 4.0, 1.5] and len(seen) == len(MAPPER_ATTEMPTS)
 
 
 def test_the_report_line_of_a_source_without_a_rate() -> None:

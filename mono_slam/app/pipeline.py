@@ -148,6 +148,9 @@ def run_pipeline(
 
     run("load", lambda: _load(path, run_dir, cfg, st))
     run("frontend", lambda: _frontend(run_dir, cfg, st, progress), needs=("load",))
+    if st.frontend is not None and st.frontend.log:  # the source's own log (COLMAP's), kept with the run's
+        log_lines.extend(f"{st.frontend.source}: {line}" for line in st.frontend.log)
+        atomic_write_text(run_dir / "run.log", "\n".join(log_lines) + "\n")
     run("scale", lambda: _scale(run_dir, cfg, st), needs=("frontend",))
     if cfg.smoother.enabled:
         run("smoother", lambda: _smoother(run_dir, cfg, st), needs=("frontend",))

@@ -15,10 +15,12 @@ Recipe (pycolmap 4.x API: options objects; ``Image.cam_from_world()`` is a metho
 
 from __future__ import annotations
 
+import logging
 import shutil
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -59,6 +61,7 @@ class Colmap(PoseSource):
         if work.exists():
             shutil.rmtree(work)
         (work / "sparse").mkdir(parents=True)
+        log_prefix = quiet_colmap(work)
         db = work / "database.db"
         t0 = time.perf_counter()
         reader = pycolmap.ImageReaderOptions()
@@ -81,15 +84,20 @@ class Colmap(PoseSource):
         matching = pycolmap.FeatureMatchingOptions()
         matching.num_threads = c.threads
         pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu)
-        options = pycolmap.IncrementalPipelineOptions()
-        options.num_threads = c.threads
-        options.ba_refine_focal_length = False  # the camera is calibrated
-        options.ba_refine_principal_point = False
-        options.ba_refine_extra_params = False
-        recs = pycolmap.incremental_mapping(db, image_dir, work / "sparse", options)
+        tried = []
+        recs: dict = {}
+        for name, settings in MAPPER_ATTEMPTS:
+            tried.append(name)
+            out = work / "sparse" / str(len(tried) - 1)
+            out.mkdir()
+            recs = pycolmap.incremental_mapping(db, image_dir, out, mapper_options(c.threads, settings))
+            if recs and max(r.num_reg_images() for r in recs.values()) >= 3:
+                break
         runtime = time.perf_counter() - t0
+        log = colmap_log(log_prefix)
         if not recs:
-            raise DatasetError(image_dir, f"COLMAP reconstructed nothing from {len(names)} frames")
+            raise DatasetError(image_dir, f"COLMAP reconstructed nothing from {len(names)} frames (tried the mapper "
+                               f"{'; then '.join(tried)})")  # fmt: skip
         best = max(recs.values(), key=lambda r: r.num_reg_images())
         by_name = dict(zip(names, stamps, strict=True))
         rows = []
@@ -109,4 +117,54 @@ class Colmap(PoseSource):
         # each further reconstruction is a map of its own, begun at its first image
         others = [r for r in recs.values() if r is not best]
         starts = sorted(min(int(by_name[im.name]) for im in r.images.values()) for r in others if r.images)
-        return PoseSourceResult(self.name, traj, table, reinitialised=starts, runtime_s=runtime)
+        note = f"COLMAP mapper: {tried[-1]} ({len(tried)} of {len(MAPPER_ATTEMPTS)} tried)"
+        return PoseSourceResult(self.name, traj, table, reinitialised=starts, runtime_s=runtime, log=[note, *log])
+
+
+# The incremental mapper's initialisation wants a wide baseline: a camera moving along its
+# optical axis (driving, a corridor) rarely gives the 16 deg and the sideways motion it asks
+# for by default, and reconstructs nothing. Each further attempt asks for less.
+MAPPER_ATTEMPTS: tuple[tuple[str, dict[str, float]], ...] = (
+    ("defaults", {}),
+    ("for forward motion (initial pair: 4 deg, 50 inliers, any forward motion)",
+     {"init_min_tri_angle": 4.0, "init_min_num_inliers": 50, "init_max_forward_motion": 1.0}),
+    ("relaxed (initial pair: 1.5 deg, 30 inliers; 15-inlier registration)",
+     {"init_min_tri_angle": 1.5, "init_min_num_inliers": 30, "init_max_forward_motion": 1.0,
+      "abs_pose_min_num_inliers": 15, "filter_min_tri_angle": 0.5}),
+)  # fmt: skip
+
+
+def mapper_options(threads: int, settings: dict[str, float]) -> Any:
+    import pycolmap
+
+    options = pycolmap.IncrementalPipelineOptions()
+    options.num_threads = threads
+    options.ba_refine_focal_length = False  # the camera is calibrated
+    options.ba_refine_principal_point = False
+    options.ba_refine_extra_params = False
+    options.mapper.abs_pose_refine_focal_length = False
+    options.mapper.abs_pose_refine_extra_params = False
+    for key, value in settings.items():
+        setattr(options.mapper, key, type(getattr(options.mapper, key))(value))
+    return options
+
+
+def quiet_colmap(work: Path) -> str:
+    """COLMAP's own log (glog) into ``work/colmap.log.*`` instead of the terminal; on the
+    terminal too with ``-v`` (debug logging). Returns the file prefix."""
+    import pycolmap
+
+    verbose = logging.getLogger("mono_slam").isEnabledFor(logging.DEBUG) or logging.getLogger().isEnabledFor(
+        logging.DEBUG)  # fmt: skip
+    prefix = str(work / "colmap.log.")
+    pycolmap.logging.logtostderr = False
+    pycolmap.logging.alsologtostderr = verbose
+    pycolmap.logging.stderrthreshold = int(pycolmap.logging.INFO if verbose else pycolmap.logging.FATAL)
+    pycolmap.logging.set_log_destination(pycolmap.logging.INFO, prefix)
+    return prefix
+
+
+def colmap_log(prefix: str) -> list[str]:
+    """The lines COLMAP logged (its INFO file holds every level)."""
+    files = sorted(Path(prefix).parent.glob(Path(prefix).name + "*"))
+    return [ln for f in files for ln in f.read_text(errors="replace").splitlines()]

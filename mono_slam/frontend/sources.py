@@ -118,6 +118,7 @@ class PoseSourceResult:
     interrupted: bool = False  # stopped by Ctrl-C: what is here is what was done
     map_points: np.ndarray | None = None  # (N, 3) SLAM frame, when the source keeps a map
     ms_per_frame: dict[str, float] = field(default_factory=dict)  # where the time goes, if measured
+    log: list[str] = field(default_factory=list)  # what the source wants in the run's log (COLMAP's own lines)
 
     @property
     def tracked_fraction(self) -> float:
