@@ -1,6 +1,6 @@
 # `make run` and `make test` each set themselves up on a fresh machine:
-# create .venv if missing, install the project with its dev and cluster extras
-# (the tests start a local Ray instance), then act.
+# create .venv if missing, install the project with its dev, cluster and viz extras
+# (the tests start a local Ray instance and read Rerun recordings back), then act.
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
@@ -13,7 +13,7 @@ $(BIN)/python:
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
 $(STAMP): pyproject.toml | $(BIN)/python
-	$(BIN)/python -m pip install --quiet -e '.[dev,cluster]'
+	$(BIN)/python -m pip install --quiet -e '.[dev,cluster,viz]'
 	touch $(STAMP)
 
 run: $(STAMP)

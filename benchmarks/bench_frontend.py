@@ -73,6 +73,24 @@ def speed(seq: Path, out: Path) -> None:
           f"second half {1e3 * per_frame[half:].mean():.1f}")  # fmt: skip
 
 
+def recording_cost(seq: Path, out: Path, repeats: int = 3) -> None:
+    """frames/s of the front end with and without a Rerun recording (first 30 s), best of
+    ``repeats`` each, alternated so that the machine's load changes both alike."""
+    from eval.recording import RerunRecorder
+
+    best = {"without": 0.0, "with --rerun": 0.0}
+    for k in range(repeats):
+        for name in best:
+            recorder = RerunRecorder(out / f"rec{k}.rrd") if name != "without" else None
+            r = run_slam(seq, out / f"rec{k}", end_s=30.0, observers=[recorder] if recorder else [])
+            if recorder is not None:
+                recorder.close()
+            best[name] = max(best[name], fps(r))
+    ratio = best["with --rerun"] / best["without"]
+    print(f"recording cost (first 30 s, best of {repeats}): {best['without']:.1f} frames/s without, "
+          f"{best['with --rerun']:.1f} with a Rerun recording: {100 * (1 - ratio):.1f} % slower (target < 10 %)")
+
+
 def cost_vs_features(seq: Path, out: Path) -> None:
     print("cost vs features (first 20 s):")
     print(f"  {'wanted':>6} {'visible':>7} {'state':>5} {'frames/s':>8}  ms per frame")
@@ -127,6 +145,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--accuracy", action="store_true", help="also the MH_01/03/05 replays")
     ap.add_argument("--real", action="store_true", help="also TUM fr2_desk and KITTI 00 over six seeds")
+    ap.add_argument("--rerun", action="store_true", help="also the cost of a Rerun recording (needs the viz extra)")
     ap.add_argument("--data", type=Path, default=Path(os.environ.get("MONO_SLAM_DATA", "../shared/data/euroc")))
     args = ap.parse_args()
     cv2.setNumThreads(1)
@@ -135,6 +154,8 @@ def main() -> None:
         out = Path(tmp)
         speed(seq, out)
         cost_vs_features(seq, out)
+        if args.rerun:
+            recording_cost(seq, out)
         if args.real:
             real(args.data, out)
         if args.accuracy:

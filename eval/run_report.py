@@ -75,6 +75,22 @@ def write_run_report(
     atomic_write_text(run_dir / "report.md", "\n".join(lines) + "\n")
 
 
+def metric_top_view(run: ScaleRun, reference: ScaleReference | None, cfg: EvaluationConfig) -> dict[str, np.ndarray]:
+    """Each filter's metric positions after the SE(3) alignment of its ATE, with the ground
+    truth's (key "truth"): what the top view and a recording show."""
+    top: dict[str, np.ndarray] = {}
+    if reference is None or reference.groundtruth_cam0 is None:
+        return top
+    for n in run.histories:
+        try:
+            e = evaluate(run.metric(n), reference.groundtruth_cam0, "se3", max_diff_s=cfg.max_diff_s)
+        except ValueError:  # too few matched poses: this filter is left out
+            continue
+        top.setdefault("truth", e.ref[:, :3, 3])
+        top[n] = e.est_aligned[:, :3, 3]
+    return top
+
+
 def _figures(run_dir: Path, run: ScaleRun, reference: ScaleReference | None, cfg: EvaluationConfig) -> list[str]:
     names = labels()
     fig, ax = plots.figure()
@@ -88,18 +104,10 @@ def _figures(run_dir: Path, run: ScaleRun, reference: ScaleReference | None, cfg
     plots.scale_vs_time(ax, curves, names, truth, label, zoom_after_s=5.0)
     plots.save(fig, run_dir / "figures" / "scale_vs_time.png")
     out = []
-    if reference is not None and reference.groundtruth_cam0 is not None:
-        top: dict[str, np.ndarray] = {}
-        for n in run.histories:
-            try:
-                e = evaluate(run.metric(n), reference.groundtruth_cam0, "se3", max_diff_s=cfg.max_diff_s)
-            except ValueError:  # too few matched poses: this filter is left out of the top view
-                continue
-            top.setdefault("truth", e.ref[:, :3, 3])
-            top[n] = e.est_aligned[:, :3, 3]
-        if top:
-            fig, ax = plots.figure(6, 6)
-            plots.top_view(ax, top, {"truth": "ground truth", **names})
-            plots.save(fig, run_dir / "figures" / "top_view.png")
-            out += ["![top view](figures/top_view.png)", ""]
+    top = metric_top_view(run, reference, cfg)
+    if top:
+        fig, ax = plots.figure(6, 6)
+        plots.top_view(ax, top, {"truth": "ground truth", **names})
+        plots.save(fig, run_dir / "figures" / "top_view.png")
+        out += ["![top view](figures/top_view.png)", ""]
     return [*out, "![scale](figures/scale_vs_time.png)", ""]

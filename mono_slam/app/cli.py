@@ -8,6 +8,7 @@ error (exit 2, from typer); Ctrl-C exits with 130.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import math
 import os
@@ -127,6 +128,10 @@ GroundTruth = Annotated[
     Path | None, typer.Option("--gt", help="A ground-truth file where the folder has none in its place (TUM, KITTI).")
 ]
 JsonOut = Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")]
+RerunFile = Annotated[
+    Path | None, typer.Option("--rerun", help="Record the run for the Rerun viewer (.rrd; needs mono-slam[viz]).")
+]
+RerunServe = Annotated[bool, typer.Option("--rerun-serve", help="Serve the recording to a web viewer on localhost.")]
 
 
 def _sources() -> Any:
@@ -156,6 +161,34 @@ def check_outputs(*paths: tuple[Path | None, bool]) -> None:
     for path, folder in paths:
         if path is not None:
             check_output_path(path, folder)
+
+
+def recorder_for(path: Path | None, serve: bool) -> Any:
+    """A Rerun recorder when asked for one (``--rerun``, ``--rerun-serve``), else None."""
+    if path is None and not serve:
+        return None
+    from eval.recording import RerunRecorder
+
+    return RerunRecorder(path, serve)
+
+
+def finish_recording(recorder: Any) -> None:
+    if recorder is None:
+        return
+    try:
+        recorder.close()
+    except BaseException:
+        recorder.discard()
+        raise
+    if recorder.path is not None:
+        console.print(f"wrote {recorder.path} (open it with: rerun {recorder.path})")
+    if recorder.url is not None:
+        err_console.print("serving the recording to the web viewer at http://localhost:9090 (Ctrl-C to stop)")
+        try:
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass
 
 
 def _str(path: Path | None) -> str | None:
@@ -332,6 +365,8 @@ def slam_cmd(
     overlay_dir: Annotated[Path | None, typer.Option(help="Write a PNG of the tracked features per frame.")] = None,
     calib: Calib = None,
     gt: GroundTruth = None,
+    rerun: RerunFile = None,
+    rerun_serve: RerunServe = False,
 ) -> None:
     """Track the camera with the inverse-depth EKF MonoSLAM and 1-point RANSAC.
 
@@ -343,13 +378,21 @@ def slam_cmd(
 
     cfg = FrontendConfig(source="mono", start_s=start, end_s=end, every=every)
     options = SequenceOptions(_str(calib), _str(gt))
-    check_outputs((out, True), (video, False), (overlay_dir, True))
-    with progress_bar() as bar:
+    check_outputs((out, True), (video, False), (overlay_dir, True), (rerun, False))
+    recorder = recorder_for(rerun, rerun_serve)
+    with recorder or contextlib.nullcontext(), progress_bar() as bar:
         result = run_source(path, out, cfg, frames_task(bar, "tracking"), options, video=video,
-                            overlay_dir=overlay_dir)  # fmt: skip
-    summary, why = source_summary(result, open_sequence(path, options))
+                            overlay_dir=overlay_dir, observers=[recorder] if recorder else [])  # fmt: skip
+    seq = open_sequence(path, options)
+    summary, why = source_summary(result, seq)
+    if recorder is not None:
+        from eval.recording import groundtruth_in_slam_frame
+
+        truth = seq.groundtruth_cam0()
+        recorder.groundtruth(groundtruth_in_slam_frame(result.trajectory, truth, 0.02) if truth else None, {})
     _print_frontend(path, result, summary, why)
     console.print(f"wrote {out}/trajectory.tum, trajectory.csv, frames.csv, map.csv")
+    finish_recording(recorder)
     if result.interrupted:  # Ctrl-C or SIGTERM: what was tracked is written, and marked in frames.csv
         raise _fail("interrupted; the frames tracked so far are written", 130)
 
@@ -553,6 +596,8 @@ def run(
     every: Annotated[int | None, typer.Option(min=1, help="Front end: every N-th frame.")] = None,
     calib: Calib = None,
     gt: GroundTruth = None,
+    rerun: RerunFile = None,
+    rerun_serve: RerunServe = False,
 ) -> None:
     """The whole pipeline: front end, scale with the filters (and the smoother), evaluation, report.
 
@@ -572,10 +617,11 @@ def run(
         "frontend.poses": str(poses) if poses is not None else None,
         "sequence.calib": _str(calib), "sequence.groundtruth": _str(gt),
     })  # fmt: skip
-    check_outputs((out, True))
+    check_outputs((out, True), (rerun, False))
+    recorder = recorder_for(rerun, rerun_serve)
     seq_path = path if path is not None else ensure_default_sequence()
     t0 = time.perf_counter()
-    with progress_bar() as bar:
+    with recorder or contextlib.nullcontext(), progress_bar() as bar:
         ticks: dict[str, Callable[..., None]] = {}
 
         def advance(step: str, done: int, total: int) -> None:
@@ -583,11 +629,13 @@ def run(
                 ticks[step] = frames_task(bar, step)
             ticks[step](done, total)
 
-        result = run_pipeline(seq_path, out, cfg, log=lambda m: bar.console.print(escape(m)), progress=advance)
+        result = run_pipeline(seq_path, out, cfg, log=lambda m: bar.console.print(escape(m)), progress=advance,
+                              recorder=recorder)  # fmt: skip
     err_console.print(f"finished in {time.perf_counter() - t0:.1f} s")
     header, body = table(result.summary, RUN_COLUMNS, column_titles(cfg.evaluation, cfg.scale.convergence_tolerance))
     console.print(rows_table(f"mono-slam run: {result.run_dir}", header, body))
     console.print(f"report: {result.run_dir / 'report.md'}")
+    finish_recording(recorder)
     failed = [s for s in result.steps if s.status == "failed"]
     if failed:
         raise _fail(f"{failed[0].name} failed: {failed[0].message}")

@@ -102,10 +102,12 @@ class RunState:
 
 def run_pipeline(
     path: Path, out: Path, cfg: Config | None = None, log: Log = print, progress: Progress | None = None,
+    recorder: Any = None,
 ) -> RunResult:  # fmt: skip
     """Run the recipe on the sequence ``path`` into a new run directory under ``out``;
     ``progress`` hears how far the long steps (the front end) are. The pose source is
-    ``cfg.frontend.source`` (``file`` with ``cfg.frontend.poses``: poses made elsewhere)."""
+    ``cfg.frontend.source`` (``file`` with ``cfg.frontend.poses``: poses made elsewhere).
+    ``recorder`` (an ``eval.recording.RerunRecorder``) sees every frame and the results."""
     cfg = cfg or Config()
     run_dir = new_run_dir(out)
     result = RunResult(run_dir, [StepRecord(n) for n in STEPS])
@@ -147,7 +149,7 @@ def run_pipeline(
         atomic_write_text(run_dir / "run.log", "\n".join(log_lines) + "\n")
 
     run("load", lambda: _load(path, run_dir, cfg, st))
-    run("frontend", lambda: _frontend(run_dir, cfg, st, progress), needs=("load",))
+    run("frontend", lambda: _frontend(run_dir, cfg, st, progress, recorder), needs=("load",))
     if st.frontend is not None and st.frontend.log:  # the source's own log (COLMAP's), kept with the run's
         log_lines.extend(f"{st.frontend.source}: {line}" for line in st.frontend.log)
         atomic_write_text(run_dir / "run.log", "\n".join(log_lines) + "\n")
@@ -158,6 +160,8 @@ def run_pipeline(
         result.step("smoother").status, result.step("smoother").message = "skipped", "smoother.enabled = false"
     run("evaluate", lambda: _evaluate(run_dir, cfg, st, result), needs=("frontend",))
     run("report", lambda: _report(run_dir, cfg, st, result))
+    if recorder is not None:
+        _record(recorder, cfg, st)
     return result
 
 
@@ -172,14 +176,15 @@ def _load(path: Path, run_dir: Path, cfg: Config, st: RunState) -> None:
     logger.debug("loaded %s (%s): missing %s", st.seq.name, st.seq.format, st.seq.missing_sensors() or "nothing")
 
 
-def _frontend(run_dir: Path, cfg: Config, st: RunState, progress: Progress | None) -> None:
+def _frontend(run_dir: Path, cfg: Config, st: RunState, progress: Progress | None, recorder: Any) -> None:
     assert st.seq is not None
 
     def frames(done: int, total: int, _: str) -> None:
         if progress:
             progress("frontend", done, total)
 
-    res = make_source(cfg.frontend, run_dir / "frontend").run(st.seq, frames)
+    observers = [recorder] if recorder is not None else []
+    res = make_source(cfg.frontend, run_dir / "frontend", observers=observers).run(st.seq, frames)
     write_outputs(run_dir / "frontend", res)
     if res.interrupted:  # its partial output is written and marked; stop the run here
         raise KeyboardInterrupt
@@ -250,6 +255,19 @@ def _evaluate(run_dir: Path, cfg: Config, st: RunState, result: RunResult) -> No
     result.summary = m.get("filters", [])
     st.metrics = m
     write_json(run_dir / "metrics.json", m)
+
+
+def _record(recorder: Any, cfg: Config, st: RunState) -> None:
+    """The results into the recording: the scale curves, the ground truth in both frames."""
+    from eval.recording import groundtruth_in_slam_frame
+    from eval.run_report import metric_top_view
+
+    if st.scale is not None:
+        recorder.scale(st.scale.histories, st.reference)
+    gt = st.seq.groundtruth_cam0() if st.seq is not None else None
+    slam = groundtruth_in_slam_frame(st.poses, gt, cfg.evaluation.max_diff_s) if gt and st.frontend else None
+    top = metric_top_view(st.scale, st.reference, cfg.evaluation) if st.scale is not None else {}
+    recorder.groundtruth(slam, top)
 
 
 def _report(run_dir: Path, cfg: Config, st: RunState, result: RunResult) -> None:

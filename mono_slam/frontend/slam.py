@@ -12,6 +12,7 @@ current pose.
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence as Sequence_
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -24,6 +25,8 @@ from datasets.sequence import Sequence
 from datasets.trajectory import Trajectory
 from mono_slam.frontend.overlay import ImageSequenceWriter, VideoWriter, draw
 from mono_slam.frontend.sources import (
+    FrameEvent,
+    FrameObserver,
     FrameTable,
     FrontendConfig,
     PoseSource,
@@ -66,10 +69,10 @@ class MonoSlam(PoseSource):
     name = "mono"
 
     def __init__(
-        self, cfg: FrontendConfig, work_dir: Path | None = None, video: Path | None = None,
-        overlay_dir: Path | None = None,
+        self, cfg: FrontendConfig, work_dir: Path | None = None, observers: Sequence_[FrameObserver] = (),
+        video: Path | None = None, overlay_dir: Path | None = None,
     ) -> None:  # fmt: skip
-        super().__init__(cfg, work_dir)
+        super().__init__(cfg, work_dir, observers)
         self.video, self.overlay_dir = video, overlay_dir
 
     def run(self, seq: Sequence, progress: Progress | None = None) -> SlamResult:
@@ -102,10 +105,17 @@ class MonoSlam(PoseSource):
                     result.read_s += time.perf_counter() - t_read
                 st = tracker.process(int(cam.timestamps[k]), image)
                 lost = lost + 1 if st.visible >= 5 and st.inliers + st.rescued == 0 else 0
-                if lost >= self.cfg.lost_frames:
+                reinitialised = lost >= self.cfg.lost_frames
+                if reinitialised:
                     _reinitialise(tracker)
                     result.reinitialised.append(st.t_ns)
                     lost = 0
+                if self.observers and tracker.view is not None:
+                    r, q = tracker.pose()
+                    event = FrameEvent(st.t_ns, cam.image_path(int(k)), st.tracked, r, q[[1, 2, 3, 0]], tracker.view,
+                                       tracker.state.points(), cam.sensor.model, reinitialised)  # fmt: skip
+                    for o in self.observers:
+                        o.on_frame(event)
                 result.stats.append(st)
                 result.frames.rows.append(frame_row(st))
                 if st.tracked:  # the trajectory holds tracked frames only; the frame table says which
@@ -147,12 +157,12 @@ def _reinitialise(tracker: Tracker) -> None:
 def run_slam(
     path: str | Path, out: str | Path, start_s: float | None = None, end_s: float | None = None, every: int = 1,
     cfg: TrackerConfig | None = None, lost_frames: int = 5, progress: Progress | None = None,
-    video: Path | None = None, overlay_dir: Path | None = None,
+    video: Path | None = None, overlay_dir: Path | None = None, observers: Sequence_[FrameObserver] = (),
 ) -> SlamResult:  # fmt: skip
     """Open ``path``, track its frames (``start_s``..``end_s`` after the first, every N-th)
     and write the outputs (:func:`~mono_slam.frontend.sources.write_outputs`) into ``out``."""
     fe = replace(FrontendConfig(), start_s=start_s, end_s=end_s, every=every, lost_frames=lost_frames,
                  tracker=cfg or TrackerConfig())  # fmt: skip
-    result = run_source(path, out, fe, progress, video=video, overlay_dir=overlay_dir)
+    result = run_source(path, out, fe, progress, video=video, overlay_dir=overlay_dir, observers=observers)
     assert isinstance(result, SlamResult)
     return result

@@ -26,13 +26,15 @@ import importlib
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
+from collections.abc import Sequence as Sequence_
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Protocol
 
 import numpy as np
 
 from datasets.atomic import atomic_write_text
+from datasets.camera import PinholeRadtan
 from datasets.errors import DatasetError
 from datasets.ranges import bounded
 from datasets.sequence import Sequence, SequenceOptions, open_sequence
@@ -138,15 +140,37 @@ class PoseSourceResult:
 
 
 # ----------------------------------------------------------------------------- the interface
+@dataclass
+class FrameEvent:
+    """What a frame-by-frame source saw at one frame, for observers (a viewer's recording)."""
+
+    t_ns: int
+    image_path: Path
+    tracked: bool
+    position: np.ndarray  # camera centre, SLAM frame
+    quaternion_xyzw: np.ndarray  # camera orientation, SLAM frame
+    view: Any  # mono_slam.frontend.tracker.FrameView: predictions, matches, verdicts
+    map_points: np.ndarray  # (N, 3) SLAM frame
+    camera: PinholeRadtan
+    reinitialised: bool = False
+
+
+class FrameObserver(Protocol):
+    def on_frame(self, event: FrameEvent) -> None: ...
+
+
 class PoseSource(ABC):
-    """Turns an opened sequence into a :class:`PoseSourceResult`."""
+    """Turns an opened sequence into a :class:`PoseSourceResult`; a source that works frame by
+    frame tells its ``observers`` what each frame saw (:class:`FrameEvent`)."""
 
     name: ClassVar[str] = ""
     needs_images: ClassVar[bool] = True  # a camera stream with images on disk
 
-    def __init__(self, cfg: FrontendConfig, work_dir: Path | None = None) -> None:
+    def __init__(self, cfg: FrontendConfig, work_dir: Path | None = None,
+                 observers: Sequence_[FrameObserver] = ()) -> None:  # fmt: skip
         self.cfg = cfg
         self.work_dir = work_dir  # where the source may keep files of its own (COLMAP's database)
+        self.observers = list(observers)
 
     def frames(self, seq: Sequence, on_disk: bool = False) -> np.ndarray:
         """The camera frames the configuration selects."""

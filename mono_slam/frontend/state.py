@@ -134,6 +134,12 @@ class MonoSlamState:
         self.features.remove(f)
         self._reindex()
 
+    def points(self) -> np.ndarray:
+        """Every feature as a Euclidean point (N, 3), SLAM frame (inverse-depth ones converted)."""
+        out = [inverse_depth_to_xyz(self.x[f.offset : f.offset + 6])[0] if f.kind == "inverse_depth"
+               else self.x[f.offset : f.offset + 3] for f in self.features]  # fmt: skip
+        return np.array(out).reshape(-1, 3)
+
     def to_xyz(self, fid: int) -> None:
         """Replace an inverse-depth feature by its Euclidean point (first-order covariance)."""
         f = self.feature(fid)

@@ -1,0 +1,182 @@
+"""A Rerun recording of a run (``--rerun FILE.rrd``; ``pip install 'mono-slam[viz]'``).
+
+Entities, on the timeline ``sensor_time`` (the sequence's own clock):
+
+=====================================  ===================================================
+``world/camera``                       the camera's pose (SLAM frame, up to scale) at every frame
+``world/camera/image``                 the frame (its file as it is), with the camera's pinhole
+``world/camera/image/features``        the features of that frame, one class each (labelled and
+                                       coloured by an annotation context): inliers (1-point RANSAC,
+                                       low innovation), rescued, rejected (matched, then refused),
+                                       unmatched (predicted, not found), new
+``world/map``                          the map's points at every frame
+``world/trajectory``                   the tracked camera positions (at the end)
+``world/groundtruth``                  the ground truth moved into the SLAM frame by the inverse of
+                                       the report's Sim(3) alignment
+``metric/groundtruth``, ``metric/<f>`` each filter's metric trajectory after the report's SE(3)
+                                       alignment, with the ground truth (metres)
+``scale/<filter>``, ``scale/reference`` each filter's scale at every IMU step; the windowed
+                                       Sim(3) scale it is compared with
+=====================================  ===================================================
+
+The file is written under a temporary name and renamed when the recording closes.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from datasets.atomic import follow_umask
+from datasets.camera import PinholeRadtan
+from datasets.errors import DatasetError
+from datasets.trajectory import Trajectory
+from mono_slam.frontend.sources import FrameEvent
+
+TIMELINE = "sensor_time"
+COLOURS = {"inliers": (60, 200, 60), "rescued": (255, 220, 0), "rejected": (230, 40, 40),
+           "unmatched": (150, 150, 150), "new": (0, 140, 255)}  # fmt: skip
+CLASS_IDS = {kind: k for k, kind in enumerate(COLOURS)}
+
+
+def _rerun() -> Any:
+    try:
+        import rerun as rr
+    except ImportError:
+        raise DatasetError("--rerun", "a Rerun recording needs rerun-sdk: pip install 'mono-slam[viz]'") from None
+    return rr
+
+
+class RerunRecorder:
+    """Logs a run to ``path`` (and serves it to a local web viewer with ``serve``)."""
+
+    def __init__(self, path: Path | None, serve: bool = False, name: str = "mono-slam") -> None:
+        rr = _rerun()
+        self.rr = rr
+        self.path = Path(path) if path is not None else None
+        self.rec = rr.RecordingStream(name)
+        self.tmp: Path | None = None
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
+            self.rec.save(str(self.tmp))
+        self.url: str | None = None
+        if serve:
+            self.url = self.rec.serve_grpc()
+            rr.serve_web_viewer(connect_to=self.url, open_browser=False)
+        self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        self.rec.log("world/camera/image/features", rr.AnnotationContext(
+            [(CLASS_IDS[k], k, c) for k, c in COLOURS.items()]), static=True)  # fmt: skip
+        # styles once, statically: per frame only the positions (colours cost 1 ms a call)
+        self.rec.log("world/map", rr.Points3D.from_fields(colors=[(200, 200, 200)], radii=[0.01]), static=True)
+        self.rec.log("world/camera/image/features", rr.Points2D.from_fields(radii=[3.0]), static=True)
+        self._camera_logged = False
+        self._positions: list[np.ndarray] = []
+
+    # ------------------------------------------------------------------------- the front end
+    def camera(self, model: PinholeRadtan) -> None:
+        rr = self.rr
+        self.rec.log("world/camera/image", rr.Pinhole(focal_length=[model.fx, model.fy],
+                                                      principal_point=[model.cx, model.cy],
+                                                      resolution=[model.width, model.height]), static=True)  # fmt: skip
+        self._camera_logged = True
+
+    def on_frame(self, event: FrameEvent) -> None:
+        rr, rec = self.rr, self.rec
+        if not self._camera_logged:
+            self.camera(event.camera)
+        rec.set_time(TIMELINE, timestamp=np.datetime64(int(event.t_ns), "ns"))
+        # quaternion= rather than rotation=rr.Quaternion(...): the same transform, 10x cheaper to log
+        rec.log("world/camera", rr.Transform3D(translation=event.position, quaternion=event.quaternion_xyzw))
+        media = "image/png" if event.image_path.suffix.lower() == ".png" else "image/jpeg"
+        rec.log("world/camera/image", rr.EncodedImage(contents=event.image_path.read_bytes(), media_type=media))
+        by_kind = features(event.view)
+        uv = np.concatenate(list(by_kind.values()))
+        ids = np.concatenate([np.full(len(v), CLASS_IDS[k], np.uint16) for k, v in by_kind.items()])
+        rec.log("world/camera/image/features", rr.Points2D(uv, class_ids=ids))
+        rec.log("world/map", rr.Points3D(event.map_points))
+        if event.tracked:
+            self._positions.append(np.asarray(event.position, float))
+
+    def trajectory(self, traj: Trajectory, entity: str = "world/trajectory", colour: tuple = (255, 140, 0)) -> None:
+        if len(traj):
+            self.rec.log(entity, self.rr.LineStrips3D([traj.positions], colors=colour), static=True)
+
+    # ------------------------------------------------------------------------- after the run
+    def scale(self, histories: dict[str, Any], reference: Any = None) -> None:
+        """Each filter's lambda(t) and, when there is one, the windowed Sim(3) reference."""
+        rr = self.rr
+        for name, h in histories.items():
+            self.rec.send_columns(f"scale/{name}", indexes=[rr.TimeColumn(TIMELINE, timestamp=h.t_ns.astype(
+                "datetime64[ns]"))], columns=rr.Scalars.columns(scalars=h.scale))  # fmt: skip
+        if reference is not None and reference.windowed is not None and histories:
+            origin = next(iter(histories.values())).origin_ns
+            t, s = reference.windowed
+            stamps = (origin + np.round(t * 1e9)).astype("datetime64[ns]")
+            self.rec.send_columns("scale/reference", indexes=[rr.TimeColumn(TIMELINE, timestamp=stamps)],
+                                  columns=rr.Scalars.columns(scalars=s))  # fmt: skip
+
+    def groundtruth(self, slam_frame: np.ndarray | None, metric: dict[str, np.ndarray]) -> None:
+        """The ground truth in the SLAM frame (N, 3), and the metric trajectories by name
+        ("truth" and each filter) after their SE(3) alignment."""
+        rr = self.rr
+        if slam_frame is not None:
+            self.rec.log("world/groundtruth", rr.LineStrips3D([slam_frame], colors=(30, 30, 30)), static=True)
+        for name, p in metric.items():
+            entity = "metric/groundtruth" if name == "truth" else f"metric/{name}"
+            self.rec.log(entity, rr.LineStrips3D([p]), static=True)
+
+    def close(self) -> None:
+        """Flush, and move the file into place."""
+        if self._positions:
+            self.rec.log("world/trajectory", self.rr.LineStrips3D([np.array(self._positions)], colors=(255, 140, 0)),
+                         static=True)  # fmt: skip
+        self.rec.flush()
+        if self.tmp is not None and self.path is not None:
+            self.rec.disconnect()
+            follow_umask(self.tmp)
+            os.replace(self.tmp, self.path)
+            self.tmp = None
+
+    def __enter__(self) -> RerunRecorder:
+        return self
+
+    def __exit__(self, kind: type[BaseException] | None, *_: Any) -> None:
+        if kind is not None:  # the run failed: no half recording is left
+            self.discard()
+
+    def discard(self) -> None:
+        if self.tmp is not None:
+            self.rec.disconnect()
+            self.tmp.unlink(missing_ok=True)
+            self.tmp = None
+
+
+def groundtruth_in_slam_frame(est: Trajectory, gt: Trajectory, max_diff_s: float) -> np.ndarray | None:
+    """The ground truth's positions moved into the estimate's (SLAM) frame: the inverse of
+    the report's Sim(3) alignment, fitted the other way round (None: too little overlap)."""
+    from eval.align import apply, umeyama
+    from eval.metrics import associate
+
+    try:
+        i, j = associate(est, gt, max_diff_s)
+        R, t, s = umeyama(gt.positions[j], est.positions[i], with_scale=True)
+    except ValueError:
+        return None
+    return apply(R, t, s, gt.positions)
+
+
+def features(view: Any) -> dict[str, np.ndarray]:
+    """A tracker FrameView's features by verdict, as pixel arrays."""
+    out: dict[str, list[Any]] = {k: [] for k in COLOURS}
+    for k, fid in enumerate(view.ids):
+        if fid in view.matches:
+            kind = "inliers" if fid in view.inliers else "rescued" if fid in view.rescued else "rejected"
+            out[kind].append(view.matches[fid])
+        else:
+            out["unmatched"].append(view.uv[k])
+    out["new"] = list(view.new)
+    return {k: np.array(v, float).reshape(-1, 2) for k, v in out.items()}

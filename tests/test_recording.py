@@ -1,0 +1,78 @@
+"""The Rerun recording of `slam` and `run`, read back with Rerun's own reader: entity paths,
+counts and values against the run's own files."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from datasets.trajio import read_tum
+from mono_slam.app.cli import app
+
+rerun = pytest.importorskip("rerun", reason="the viz extra (rerun-sdk) is not installed")
+runner = CliRunner()
+
+
+def read_rrd(path: Path) -> dict[str, list[dict[str, Any]]]:
+    """entity path -> rows (component name -> value), in the file's order."""
+    from rerun.chunk import RrdReader
+
+    rows: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for chunk in RrdReader(path).stream():
+        batch = chunk.to_record_batch()
+        columns = {n: batch.column(n).to_pylist() for n in batch.schema.names if n != "rerun.controls.RowId"}
+        for k in range(chunk.num_rows):
+            rows[chunk.entity_path].append({n: v[k] for n, v in columns.items()})
+    return rows
+
+
+def ns(row: dict[str, Any]) -> int:
+    return int(np.datetime64(row["sensor_time"], "ns").astype(np.int64))
+
+
+def test_slam_records_every_frame_and_what_it_saw(short_synth: Path, tmp_path: Path) -> None:
+    out = tmp_path / "slam"
+    r = runner.invoke(app, ["slam", str(short_synth), "--out", str(out), "--rerun", str(out / "run.rrd")])
+    assert r.exit_code == 0, r.output
+    rec = read_rrd(out / "run.rrd")
+    frames = np.array([[int(v) for v in line.split(",")[:5]]
+                       for line in (out / "frames.csv").read_text().splitlines()[1:]], np.int64)  # fmt: skip
+    n = len(frames)
+    assert len(rec["/world/camera"]) == n and sum("Points3D:positions" in row for row in rec["/world/map"]) == n
+    assert sum(1 for row in rec["/world/camera/image"] if "EncodedImage:blob" in row) == n
+    assert any("Pinhole:image_from_camera" in row for row in rec["/world/camera/image"])
+    inliers = {ns(row): (np.array(row["Points2D:class_ids"]) == 0).sum() for row in rec["/world/camera/image/features"]
+               if "Points2D:class_ids" in row}  # fmt: skip
+    np.testing.assert_array_equal([inliers[int(t)] for t in frames[:, 0]], frames[:, 4])  # the inliers column
+    traj = read_tum(out / "trajectory.tum")
+    cams = {ns(row): row["Transform3D:translation"][0] for row in rec["/world/camera"]}
+    np.testing.assert_allclose([cams[int(t)] for t in traj.timestamps_ns], traj.positions, atol=1e-5)  # float32
+    strip = rec["/world/trajectory"][0]["LineStrips3D:strips"][0]
+    assert len(strip) == len(traj) and len(rec["/world/groundtruth"]) == 1
+    assert not list(out.glob(".*"))  # the temporary is renamed
+
+
+def test_run_records_the_scale_of_each_filter(flight8: Path, tmp_path: Path) -> None:
+    r = runner.invoke(app, ["run", str(flight8), "--out", str(tmp_path / "runs"), "--no-smoother", "--rerun",
+                            str(tmp_path / "run.rrd")])  # fmt: skip
+    assert r.exit_code == 0, r.output
+    rec = read_rrd(tmp_path / "run.rrd")
+    latest = tmp_path / "runs" / "latest"
+    for name in ("ekf", "svsf", "svsf-ekf", "asvsf"):
+        csv = np.loadtxt(latest / "scale" / name / "scale.csv", delimiter=",", comments="#")
+        values = [row["Scalars:scalars"][0] for row in rec[f"/scale/{name}"]]
+        np.testing.assert_allclose(values, csv[:, 1], rtol=1e-8)  # scale.csv holds 9 digits
+        assert f"/metric/{name}" in rec
+    assert len(rec["/scale/reference"]) == 0 or rec["/scale/reference"]  # 8 s: shorter than two windows
+    assert "/metric/groundtruth" in rec and "/world/groundtruth" in rec
+
+
+def test_a_failed_recording_leaves_nothing(tmp_path: Path) -> None:
+    r = runner.invoke(app, ["slam", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o"), "--rerun",
+                            str(tmp_path / "r.rrd")])  # fmt: skip
+    assert r.exit_code == 1 and not list(tmp_path.glob("*.rrd")) and not list(tmp_path.glob(".*"))
