@@ -248,6 +248,30 @@ class Sequence(ABC):
         return out
 
 
+class CameraSequence(Sequence):
+    """A sequence of a camera and, optionally, the camera's own ground truth; no IMU (TUM
+    RGB-D, KITTI odometry, a folder of images). ``bTc`` is the identity: the ground truth is
+    the camera's."""
+
+    def __init__(self, root: Path, camera: CameraStream, groundtruth: Trajectory | None) -> None:
+        self.root, self._camera, self._gt = root, camera, groundtruth
+
+    @property
+    def camera(self) -> CameraStream | None:
+        return self._camera
+
+    @property
+    def imu(self) -> ImuData | None:
+        return None
+
+    def groundtruth_cam0(self) -> Trajectory | None:
+        return self._gt
+
+    @property
+    def bTc_from(self) -> str:
+        return f"identity: the ground truth of a {self.label} sequence is the camera's"
+
+
 def stream_timing(timestamps: np.ndarray, gap_factor: float = 1.5) -> dict[str, Any]:
     """Start, end, duration, measured rate and gaps (intervals > gap_factor x median)."""
     n = int(timestamps.size)

@@ -19,7 +19,7 @@ from typer.testing import CliRunner
 
 from datasets.errors import MissingPathError
 from datasets.formats.euroc import EUROC_CAM0
-from datasets.sequence import FORMATS, CameraStream, ImuData, Sequence, SequenceOptions, open_sequence
+from datasets.sequence import FORMATS, CameraSequence, CameraStream, Sequence, SequenceOptions, open_sequence
 from datasets.trajectory import Trajectory
 from datasets.trajio import read_tum, write_tum
 from mono_slam.app.cli import app
@@ -129,21 +129,12 @@ def test_a_new_pose_source_is_one_class_and_a_registry_entry(toy_source: None, f
 
 
 # ----------------------------------------------------------------------------- a sequence format
-class PngFolder(Sequence):
+class PngFolder(CameraSequence):
     """A folder of PNGs named by their ns timestamps and a TUM ground truth of the camera."""
 
     format = "toy-png-tum"
     label = "PNG folder"
     expects = "images/*.png and groundtruth.tum"
-
-    def __init__(self, root: Path) -> None:
-        self.root = root
-        names = sorted(p.name for p in (root / "images").glob("*.png"))
-        stamps = np.array([int(n[:-4]) for n in names], np.int64)
-        from datasets.camera import CameraSensor
-
-        sensor = CameraSensor(EUROC_CAM0, 20.0, np.eye(4))  # the toy's calibration
-        self._camera = CameraStream(root, root / "images", sensor, stamps, names, np.ones(len(names), bool))
 
     @classmethod
     def detect(cls, path: Path) -> bool:
@@ -151,18 +142,13 @@ class PngFolder(Sequence):
 
     @classmethod
     def open(cls, path: Path, options: SequenceOptions) -> PngFolder:
-        return cls(path)
+        from datasets.camera import CameraSensor
 
-    @property
-    def camera(self) -> CameraStream | None:
-        return self._camera
-
-    @property
-    def imu(self) -> ImuData | None:
-        return None
-
-    def groundtruth_cam0(self) -> Trajectory | None:
-        return read_tum(self.root / "groundtruth.tum")
+        names = sorted(p.name for p in (path / "images").glob("*.png"))
+        stamps = np.array([int(n[:-4]) for n in names], np.int64)
+        sensor = CameraSensor(EUROC_CAM0, 20.0, np.eye(4))  # the toy's calibration
+        camera = CameraStream(path, path / "images", sensor, stamps, names, np.ones(len(names), bool))
+        return cls(path, camera, read_tum(path / "groundtruth.tum"))
 
 
 FORMATS.pop("toy-png-tum")

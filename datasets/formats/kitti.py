@@ -18,8 +18,7 @@ import numpy as np
 from datasets.camera import CameraSensor, PinholeRadtan, read_camera_yaml
 from datasets.csvio import check_column_count, read_data_lines
 from datasets.errors import MissingPathError, ParseError
-from datasets.sequence import CameraStream, ImuData, Sequence, SequenceOptions
-from datasets.trajectory import Trajectory
+from datasets.sequence import CameraSequence, CameraStream, SequenceOptions
 from datasets.trajio import read_kitti_poses, seconds_to_ns
 
 
@@ -60,13 +59,10 @@ def read_times(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return stamps, data.line_numbers
 
 
-class KittiOdometry(Sequence):
+class KittiOdometry(CameraSequence):
     format = "kitti"
     label = "KITTI odometry"
     expects = "image_0/ (or image_2/), times.txt and calib.txt"
-
-    def __init__(self, root: Path, camera: CameraStream, groundtruth: Trajectory | None) -> None:
-        self.root, self._camera, self._gt = root, camera, groundtruth
 
     @classmethod
     def detect(cls, path: Path) -> bool:
@@ -107,20 +103,5 @@ class KittiOdometry(Sequence):
             gt = gt.transformed(xTy=c0Tc, child="cam0")
         return cls(root, camera, gt)
 
-    @property
-    def camera(self) -> CameraStream | None:
-        return self._camera
-
-    @property
-    def imu(self) -> ImuData | None:
-        return None
-
     def why_no_imu(self) -> str:
         return "the odometry benchmark has none"
-
-    def groundtruth_cam0(self) -> Trajectory | None:
-        return self._gt
-
-    @property
-    def bTc_from(self) -> str:
-        return "identity: KITTI's ground truth is camera 0's"

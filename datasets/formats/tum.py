@@ -20,7 +20,7 @@ import numpy as np
 from datasets.camera import CameraSensor, PinholeRadtan, read_camera_yaml
 from datasets.csvio import check_column_count, check_timestamps, read_data_lines
 from datasets.errors import ConfigError, MissingPathError, ParseError
-from datasets.sequence import CameraStream, ImuData, Sequence, SequenceOptions
+from datasets.sequence import CameraSequence, CameraStream, SequenceOptions
 from datasets.trajectory import Trajectory
 from datasets.trajio import read_tum, seconds_to_ns
 
@@ -41,13 +41,14 @@ def kinect_of(name: str) -> str | None:
     return f"freiburg{m.group(1)}" if m else None
 
 
-class TumRgbd(Sequence):
+class TumRgbd(CameraSequence):
     format = "tum"
     label = "TUM RGB-D"
     expects = "rgb.txt with rgb/ beside it"
 
     def __init__(self, root: Path, camera: CameraStream, groundtruth: Trajectory | None, accelerometer: bool) -> None:
-        self.root, self._camera, self._gt, self._accelerometer = root, camera, groundtruth, accelerometer
+        super().__init__(root, camera, groundtruth)
+        self._accelerometer = accelerometer
 
     @classmethod
     def detect(cls, path: Path) -> bool:
@@ -88,20 +89,5 @@ class TumRgbd(Sequence):
         gt = read_tum(gt_file, "world", "cam0") if gt_file.is_file() else None
         return cls(root, camera, gt, (root / "accelerometer.txt").is_file())
 
-    @property
-    def camera(self) -> CameraStream | None:
-        return self._camera
-
-    @property
-    def imu(self) -> ImuData | None:
-        return None
-
     def why_no_imu(self) -> str:
         return "accelerometer.txt has no gyroscope" if self._accelerometer else "no accelerometer.txt"
-
-    def groundtruth_cam0(self) -> Trajectory | None:
-        return self._gt
-
-    @property
-    def bTc_from(self) -> str:
-        return "identity: TUM's ground truth is the camera's"
