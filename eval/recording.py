@@ -59,13 +59,18 @@ class RerunRecorder:
         self.path = Path(path) if path is not None else None
         self.rec = rr.RecordingStream(name)
         self.tmp: Path | None = None
+        sinks = []
         if self.path is not None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self.tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
-            self.rec.save(str(self.tmp))
+            sinks.append(rr.FileSink(str(self.tmp)))
         self.url: str | None = None
+        if serve:  # a gRPC server on localhost that the web viewer (port 9090) reads from
+            server = rr.GrpcServerSink(bind_ip="127.0.0.1")
+            sinks.append(server)
+            self.url = server.uri
+        self.rec.set_sinks(*sinks)  # the file and the server both get everything
         if serve:
-            self.url = self.rec.serve_grpc()
             rr.serve_web_viewer(connect_to=self.url, open_browser=False)
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self.rec.log("world/camera/image/features", rr.AnnotationContext(
