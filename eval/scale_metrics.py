@@ -10,6 +10,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from datasets.trajectory import Trajectory, associate, path_length
@@ -66,6 +68,21 @@ def scale_rmse(
     if not keep.any():
         return None
     return float(np.sqrt(np.mean((scale[keep] / ref - 1.0) ** 2)))
+
+
+def tracking_lag(t_s: np.ndarray, scale: np.ndarray, truth: np.ndarray, max_lag_s: float = 10.0,
+                 step_s: float = 0.05) -> float:  # fmt: skip
+    """The delay (seconds, >= 0) by which ``scale(t)`` follows a varying ``truth(t)`` (both
+    on ``t_s``): the shift of the truth that best correlates with the estimate."""
+    x = scale - scale.mean()
+    best, lag = -math.inf, 0.0
+    for shift in np.arange(0.0, max_lag_s + 1e-9, step_s):
+        y = np.interp(t_s - shift, t_s, truth)
+        y = y - y.mean()
+        c = float(x @ y) / float(np.linalg.norm(x) * np.linalg.norm(y) + 1e-300)
+        if c > best:
+            best, lag = c, float(shift)
+    return lag
 
 
 def scale_error(s: float | np.ndarray, s_ref: float | np.ndarray) -> float | np.ndarray:

@@ -163,3 +163,12 @@ def test_no_overlap_is_a_clear_error() -> None:
     b = Trajectory(np.arange(10) * 10**8 + 10**12, a.positions, q)
     with pytest.raises(TrajectoryError, match="no timestamps match"):
         evaluate(a, b)
+
+
+def test_tracking_lag_finds_a_known_delay() -> None:
+    from eval.scale_metrics import tracking_lag
+
+    t = np.arange(10.0, 60.0, 0.005)
+    truth = 1 + np.sin(2 * np.pi * t / 60) / 40
+    assert tracking_lag(t, 1 + np.sin(2 * np.pi * (t - 1.5) / 60) / 40, truth) == pytest.approx(1.5, abs=0.05)
+    assert tracking_lag(t, truth, truth) == 0.0

@@ -20,6 +20,7 @@ Definitions where the paper is silent (docs/scale.md says why):
 from __future__ import annotations
 
 import copy
+import math
 import os
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor
@@ -29,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from eval.paper.simulation import simulate_run
-from eval.scale_metrics import scale_rmse
+from eval.scale_metrics import scale_rmse, tracking_lag
 from eval.scale_results import EvaluationConfig, ScaleReference, estimator_rows
 from scale.config import ScaleConfig
 from scale.estimate import estimate_scale
@@ -67,8 +68,12 @@ class ScenarioResult:
     scale: dict[str, np.ndarray]
     sigma: dict[str, np.ndarray]
     converged_s: dict[str, float | None]
-    error_after: dict[str, float]  # mean |lambda - true| / true after convergence
+    mean_error: dict[str, float]  # mean |lambda / true - 1| over t >= SCENARIO_FROM_S, every filter alike
+    lag_s: dict[str, float | None]  # scenario 4: how late lambda follows the sinusoid (None: constant truth)
     steps_per_second: dict[str, float]
+
+
+SCENARIO_FROM_S = 10.0  # the fixed window of the scenarios' mean error: t >= 10 s since the first pose
 
 
 def run_scenario(k: int, duration_s: float = 60.0, seed: int = 0, cfg: ScaleConfig | None = None) -> ScenarioResult:
@@ -78,7 +83,7 @@ def run_scenario(k: int, duration_s: float = 60.0, seed: int = 0, cfg: ScaleConf
     sim = simulate_run(duration_s, seed, scenario_profile(k, duration_s, seed))
     res = estimate_scale(sim.poses, sim.imu, sim.bTc, list(FILTER_NAMES), cfg)
     t_true = sim.poses.times_s
-    out = ScenarioResult(k, np.zeros(0), t_true, sim.true_scale, {}, {}, {}, {}, {})
+    out = ScenarioResult(k, np.zeros(0), t_true, sim.true_scale, {}, {}, {}, {}, {}, {})
     for name, h in res.histories.items():
         t = h.times_s
         truth = np.interp(t, t_true, sim.true_scale) if k != 2 else np.ones_like(t)
@@ -86,10 +91,9 @@ def run_scenario(k: int, duration_s: float = 60.0, seed: int = 0, cfg: ScaleConf
         out.scale[name], out.sigma[name] = h.scale, h.sigma
         conv = h.converged_s(truth, cfg.convergence_tolerance)
         out.converged_s[name] = conv
-        after = t >= (conv if conv is not None else t[-1])
-        out.error_after[name] = (
-            float(np.mean(np.abs(h.scale[after] / truth[after] - 1.0))) if after.any() else float("nan")
-        )
+        late = t >= SCENARIO_FROM_S
+        out.mean_error[name] = float(np.mean(np.abs(h.scale[late] / truth[late] - 1.0))) if late.any() else math.nan
+        out.lag_s[name] = tracking_lag(t[late], h.scale[late], truth[late]) if k == 4 and late.any() else None
         out.steps_per_second[name] = h.steps_per_second or float("nan")
     return out
 

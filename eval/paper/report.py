@@ -44,13 +44,16 @@ def simulate_report(
         plots.save(fig, figures / f"fig{k + 1}_scenario{k}.png")
         for n in FILTER_NAMES:
             conv = r.converged_s[n]
-            rows.append([k, LABELS[n], "never" if conv is None else round(conv, 2), 100 * r.error_after[n]])
+            rows.append([k, LABELS[n], "never" if conv is None else round(conv, 2), 100 * r.mean_error[n],
+                         r.lag_s[n]])  # fmt: skip
             rates[n].append(r.steps_per_second[n])
-        results[f"scenario{k}"] = {"converged_s": r.converged_s, "error_after": r.error_after}
-    header = ["scenario", "filter", "converged to 1 % (s)", "mean error after (%)"]
+        results[f"scenario{k}"] = {"converged_s": r.converged_s, "mean_error": r.mean_error, "lag_s": r.lag_s}
+    header = ["scenario", "filter", "converged to 1 % (s)", "mean error, t >= 10 s (%)", "lag (s)"]
     md.append(write_table(tables, "scenarios", header, rows,
-                          "Scenarios 1-4: time until lambda stays within 1 % of the true scale, and the mean relative "
-                          "error from then on (paper, scenario 1: 8 s and 0.8 %)", 3))  # fmt: skip
+                          "Scenarios 1-4 (times since the first pose): when lambda stays within 1 % of the true scale "
+                          "from then on; the mean relative error over the same fixed window for every filter; for "
+                          "scenario 4 the delay with which lambda follows the sinusoid (paper, scenario 1: 8 s and "
+                          "0.8 %)", 3))  # fmt: skip
     # Fig. 6
     log(f"robustness: {trials} trials x 21 contamination levels x 4 filters")
     rob = robustness(trials, seed, workers=workers)
