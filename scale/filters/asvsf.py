@@ -5,7 +5,10 @@ The optimal boundary layer, from d trace(P) / d Psi = 0 (eq. 34), is the full ma
 
     Psi_opt = S (H P H^T)^-1 diag(A),   S = H P H^T + R,   A = |e| + gamma |e_post,prev|
 
-and the correction is ``H+ (A o sat(Psi_opt^-1 e))``. Inside the layer
+with P the *prior* covariance of this step: eq. (36) writes ``P_k``, which the paper defines
+as the posterior, but the layer must be known before the update that makes the posterior;
+we follow Gadsden and Habibi's derivation, which uses the prior. The correction is
+``H+ (A o sat(Psi_opt^-1 e))``. Inside the layer
 (``|Psi_opt^-1 e| <= 1``) it equals ``H+ H P H^T S^-1 e = K_kf e``: the Kalman gain; outside,
 the saturated components are bounded by ``A``. The covariance uses the Joseph form
 (eqs. 42-43 print ``(I - K H) P (I - K H) + K R K^T``: the transpose of the second factor
