@@ -161,8 +161,9 @@ class RerunRecorder:
 
 
 def groundtruth_in_slam_frame(est: Trajectory, gt: Trajectory, max_diff_s: float) -> np.ndarray | None:
-    """The ground truth's positions moved into the estimate's (SLAM) frame: the inverse of
-    the report's Sim(3) alignment, fitted the other way round (None: too little overlap)."""
+    """The ground truth's positions over the estimate's time span, moved into the estimate's
+    (SLAM) frame: the inverse of the report's Sim(3) alignment, fitted the other way round
+    (None: too little overlap)."""
     from eval.align import apply, umeyama
     from eval.metrics import associate
 
@@ -171,7 +172,8 @@ def groundtruth_in_slam_frame(est: Trajectory, gt: Trajectory, max_diff_s: float
         R, t, s = umeyama(gt.positions[j], est.positions[i], with_scale=True)
     except ValueError:
         return None
-    return apply(R, t, s, gt.positions)
+    span = gt.between(int(est.timestamps_ns[0]), int(est.timestamps_ns[-1]))
+    return apply(R, t, s, span.positions)
 
 
 def features(view: Any) -> dict[str, np.ndarray]:
