@@ -34,7 +34,9 @@ from datasets.atomic import follow_umask
 from datasets.camera import PinholeRadtan
 from datasets.errors import DatasetError
 from datasets.trajectory import Trajectory
+from eval.scale_results import EvaluationConfig, ScaleReference
 from mono_slam.frontend.sources import FrameEvent
+from scale.estimate import ScaleRun
 
 TIMELINE = "sensor_time"
 COLOURS = {"inliers": (60, 200, 60), "rescued": (255, 220, 0), "rejected": (230, 40, 40),
@@ -106,10 +108,6 @@ class RerunRecorder:
         if event.tracked:
             self._positions.append(np.asarray(event.position, float))
 
-    def trajectory(self, traj: Trajectory, entity: str = "world/trajectory", colour: tuple = (255, 140, 0)) -> None:
-        if len(traj):
-            self.rec.log(entity, self.rr.LineStrips3D([traj.positions], colors=colour), static=True)
-
     # ------------------------------------------------------------------------- after the run
     def scale(self, histories: dict[str, Any], reference: Any = None) -> None:
         """Each filter's lambda(t) and, when there is one, the windowed Sim(3) reference."""
@@ -123,6 +121,19 @@ class RerunRecorder:
             stamps = (origin + np.round(t * 1e9)).astype("datetime64[ns]")
             self.rec.send_columns("scale/reference", indexes=[rr.TimeColumn(TIMELINE, timestamp=stamps)],
                                   columns=rr.Scalars.columns(scalars=s))  # fmt: skip
+
+    def results(
+        self, poses: Trajectory, gt_cam0: Trajectory | None, cfg: EvaluationConfig, run: ScaleRun | None = None,
+        reference: ScaleReference | None = None,
+    ) -> None:  # fmt: skip
+        """What a run adds after its frames: the ground truth moved into the SLAM frame; with
+        a scale run, each filter's scale and metric trajectory (the report's top view)."""
+        from eval.run_report import metric_top_view
+
+        slam = groundtruth_in_slam_frame(poses, gt_cam0, cfg.max_diff_s) if gt_cam0 is not None else None
+        if run is not None:
+            self.scale(run.histories, reference)
+        self.groundtruth(slam, metric_top_view(run, reference, cfg) if run is not None else {})
 
     def groundtruth(self, slam_frame: np.ndarray | None, metric: dict[str, np.ndarray]) -> None:
         """The ground truth in the SLAM frame (N, 3), and the metric trajectories by name

@@ -195,13 +195,14 @@ def colmap_report(out: Path, data: Path, log: Log = print) -> str:
         log("pycolmap: rendering a 4 s window of MH_01 (from 100 s), every 2nd frame")
         generate_sequence(path, SynthConfig(trajectory=str(data / "MH_01_easy"), start_s=100.0, duration_s=4.0,
                                             image_noise=False, imu_noise=False))  # fmt: skip
-        ref = open_sequence(path).groundtruth_cam0()
+        seq = open_sequence(path)
+        ref = seq.groundtruth_cam0()
         assert ref is not None
         rows: list[list[Any]] = []
         for source, label in (("colmap", "pycolmap (SIFT, sequential, incremental)"),
                               ("mono", "our inverse-depth EKF front end (1-point RANSAC)")):  # fmt: skip
             log(f"{source} on the same frames")
-            r = run_source(path, Path(tmp) / source, FrontendConfig(source=source, every=2))
+            r = run_source(seq, Path(tmp) / source, FrontendConfig(source=source, every=2))
             acc = frontend_accuracy(r.trajectory, ref, r.tracked_fraction)
             rows.append([label, len(r.frames), f"{100 * r.tracked_fraction:.0f} %", r.runtime_s, acc.ate_rmse_m])
     header = ["front end", "frames", "registered / tracked", "runtime (s)", "ATE Sim(3) (m)"]

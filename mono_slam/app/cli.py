@@ -379,17 +379,16 @@ def slam_cmd(
     cfg = FrontendConfig(source="mono", start_s=start, end_s=end, every=every)
     options = SequenceOptions(_str(calib), _str(gt))
     check_outputs((out, True), (video, False), (overlay_dir, True), (rerun, False))
-    recorder = recorder_for(rerun, rerun_serve)
-    with recorder or contextlib.nullcontext(), progress_bar() as bar:
-        result = run_source(path, out, cfg, frames_task(bar, "tracking"), options, video=video,
-                            overlay_dir=overlay_dir, observers=[recorder] if recorder else [])  # fmt: skip
     seq = open_sequence(path, options)
+    recorder = recorder_for(rerun, rerun_serve)  # after the input is known to open: no recording of nothing
+    with recorder or contextlib.nullcontext(), progress_bar() as bar:
+        result = run_source(seq, out, cfg, frames_task(bar, "tracking"), video=video, overlay_dir=overlay_dir,
+                            observers=[recorder] if recorder else [])  # fmt: skip
     summary, why = source_summary(result, seq)
     if recorder is not None:
-        from eval.recording import groundtruth_in_slam_frame
+        from eval.scale_results import EvaluationConfig
 
-        truth = seq.groundtruth_cam0()
-        recorder.groundtruth(groundtruth_in_slam_frame(result.trajectory, truth, 0.02) if truth else None, {})
+        recorder.results(result.trajectory, seq.groundtruth_cam0(), EvaluationConfig())
     _print_frontend(path, result, summary, why)
     console.print(f"wrote {out}/trajectory.tum, trajectory.csv, frames.csv, map.csv")
     finish_recording(recorder)
@@ -423,9 +422,10 @@ def colmap_cmd(
     cfg = FrontendConfig(source="colmap", start_s=start, end_s=end, every=every,
                          colmap=ColmapConfig(vocab_tree=vocab_tree))  # fmt: skip
     check_outputs((out, True))
+    seq = open_sequence(path)
     with err_console.status("pycolmap: features, matching, mapping"):
-        result = run_source(path, out, cfg)
-    summary, why = source_summary(result, open_sequence(path))
+        result = run_source(seq, out, cfg)
+    summary, why = source_summary(result, seq)
     write_json(out / "colmap.json", summary)
     if json_out:
         _write_json(summary)

@@ -160,8 +160,9 @@ def run_pipeline(
         result.step("smoother").status, result.step("smoother").message = "skipped", "smoother.enabled = false"
     run("evaluate", lambda: _evaluate(run_dir, cfg, st, result), needs=("frontend",))
     run("report", lambda: _report(run_dir, cfg, st, result))
-    if recorder is not None:
-        _record(recorder, cfg, st)
+    if recorder is not None and st.frontend is not None:
+        recorder.results(st.poses, st.seq.groundtruth_cam0() if st.seq else None, cfg.evaluation, st.scale,
+                         st.reference)  # fmt: skip
     return result
 
 
@@ -255,19 +256,6 @@ def _evaluate(run_dir: Path, cfg: Config, st: RunState, result: RunResult) -> No
     result.summary = m.get("filters", [])
     st.metrics = m
     write_json(run_dir / "metrics.json", m)
-
-
-def _record(recorder: Any, cfg: Config, st: RunState) -> None:
-    """The results into the recording: the scale curves, the ground truth in both frames."""
-    from eval.recording import groundtruth_in_slam_frame
-    from eval.run_report import metric_top_view
-
-    if st.scale is not None:
-        recorder.scale(st.scale.histories, st.reference)
-    gt = st.seq.groundtruth_cam0() if st.seq is not None else None
-    slam = groundtruth_in_slam_frame(st.poses, gt, cfg.evaluation.max_diff_s) if gt and st.frontend else None
-    top = metric_top_view(st.scale, st.reference, cfg.evaluation) if st.scale is not None else {}
-    recorder.groundtruth(slam, top)
 
 
 def _report(run_dir: Path, cfg: Config, st: RunState, result: RunResult) -> None:

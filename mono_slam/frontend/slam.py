@@ -105,15 +105,14 @@ class MonoSlam(PoseSource):
                     result.read_s += time.perf_counter() - t_read
                 st = tracker.process(int(cam.timestamps[k]), image)
                 lost = lost + 1 if st.visible >= 5 and st.inliers + st.rescued == 0 else 0
-                reinitialised = lost >= self.cfg.lost_frames
-                if reinitialised:
+                if lost >= self.cfg.lost_frames:
                     _reinitialise(tracker)
                     result.reinitialised.append(st.t_ns)
                     lost = 0
                 if self.observers and tracker.view is not None:
                     r, q = tracker.pose()
                     event = FrameEvent(st.t_ns, cam.image_path(int(k)), st.tracked, r, q[[1, 2, 3, 0]], tracker.view,
-                                       tracker.state.points(), cam.sensor.model, reinitialised)  # fmt: skip
+                                       tracker.state.points(), cam.sensor.model)  # fmt: skip
                     for o in self.observers:
                         o.on_frame(event)
                 result.stats.append(st)

@@ -152,7 +152,6 @@ class FrameEvent:
     view: Any  # mono_slam.frontend.tracker.FrameView: predictions, matches, verdicts
     map_points: np.ndarray  # (N, 3) SLAM frame
     camera: PinholeRadtan
-    reinitialised: bool = False
 
 
 class FrameObserver(Protocol):
@@ -204,13 +203,14 @@ def make_source(cfg: FrontendConfig, work_dir: Path | None = None, **options: An
 
 
 def run_source(
-    path: str | Path, out: str | Path, cfg: FrontendConfig, progress: Progress | None = None,
+    seq: Sequence | str | Path, out: str | Path, cfg: FrontendConfig, progress: Progress | None = None,
     sequence: SequenceOptions | None = None, **options: Any,
 ) -> PoseSourceResult:  # fmt: skip
-    """Open the sequence at ``path``, run the configured pose source (its work files in
-    ``out``) and write its outputs into ``out``."""
+    """Run the configured pose source on ``seq`` (an opened sequence, or a folder to open
+    with ``sequence``'s options), its work files in ``out``, and write its outputs there."""
     out = Path(out)
-    result = make_source(cfg, out, **options).run(open_sequence(path, sequence), progress)
+    opened = seq if isinstance(seq, Sequence) else open_sequence(seq, sequence)
+    result = make_source(cfg, out, **options).run(opened, progress)
     write_outputs(out, result)
     return result
 
