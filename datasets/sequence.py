@@ -21,6 +21,7 @@ Frames: ``world`` is the ground truth's frame, ``body`` the IMU's, and a camera'
 
 from __future__ import annotations
 
+import functools
 import importlib
 import pkgutil
 from abc import ABC, abstractmethod
@@ -294,6 +295,7 @@ def stream_timing(timestamps: np.ndarray, gap_factor: float = 1.5) -> dict[str, 
 
 
 # --------------------------------------------------------------------------- the factory
+@functools.cache
 def _import_formats() -> None:
     """Import every module of ``datasets.formats``: each defines (and so registers) a format."""
     package = importlib.import_module("datasets.formats")

@@ -135,9 +135,9 @@ def check_coverage(imu: ImuData, sTc: Trajectory, start_ns: int, max_gap_s: floa
                        f"estimated where there is no IMU (safeguards.max_imu_gap_s = {max_gap_s:g})")  # fmt: skip
     inside = (t >= start_ns) & (t <= end)
     span = np.concatenate([[start_ns], t[inside], [end]])
-    gaps = np.diff(span) * 1e-9
-    k = int(np.argmax(gaps)) if gaps.size else 0
-    if gaps.size and gaps[k] > max_gap_s:
+    gaps = np.diff(span) * 1e-9  # span holds both ends: never empty
+    k = int(np.argmax(gaps))
+    if gaps[k] > max_gap_s:
         at = (span[k] - t0) * 1e-9
         raise ImuError(f"the IMU has a {gaps[k]:.2f} s gap at {at:.2f} s after the first pose: the scale cannot "
                        f"be estimated across it (safeguards.max_imu_gap_s = {max_gap_s:g})")  # fmt: skip
@@ -173,8 +173,9 @@ def estimate_scale(
         start = max(int(sTc.timestamps_ns[0]), onset - int(cfg.start_lead_s * 1e9))
         if np.sum(sTc.timestamps_ns >= start) < 2:
             start = None  # never moves: run over everything
-    check_coverage(imu, sTc, start or int(sTc.timestamps_ns[0]), cfg.safeguards.max_imu_gap_s)
-    check_excitation(sTc, start or int(sTc.timestamps_ns[0]), cfg.safeguards.min_excitation)
+    fused_from = start if start is not None else int(sTc.timestamps_ns[0])
+    check_coverage(imu, sTc, fused_from, cfg.safeguards.max_imu_gap_s)
+    check_excitation(sTc, fused_from, cfg.safeguards.min_excitation)
     inputs = fusion_inputs(alignment, sTc, imu, start)
     if cfg.initial.scale_from_motion:
         guess = initial_scale_from_motion(inputs)

@@ -164,6 +164,10 @@ class EurocSequence(Sequence):
 
     def groundtruth_cam0(self) -> Trajectory | None:
         """The body ground truth ``wTb`` moved to cam0 through its ``T_BS``: ``wTc = wTb bTc``."""
+        return self._groundtruth_cam0
+
+    @cached_property
+    def _groundtruth_cam0(self) -> Trajectory | None:  # computed once: describe, evaluate and record all ask
         if self.groundtruth is None:
             return None
         return self.groundtruth.trajectory.transformed(xTy=self.bTc, child="cam0")

@@ -114,6 +114,9 @@ def run_pipeline(
     st = RunState()
     log_lines: list[str] = []
 
+    def write_log() -> None:
+        atomic_write_text(run_dir / "run.log", "\n".join(log_lines) + "\n")
+
     def say(msg: str) -> None:
         log_lines.append(f"{datetime.now(UTC).isoformat(timespec='seconds')} {msg}")
         logger.info(msg)
@@ -146,13 +149,13 @@ def run_pipeline(
             rec.seconds = time.perf_counter() - t0
         say(f"{name}: {rec.status}{' (' + rec.message + ')' if rec.message else ''} [{rec.seconds:.1f} s]")
         _write_steps(result)
-        atomic_write_text(run_dir / "run.log", "\n".join(log_lines) + "\n")
+        write_log()
 
     run("load", lambda: _load(path, run_dir, cfg, st))
     run("frontend", lambda: _frontend(run_dir, cfg, st, progress, recorder), needs=("load",))
     if st.frontend is not None and st.frontend.log:  # the source's own log (COLMAP's), kept with the run's
         log_lines.extend(f"{st.frontend.source}: {line}" for line in st.frontend.log)
-        atomic_write_text(run_dir / "run.log", "\n".join(log_lines) + "\n")
+        write_log()
     run("scale", lambda: _scale(run_dir, cfg, st), needs=("frontend",))
     if cfg.smoother.enabled:
         run("smoother", lambda: _smoother(run_dir, cfg, st), needs=("frontend",))
