@@ -76,6 +76,24 @@ def read_tum(path: str | Path, frame: str = "world", child: str = "cam0") -> Tra
     return Trajectory(ts, values[:, 0:3], values[:, 3:7], frame, child)
 
 
+def read_kitti_times(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """A KITTI ``times.txt``: int64 ns per frame, and the rows they came from."""
+    data = read_data_lines(path, None)
+    if not data.lines:
+        raise ParseError(path, "no frame times")
+    check_column_count(data, 1, None)
+    stamps = np.empty(len(data.lines), np.int64)
+    for k, (line, row) in enumerate(zip(data.lines, data.line_numbers, strict=True)):
+        try:
+            stamps[k] = seconds_to_ns(line)
+        except ValueError:
+            raise ParseError(path, f"time {line[:30]!r} is not a number of seconds", row=int(row)) from None
+    bad = np.flatnonzero(np.diff(stamps) <= 0)
+    if bad.size:
+        raise ParseError(path, "times must increase", row=int(data.line_numbers[bad[0] + 1]))
+    return stamps, data.line_numbers
+
+
 def read_kitti_poses(path: str | Path, timestamps_ns: np.ndarray, frame: str = "world") -> Trajectory:
     """A KITTI odometry ground truth: one 3x4 row-major pose of camera 0 per frame, on
     the frames' ``timestamps_ns`` (the file has no times of its own)."""
@@ -151,7 +169,5 @@ def read_trajectory(path: str | Path, frame: Literal["body", "cam0"] = "body") -
         times = path.parent.parent / "sequences" / path.stem / "times.txt"
         if not times.is_file():
             raise MissingPathError(path, f"a KITTI poses file has no times of its own, and {times} is not there")
-        from datasets.formats.kitti import read_times
-
-        return read_kitti_poses(path, read_times(times)[0])
+        return read_kitti_poses(path, read_kitti_times(times)[0])
     return read_euroc_csv(path) if "," in first else read_tum(path)

@@ -16,10 +16,9 @@ import cv2
 import numpy as np
 
 from datasets.camera import CameraSensor, PinholeRadtan, read_camera_yaml
-from datasets.csvio import check_column_count, read_data_lines
 from datasets.errors import MissingPathError, ParseError
 from datasets.sequence import CameraSequence, CameraStream, SequenceOptions
-from datasets.trajio import read_kitti_poses, seconds_to_ns
+from datasets.trajio import read_kitti_poses, read_kitti_times
 
 
 def read_projections(path: Path) -> dict[str, np.ndarray]:
@@ -41,24 +40,6 @@ def read_projections(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
-def read_times(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """``times.txt``: int64 ns per frame, and the rows they came from."""
-    data = read_data_lines(path, None)
-    if not data.lines:
-        raise ParseError(path, "no frame times")
-    check_column_count(data, 1, None)
-    stamps = np.empty(len(data.lines), np.int64)
-    for k, (line, row) in enumerate(zip(data.lines, data.line_numbers, strict=True)):
-        try:
-            stamps[k] = seconds_to_ns(line)
-        except ValueError:
-            raise ParseError(path, f"time {line[:30]!r} is not a number of seconds", row=int(row)) from None
-    bad = np.flatnonzero(np.diff(stamps) <= 0)
-    if bad.size:
-        raise ParseError(path, "times must increase", row=int(data.line_numbers[bad[0] + 1]))
-    return stamps, data.line_numbers
-
-
 class KittiOdometry(CameraSequence):
     format = "kitti"
     label = "KITTI odometry"
@@ -73,7 +54,7 @@ class KittiOdometry(CameraSequence):
     def open(cls, path: Path, options: SequenceOptions) -> KittiOdometry:
         root = path.resolve()
         folder, key = (root / "image_0", "P0") if (root / "image_0").is_dir() else (root / "image_2", "P2")
-        stamps, _ = read_times(root / "times.txt")
+        stamps, _ = read_kitti_times(root / "times.txt")
         names = [f"{k:06d}.png" for k in range(stamps.size)]
         present = {p.name for p in folder.iterdir()}
         on_disk = np.fromiter((n in present for n in names), bool, len(names))
