@@ -5,14 +5,16 @@ a frame at 20 Hz, the 2.4 deg turn also with motion blur (30 ms exposure) and ro
 shutter (30 ms readout), both made from a 100 Hz render, and the turn with a jerk (a
 1.3 Hz yaw and 2 Hz roll oscillation of amplitude A rad on top). For each: frames tracked,
 the orientation drift at the end (deg), and the frame-to-frame rotation error as a fraction
-of the motion, with the tracker's angular-acceleration noise at its default and at 15.
-Then the same two settings on the real clips of ``../shared/data/realseq`` (TUM fr2_desk,
-KITTI 00) and, with ``--replays``, on the MH_01 and MH_05 replays of
-``benchmarks/bench_frontend.py --accuracy`` (what a larger noise costs where the motion is
-smooth).
+of the motion, and how many frames the rotation prior corrected; three settings: the
+constant-velocity prediction alone (the 2008 front end), the same with a larger
+angular-acceleration noise (15 rad/s^2, the first fix tried), and the rotation prior
+(:mod:`mono_slam.frontend.rotation_prior`, the default). Then the same settings on the real
+clips of ``../shared/data/realseq`` (TUM fr2_desk, KITTI 00) and, with ``--replays``, on
+the MH_01 and MH_05 replays of ``benchmarks/bench_frontend.py --accuracy`` (what each costs
+where the motion is smooth).
 
 Run: ``.venv/bin/python benchmarks/bench_fast_rotation.py [--replays]`` (renders in a
-temporary folder, about 4 minutes on 2 cores; 4 more with the replays).
+temporary folder, about 6 minutes on 2 cores; 6 more with the replays).
 """
 
 from __future__ import annotations
@@ -30,11 +32,11 @@ from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
-from scipy.spatial.transform import Rotation  # noqa: E402
 
 from datasets.sequence import open_sequence  # noqa: E402
 from datasets.synthetic.default import cache_dir  # noqa: E402
 from datasets.synthetic.generate import SynthConfig, generate_sequence  # noqa: E402
+from datasets.synthetic.motion import hand_turn  # noqa: E402
 from datasets.trajectory import Trajectory  # noqa: E402
 from datasets.trajio import write_tum  # noqa: E402
 from mono_slam.frontend.backend import BackendConfig  # noqa: E402
@@ -45,22 +47,13 @@ RATE_HZ = 20.0
 
 
 def turning(deg_per_frame: float, jerk_rad: float = 0.0, duration_s: float = 12.0) -> Trajectory:
-    """Body poses at 200 Hz: at rest 2 s, a 1 s ramp, then a steady turn (plus the jerk)."""
-    t = np.arange(0.0, duration_s, 0.005)
-    omega = np.radians(deg_per_frame) * RATE_HZ
-    ramp = np.clip((t - 2.0) / 1.0, 0.0, 1.0)
-    moving = t > 2.0
-    yaw = np.cumsum(omega * ramp * ramp * (3 - 2 * ramp)) * 0.005 + jerk_rad * np.sin(2 * np.pi * 1.3 * t) * moving
-    roll = (0.02 + jerk_rad) * np.sin(2 * np.pi * 2.0 * t) * moving
-    level = Rotation.from_euler("y", -90, degrees=True)  # EuRoC's body x axis up: the camera looks level
-    R = Rotation.from_euler("z", yaw[:, None]) * Rotation.from_euler("x", roll[:, None]) * level
-    p = np.column_stack([0.05 * np.sin(2 * np.pi * 0.3 * t), 0.03 * np.sin(2 * np.pi * 0.5 * t), np.zeros_like(t)])
-    p = p * moving[:, None] + np.array([0.0, 0.0, 1.5])
+    """Body poses of :func:`datasets.synthetic.motion.hand_turn` at this benchmark's rate."""
+    t, p, R = hand_turn(deg_per_frame, RATE_HZ, jerk_rad, duration_s)
     return Trajectory(1_000_000_000 + (t * 1e9).astype(np.int64), p, R.as_quat())
 
 
 def render(traj: Trajectory, folder: Path, rate_hz: float) -> Path:
-    src = folder.with_suffix(".tum")
+    src = folder.parent / f"{folder.name}.tum"
     write_tum(src, traj)
     generate_sequence(folder, SynthConfig(trajectory=str(src), duration_s=None, camera_rate_hz=rate_hz, workers=2))
     return folder
@@ -89,12 +82,18 @@ def degrade(fast: Path, out: Path, exposure: int, readout: int) -> Path:
     return out
 
 
-def measure(seq_path: Path, out: Path, sigma_alpha: float) -> str:
+SETTINGS = {  # the tracker without the rotation prior, with a larger sigma_alpha, with the prior
+    "no prior": replace(TrackerConfig(), rotation_prior=False),
+    "no prior, sigma_alpha 15": replace(TrackerConfig(), rotation_prior=False, sigma_alpha=15.0),
+    "rotation prior (default)": TrackerConfig(),
+}
+
+
+def measure(seq_path: Path, out: Path, tracker: TrackerConfig) -> str:
     seq = open_sequence(seq_path)
     gt = seq.groundtruth_cam0()
     assert gt is not None
-    cfg = FrontendConfig(tracker=replace(TrackerConfig(), sigma_alpha=sigma_alpha), backend=BackendConfig(kind="none"))
-    r = run_source(seq, out, cfg)
+    r = run_source(seq, out, FrontendConfig(tracker=tracker, backend=BackendConfig(kind="none")))
     tr = r.trajectory
     g = gt.interpolate(tr.timestamps_ns)
     Re, Rg = tr.rotations, g.rotations
@@ -103,7 +102,8 @@ def measure(seq_path: Path, out: Path, sigma_alpha: float) -> str:
     err, motion = np.degrees((d_gt.inv() * d_est).magnitude()), np.degrees(d_gt.magnitude())
     moving = motion > 1.0
     rel = 100 * np.median(err[moving] / motion[moving]) if moving.any() else float("nan")
-    return f"{100 * r.tracked_fraction:5.1f} % tracked, drift {drift[-1]:6.1f} deg, frame-to-frame error {rel:6.1f} %"
+    fired = next((ln.split(" of ")[-1] for ln in r.log if ln.startswith("rotation prior")), "-")
+    return f"{100 * r.tracked_fraction:5.1f} %, {drift[-1]:6.1f} deg, {rel:6.1f} %, prior {fired:>10}"
 
 
 def main() -> None:
@@ -112,7 +112,6 @@ def main() -> None:
     ap.add_argument("--data", type=Path, default=Path(os.environ.get("MONO_SLAM_DATA", "../shared/data/euroc")))
     args = ap.parse_args()
     cv2.setNumThreads(1)
-    default = TrackerConfig().sigma_alpha
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         cases: list[tuple[str, Path]] = []
@@ -124,7 +123,8 @@ def main() -> None:
         cases.append(("turn 2.4, blur and rolling shutter", degrade(fast, root / "blur_rs", 3, 3)))
         for a in (0.1, 0.2):
             cases.append((f"turn 2.4 with a jerk of {a} rad", render(turning(2.4, a), root / f"jerk{a}", RATE_HZ)))
-        print(f"fast rotation (renders, 20 Hz, the EKF alone): sigma_alpha {default:g} rad/s^2 (default) | 15")
+        print("fast rotation (the EKF alone): tracked, orientation drift at the end, frame-to-frame error")
+        print(f"  {'':<36} " + " | ".join(SETTINGS))
         cases += [(f"real: {n}", args.data.parent / "realseq" / n) for n in ("TUM_fr2_desk", "KITTI_00_f100")]
         if args.replays:
             for n in ("MH_01_easy", "MH_05_difficult"):
@@ -134,9 +134,8 @@ def main() -> None:
                 else:
                     print(f"  {replay} not rendered: run benchmarks/bench_frontend.py --accuracy first")
         for name, path in cases:
-            a = measure(path, root / "out_a", default)
-            b = measure(path, root / "out_b", 15.0)
-            print(f"  {name:<36} {a} | {b}", flush=True)
+            cells = [measure(path, root / f"out{k}", tracker) for k, tracker in enumerate(SETTINGS.values())]
+            print(f"  {name:<36} " + " | ".join(cells), flush=True)
 
 
 if __name__ == "__main__":

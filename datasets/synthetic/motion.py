@@ -183,3 +183,23 @@ def generate_flight(
     spline = SplineTrajectory.interpolate(ts, pos, rot)
     spline.t_end = float(duration_s)
     return spline
+
+
+def hand_turn(
+    deg_per_frame: float, rate_hz: float = 20.0, jerk_rad: float = 0.0, duration_s: float = 12.0
+) -> tuple[np.ndarray, np.ndarray, Rotation]:
+    """A hand-held camera turning about the vertical, sampled at 200 Hz: at rest 2 s, a 1 s
+    ramp, then a steady turn of ``deg_per_frame`` at ``rate_hz``, with a hand's jerk on top
+    (a 1.3 Hz yaw and a 2 Hz roll oscillation of ``jerk_rad``; their angular acceleration
+    is tens of rad/s^2) and a few centimetres of sway. Returns ``t`` (s), ``wpb``, ``wRb``
+    (EuRoC's body: x up, so the camera looks level)."""
+    t = np.arange(0.0, duration_s, 0.005)
+    omega = np.radians(deg_per_frame) * rate_hz
+    ramp = np.clip((t - 2.0) / 1.0, 0.0, 1.0)
+    moving = t > 2.0
+    yaw = np.cumsum(omega * ramp * ramp * (3 - 2 * ramp)) * 0.005 + jerk_rad * np.sin(2 * np.pi * 1.3 * t) * moving
+    roll = (0.02 + jerk_rad) * np.sin(2 * np.pi * 2.0 * t) * moving
+    level = Rotation.from_euler("y", -90, degrees=True)
+    R = Rotation.from_euler("z", yaw[:, None]) * Rotation.from_euler("x", roll[:, None]) * level
+    p = np.column_stack([0.05 * np.sin(2 * np.pi * 0.3 * t), 0.03 * np.sin(2 * np.pi * 0.5 * t), np.zeros_like(t)])
+    return t, p * moving[:, None] + np.array([0.0, 0.0, 1.5]), R

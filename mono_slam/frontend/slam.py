@@ -157,6 +157,8 @@ class MonoSlam(PoseSource):
             result.trajectory = backend.trajectory()
             result.log.append(f"back end: {len(backend.keyframes)} keyframes, {backend.solves} bundle adjustments, "
                               f"{backend.solve_s:.1f} s")  # fmt: skip
+        if tracker.cfg.rotation_prior:
+            result.log.append(f"rotation prior: corrected the prediction of {tracker.prior_fired} frames")
         state = tracker.state
         result.map_points = np.array([state.x[f.offset : f.offset + 3] for f in state.features if f.kind == "xyz"])
         result.map_points = result.map_points.reshape(-1, 3)
@@ -194,6 +196,7 @@ def _reinitialise(tracker: Tracker) -> None:
     state.x[0:3], state.x[3:7] = r, q
     tracker.state = state
     tracker.info.clear()
+    tracker.last_frame = None  # its feature ids belong to the old map
 
 
 def run_slam(

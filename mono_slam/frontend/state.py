@@ -14,7 +14,9 @@ Operations (each a plain method, each tested in ``tests/test_front_end_state.py`
 - :meth:`predict_pixel`: the measurement prediction and its Jacobian over the whole state;
 - :meth:`project_batch`: the same for many features at once, with the Jacobian kept sparse
   (a feature's row touches only the camera pose and its own block);
-- :meth:`update`: an EKF update with any set of feature measurements.
+- :meth:`update`: an EKF update with any set of feature measurements;
+- :meth:`update_orientation`: one with a measurement of the camera's orientation (the
+  rotation prior of :mod:`mono_slam.frontend.rotation_prior`).
 
 Cost: with ``n`` state entries and ``m`` measurements, every operation here is
 ``O(n^2 m)`` or less; nothing forms an ``n x n`` product of two ``n x n`` matrices, which
@@ -187,9 +189,7 @@ class MonoSlamState:
         inv = np.array([f.kind == "inverse_depth" for f in self.features], bool)
         return ids, offs, inv
 
-    def project_batch(
-        self, cam: PinholeRadtan, x: np.ndarray | None = None, jacobians: bool = True
-    ) -> BatchProjection:
+    def project_batch(self, cam: PinholeRadtan, x: np.ndarray | None = None, jacobians: bool = True) -> BatchProjection:
         """Every feature projected with the state ``x`` (default: the current one)."""
         x = self.x if x is None else x
         ids, offs, inv = self.layout()
@@ -224,6 +224,23 @@ class MonoSlamState:
         """EKF update with stacked measurements and a dense Jacobian ``H``. Returns the NIS."""
         PHt = self.P @ H.T
         return self._correct(residual, PHt, H @ PHt + R, R)
+
+    def update_orientation(self, q_meas: np.ndarray, sigma_rad: float, min_nis: float = 0.0) -> float:
+        """EKF update with a measurement of the camera's quaternion ``q`` (w, x, y, z), ``sigma_rad``
+        the angle's standard deviation per axis (a quaternion's vector part moves by half the
+        angle, so its components get ``sigma_rad / 2``), applied only if its NIS exceeds
+        ``min_nis`` (the measurement disagrees with the prediction). ``q_meas`` and ``-q_meas``
+        are one rotation: the one nearer the state's is used. Returns the NIS."""
+        q_meas = np.asarray(q_meas, float) / np.linalg.norm(q_meas)
+        if q_meas @ self.q < 0:
+            q_meas = -q_meas
+        residual = q_meas - self.q
+        R = np.eye(4) * (sigma_rad / 2) ** 2
+        S = self.P[3:7, 3:7] + R  # H = [0 I4 0]: H P H^T is P's orientation block
+        nis = float(residual @ np.linalg.solve(S, residual))
+        if nis > min_nis:
+            self._correct(residual, self.P[:, 3:7].copy(), S, R)
+        return nis
 
     def update_features(self, residual: np.ndarray, proj: BatchProjection, sel: np.ndarray, R: np.ndarray) -> float:
         """:meth:`update` for feature measurements, with ``P H^T`` and ``S`` built from the

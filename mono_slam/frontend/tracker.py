@@ -2,7 +2,10 @@
 
 Per frame, as a recipe:
 
-1. ``predict``: constant-velocity camera motion (``MonoSlamState.predict``);
+1. ``predict``: constant-velocity camera motion (``MonoSlamState.predict``); where the
+   orientation measured from the last frame's inliers, followed into this one, disagrees
+   with it (a hand's jerk), the prediction is corrected by it (``prior``:
+   :mod:`mono_slam.frontend.rotation_prior`);
 2. ``search``: every feature predicted to be in view is looked for by NCC inside its
    95 % innovation ellipse (``mono_slam.frontend.matching.search``), with its first-view patch
    warped to the predicted view (``mono_slam.frontend.patches``);
@@ -30,16 +33,19 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+from scipy.spatial.transform import Rotation
+from scipy.stats import chi2
 
 from datasets.camera import PinholeRadtan
 from datasets.ranges import bounded
 from mono_slam.frontend.geometry import inverse_depth_to_xyz, linearity_index, project_many
 from mono_slam.frontend.matching import search
 from mono_slam.frontend.patches import Patch, predict_templates
+from mono_slam.frontend.rotation_prior import follow, robust_rotation
 from mono_slam.frontend.state import BatchProjection, MonoSlamState
 
 CHI2_2_99 = 9.21
-STEPS = ("predict", "project", "match", "ransac", "update", "manage")
+STEPS = ("predict", "prior", "project", "match", "ransac", "update", "manage")
 
 
 @dataclass
@@ -51,6 +57,12 @@ class TrackerConfig:
     sigma_pixel: float = 1.0
     sigma_accel: float = 4.0  # m/s^2 in SLAM units, white linear acceleration
     sigma_alpha: float = 6.0  # rad/s^2, white angular acceleration
+    # the rotation prior (mono_slam.frontend.rotation_prior): the orientation measured from the
+    # last frame's inliers followed by LK corrects the prediction when their disagreement
+    # (NIS, 3 dof) is beyond this quantile; the measurement's sigma per axis
+    rotation_prior: bool = True
+    prior_gate: float = bounded(0.9, 0.0, 0.9999, low_open=True)
+    prior_sigma_deg: float = bounded(0.2, 0.0, low_open=True)
     min_ncc: float = bounded(0.8, 0.0, 1.0, low_open=True)
     inlier_px: float = 3.0  # px: a low-innovation inlier of a 1-point hypothesis (MSAC threshold)
     hypotheses: int = 30
@@ -135,11 +147,16 @@ class Tracker:
 
     def __post_init__(self) -> None:
         self.rng = np.random.default_rng(self.cfg.seed)
+        # the prior's RANSAC draws from its own stream: the tracker's own draws stay those of a
+        # run without the prior, so frames it leaves alone are tracked as they were
+        self.prior_rng = np.random.default_rng([self.cfg.seed, 1])
         self._times: dict[str, float] = {}
         self._inliers: set[int] = set()
         self._rescued: set[int] = set()
         self._new: list[np.ndarray] = []
         self.view: FrameView | None = None
+        self.last_frame: tuple[np.ndarray, dict[int, np.ndarray]] | None = None  # image, matched inliers
+        self.prior_fired = 0  # frames whose prediction the rotation prior corrected
 
     @contextmanager
     def _timed(self, step: str) -> Iterator[None]:
@@ -159,6 +176,10 @@ class Tracker:
             self.t_last = t_ns
         with self._timed("project"):
             visible = self.predict_visible()
+        if self.cfg.rotation_prior and self.last_frame is not None and len(visible):
+            with self._timed("prior"):
+                if self.rotation_prior(image, visible):
+                    visible = self.predict_visible()
         with self._timed("match"):
             matches = self.search_all(image, visible)
         with self._timed("ransac"):
@@ -168,6 +189,9 @@ class Tracker:
         self.view = FrameView(visible.proj.uv[visible.rows], visible.S, visible.ids, matches,
                               self._inliers, self._rescued, self._new)  # fmt: skip
         self._times["ransac"] -= self._times.get("update", 0.0)  # updates are timed on their own
+        if self.cfg.rotation_prior:
+            used = self._inliers | self._rescued
+            self.last_frame = (image, {i: matches[i] for i in used})
         n_in = inliers + rescued
         # evidence: a new map's first frame must start one (enough corners), any other frame
         # must match enough of what it sees; a blank image is never tracked
@@ -190,6 +214,32 @@ class Tracker:
         R = np.eye(2) * self.cfg.sigma_pixel**2
         S = self.state.innovation_covariances(proj, rows, R) if rows.size else np.zeros((0, 2, 2))
         return Visible(proj, rows, S)
+
+    def rotation_prior(self, image: np.ndarray, visible: Visible) -> bool:
+        """Correct the prediction's orientation if the one measured from the last frame's
+        inliers, followed into ``image``, disagrees with it. Returns whether it did."""
+        assert self.last_frame is not None
+        last, uv_last = self.last_frame
+        k_of = {fid: k for k, fid in enumerate(visible.ids) if fid in uv_last}
+        if len(k_of) < self.cfg.min_tracked_inliers:
+            return False
+        ids = list(k_of)
+        uv, ok = follow(last, image, np.array([uv_last[i] for i in ids]))
+        if ok.sum() < self.cfg.min_tracked_inliers:
+            return False
+        rays = self.cam.unproject(uv[ok])
+        b = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+        a = np.array([self.point(i) for i in np.array(ids)[ok]]) - self.state.r
+        a /= np.linalg.norm(a, axis=1, keepdims=True)
+        wRc, inl = robust_rotation(a, b, 3.0 * self.cfg.inlier_px / self.cam.fx, self.prior_rng)
+        if inl.sum() < self.cfg.min_tracked_inliers:
+            return False
+        q = Rotation.from_matrix(wRc).as_quat()[[3, 0, 1, 2]]
+        gate = float(chi2.ppf(self.cfg.prior_gate, 3))
+        if self.state.update_orientation(q, np.radians(self.cfg.prior_sigma_deg), gate) <= gate:
+            return False  # the measured orientation agrees with the prediction: left alone
+        self.prior_fired += 1
+        return True
 
     def search_all(self, image: np.ndarray, visible: Visible) -> dict[int, np.ndarray]:
         img = image.astype(np.float32)

@@ -1,0 +1,73 @@
+"""A rotation prior from the image, for frames the constant-velocity model mispredicts.
+
+The 2008 model predicts the camera with constant velocity and white angular acceleration
+(``sigma_alpha``); a hand's jerk turns the camera faster than the search regions allow for,
+most features fall outside their ellipses, and the frame is lost or mistracked
+(``benchmarks/bench_fast_rotation.py``). A larger ``sigma_alpha`` widens every search region
+of every frame, which costs accuracy where the motion is smooth (MH_05's orientation).
+
+Instead, per frame: the features matched in the previous frame are followed into the new
+one by pyramidal Lucas-Kanade (Bouguet 2001, OpenCV's ``calcOpticalFlowPyrLK``), kept if
+they track back to where they started (forward-backward check). The camera orientation is
+measured from them: the rotation ``wRc`` that turns their rays in the camera onto the
+directions from the predicted camera position to their map points (Wahba's problem, solved
+by the SVD (Markley 1988) inside a 2-point RANSAC). If it disagrees with the predicted
+orientation (its NIS beyond the ``prior_gate`` quantile of chi2 with 3 dof), the prediction
+was wrong, and the measurement enters the EKF as one of ``q``; the filter's correlations
+carry it into the angular velocity. Where the prediction holds nothing happens, so smooth
+sequences give the trajectory they gave without the prior (MH_01's replay and the built-in
+sequence: not one frame corrected).
+
+Why a rotation and not the followed pixels themselves: one 3-dof measurement from every
+followed feature fixes what a 1-point RANSAC hypothesis cannot (a hypothesis from one match
+fixes two degrees of freedom; a jerk's roll about the optical axis is left, and moves the
+image corners by more than the inlier threshold), while the features' own, more precise
+updates still come from the patch matching that follows.
+
+Pure functions here; the tracker (``Tracker.rotation_prior``) decides when to call them.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def follow(prev: np.ndarray, image: np.ndarray, uv: np.ndarray, fb_px: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels ``uv`` of ``prev`` followed into ``image`` (pyramidal LK, 4 levels, 21 px windows);
+    the mask keeps those whose backward track returns within ``fb_px``."""
+    p0 = np.ascontiguousarray(uv, np.float32).reshape(-1, 1, 2)
+    stop = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)
+    p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, image, p0, None, winSize=(21, 21), maxLevel=3, criteria=stop)
+    back, st_b, _ = cv2.calcOpticalFlowPyrLK(image, prev, p1, None, winSize=(21, 21), maxLevel=3, criteria=stop)
+    ok = (st.ravel() == 1) & (st_b.ravel() == 1)
+    ok &= np.linalg.norm((back - p0).reshape(-1, 2), axis=1) < fb_px
+    return p1.reshape(-1, 2).astype(float), ok
+
+
+def wahba(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The rotation R minimising sum |a_i - R b_i|^2 for unit vectors (n, 3) (Markley 1988:
+    B = sum a_i b_i^T = U S V^T, R = U diag(1, 1, det U det V) V^T)."""
+    U, _, Vt = np.linalg.svd(a.T @ b)
+    d = np.sign(np.linalg.det(U) * np.linalg.det(Vt))
+    return U @ np.diag([1.0, 1.0, d]) @ Vt
+
+
+def robust_rotation(
+    a: np.ndarray, b: np.ndarray, tol_rad: float, rng: np.random.Generator, hypotheses: int = 30
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`wahba` inside a 2-point RANSAC: the hypothesis with most pairs within ``tol_rad``
+    (the angle between a_i and R b_i), refined on its inliers. Returns R and the inlier mask."""
+    n = len(a)
+    best = np.zeros(n, bool)
+    cos_tol = np.cos(tol_rad)
+    for _ in range(min(hypotheses, n * (n - 1) // 2)):
+        i, j = rng.choice(n, 2, replace=False)
+        R = wahba(a[[i, j]], b[[i, j]])
+        inl = np.einsum("ij,ij->i", a, b @ R.T) > cos_tol
+        if inl.sum() > best.sum():
+            best = inl
+    if best.sum() < 2:
+        return np.eye(3), best
+    R = wahba(a[best], b[best])
+    return R, np.einsum("ij,ij->i", a, b @ R.T) > cos_tol
