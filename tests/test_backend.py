@@ -10,6 +10,8 @@ from scipy.spatial.transform import Rotation
 
 from datasets.formats.euroc import EUROC_CAM0
 from mono_slam.frontend.backend import BackendConfig, KeyframeBackend
+from mono_slam.frontend.patches import Patch
+from mono_slam.frontend.tracker import Retired
 
 POSE_TOL_M = 0.01  # keyframe positions after the bundle adjustment (0.5 px at 2 m: about 2-5 mm; input 3 cm)
 OUTLIER_MOVE_M = 1e-3  # how far one 40 px outlier observation may move any keyframe
@@ -102,3 +104,53 @@ def test_the_ekf_alone_is_unchanged_by_the_back_end_and_the_back_end_is_better(f
     a = frontend_accuracy(alone.trajectory, gt, alone.tracked_fraction)
     b = frontend_accuracy(both.trajectory, gt, both.tracked_fraction)
     assert b.ate_rmse_m <= a.ate_rmse_m
+
+
+# ----------------------------------------------------------------------------- retired points
+REVISIT_TOL_M = 0.01  # a revisiting keyframe tied to the first visit's points (its EKF pose 8 cm off)
+
+
+def _dummy_patch() -> Patch:
+    return Patch(np.zeros((15, 15), np.float32), np.array([7, 7]), 5, 7, np.tile([0.0, 0.0, 1.0], (5, 1)),
+                 np.zeros(3), np.eye(3))  # fmt: skip
+
+
+def _revisit(anchors: bool) -> tuple[KeyframeBackend, np.ndarray]:
+    """Twelve keyframes past the points, the first four's points retired, then two frames back
+    at the start whose EKF poses have drifted 8 cm, seeing the same points as new features
+    (new ids) and, with ``anchors``, the retired points found again (their true pixels)."""
+    rng, pts, poses = _scene(0)
+    be = KeyframeBackend(EUROC_CAM0, BackendConfig(kind="window", window=12, fixed=3, parallax=0.0))
+    first_seen: set[int] = set()
+    for k, T in enumerate(poses):
+        obs = _observe(T, pts, rng, 0.5)
+        if k < 4:
+            first_seen |= set(obs)
+        r, q = T[:3, 3], Rotation.from_matrix(T[:3, :3]).as_quat()[[3, 0, 1, 2]]
+        be.add_frame(k * 50_000_000, r, q, obs, {i: pts[i] + rng.normal(0, 0.02, 3) for i in obs})
+    be.retire([Retired(i, _dummy_patch(), pts[i], True) for i in first_seen])
+    assert len(be.retired) > 10
+    drift = np.array([0.08, 0.0, 0.0])
+    true_back = []
+    for j, x in enumerate((0.02, 0.06)):
+        T = poses[0].copy()
+        T[:3, 3] = [x, 0.0, 0.0]
+        true_back.append(T[:3, 3].copy())
+        obs = _observe(T, pts, rng, 0.5)
+        found = {i: uv for i, uv in obs.items() if i in be.retired}
+        new = {10_000 + i: uv for i, uv in obs.items()}  # the EKF's new features at the same points
+        guesses = {10_000 + i: pts[i] + drift for i in obs}  # in the EKF's drifted frame
+        be.retired.search = (lambda *a, f=found, **k: dict(f)) if anchors else (lambda *a, **k: {})  # type: ignore[method-assign]
+        q = Rotation.from_matrix(T[:3, :3]).as_quat()[[3, 0, 1, 2]]
+        be.add_frame((20 + j) * 50_000_000, T[:3, 3] + drift, q, new, guesses, image=np.zeros((480, 752), np.uint8))
+    return be, np.array(true_back)
+
+
+def test_retired_points_found_again_tie_a_revisit_to_the_first_visit() -> None:
+    tied, truth = _revisit(anchors=True)
+    loose, _ = _revisit(anchors=False)
+    assert tied.revisits > 20 and loose.revisits == 0
+    err_tied = np.linalg.norm(np.array([kf.sTc[:3, 3] for kf in tied.keyframes[-2:]]) - truth, axis=1)
+    err_loose = np.linalg.norm(np.array([kf.sTc[:3, 3] for kf in loose.keyframes[-2:]]) - truth, axis=1)
+    assert err_tied.max() < REVISIT_TOL_M
+    assert err_loose.min() > 0.05  # without them the drift stays

@@ -17,6 +17,11 @@ features (by feature id) and the EKF's estimate of those features. It
    (priors of 1e-6 at their refined poses), so that the scale carries over from window to
    window instead of being re-decided by each.
 
+4. keeps the points it has refined when the EKF retires their feature on leaving the view
+   (:mod:`mono_slam.frontend.pointmap`), looks for them again in each new keyframe's image
+   and holds those it finds where the first visit left them: a revisited place is tied to
+   its first visit, and the drift between the two visits is taken out by the window.
+
 The refined keyframes are not fed back into the EKF (its features and camera keep their own
 estimates); they replace the EKF's keyframe poses in the output, and every frame between two
 keyframes is placed by the EKF's motion relative to the last keyframe before it. A new map
@@ -34,6 +39,8 @@ import numpy as np
 from datasets.camera import PinholeRadtan
 from datasets.trajectory import Trajectory
 from mono_slam.frontend.geometry import quat_to_matrix
+from mono_slam.frontend.pointmap import RedetectConfig, RetiredMap
+from mono_slam.frontend.tracker import Retired
 
 BackendKind = Literal["none", "window"]
 
@@ -51,6 +58,7 @@ class BackendConfig:
     pixel_sigma: float = 1.0  # px
     huber: float = 1.345  # the Huber loss's threshold, in sigmas
     iterations: int = 8
+    redetect: RedetectConfig = field(default_factory=RedetectConfig)  # retired points found again
 
     def __post_init__(self) -> None:
         if not 2 <= self.fixed < self.window:  # two apart hold a scale; a window of held ones never solves
@@ -66,6 +74,7 @@ class _Keyframe:
     obs: dict[int, np.ndarray]  # feature id -> undistorted pixel
     map_id: int
     ratio: float = 1.0  # the chain's scale over the EKF's (refined steps / EKF steps) after its solve
+    revisits: set[int] = field(default_factory=set)  # ids in ``obs`` that are retired points found again
 
     def place(self, sTc_ekf: np.ndarray) -> np.ndarray:
         """A pose the EKF gives, in the refined chain: this keyframe's refined pose composed
@@ -108,21 +117,50 @@ class KeyframeBackend:
         self.since_keyframe = 0
         self.solves = 0
         self.solve_s = 0.0
+        self.retired = RetiredMap(self.camera, self.cfg.redetect)
 
     def new_map(self) -> None:
         """The EKF started a new map: the next frame starts a new keyframe chain."""
         self.map_id += 1
         self.points.clear()
         self.refined.clear()
+        self.retired.clear()
         self.since_keyframe = 0
+
+    def retire(self, retired: list[Retired]) -> None:
+        """Features the EKF removed: those that left the view, that a bundle adjustment has
+        refined, and whose keyframes saw them from directions ``min_parallax_deg`` apart (a
+        point triangulated from a short baseline has an uncertain depth; held as an anchor it
+        would hold that error) join the map of retired points."""
+        if not self.cfg.redetect.enabled:
+            return
+        for r in retired:
+            if r.left_view and r.id in self.refined and self._parallax_deg(r.id) >= self.cfg.redetect.min_parallax_deg:
+                self.retired.add(r.id, r.patch, r.p_w, len(self.keyframes))
+
+    def _parallax_deg(self, fid: int) -> float:
+        """The widest angle between the rays of the current map's keyframes to point ``fid``."""
+        p = self.points[fid]
+        centres = np.array([k.sTc[:3, 3] for k in self.keyframes if fid in k.obs and k.map_id == self.map_id])
+        if len(centres) < 2:
+            return 0.0
+        rays = p - centres
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        return float(np.degrees(np.arccos(np.clip((rays @ rays.T).min(), -1.0, 1.0))))
+
+    @property
+    def revisits(self) -> int:
+        """Observations of retired points found again, over all keyframes."""
+        return sum(len(k.revisits) for k in self.keyframes)
 
     def _undistorted(self, uv: np.ndarray) -> np.ndarray:
         cam = self.camera
         return cam.normalized_to_pixels(cam.undistort(cam.pixels_to_normalized(uv)))
 
     def add_frame(self, t_ns: int, r: np.ndarray, q_wxyz: np.ndarray, observations: dict[int, np.ndarray],
-                  points: dict[int, np.ndarray]) -> None:  # fmt: skip
-        """A tracked frame: the EKF's pose, its inliers' pixels and its estimate of their points."""
+                  points: dict[int, np.ndarray], image: np.ndarray | None = None) -> None:  # fmt: skip
+        """A tracked frame: the EKF's pose, its inliers' pixels and its estimate of their points;
+        its ``image`` for finding retired points again, should it become a keyframe."""
         T = _pose_matrix(r, q_wxyz)
         last = self.keyframes[-1] if self.keyframes else None
         new_chain = last is None or last.map_id != self.map_id
@@ -132,26 +170,30 @@ class KeyframeBackend:
         self.since_keyframe += 1
         keep = new_chain
         if last is not None and not new_chain:
-            shared = len(set(observations) & set(last.obs)) / max(len(last.obs), 1)
+            tracked = set(last.obs) - last.revisits  # the EKF's features, not the retired points found again
+            shared = len(set(observations) & tracked) / max(len(tracked), 1)
             seen = list(points.values())  # the EKF's points and pose: one frame, one scale
             depth = float(np.median(np.linalg.norm(np.array(seen) - r, axis=1))) if seen else np.inf
             moved = float(np.linalg.norm(r - last.sTc_ekf[:3, 3])) / depth
             soon = shared < self.cfg.min_shared or self.since_keyframe >= self.cfg.max_gap
             keep = moved >= self.cfg.parallax or (soon and moved >= 0.5 * self.cfg.parallax)
         if keep:
-            if observations:
-                ids = list(observations)
-                uv = self._undistorted(np.array([observations[i] for i in ids]))
-                obs = {i: uv[k] for k, i in enumerate(ids)}
-            else:
-                obs = {}
             if last is None:
                 refined, ratio = T, 1.0
             elif new_chain:  # the EKF continues its pose across a re-initialisation, so does the chain
                 refined, ratio = last.place(T), 1.0  # the new map's scale is its own
             else:
                 refined, ratio = last.place(T), last.ratio
-            self.keyframes.append(_Keyframe(t_ns, T, refined, obs, self.map_id, ratio))
+            found = (self.retired.search(image, refined, T, self.points, len(self.keyframes), set(observations))
+                     if image is not None else {})  # fmt: skip
+            pixels = {**observations, **found}
+            if pixels:
+                ids = list(pixels)
+                uv = self._undistorted(np.array([pixels[i] for i in ids]))
+                obs = {i: uv[k] for k, i in enumerate(ids)}
+            else:
+                obs = {}
+            self.keyframes.append(_Keyframe(t_ns, T, refined, obs, self.map_id, ratio, set(found)))
             self.since_keyframe = 0
             self._solve()
         self.frames.append(_Frame(t_ns, T, len(self.keyframes) - 1))
@@ -170,8 +212,10 @@ class KeyframeBackend:
         for k in kfs:
             for fid in self.keyframes[k].obs:
                 count[fid] = count.get(fid, 0) + 1
-        pts = [fid for fid, c in count.items() if c >= 2 and fid in self.points]
-        if len(pts) < 10:
+        # retired points found again: held where the first visit left them (one view is enough)
+        anchors = {fid for k in kfs for fid in self.keyframes[k].revisits}
+        pts = [fid for fid, c in count.items() if (c >= 2 or fid in anchors) and fid in self.points]
+        if len(pts) - len(anchors) < 10:
             return
         X = lambda k: gtsam.symbol("x", k)  # noqa: E731
         L = lambda f: gtsam.symbol("l", f)  # noqa: E731
@@ -181,6 +225,7 @@ class KeyframeBackend:
             gtsam.noiseModel.Isotropic.Sigma(2, self.cfg.pixel_sigma),
         )
         hold = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
+        hold_point = gtsam.noiseModel.Isotropic.Sigma(3, 1e-6)
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         keep = set(pts)
@@ -195,6 +240,8 @@ class KeyframeBackend:
                     graph.add(gtsam.GenericProjectionFactorCal3_S2(uv, pixel, X(k), L(fid), K))
         for fid in pts:
             values.insert(L(fid), self.points[fid])
+            if fid in anchors:
+                graph.add(gtsam.PriorFactorPoint3(L(fid), self.points[fid], hold_point))
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(self.cfg.iterations)
         try:
@@ -204,7 +251,8 @@ class KeyframeBackend:
         for k in kfs[self.cfg.fixed :]:
             self.keyframes[k].sTc = result.atPose3(X(k)).matrix()
         for fid in pts:
-            self.points[fid] = result.atPoint3(L(fid))
+            if fid not in anchors:
+                self.points[fid] = result.atPoint3(L(fid))
         self.refined.update(pts)
         # the chain's scale over the EKF's, over the window's path
         refined_path = ekf_path = 0.0

@@ -136,7 +136,9 @@ class MonoSlam(PoseSource):
                     ps.append(r)
                     qs.append(q[[1, 2, 3, 0]])
                     if backend is not None and tracker.view is not None:
-                        backend.add_frame(st.t_ns, r, q, *_observations(tracker))
+                        backend.add_frame(st.t_ns, r, q, *_observations(tracker), image=image)
+                if backend is not None:
+                    backend.retire(tracker.retired)
                 if writers and tracker.view is not None:
                     frame = draw(image, tracker.view, f"{st.inliers}+{st.rescued} inliers of {st.visible} visible")
                     for w in writers:
@@ -156,7 +158,8 @@ class MonoSlam(PoseSource):
             result.trajectory_ekf = result.trajectory
             result.trajectory = backend.trajectory()
             result.log.append(f"back end: {len(backend.keyframes)} keyframes, {backend.solves} bundle adjustments, "
-                              f"{backend.solve_s:.1f} s")  # fmt: skip
+                              f"{backend.solve_s:.1f} s; {backend.revisits} observations of retired points found "
+                              f"again ({len(backend.retired)} retired)")  # fmt: skip
         if tracker.cfg.rotation_prior:
             result.log.append(f"rotation prior: corrected the prediction of {tracker.prior_fired} frames")
         state = tracker.state
@@ -197,6 +200,7 @@ def _reinitialise(tracker: Tracker) -> None:
     tracker.state = state
     tracker.info.clear()
     tracker.last_frame = None  # its feature ids belong to the old map
+    tracker.retired = []
 
 
 def run_slam(

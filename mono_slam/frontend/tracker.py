@@ -95,6 +95,17 @@ class FeatureInfo:
 
 
 @dataclass
+class Retired:
+    """A feature the tracker removed: its first-view patch and its last point in W (the
+    back end's map of retired points looks for it again: mono_slam.frontend.backend)."""
+
+    id: int
+    patch: Patch
+    p_w: np.ndarray
+    left_view: bool  # it left the view (or made room); False: it kept failing to match
+
+
+@dataclass
 class FrameStats:
     t_ns: int
     visible: int
@@ -150,13 +161,16 @@ class Tracker:
         # the prior's RANSAC draws from its own stream: the tracker's own draws stay those of a
         # run without the prior, so frames it leaves alone are tracked as they were
         self.prior_rng = np.random.default_rng([self.cfg.seed, 1])
+        self.prior_nis = float(chi2.ppf(self.cfg.prior_gate, 3))  # the NIS beyond which the prior corrects
         self._times: dict[str, float] = {}
         self._inliers: set[int] = set()
         self._rescued: set[int] = set()
         self._new: list[np.ndarray] = []
         self.view: FrameView | None = None
-        self.last_frame: tuple[np.ndarray, dict[int, np.ndarray]] | None = None  # image, matched inliers
+        # the last frame's image and its inliers' pixels, for the rotation prior
+        self.last_frame: tuple[np.ndarray, dict[int, np.ndarray]] | None = None
         self.prior_fired = 0  # frames whose prediction the rotation prior corrected
+        self.retired: list[Retired] = []  # the features the last frame removed from the map
 
     @contextmanager
     def _timed(self, step: str) -> Iterator[None]:
@@ -235,8 +249,7 @@ class Tracker:
         if inl.sum() < self.cfg.min_tracked_inliers:
             return False
         q = Rotation.from_matrix(wRc).as_quat()[[3, 0, 1, 2]]
-        gate = float(chi2.ppf(self.cfg.prior_gate, 3))
-        if self.state.update_orientation(q, np.radians(self.cfg.prior_sigma_deg), gate) <= gate:
+        if self.state.update_orientation(q, np.radians(self.cfg.prior_sigma_deg), self.prior_nis) <= self.prior_nis:
             return False  # the measured orientation agrees with the prediction: left alone
         self.prior_fired += 1
         return True
@@ -325,9 +338,10 @@ class Tracker:
 
     def manage(self, image: np.ndarray, visible: Visible) -> int:
         self._new = []
+        self.retired = []
         in_view = set(visible.ids)
         # delete features that keep failing, or that have been out of view for long
-        gone = []
+        failed, left = [], []
         for f in self.state.features:
             info = self.info[f.id]
             info.unseen = 0 if f.id in in_view else info.unseen + 1
@@ -335,11 +349,12 @@ class Tracker:
                 info.attempts >= self.cfg.min_attempts
                 and info.matches < (1 - self.cfg.max_failure_ratio) * info.attempts
             )
-            if failing or info.unseen > self.cfg.max_unseen_frames:
-                gone.append(f.id)
-        self.state.remove_many(gone)
-        for fid in gone:
-            del self.info[fid]
+            if failing:
+                failed.append(f.id)
+            elif info.unseen > self.cfg.max_unseen_frames:
+                left.append(f.id)
+        self._retire(failed, left_view=False)
+        self._retire(left)
         # convert well-estimated inverse-depth features
         for f in list(self.state.features):
             if f.kind == "inverse_depth":
@@ -360,9 +375,7 @@ class Tracker:
             out_of_view = [f.id for f in self.state.features if f.id not in in_view]
             out_of_view.sort(key=lambda fid: (-self.info[fid].unseen, self.info[fid].matches))
             evict = out_of_view[:over]
-            self.state.remove_many(evict)
-            for fid in evict:
-                del self.info[fid]
+            self._retire(evict)  # all out of view
             want = min(want, self.cfg.max_features - len(self.state.features))
             if want <= 0:
                 return 0
@@ -380,6 +393,13 @@ class Tracker:
             self._new.append(np.array([u, v], float))
             added += 1
         return added
+
+    def _retire(self, fids: list[int], left_view: bool = True) -> None:
+        """Remove features from the map; each leaves its patch and last point in ``retired``."""
+        self.retired += [Retired(fid, self.info[fid].patch, self.point(fid), left_view) for fid in fids]
+        self.state.remove_many(fids)
+        for fid in fids:
+            del self.info[fid]
 
     def detect(self, image: np.ndarray, taken: np.ndarray, want: int) -> np.ndarray | None:
         """Up to ``want`` Shi-Tomasi corners, one per empty cell of a grid over the image.
