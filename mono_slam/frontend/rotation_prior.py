@@ -32,14 +32,17 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+WINDOW = (21, 21)
+LEVELS = 3
+STOP = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)
+
 
 def follow(prev: np.ndarray, image: np.ndarray, uv: np.ndarray, fb_px: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Pixels ``uv`` of ``prev`` followed into ``image`` (pyramidal LK, 4 levels, 21 px windows);
     the mask keeps those whose backward track returns within ``fb_px``."""
     p0 = np.ascontiguousarray(uv, np.float32).reshape(-1, 1, 2)
-    stop = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)
-    p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, image, p0, None, winSize=(21, 21), maxLevel=3, criteria=stop)
-    back, st_b, _ = cv2.calcOpticalFlowPyrLK(image, prev, p1, None, winSize=(21, 21), maxLevel=3, criteria=stop)
+    p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, image, p0, None, winSize=WINDOW, maxLevel=LEVELS, criteria=STOP)
+    back, st_b, _ = cv2.calcOpticalFlowPyrLK(image, prev, p1, None, winSize=WINDOW, maxLevel=LEVELS, criteria=STOP)
     ok = (st.ravel() == 1) & (st_b.ravel() == 1)
     ok &= np.linalg.norm((back - p0).reshape(-1, 2), axis=1) < fb_px
     return p1.reshape(-1, 2).astype(float), ok
@@ -47,27 +50,29 @@ def follow(prev: np.ndarray, image: np.ndarray, uv: np.ndarray, fb_px: float = 1
 
 def wahba(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """The rotation R minimising sum |a_i - R b_i|^2 for unit vectors (n, 3) (Markley 1988:
-    B = sum a_i b_i^T = U S V^T, R = U diag(1, 1, det U det V) V^T)."""
-    U, _, Vt = np.linalg.svd(a.T @ b)
-    d = np.sign(np.linalg.det(U) * np.linalg.det(Vt))
-    return U @ np.diag([1.0, 1.0, d]) @ Vt
+    B = sum a_i b_i^T = U S V^T, R = U diag(1, 1, det U det V) V^T). Batched: a, b (..., n, 3)
+    give R (..., 3, 3)."""
+    U, _, Vt = np.linalg.svd(np.swapaxes(a, -1, -2) @ b)
+    D = np.broadcast_to(np.eye(3), U.shape).copy()
+    D[..., 2, 2] = np.sign(np.linalg.det(U) * np.linalg.det(Vt))
+    return U @ D @ Vt
 
 
 def robust_rotation(
     a: np.ndarray, b: np.ndarray, tol_rad: float, rng: np.random.Generator, hypotheses: int = 30
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`wahba` inside a 2-point RANSAC: the hypothesis with most pairs within ``tol_rad``
-    (the angle between a_i and R b_i), refined on its inliers. Returns R and the inlier mask."""
+    (the angle between a_i and R b_i), refined on its inliers. Returns R and the inlier mask.
+    All hypotheses are solved and scored at once."""
     n = len(a)
-    best = np.zeros(n, bool)
     cos_tol = np.cos(tol_rad)
-    for _ in range(min(hypotheses, n * (n - 1) // 2)):
-        i, j = rng.choice(n, 2, replace=False)
-        R = wahba(a[[i, j]], b[[i, j]])
-        inl = np.einsum("ij,ij->i", a, b @ R.T) > cos_tol
-        if inl.sum() > best.sum():
-            best = inl
+    h = min(hypotheses, n * (n - 1) // 2)
+    first = rng.integers(0, n, h)
+    pairs = np.column_stack([first, (first + rng.integers(1, n, h)) % n])  # two distinct of n
+    R = wahba(a[pairs], b[pairs])  # (h, 3, 3)
+    inl = np.einsum("nj,hnj->hn", a, b @ np.swapaxes(R, -1, -2)) > cos_tol
+    best = inl[int(np.argmax(inl.sum(axis=1)))]
     if best.sum() < 2:
         return np.eye(3), best
-    R = wahba(a[best], b[best])
-    return R, np.einsum("ij,ij->i", a, b @ R.T) > cos_tol
+    R1 = wahba(a[best], b[best])
+    return R1, np.einsum("ij,ij->i", a, b @ R1.T) > cos_tol
