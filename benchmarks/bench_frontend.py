@@ -27,7 +27,6 @@ import argparse  # noqa: E402
 import tempfile  # noqa: E402
 from dataclasses import replace  # noqa: E402
 from pathlib import Path  # noqa: E402
-from typing import get_args  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
@@ -35,7 +34,9 @@ import numpy as np  # noqa: E402
 from datasets.sequence import open_sequence  # noqa: E402
 from datasets.synthetic.default import cache_dir, ensure_default_sequence  # noqa: E402
 from eval.frontend import frontend_accuracy  # noqa: E402
-from mono_slam.frontend.backend import BackendConfig, BackendKind  # noqa: E402
+from eval.scale_results import EvaluationConfig, reference_from_groundtruth  # noqa: E402
+from mono_slam.frontend.backend import BackendConfig  # noqa: E402
+from mono_slam.frontend.pointmap import RedetectConfig  # noqa: E402
 from mono_slam.frontend.slam import SlamResult, run_slam  # noqa: E402
 from mono_slam.frontend.tracker import STEPS, TrackerConfig  # noqa: E402
 
@@ -89,8 +90,10 @@ def recording_cost(seq: Path, out: Path, repeats: int = 3) -> None:
                 recorder.close()
             best[name] = max(best[name], fps(r))
     ratio = best["with --rerun"] / best["without"]
-    print(f"recording cost (first 30 s, best of {repeats}): {best['without']:.1f} frames/s without, "
-          f"{best['with --rerun']:.1f} with a Rerun recording: {100 * (1 - ratio):.1f} % slower (target < 10 %)")
+    print(
+        f"recording cost (first 30 s, best of {repeats}): {best['without']:.1f} frames/s without, "
+        f"{best['with --rerun']:.1f} with a Rerun recording: {100 * (1 - ratio):.1f} % slower (target < 10 %)"
+    )
 
 
 def cost_vs_features(seq: Path, out: Path) -> None:
@@ -104,28 +107,46 @@ def cost_vs_features(seq: Path, out: Path) -> None:
         print(f"  {target:>6} {vis:>7.0f} {n:>5.0f} {fps(r):>8.1f}  {breakdown(r)}")
 
 
+BACKENDS = {  # the EKF alone, the bundle adjustment without re-detection, the default
+    "none": BackendConfig(kind="none"),
+    "window-only": BackendConfig(redetect=RedetectConfig(enabled=False)),
+    "window": BackendConfig(),
+}
+
+
 def accuracy(data: Path, out: Path, builtin: Path) -> None:
     from datasets.synthetic.generate import SynthConfig, generate_sequence
 
     print("accuracy on rendered replays of the real flights and the built-in sequence (Sim(3) ATE), the EKF "
-          "alone (--backend none) and with the keyframe bundle adjustment (window):")  # fmt: skip
-    print(f"  {'sequence':<16} {'back end':<8} {'poses':>6} {'tracked':>8} {'path (m)':>8} {'ATE (m)':>8} "
-          f"{'ATE %':>6} {'drift':>6} {'frames/s':>8}  anchors ORB-SLAM3 / DSO (m)")  # fmt: skip
+          "alone (--backend none), with the keyframe bundle adjustment without re-detection (window-only) and "
+          "with it (window, the default):")  # fmt: skip
+    print(f"  {'sequence':<16} {'back end':<11} {'poses':>6} {'tracked':>8} {'path (m)':>8} {'ATE (m)':>8} "
+          f"{'ATE %':>6} {'drift':>6} {'p5-p95':>6} {'frames/s':>8}  anchors ORB-SLAM3 / DSO (m)")  # fmt: skip
     for name, (orb, dso) in {**ANCHORS, "built-in": (None, None)}.items():
         seq = builtin if name == "built-in" else cache_dir() / f"replay-{name}"
         if not (seq / "synthetic.yaml").is_file():
             print(f"  rendering {seq} (first use)", flush=True)
-            generate_sequence(seq, SynthConfig(trajectory=str(data / name), duration_s=None, imu="real", workers=2),
-                              overwrite=True)  # the whole flight
-        for kind in get_args(BackendKind):
-            r = run_slam(seq, out / name / kind, backend=BackendConfig(kind=kind))
-            a = frontend_accuracy(r.trajectory, open_sequence(seq).groundtruth_cam0(), r.tracked_fraction)
+            generate_sequence(
+                seq, SynthConfig(trajectory=str(data / name), duration_s=None, imu="real", workers=2), overwrite=True
+            )  # the whole flight
+        for kind, backend in BACKENDS.items():
+            r = run_slam(seq, out / name / kind, backend=backend)
+            gt = open_sequence(seq).groundtruth_cam0()
+            assert gt is not None
+            ref = reference_from_groundtruth(r.trajectory, gt, EvaluationConfig())
+            a = frontend_accuracy(r.trajectory, gt, r.tracked_fraction, reference=ref)
             drift = "-" if a.scale_drift is None else f"{100 * a.scale_drift:.1f} %"
+            p5, p95 = np.percentile(ref.windowed[1], [5, 95]) if ref.windowed is not None else (np.nan, np.nan)
+            spread = f"{100 * (p95 / p5 - 1):.1f} %"
             anchors = f"{orb:.3f} / {dso:.3f}" if orb is not None else ""
-            print(f"  {name:<16} {kind:<8} {a.frames:>6} {100 * a.tracked_fraction:>7.1f}% {a.path_m:>8.1f} "
-                  f"{a.ate_rmse_m:>8.3f} {a.ate_percent:>5.2f}% {drift:>6} {fps(r):>8.1f}  {anchors}", flush=True)
-    print("  drift: max / min of the 10 s windowed Sim(3) scale - 1 (windows every 1 s with >= 1 m of motion; the "
-          "definition of eval.scale_results, which mono-slam run reports)")
+            print(f"  {name:<16} {kind:<11} {a.frames:>6} {100 * a.tracked_fraction:>7.1f}% {a.path_m:>8.1f} "
+                  f"{a.ate_rmse_m:>8.3f} {a.ate_percent:>5.2f}% {drift:>6} {spread:>6} {fps(r):>8.1f}  {anchors}",
+                  flush=True)  # fmt: skip
+    print(
+        "  drift: max / min of the 10 s windowed Sim(3) scale - 1 (windows every 1 s with >= 1 m of motion; the "
+        "definition of eval.scale_results, which mono-slam run reports); p5-p95: its 95th / 5th percentile - 1 "
+        "(what most of the flight sees, where the drift figure is set by its worst window)"
+    )
 
 
 def real(data: Path, out: Path, seeds: int = 6) -> None:
