@@ -11,7 +11,8 @@ angular-acceleration noise (15 rad/s^2, the first fix tried), and the rotation p
 (:mod:`mono_slam.frontend.rotation_prior`, the default). Then the same settings on the real
 clips of ``../shared/data/realseq`` (TUM fr2_desk, KITTI 00) and, with ``--replays``, on
 the MH_01 and MH_05 replays of ``benchmarks/bench_frontend.py --accuracy`` (what each costs
-where the motion is smooth).
+where the motion is smooth). Last, on the TUM clip, the EKF's frame-to-frame rotations and
+those the prior measures, against the ground truth and each other (what limits that figure).
 
 Run: ``.venv/bin/python benchmarks/bench_fast_rotation.py [--replays]`` (renders in a
 temporary folder, about 6 minutes on 2 cores; 6 more with the replays).
@@ -32,6 +33,7 @@ from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
+from scipy.spatial.transform import Rotation  # noqa: E402
 
 from datasets.sequence import open_sequence  # noqa: E402
 from datasets.synthetic.default import cache_dir  # noqa: E402
@@ -41,7 +43,7 @@ from datasets.trajectory import Trajectory  # noqa: E402
 from datasets.trajio import write_tum  # noqa: E402
 from mono_slam.frontend.backend import BackendConfig  # noqa: E402
 from mono_slam.frontend.sources import FrontendConfig, run_source  # noqa: E402
-from mono_slam.frontend.tracker import TrackerConfig  # noqa: E402
+from mono_slam.frontend.tracker import Tracker, TrackerConfig, Visible  # noqa: E402
 
 RATE_HZ = 20.0
 
@@ -106,6 +108,49 @@ def measure(seq_path: Path, out: Path, tracker: TrackerConfig) -> str:
     return f"{100 * r.tracked_fraction:5.1f} %, {drift[-1]:6.1f} deg, {rel:6.1f} %, prior {fired:>10}"
 
 
+class _Recording(Tracker):
+    """The default tracker, recording the orientation the rotation prior measures each frame."""
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        self.measured: dict[int, np.ndarray] = {}
+
+    def rotation_prior(self, image: np.ndarray, visible: Visible) -> bool:
+        q = self.measure_orientation(image, visible)
+        if q is not None and self.t_last is not None:
+            self.measured[self.t_last] = q
+        return super().rotation_prior(image, visible)
+
+
+def agreement(clip: Path, skip: int = 10) -> str:
+    """Two image estimates of each frame-to-frame rotation against the ground truth and each
+    other, from frame ``skip`` on (after the start from rest): the EKF's, and the one the
+    rotation prior measures (LK + Wahba, from the EKF's last pose). When they agree with each
+    other far better than with the ground truth, the ground truth limits the figure."""
+    seq = open_sequence(clip)
+    cam, gt = seq.camera, seq.groundtruth_cam0()
+    assert cam is not None and gt is not None
+    tr = _Recording(cam.sensor.model, TrackerConfig())
+    ts = [int(t) for t in cam.timestamps]
+    est = []
+    for k, t in enumerate(ts):
+        tr.process(t, cam.image(k))
+        est.append(Rotation.from_quat(tr.state.q[[1, 2, 3, 0]]))
+    g = gt.interpolate(np.array(ts, np.int64)).rotations
+    e_gt, m_gt, e_m = [], [], []
+    for k in range(max(skip, 1), len(ts)):
+        if ts[k] not in tr.measured:
+            continue
+        d_gt, d_e = g[k - 1].inv() * g[k], est[k - 1].inv() * est[k]
+        d_m = est[k - 1].inv() * Rotation.from_quat(tr.measured[ts[k]][[1, 2, 3, 0]])
+        e_gt.append((d_gt.inv() * d_e).magnitude())
+        m_gt.append((d_gt.inv() * d_m).magnitude())
+        e_m.append((d_e.inv() * d_m).magnitude())
+    med = [float(np.degrees(np.median(x))) for x in (e_gt, m_gt, e_m)]
+    return (f"frames {skip}-{len(ts) - 1}, median deg a frame: EKF vs ground truth {med[0]:.2f}, measured vs "
+            f"ground truth {med[1]:.2f}, EKF vs measured {med[2]:.2f}")  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--replays", action="store_true", help="also the cached MH_01 / MH_05 replays")
@@ -136,6 +181,8 @@ def main() -> None:
         for name, path in cases:
             cells = [measure(path, root / f"out{k}", tracker) for k, tracker in enumerate(SETTINGS.values())]
             print(f"  {name:<36} " + " | ".join(cells), flush=True)
+        tum = args.data.parent / "realseq" / "TUM_fr2_desk"
+        print(f"the TUM clip's frame-to-frame error: {agreement(tum)}")
 
 
 if __name__ == "__main__":

@@ -18,9 +18,13 @@ features (by feature id) and the EKF's estimate of those features. It
    window instead of being re-decided by each.
 
 4. keeps the points it has refined when the EKF retires their feature on leaving the view
-   (:mod:`mono_slam.frontend.pointmap`), looks for them again in each new keyframe's image
-   and holds those it finds where the first visit left them: a revisited place is tied to
-   its first visit, and the drift between the two visits is taken out by the window.
+   (:mod:`mono_slam.frontend.pointmap`), looks for them again in each new keyframe's image,
+   and adds those it finds to the bundle adjustment with the first visit's keyframes that
+   saw them, held (as ORB-SLAM's local mapping holds the keyframes outside its window that
+   see its points): each such point is triangulated anew from both visits, and a revisited
+   place is tied to its first visit. Holding the points themselves instead was tried and
+   measured worse (a point triangulated from a short baseline holds its depth error: the
+   windowed scale drift on the MH_01 replay rose from 2.7 % to 7.0 %).
 
 The refined keyframes are not fed back into the EKF (its features and camera keep their own
 estimates); they replace the EKF's keyframe poses in the output, and every frame between two
@@ -118,6 +122,7 @@ class KeyframeBackend:
         self.solves = 0
         self.solve_s = 0.0
         self.retired = RetiredMap(self.camera, self.cfg.redetect)
+        self.seen_by: dict[int, list[int]] = {}  # feature id -> the keyframes observing it
 
     def new_map(self) -> None:
         """The EKF started a new map: the next frame starts a new keyframe chain."""
@@ -125,6 +130,7 @@ class KeyframeBackend:
         self.points.clear()
         self.refined.clear()
         self.retired.clear()
+        self.seen_by.clear()
         self.since_keyframe = 0
 
     def retire(self, retired: list[Retired]) -> None:
@@ -194,6 +200,8 @@ class KeyframeBackend:
             else:
                 obs = {}
             self.keyframes.append(_Keyframe(t_ns, T, refined, obs, self.map_id, ratio, set(found)))
+            for fid in obs:
+                self.seen_by.setdefault(fid, []).append(len(self.keyframes) - 1)
             self.since_keyframe = 0
             self._solve()
         self.frames.append(_Frame(t_ns, T, len(self.keyframes) - 1))
@@ -212,8 +220,17 @@ class KeyframeBackend:
         for k in kfs:
             for fid in self.keyframes[k].obs:
                 count[fid] = count.get(fid, 0) + 1
-        # retired points found again: held where the first visit left them (one view is enough)
-        anchors = {fid for k in kfs for fid in self.keyframes[k].revisits}
+        # retired points found again, with the keyframes of the first visit that saw them, held
+        # (at most ``old_keyframes``, those seeing most of them): the point is triangulated anew
+        # from both visits, and the held first visit pulls the window to itself
+        window = set(kfs)
+        anchors = {fid for k in kfs for fid in self.keyframes[k].revisits if fid in self.points}
+        votes: dict[int, int] = {}
+        for fid in anchors:
+            for k in self.seen_by.get(fid, []):
+                if k not in window and self.keyframes[k].map_id == self.map_id:
+                    votes[k] = votes.get(k, 0) + 1
+        old = sorted(sorted(votes, key=lambda k: -votes[k])[: self.cfg.redetect.old_keyframes])
         pts = [fid for fid, c in count.items() if (c >= 2 or fid in anchors) and fid in self.points]
         if len(pts) - len(anchors) < 10:
             return
@@ -225,7 +242,6 @@ class KeyframeBackend:
             gtsam.noiseModel.Isotropic.Sigma(2, self.cfg.pixel_sigma),
         )
         hold = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
-        hold_point = gtsam.noiseModel.Isotropic.Sigma(3, 1e-6)
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         keep = set(pts)
@@ -238,10 +254,15 @@ class KeyframeBackend:
             for fid, uv in kf.obs.items():
                 if fid in keep:
                     graph.add(gtsam.GenericProjectionFactorCal3_S2(uv, pixel, X(k), L(fid), K))
+        for k in old:  # the first visit: held, its views of the points found again only
+            kf = self.keyframes[k]
+            pose = gtsam.Pose3(kf.sTc)
+            values.insert(X(k), pose)
+            graph.add(gtsam.PriorFactorPose3(X(k), pose, hold))
+            for fid in anchors & kf.obs.keys():
+                graph.add(gtsam.GenericProjectionFactorCal3_S2(kf.obs[fid], pixel, X(k), L(fid), K))
         for fid in pts:
             values.insert(L(fid), self.points[fid])
-            if fid in anchors:
-                graph.add(gtsam.PriorFactorPoint3(L(fid), self.points[fid], hold_point))
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(self.cfg.iterations)
         try:
@@ -251,8 +272,7 @@ class KeyframeBackend:
         for k in kfs[self.cfg.fixed :]:
             self.keyframes[k].sTc = result.atPose3(X(k)).matrix()
         for fid in pts:
-            if fid not in anchors:
-                self.points[fid] = result.atPoint3(L(fid))
+            self.points[fid] = result.atPoint3(L(fid))
         self.refined.update(pts)
         # the chain's scale over the EKF's, over the window's path
         refined_path = ekf_path = 0.0

@@ -10,8 +10,8 @@ retired point in front of the keyframe's refined pose, inside the image and seen
 (where its patch still looks like it), is searched for by NCC in a box of ``search_px``
 around its projection, with the patch warped to the view (:mod:`mono_slam.frontend.patches`).
 What is found becomes an observation of the old point in the keyframe; the bundle
-adjustment holds those points where the first visit left them, so the keyframe is pulled
-to the first visit's map (``mono_slam.frontend.backend``).
+adjustment adds the first visit's keyframes that saw it, held, so the keyframe is pulled to
+the first visit's map (``mono_slam.frontend.backend``).
 """
 
 from __future__ import annotations
@@ -34,6 +34,7 @@ class RedetectConfig:
     max_scale: float = 1.5  # distance now / distance at the first view, or its inverse
     min_parallax_deg: float = 5.0  # a point joins the map when its keyframes saw it this far apart
     max_age: int | None = None  # keyframes since it retired after which a point is no longer looked for
+    old_keyframes: int = 10  # first-visit keyframes held in a bundle adjustment with the points found again
 
 
 @dataclass

@@ -232,27 +232,35 @@ class Tracker:
     def rotation_prior(self, image: np.ndarray, visible: Visible) -> bool:
         """Correct the prediction's orientation if the one measured from the last frame's
         inliers, followed into ``image``, disagrees with it. Returns whether it did."""
+        q = self.measure_orientation(image, visible)
+        if q is None:
+            return False
+        if self.state.update_orientation(q, np.radians(self.cfg.prior_sigma_deg), self.prior_nis) <= self.prior_nis:
+            return False  # the measured orientation agrees with the prediction: left alone
+        self.prior_fired += 1
+        return True
+
+    def measure_orientation(self, image: np.ndarray, visible: Visible) -> np.ndarray | None:
+        """The camera's orientation ``q`` (w, x, y, z) measured from the last frame's inliers
+        followed into ``image`` (:mod:`mono_slam.frontend.rotation_prior`), or None when too
+        few of them follow or agree."""
         assert self.last_frame is not None
         last, uv_last = self.last_frame
         k_of = {fid: k for k, fid in enumerate(visible.ids) if fid in uv_last}
         if len(k_of) < self.cfg.min_tracked_inliers:
-            return False
+            return None
         ids = list(k_of)
         uv, ok = follow(last, image, np.array([uv_last[i] for i in ids]))
         if ok.sum() < self.cfg.min_tracked_inliers:
-            return False
+            return None
         rays = self.cam.unproject(uv[ok])
         b = rays / np.linalg.norm(rays, axis=1, keepdims=True)
         a = np.array([self.point(i) for i in np.array(ids)[ok]]) - self.state.r
         a /= np.linalg.norm(a, axis=1, keepdims=True)
         wRc, inl = robust_rotation(a, b, 3.0 * self.cfg.inlier_px / self.cam.fx, self.prior_rng)
         if inl.sum() < self.cfg.min_tracked_inliers:
-            return False
-        q = Rotation.from_matrix(wRc).as_quat()[[3, 0, 1, 2]]
-        if self.state.update_orientation(q, np.radians(self.cfg.prior_sigma_deg), self.prior_nis) <= self.prior_nis:
-            return False  # the measured orientation agrees with the prediction: left alone
-        self.prior_fired += 1
-        return True
+            return None
+        return Rotation.from_matrix(wRc).as_quat()[[3, 0, 1, 2]]
 
     def search_all(self, image: np.ndarray, visible: Visible) -> dict[int, np.ndarray]:
         img = image.astype(np.float32)
