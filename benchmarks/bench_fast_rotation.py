@@ -115,11 +115,11 @@ class _Recording(Tracker):
         super().__post_init__()
         self.measured: dict[int, np.ndarray] = {}
 
-    def rotation_prior(self, image: np.ndarray, visible: Visible) -> bool:
-        q = self.measure_orientation(image, visible)
+    def measure_orientation(self, small: np.ndarray, visible: Visible) -> np.ndarray | None:
+        q = super().measure_orientation(small, visible)
         if q is not None and self.t_last is not None:
             self.measured[self.t_last] = q
-        return super().rotation_prior(image, visible)
+        return q
 
 
 def agreement(clip: Path, skip: int = 10) -> str:

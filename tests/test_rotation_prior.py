@@ -17,12 +17,12 @@ from scipy.spatial.transform import Rotation
 from datasets.sequence import open_sequence
 from datasets.trajectory import Trajectory
 from mono_slam.frontend.backend import BackendConfig
-from mono_slam.frontend.rotation_prior import follow, robust_rotation, wahba
+from mono_slam.frontend.rotation_prior import follow, robust_rotation, shrink, wahba
 from mono_slam.frontend.sources import FrontendConfig, run_source
 from mono_slam.frontend.state import MonoSlamState
 from mono_slam.frontend.tracker import TrackerConfig
 
-FOLLOW_TOL_PX = 0.1  # LK on a sharp texture shifted by whole pixels
+FOLLOW_TOL_PX = 0.2  # LK at half resolution on a texture shifted by whole pixels
 ROBUST_TOL_RAD = 1e-3  # 0.5 mrad bearing noise, 30 % outliers
 JERK_TRACKED = 0.99  # the jerk render: tracked fraction with the prior (without it: 0.6-0.8)
 JERK_DRIFT_DEG = 3.0  # its orientation drift at the end with the prior (without it: about 100 deg)
@@ -60,10 +60,10 @@ def test_follow_finds_a_shift_and_flags_what_it_cannot_follow() -> None:
     texture = cv2.GaussianBlur((rng.random((480, 640)) * 255).astype(np.uint8), (0, 0), 2.0)
     shifted = np.roll(texture, (-5, 17), axis=(0, 1))  # content moves 17 px right, 5 px up
     uv = np.column_stack([rng.uniform(100, 540, 30), rng.uniform(100, 380, 30)])
-    uv_new, ok = follow(texture, shifted, uv)
+    uv_new, ok = follow(shrink(texture), shrink(shifted), uv)
     assert ok.mean() > 0.9
     assert np.abs(uv_new[ok] - uv[ok] - [17, -5]).max() < FOLLOW_TOL_PX
-    _, ok_blank = follow(texture, np.zeros_like(texture), uv)
+    _, ok_blank = follow(shrink(texture), shrink(np.zeros_like(texture)), uv)
     assert not ok_blank.any()
 
 

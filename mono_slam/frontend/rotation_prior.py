@@ -32,20 +32,27 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-WINDOW = (21, 21)
-LEVELS = 3
+WINDOW = (15, 15)  # at half resolution: 30 px of the full image
+LEVELS = 3  # and three more halvings: about 8 times the window's reach
 STOP = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.03)
 
 
+def shrink(image: np.ndarray) -> np.ndarray:
+    """The image at half resolution (Gaussian pyramid step): LK runs there, a quarter of the
+    pixels, for the precision a prior needs (0.1 px there is 0.2 px here)."""
+    return cv2.pyrDown(image)
+
+
 def follow(prev: np.ndarray, image: np.ndarray, uv: np.ndarray, fb_px: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """Pixels ``uv`` of ``prev`` followed into ``image`` (pyramidal LK, 4 levels, 21 px windows);
-    the mask keeps those whose backward track returns within ``fb_px``."""
-    p0 = np.ascontiguousarray(uv, np.float32).reshape(-1, 1, 2)
+    """Pixels ``uv`` (full resolution) of the previous frame followed into the next, both given
+    by :func:`shrink` (pyramidal LK); the mask keeps those whose backward track returns within
+    ``fb_px`` (full-resolution pixels)."""
+    p0 = np.ascontiguousarray(np.asarray(uv) / 2.0, np.float32).reshape(-1, 1, 2)
     p1, st, _ = cv2.calcOpticalFlowPyrLK(prev, image, p0, None, winSize=WINDOW, maxLevel=LEVELS, criteria=STOP)
     back, st_b, _ = cv2.calcOpticalFlowPyrLK(image, prev, p1, None, winSize=WINDOW, maxLevel=LEVELS, criteria=STOP)
     ok = (st.ravel() == 1) & (st_b.ravel() == 1)
-    ok &= np.linalg.norm((back - p0).reshape(-1, 2), axis=1) < fb_px
-    return p1.reshape(-1, 2).astype(float), ok
+    ok &= 2.0 * np.linalg.norm((back - p0).reshape(-1, 2), axis=1) < fb_px
+    return 2.0 * p1.reshape(-1, 2).astype(float), ok
 
 
 def wahba(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -38,10 +38,10 @@ from scipy.stats import chi2
 
 from datasets.camera import PinholeRadtan
 from datasets.ranges import bounded
-from mono_slam.frontend.geometry import inverse_depth_to_xyz, linearity_index, project_many
+from mono_slam.frontend.geometry import inverse_depth_to_xyz, linearity_index, project_many, quat_to_matrix
 from mono_slam.frontend.matching import search
 from mono_slam.frontend.patches import Patch, predict_templates
-from mono_slam.frontend.rotation_prior import follow, robust_rotation
+from mono_slam.frontend.rotation_prior import follow, robust_rotation, shrink
 from mono_slam.frontend.state import BatchProjection, MonoSlamState
 
 CHI2_2_99 = 9.21
@@ -167,7 +167,7 @@ class Tracker:
         self._rescued: set[int] = set()
         self._new: list[np.ndarray] = []
         self.view: FrameView | None = None
-        # the last frame's image and its inliers' pixels, for the rotation prior
+        # the last frame's half-resolution image and its inliers' pixels, for the rotation prior
         self.last_frame: tuple[np.ndarray, dict[int, np.ndarray]] | None = None
         self.prior_fired = 0  # frames whose prediction the rotation prior corrected
         self.retired: list[Retired] = []  # the features the last frame removed from the map
@@ -190,9 +190,11 @@ class Tracker:
             self.t_last = t_ns
         with self._timed("project"):
             visible = self.predict_visible()
-        if self.cfg.rotation_prior and self.last_frame is not None and len(visible):
+        small = np.empty(0)
+        if self.cfg.rotation_prior:
             with self._timed("prior"):
-                if self.rotation_prior(image, visible):
+                small = shrink(image)
+                if self.last_frame is not None and len(visible) and self.rotation_prior(small, visible):
                     visible = self.predict_visible()
         with self._timed("match"):
             matches = self.search_all(image, visible)
@@ -205,7 +207,7 @@ class Tracker:
         self._times["ransac"] -= self._times.get("update", 0.0)  # updates are timed on their own
         if self.cfg.rotation_prior:
             used = self._inliers | self._rescued
-            self.last_frame = (image, {i: matches[i] for i in used})
+            self.last_frame = (small, {i: matches[i] for i in used})
         n_in = inliers + rescued
         # evidence: a new map's first frame must start one (enough corners), any other frame
         # must match enough of what it sees; a blank image is never tracked
@@ -229,10 +231,11 @@ class Tracker:
         S = self.state.innovation_covariances(proj, rows, R) if rows.size else np.zeros((0, 2, 2))
         return Visible(proj, rows, S)
 
-    def rotation_prior(self, image: np.ndarray, visible: Visible) -> bool:
+    def rotation_prior(self, small: np.ndarray, visible: Visible) -> bool:
         """Correct the prediction's orientation if the one measured from the last frame's
-        inliers, followed into ``image``, disagrees with it. Returns whether it did."""
-        q = self.measure_orientation(image, visible)
+        inliers, followed into this frame (``small``: its half-resolution image), disagrees
+        with it. Returns whether it did."""
+        q = self.measure_orientation(small, visible)
         if q is None:
             return False
         if self.state.update_orientation(q, np.radians(self.cfg.prior_sigma_deg), self.prior_nis) <= self.prior_nis:
@@ -240,22 +243,25 @@ class Tracker:
         self.prior_fired += 1
         return True
 
-    def measure_orientation(self, image: np.ndarray, visible: Visible) -> np.ndarray | None:
+    def measure_orientation(self, small: np.ndarray, visible: Visible) -> np.ndarray | None:
         """The camera's orientation ``q`` (w, x, y, z) measured from the last frame's inliers
-        followed into ``image`` (:mod:`mono_slam.frontend.rotation_prior`), or None when too
-        few of them follow or agree."""
+        followed into this frame (``small``, :func:`~mono_slam.frontend.rotation_prior.shrink`),
+        or None when too few of them follow or agree."""
         assert self.last_frame is not None
         last, uv_last = self.last_frame
         k_of = {fid: k for k, fid in enumerate(visible.ids) if fid in uv_last}
         if len(k_of) < self.cfg.min_tracked_inliers:
             return None
         ids = list(k_of)
-        uv, ok = follow(last, image, np.array([uv_last[i] for i in ids]))
+        uv, ok = follow(last, small, np.array([uv_last[i] for i in ids]))
         if ok.sum() < self.cfg.min_tracked_inliers:
             return None
         rays = self.cam.unproject(uv[ok])
         b = rays / np.linalg.norm(rays, axis=1, keepdims=True)
-        a = np.array([self.point(i) for i in np.array(ids)[ok]]) - self.state.r
+        # directions from the predicted camera to the points, in W: the batch projection's
+        # camera-frame rays (inverse-depth ones included) turned by the predicted orientation
+        h_c = visible.proj.h_c[visible.rows[[k_of[i] for i in ids]]][ok]
+        a = h_c @ quat_to_matrix(self.state.q).T
         a /= np.linalg.norm(a, axis=1, keepdims=True)
         wRc, inl = robust_rotation(a, b, 3.0 * self.cfg.inlier_px / self.cam.fx, self.prior_rng)
         if inl.sum() < self.cfg.min_tracked_inliers:
