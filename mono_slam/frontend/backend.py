@@ -35,6 +35,7 @@ keyframes is placed by the EKF's motion relative to the last keyframe before it.
 from __future__ import annotations
 
 import itertools
+import time
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -121,6 +122,7 @@ class KeyframeBackend:
         self.since_keyframe = 0
         self.solves = 0
         self.solve_s = 0.0
+        self.search_s = 0.0  # looking for retired points
         self.retired = RetiredMap(self.camera, self.cfg.redetect)
         self.seen_by: dict[int, list[int]] = {}  # feature id -> the keyframes observing it
 
@@ -190,8 +192,10 @@ class KeyframeBackend:
                 refined, ratio = last.place(T), 1.0  # the new map's scale is its own
             else:
                 refined, ratio = last.place(T), last.ratio
+            t0 = time.perf_counter()
             found = (self.retired.search(image, refined, T, self.points, len(self.keyframes), set(observations))
                      if image is not None else {})  # fmt: skip
+            self.search_s += time.perf_counter() - t0
             pixels = {**observations, **found}
             if pixels:
                 ids = list(pixels)
@@ -207,8 +211,6 @@ class KeyframeBackend:
         self.frames.append(_Frame(t_ns, T, len(self.keyframes) - 1))
 
     def _solve(self) -> None:
-        import time
-
         import gtsam
 
         kfs = [k for k in range(len(self.keyframes)) if self.keyframes[k].map_id == self.map_id]

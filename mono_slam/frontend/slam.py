@@ -159,7 +159,7 @@ class MonoSlam(PoseSource):
             result.trajectory = backend.trajectory()
             result.log.append(f"back end: {len(backend.keyframes)} keyframes, {backend.solves} bundle adjustments, "
                               f"{backend.solve_s:.1f} s; {backend.revisits} observations of retired points found "
-                              f"again ({len(backend.retired)} retired)")  # fmt: skip
+                              f"again ({len(backend.retired)} retired), {backend.search_s:.1f} s")  # fmt: skip
         if tracker.cfg.rotation_prior:
             result.log.append(f"rotation prior: corrected the prediction of {tracker.prior_fired} frames")
         state = tracker.state
