@@ -222,7 +222,7 @@ def test_a_run_killed_midway_leaves_only_whole_files(seq: Path, tmp_path: Path, 
     s = steps(out / "latest")
     assert s["load"] == "ok"
     if sig in (signal.SIGINT, signal.SIGTERM):  # SIGTERM is Ctrl-C: the frames tracked so far are kept
-        assert p.returncode == 130 and b"interrupted" in err
+        assert p.returncode == 130 and b"interrupted" in err, err.decode()[-2500:]
         assert "report" not in s or s["report"] != "ok"
         assert s["frontend"] == "failed" and (out / "latest" / "frontend" / "frames.csv").is_file()
 

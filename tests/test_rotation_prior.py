@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 from datasets.sequence import open_sequence
 from datasets.trajectory import Trajectory
 from mono_slam.frontend.backend import BackendConfig
-from mono_slam.frontend.rotation_prior import follow, robust_rotation, shrink, wahba
+from mono_slam.frontend.rotation_prior import chi2_3_quantile, follow, robust_rotation, shrink, wahba
 from mono_slam.frontend.sources import FrontendConfig, run_source
 from mono_slam.frontend.state import MonoSlamState
 from mono_slam.frontend.tracker import TrackerConfig
@@ -39,6 +39,13 @@ def test_wahba_recovers_a_rotation_exactly(seed: int, n: int) -> None:
     R = Rotation.random(random_state=seed).as_matrix()
     b = _unit(rng.normal(size=(n, 3)))
     assert np.allclose(wahba(b @ R.T, b), R, atol=1e-9)
+
+
+@pytest.mark.parametrize("p", [0.01, 0.5, 0.9, 0.99, 0.9999])
+def test_the_chi2_quantile_equals_scipys(p: float) -> None:
+    from scipy.stats import chi2
+
+    assert chi2_3_quantile(p) == pytest.approx(float(chi2.ppf(p, 3)), rel=1e-9)
 
 
 def test_robust_rotation_ignores_outliers() -> None:

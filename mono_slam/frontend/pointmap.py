@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from datasets.camera import PinholeRadtan
+from datasets.ranges import bounded
 from mono_slam.frontend.matching import CHI2_2_95, search
 from mono_slam.frontend.patches import Patch, predict_templates
 
@@ -28,13 +29,13 @@ from mono_slam.frontend.patches import Patch, predict_templates
 @dataclass
 class RedetectConfig:
     enabled: bool = True
-    search_px: float = 20.0  # half-size of the search region around a retired point's projection
-    min_ncc: float = 0.85  # stricter than tracking (0.8): nothing else checks these matches first
-    max_angle_deg: float = 30.0  # between the first view's ray and the keyframe's
-    max_scale: float = 1.5  # distance now / distance at the first view, or its inverse
-    min_parallax_deg: float = 5.0  # a point joins the map when its keyframes saw it this far apart
-    max_age: int | None = None  # keyframes since it retired after which a point is no longer looked for
-    old_keyframes: int = 10  # first-visit keyframes held in a bundle adjustment with the points found again
+    search_px: float = bounded(20.0, 0.0, low_open=True)  # half-size of the box around a retired point's projection
+    min_ncc: float = bounded(0.85, 0.0, 1.0, low_open=True)  # stricter than tracking's 0.8: no RANSAC checks these
+    max_angle_deg: float = bounded(30.0, 0.0, 180.0, low_open=True)  # between the first view's ray and the keyframe's
+    max_scale: float = bounded(1.5, 1.0)  # distance now / distance at the first view, or its inverse
+    min_parallax_deg: float = bounded(5.0, 0.0, 180.0)  # a point joins the map when its keyframes saw it this far apart
+    max_age: int | None = bounded(None, 0)  # keyframes since it retired after which it is no longer looked for
+    old_keyframes: int = bounded(10, 0)  # first-visit keyframes held in a bundle adjustment with the points found again
 
 
 @dataclass

@@ -29,6 +29,8 @@ Pure functions here; the tracker (``Tracker.rotation_prior``) decides when to ca
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 
@@ -53,6 +55,21 @@ def follow(prev: np.ndarray, image: np.ndarray, uv: np.ndarray, fb_px: float = 1
     ok = (st.ravel() == 1) & (st_b.ravel() == 1)
     ok &= 2.0 * np.linalg.norm((back - p0).reshape(-1, 2), axis=1) < fb_px
     return 2.0 * p1.reshape(-1, 2).astype(float), ok
+
+
+def chi2_3_quantile(p: float) -> float:
+    """The ``p`` quantile of chi2 with 3 degrees of freedom, by bisection on its closed-form
+    CDF, ``erf(sqrt(x / 2)) - sqrt(2 x / pi) exp(-x / 2)`` (scipy.stats would do it too, but it
+    is a heavy import to make when the front end starts: a Ctrl-C landing inside a C
+    extension's initialisation surfaces as an ImportError, not as the interruption it is)."""
+    lo, hi = 0.0, 100.0
+    for _ in range(100):
+        x = 0.5 * (lo + hi)
+        if math.erf(math.sqrt(x / 2)) - math.sqrt(2 * x / math.pi) * math.exp(-x / 2) < p:
+            lo = x
+        else:
+            hi = x
+    return 0.5 * (lo + hi)
 
 
 def wahba(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -34,14 +34,13 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
-from scipy.stats import chi2
 
 from datasets.camera import PinholeRadtan
 from datasets.ranges import bounded
 from mono_slam.frontend.geometry import inverse_depth_to_xyz, linearity_index, project_many, quat_to_matrix
 from mono_slam.frontend.matching import search
 from mono_slam.frontend.patches import Patch, predict_templates
-from mono_slam.frontend.rotation_prior import follow, robust_rotation, shrink
+from mono_slam.frontend.rotation_prior import chi2_3_quantile, follow, robust_rotation, shrink
 from mono_slam.frontend.state import BatchProjection, MonoSlamState
 
 CHI2_2_99 = 9.21
@@ -161,7 +160,7 @@ class Tracker:
         # the prior's RANSAC draws from its own stream: the tracker's own draws stay those of a
         # run without the prior, so frames it leaves alone are tracked as they were
         self.prior_rng = np.random.default_rng([self.cfg.seed, 1])
-        self.prior_nis = float(chi2.ppf(self.cfg.prior_gate, 3))  # the NIS beyond which the prior corrects
+        self.prior_nis = chi2_3_quantile(self.cfg.prior_gate)  # the NIS beyond which the prior corrects
         self._times: dict[str, float] = {}
         self._inliers: set[int] = set()
         self._rescued: set[int] = set()
