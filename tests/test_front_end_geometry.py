@@ -12,6 +12,7 @@ from mono_slam.frontend.geometry import (
     init_from_pixel,
     inverse_depth_to_xyz,
     linearity_index,
+    matrix_to_quat,
     project_inverse_depth,
     project_point,
     quat_to_matrix,
@@ -127,3 +128,10 @@ def test_motion_model_against_scipy_and_finite_differences() -> None:
     a, b = Rotation.random(random_state=1), Rotation.random(random_state=2)
     qa, qb = a.as_quat()[[3, 0, 1, 2]], b.as_quat()[[3, 0, 1, 2]]
     np.testing.assert_allclose(quat_to_matrix(quat_multiply(qa, qb)), (a * b).as_matrix(), atol=1e-12)
+
+
+def test_matrix_to_quat_inverts_quat_to_matrix() -> None:
+    for R in Rotation.random(20, random_state=4).as_matrix():
+        q = matrix_to_quat(R)
+        assert abs(np.linalg.norm(q) - 1.0) < 1e-12
+        np.testing.assert_allclose(quat_to_matrix(q), R, atol=1e-12)

@@ -15,8 +15,7 @@ features (by feature id) and the EKF's estimate of those features. It
    loss, each point started from its latest estimate (the EKF's at first);
 3. holds the gauge, and with it the scale, by the oldest ``fixed`` keyframes of the window
    (priors of 1e-6 at their refined poses), so that the scale carries over from window to
-   window instead of being re-decided by each.
-
+   window instead of being re-decided by each;
 4. keeps the points it has refined when the EKF retires their feature on leaving the view
    (:mod:`mono_slam.frontend.pointmap`), looks for them again in each new keyframe's image,
    and adds those it finds to the bundle adjustment with the first visit's keyframes that
@@ -124,7 +123,7 @@ class KeyframeBackend:
         self.solve_s = 0.0
         self.search_s = 0.0  # looking for retired points
         self.retired = RetiredMap(self.camera, self.cfg.redetect)
-        self.seen_by: dict[int, list[int]] = {}  # feature id -> the keyframes observing it
+        self.seen_by: dict[int, list[int]] = {}  # feature id -> the current map's keyframes observing it
 
     def new_map(self) -> None:
         """The EKF started a new map: the next frame starts a new keyframe chain."""
@@ -149,7 +148,7 @@ class KeyframeBackend:
     def _parallax_deg(self, fid: int) -> float:
         """The widest angle between the rays of the current map's keyframes to point ``fid``."""
         p = self.points[fid]
-        centres = np.array([k.sTc[:3, 3] for k in self.keyframes if fid in k.obs and k.map_id == self.map_id])
+        centres = np.array([self.keyframes[k].sTc[:3, 3] for k in self.seen_by.get(fid, [])])
         if len(centres) < 2:
             return 0.0
         rays = p - centres
@@ -230,7 +229,7 @@ class KeyframeBackend:
         votes: dict[int, int] = {}
         for fid in anchors:
             for k in self.seen_by.get(fid, []):
-                if k not in window and self.keyframes[k].map_id == self.map_id:
+                if k not in window:
                     votes[k] = votes.get(k, 0) + 1
         old = sorted(sorted(votes, key=lambda k: -votes[k])[: self.cfg.redetect.old_keyframes])
         pts = [fid for fid, c in count.items() if (c >= 2 or fid in anchors) and fid in self.points]

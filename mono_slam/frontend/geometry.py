@@ -35,6 +35,14 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
 
 
+def matrix_to_quat(R: np.ndarray) -> np.ndarray:
+    """q = (w, x, y, z) of a rotation matrix, the inverse of :func:`quat_to_matrix` (scipy's
+    conversion, reordered from its (x, y, z, w))."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(R).as_quat()[[3, 0, 1, 2]]
+
+
 def d_rotate_dq(q: np.ndarray, p: np.ndarray) -> np.ndarray:
     """d(R(q) p)/dq (3x4), q = (w, x, y, z), of the homogeneous form ``R(q) |q|^2``.
 

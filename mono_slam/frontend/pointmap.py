@@ -22,6 +22,7 @@ import numpy as np
 
 from datasets.camera import PinholeRadtan
 from datasets.ranges import bounded
+from mono_slam.frontend.geometry import matrix_to_quat
 from mono_slam.frontend.matching import CHI2_2_95, search
 from mono_slam.frontend.patches import Patch, predict_templates
 
@@ -97,7 +98,7 @@ class RetiredMap:
         sel = np.flatnonzero(ok)
         if not sel.size:
             return {}
-        q = _quat_wxyz(sTc_ekf[:3, :3])
+        q = matrix_to_quat(sTc_ekf[:3, :3])
         templates = predict_templates([rp[k].patch for k in sel], pe[sel], sTc_ekf[:3, 3], q, self.camera)
         S = np.eye(2) * self.cfg.search_px**2 / CHI2_2_95  # the chi2 ellipse is the box's inscribed circle
         img = image.astype(np.float32)
@@ -107,9 +108,3 @@ class RetiredMap:
             if m is not None:
                 found[ids[k]] = m.uv
         return found
-
-
-def _quat_wxyz(R: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_matrix(R).as_quat()[[3, 0, 1, 2]]

@@ -38,7 +38,7 @@ from mono_slam.frontend.sources import (
     Progress,
     run_source,
 )
-from mono_slam.frontend.state import Feature, MonoSlamState
+from mono_slam.frontend.state import Feature
 from mono_slam.frontend.tracker import STEPS, FrameStats, Tracker, TrackerConfig
 
 FRAME_COLUMNS = ("t_ns", "tracked", "visible", "matched", "inliers", "rescued", "features", "state_size", "new",
@@ -116,7 +116,7 @@ class MonoSlam(PoseSource):
                     new_map = False
                 lost = lost + 1 if st.visible >= 5 and st.inliers + st.rescued == 0 else 0
                 if lost >= self.cfg.lost_frames:
-                    _reinitialise(tracker)
+                    tracker.new_map()
                     result.reinitialised.append(st.t_ns)
                     new_map = True
                     if backend is not None:
@@ -190,17 +190,6 @@ def _observations(tracker: Tracker) -> tuple[dict[int, np.ndarray], dict[int, np
     points = {f.id: tracker.point(f.id) for f in state.features
               if f.id in obs and (f.kind == "xyz" or depth_known(f))}  # fmt: skip
     return obs, points
-
-
-def _reinitialise(tracker: Tracker) -> None:
-    """A new map at the current pose (at rest, no features): the trajectory continues."""
-    r, q = tracker.pose()
-    state = MonoSlamState.at_rest()
-    state.x[0:3], state.x[3:7] = r, q
-    tracker.state = state
-    tracker.info.clear()
-    tracker.last_frame = None  # its feature ids belong to the old map
-    tracker.retired = []
 
 
 def run_slam(

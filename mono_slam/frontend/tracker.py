@@ -33,11 +33,16 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from datasets.camera import PinholeRadtan
 from datasets.ranges import bounded
-from mono_slam.frontend.geometry import inverse_depth_to_xyz, linearity_index, project_many, quat_to_matrix
+from mono_slam.frontend.geometry import (
+    inverse_depth_to_xyz,
+    linearity_index,
+    matrix_to_quat,
+    project_many,
+    quat_to_matrix,
+)
 from mono_slam.frontend.matching import search
 from mono_slam.frontend.patches import Patch, predict_templates
 from mono_slam.frontend.rotation_prior import chi2_3_quantile, follow, robust_rotation, shrink
@@ -265,7 +270,7 @@ class Tracker:
         wRc, inl = robust_rotation(a, b, 3.0 * self.cfg.inlier_px / self.cam.fx, self.prior_rng)
         if inl.sum() < self.cfg.min_tracked_inliers:
             return None
-        return Rotation.from_matrix(wRc).as_quat()[[3, 0, 1, 2]]
+        return matrix_to_quat(wRc)
 
     def search_all(self, image: np.ndarray, visible: Visible) -> dict[int, np.ndarray]:
         img = image.astype(np.float32)
@@ -366,8 +371,7 @@ class Tracker:
                 failed.append(f.id)
             elif info.unseen > self.cfg.max_unseen_frames:
                 left.append(f.id)
-        self._retire(failed, left_view=False)
-        self._retire(left)
+        self._retire(failed + left, set(left))
         # convert well-estimated inverse-depth features
         for f in list(self.state.features):
             if f.kind == "inverse_depth":
@@ -388,7 +392,7 @@ class Tracker:
             out_of_view = [f.id for f in self.state.features if f.id not in in_view]
             out_of_view.sort(key=lambda fid: (-self.info[fid].unseen, self.info[fid].matches))
             evict = out_of_view[:over]
-            self._retire(evict)  # all out of view
+            self._retire(evict, set(evict))  # all out of view
             want = min(want, self.cfg.max_features - len(self.state.features))
             if want <= 0:
                 return 0
@@ -407,9 +411,10 @@ class Tracker:
             added += 1
         return added
 
-    def _retire(self, fids: list[int], left_view: bool = True) -> None:
-        """Remove features from the map; each leaves its patch and last point in ``retired``."""
-        self.retired += [Retired(fid, self.info[fid].patch, self.point(fid), left_view) for fid in fids]
+    def _retire(self, fids: list[int], left_view: set[int]) -> None:
+        """Remove features from the map (one copy of the covariance); each leaves its patch and
+        last point in ``retired``, marked with whether it is in ``left_view``."""
+        self.retired += [Retired(fid, self.info[fid].patch, self.point(fid), fid in left_view) for fid in fids]
         self.state.remove_many(fids)
         for fid in fids:
             del self.info[fid]
@@ -453,6 +458,17 @@ class Tracker:
             if c is not None:
                 found.append(c.reshape(2) + np.array([u0, v0]))
         return np.array(found) if found else None
+
+    def new_map(self) -> None:
+        """Start a new map at the current pose (at rest, no features): the trajectory continues.
+        What referred to the old map's feature ids (the rotation prior's last inliers, the
+        features just retired) goes with it."""
+        r, q = self.pose()
+        self.state = MonoSlamState.at_rest()
+        self.state.x[0:3], self.state.x[3:7] = r, q
+        self.info.clear()
+        self.last_frame = None
+        self.retired = []
 
     def pose(self) -> tuple[np.ndarray, np.ndarray]:
         """Camera position and quaternion (w, x, y, z) in the SLAM frame."""
