@@ -41,6 +41,7 @@ from datasets.synthetic.generate import SynthConfig, generate_sequence  # noqa: 
 from datasets.synthetic.motion import hand_turn  # noqa: E402
 from datasets.trajectory import Trajectory  # noqa: E402
 from datasets.trajio import write_tum  # noqa: E402
+from eval.frontend import orientation_drift_deg  # noqa: E402
 from mono_slam.frontend.backend import BackendConfig  # noqa: E402
 from mono_slam.frontend.sources import FrontendConfig, run_source  # noqa: E402
 from mono_slam.frontend.tracker import Tracker, TrackerConfig, Visible  # noqa: E402
@@ -97,9 +98,8 @@ def measure(seq_path: Path, out: Path, tracker: TrackerConfig) -> str:
     assert gt is not None
     r = run_source(seq, out, FrontendConfig(tracker=tracker, backend=BackendConfig(kind="none")))
     tr = r.trajectory
-    g = gt.interpolate(tr.timestamps_ns)
-    Re, Rg = tr.rotations, g.rotations
-    drift = np.degrees((Rg.inv() * ((Rg[0] * Re[0].inv()) * Re)).magnitude())
+    drift = orientation_drift_deg(tr, gt)
+    Re, Rg = tr.rotations, gt.interpolate(tr.timestamps_ns).rotations
     d_est, d_gt = Re[:-1].inv() * Re[1:], Rg[:-1].inv() * Rg[1:]
     err, motion = np.degrees((d_gt.inv() * d_est).magnitude()), np.degrees(d_gt.magnitude())
     moving = motion > 1.0

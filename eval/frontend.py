@@ -4,12 +4,14 @@ The figures the front-end benchmark, the real-sequence tests and ``mono-slam run
 report, in one place: ATE RMSE after Sim(3) (metres, and percent of the ground-truth
 path length through the matched frames), the fraction of frames tracked, and the scale
 drift of :class:`eval.scale_results.ScaleReference` (the windowed Sim(3) scale's largest
-over its smallest value, minus one).
+over its smallest value, minus one), and the orientation drift.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+
+import numpy as np
 
 from datasets.trajectory import Trajectory, associate, path_length
 from eval.metrics import evaluate
@@ -42,3 +44,11 @@ def frontend_accuracy(
     ate = float(e.ate["rmse"])
     return FrontendAccuracy(len(est), tracked_fraction, e.matched, path, ate, 100.0 * ate / path if path > 0 else
                             float("inf"), float(e.scale), reference.drift, cfg.window_s)  # fmt: skip
+
+
+def orientation_drift_deg(est: Trajectory, ref: Trajectory) -> np.ndarray:
+    """At each pose of ``est``, the angle (degrees) between its rotation since its first pose
+    and the ground truth's since the same time (``ref`` interpolated at ``est``'s times): the
+    orientation drift, which no alignment removes but the first pose's."""
+    Re, Rg = est.rotations, ref.interpolate(est.timestamps_ns).rotations
+    return np.degrees((Rg.inv() * ((Rg[0] * Re[0].inv()) * Re)).magnitude())

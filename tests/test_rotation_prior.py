@@ -16,6 +16,7 @@ from scipy.spatial.transform import Rotation
 
 from datasets.sequence import open_sequence
 from datasets.trajectory import Trajectory
+from eval.frontend import orientation_drift_deg
 from mono_slam.frontend.backend import BackendConfig
 from mono_slam.frontend.rotation_prior import chi2_3_quantile, follow, robust_rotation, shrink, wahba
 from mono_slam.frontend.sources import FrontendConfig, run_source
@@ -118,8 +119,7 @@ def _hand_turn(folder: Path, jerk_rad: float) -> Path:
 def _orientation_drift_deg(seq_path: Path, traj: Trajectory) -> float:
     gt = open_sequence(seq_path).groundtruth_cam0()
     assert gt is not None
-    Rg, Re = gt.interpolate(traj.timestamps_ns).rotations, traj.rotations
-    return float(np.degrees((Rg[-1].inv() * (Rg[0] * Re[0].inv()) * Re[-1]).magnitude()))
+    return float(orientation_drift_deg(traj, gt)[-1])
 
 
 @pytest.mark.slow
