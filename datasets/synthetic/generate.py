@@ -27,6 +27,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from datasets import cancel
 from datasets.atomic import atomic_directory, atomic_write_text, check_output_folder
 from datasets.camera import PinholeRadtan
 from datasets.csvio import read_data_lines
@@ -312,6 +313,7 @@ def _render_frames(
                 _render_one(job)
                 if progress:
                     progress(done, total)
+                cancel.check()
         finally:
             cv2.setNumThreads(threads)
         return
@@ -322,6 +324,7 @@ def _render_frames(
         for done, _ in enumerate(pool.imap_unordered(_render_one, jobs, chunksize=8), start=1):
             if progress:
                 progress(done, total)
+            cancel.check()
 
 
 def _copy_imu_rows(src: Path, dst: Path, lo: int, hi: int, whole: bool) -> None:

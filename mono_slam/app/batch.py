@@ -32,7 +32,7 @@ import logging
 import os
 import traceback
 from collections.abc import Callable, Iterable
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from multiprocessing import get_context
 from pathlib import Path
@@ -40,6 +40,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from datasets import cancel
 from datasets.atomic import atomic_write_text
 from datasets.errors import MissingPathError
 from datasets.jsonio import write_json
@@ -186,6 +187,7 @@ def run_local(todo: list[Task], out: Path, config: dict[str, Any], retries: int,
     outcomes = []
     if workers <= 1:
         for t in todo:
+            cancel.check()
             outcomes.append(attempt(t, str(out), config, retries))
             done(outcomes[-1])
         return outcomes
@@ -193,10 +195,16 @@ def run_local(todo: list[Task], out: Path, config: dict[str, Any], retries: int,
     os.environ.update(thread_env(workers))  # spawned workers inherit it before numpy starts
     try:
         with ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=die_with_parent) as pool:
-            futures = [pool.submit(attempt, t, str(out), config, retries) for t in todo]
-            for fut in as_completed(futures):
-                outcomes.append(fut.result())
-                done(outcomes[-1])
+            pending = {pool.submit(attempt, t, str(out), config, retries) for t in todo}
+            while pending:  # waits short enough for an interrupt to be answered within a second
+                finished, pending = wait(pending, timeout=0.5, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    outcomes.append(fut.result())
+                    done(outcomes[-1])
+                if cancel.requested():
+                    for fut in pending:
+                        fut.cancel()
+                    cancel.check()
     finally:
         for k, v in saved.items():
             if v is None:
@@ -250,7 +258,13 @@ def run_ray(todo: list[Task], out: Path, config: dict[str, Any], retries: int, a
         pending = {remote.remote(t, str(out), config, retries): t for t in todo}
         outcomes = []
         while pending:
-            ready, _ = ray.wait(list(pending), num_returns=1)
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=0.5)
+            if not ready:
+                if cancel.requested():
+                    for ref in pending:
+                        ray.cancel(ref, force=True)
+                    cancel.check()
+                continue
             ref = ready[0]
             task = pending.pop(ref)
             try:

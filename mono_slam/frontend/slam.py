@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from datasets import cancel
 from datasets.errors import ImageError
 from datasets.sequence import Sequence
 from datasets.trajectory import Trajectory
@@ -42,7 +43,7 @@ from mono_slam.frontend.state import Feature
 from mono_slam.frontend.tracker import STEPS, FrameStats, Tracker, TrackerConfig
 
 FRAME_COLUMNS = ("t_ns", "tracked", "visible", "matched", "inliers", "rescued", "features", "state_size", "new",
-                 *(f"ms_{k}" for k in STEPS))  # fmt: skip
+                 *(f"ms_{k}" for k in STEPS), "sigma_position")  # fmt: skip
 
 
 @dataclass
@@ -64,7 +65,7 @@ class SlamResult(PoseSourceResult):
 
 def frame_row(s: FrameStats) -> tuple[Any, ...]:
     return (s.t_ns, s.tracked, s.visible, s.matched, s.inliers, s.rescued, s.features, s.state_size, s.new,
-            *(1e3 * s.times.get(k, 0.0) for k in STEPS))  # fmt: skip
+            *(1e3 * s.times.get(k, 0.0) for k in STEPS), s.sigma_position)  # fmt: skip
 
 
 class MonoSlam(PoseSource):
@@ -145,6 +146,7 @@ class MonoSlam(PoseSource):
                         w.write(st.t_ns, frame)
                 if progress:
                     progress(n, idx.size, f"{st.visible} visible, {st.inliers + st.rescued} inliers")
+                cancel.check()  # a safe point: between frames
         except KeyboardInterrupt:
             result.interrupted = True
         finally:

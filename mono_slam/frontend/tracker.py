@@ -121,6 +121,7 @@ class FrameStats:
     new: int
     times: dict[str, float] = field(default_factory=dict)  # seconds per step (STEPS)
     tracked: bool = True  # enough inliers (TrackerConfig.min_tracked_*), or the first frame of a map
+    sigma_position: float = float("nan")  # the EKF's camera position sigma (RMS over axes, SLAM units)
 
 
 @dataclass
@@ -218,8 +219,9 @@ class Tracker:
         tracked = (len(visible) == 0 and first and new >= self.cfg.min_tracked_inliers) or (
             n_in >= self.cfg.min_tracked_inliers and n_in >= self.cfg.min_tracked_fraction * len(visible)
         )
+        sigma = float(np.sqrt(max(np.trace(self.state.P[:3, :3]) / 3.0, 0.0)))
         return FrameStats(t_ns, len(visible), len(matches), inliers, rescued, len(self.state.features),
-                          self.state.x.size, new, dict(self._times), tracked)  # fmt: skip
+                          self.state.x.size, new, dict(self._times), tracked, sigma)  # fmt: skip
 
     # ------------------------------------------------------------------------- steps
     def predict_visible(self) -> Visible:
