@@ -112,12 +112,65 @@ class Safeguards:
 
 
 @dataclass
+class FixedLagConfig:
+    """The online fixed-lag smoother (:mod:`scale.filters.fixed_lag`): the offline smoother's
+    factors over a sliding window of keyframes, what leaves the window marginalised."""
+
+    window_s: float = bounded(10.0, 0.5)  # seconds of keyframes kept in the window (the lag)
+    keyframe_every: int = bounded(10, 1)  # poses between keyframes (2 Hz at EuRoC's 20 Hz)
+    init_s: float = bounded(6.0, 0.5)  # the first seconds of keyframes solved in batch before going incremental
+    sigma_position_m: float = bounded(0.02, 0.0, low_open=True)
+    sigma_rotation: float = bounded(0.01, 0.0, low_open=True)  # rad
+    # random walks, per sqrt(s): of the scale (relative) and of the SLAM frame's attitude
+    # (rad), so that the window follows a pose source whose scale and frame drift; 0 holds
+    # them constant, the offline smoother's model
+    scale_walk: float = bounded(0.0, 0.0)
+    frame_walk: float = bounded(0.0, 0.0)
+    imu_lowpass_hz: float = bounded(10.0, 0.0)  # 0: no low-pass
+
+
+@dataclass
+class InputChecks:
+    """Thresholds of the verdicts on the inputs before any filter runs (:mod:`scale.checks`)."""
+
+    enabled: bool = True
+    max_time_offset_s: float = bounded(1.0, 0.0)  # the clock offsets searched, +-
+    # a smaller offset is reported, not applied (the search's own noise is 1-2 ms)
+    apply_offset_above_s: float = bounded(0.005, 0.0)
+    max_axes_deg: float = bounded(10.0, 0.0)  # the gyroscope's axes may differ from the poses' by this
+    max_gain_error: float = bounded(0.2, 0.0)  # |gain - 1| beyond this: another unit
+    min_rate_explained: float = bounded(0.5, 0.0, 1.0)  # below: the poses' rotation is not the IMU's
+    motion_window_s: float = bounded(10.0, 1.0)  # the motion fit: the first seconds of the fusion
+    min_manoeuvre_m: float = bounded(0.05, 0.0)  # an IMU manoeuvre the poses must explain, metres RMS
+    min_motion_explained: float = bounded(0.5, 0.0, 1.0)  # below: the positions are not the IMU's motion
+    observable_sigma: float = bounded(0.1, 0.0, low_open=True)  # the scale is observable below this relative sigma
+    # gravity from the first seconds of motion instead of the rest when the two differ by more
+    # than an accelerometer bias explains (0.25 m/s^2 is 1.5 deg of g)
+    max_rest_motion_deg: float = bounded(1.5, 0.0)
+
+
+@dataclass
+class ConsistencyConfig:
+    """The windowed-NIS monitor of every estimator (:mod:`scale.consistency`)."""
+
+    window_s: float = bounded(5.0, 0.1)  # seconds of vision innovations per verdict
+    quantile: float = bounded(0.999, 0.5, 1.0, low_open=True)  # of the windowed mean NIS's chi-square law
+    action: Literal["inflate", "none"] = "inflate"
+    # the run is called inconsistent (a warning line, a flag) when more than this fraction of
+    # the time after the first window is inconsistent, or when the last window is
+    warn_fraction: float = bounded(0.05, 0.0, 1.0)
+
+
+@dataclass
 class ScaleConfig:
     process: ProcessNoise = field(default_factory=ProcessNoise)
     measurement: MeasurementNoise = field(default_factory=MeasurementNoise)
     initial: InitialState = field(default_factory=InitialState)
     svsf: SVSFParams = field(default_factory=SVSFParams)
     safeguards: Safeguards = field(default_factory=Safeguards)
+    fixed_lag: FixedLagConfig = field(default_factory=FixedLagConfig)
+    checks: InputChecks = field(default_factory=InputChecks)
+    consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)
     rest_s: float = 1.0  # seconds of IMU at rest used to align the frames
     # Start the fusion at motion onset (minus a lead): at rest lambda is unobservable and
     # a filter started there only wanders on noise (a deviation: the paper is silent)

@@ -10,17 +10,20 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from datasets import cancel
 from datasets.sequence import ImuData
 from datasets.trajectory import Trajectory
+from scale.checks import CheckReport, check_motion, check_rotation
 from scale.config import ScaleConfig
-from scale.filters import Estimator, make_filter
-from scale.frames import FrameAlignment, ImuError, align_frames
-from scale.fusion import FusionInputs, ScaleHistory, run_fusion
-from scale.model import GRAVITY_N, LAM, PHI, X
+from scale.filters import ScaleEstimator, make_filter
+from scale.frames import AlignmentError, FrameAlignment, ImuError, align_frames, rotation_between
+from scale.fusion import FusionInputs, ScaleHistory
+from scale.initial import fit_motion
+from scale.model import LAM, PHI, X
 
 
 def motion_onset_ns(
@@ -41,40 +44,91 @@ def motion_onset_ns(
 
 def fusion_inputs(
     alignment: FrameAlignment, sTc: Trajectory, imu: ImuData, start_ns: int | None = None,
-    segments: np.ndarray | None = None,
+    segments: np.ndarray | None = None, position_sigma: np.ndarray | None = None,
 ) -> FusionInputs:  # fmt: skip
-    """Measurements from ``start_ns`` on (default: all); ``segments``: the map id of each pose."""
+    """Measurements from ``start_ns`` on (default: all); ``segments``: the map id of each pose;
+    ``position_sigma``: the pose source's own position sigma per pose (SLAM units)."""
     gyro_v, accel_v = alignment.imu_in_vehicle(imu.timestamps_ns, imu.gyro, imu.accel)
     z = alignment.vision_measurements(sTc)
     v = sTc.timestamps_ns >= (start_ns or 0)
     i = imu.timestamps_ns >= (start_ns or 0)
     seg = None if segments is None else np.asarray(segments, np.int64)[v]
-    return FusionInputs(sTc.timestamps_ns[v], z[v], imu.timestamps_ns[i], gyro_v[i], accel_v[i], seg)
+    sig = None if position_sigma is None else np.asarray(position_sigma, np.float64)[v]
+    return FusionInputs(sTc.timestamps_ns[v], z[v], imu.timestamps_ns[i], gyro_v[i], accel_v[i], seg,
+                        vision_sigma=sig)  # fmt: skip
 
 
 def metric_trajectory(history: ScaleHistory, alignment: FrameAlignment) -> Trajectory:
-    """Camera poses in the navigation frame with metric positions lambda(t) x(t) (causal)."""
+    """Camera poses in the navigation frame with metric positions lambda(t) x(t) (causal),
+    or the estimator's own metric trajectory when it made one."""
+    if history.metric is not None:
+        return history.metric
     Y = history.vision_states
     positions = Y[:, X] * Y[:, LAM : LAM + 1]
     rotations = alignment.camera_rotation_nav(Y[:, PHI])
     return Trajectory(history.vision_t_ns, positions, rotations.as_quat(), "nav", "cam0")
 
 
+# the online estimators in the order the product prefers them: the fixed-lag smoother (the most
+# accurate on the rendered MH replays and the built-in sequence, docs/scale.md), then the filters
+# by their accuracy there
+PRODUCT_ORDER = ("fixed-lag", "svsf-ekf", "ekf", "asvsf", "svsf")
+
+
 @dataclass
 class ScaleRun:
+    """One prepared scale problem and the histories of the estimators run on it."""
+
     alignment: FrameAlignment
     histories: dict[str, ScaleHistory]
     cfg: ScaleConfig  # as used: with the noises measured from the data and the fitted lambda_0
     inputs: FusionInputs  # the measurements every filter ran on
     origin_ns: int  # t = 0 of every reported time: the first pose
+    poses: Trajectory | None = None  # the up-to-scale camera poses from the fusion's start on
+    imu: ImuData | None = None  # the IMU on the poses' clock (a found time offset applied)
+    bTc: np.ndarray | None = None
+    segments: np.ndarray | None = None  # the map id of each of ``poses`` (None: one map)
+    checks: CheckReport = field(default_factory=CheckReport)  # what the input checks found
+
+    @property
+    def notes(self) -> list[str]:
+        return self.checks.notes
 
     def metric(self, name: str) -> Trajectory:
         return metric_trajectory(self.histories[name], self.alignment)
 
-    def run_filter(self, estimator: Estimator) -> ScaleHistory:
+    def trusted(self, name: str) -> tuple[bool, str]:
+        """Whether estimator ``name``'s scale may be believed, and if not, why: its
+        consistency monitor flagged it, or the motion never showed the scale."""
+        h = self.histories[name]
+        if self.checks.observable_from_s is None and self.cfg.checks.enabled:
+            return False, "the motion does not show the scale"
+        c = h.consistency
+        if c is not None and c.flagged:
+            where = "at the end" if c.at_end else f"over {100 * c.fraction:.0f} % of the time"
+            return False, (f"its innovations are larger than its uncertainty says ({where}; windowed NIS up to "
+                           f"{c.worst():.3g} times its dof)")  # fmt: skip
+        return True, "consistent"
+
+    def product(self) -> tuple[str, bool, str]:
+        """The estimate the product hands out (its metric trajectory is ``run``'s headline):
+        the first trusted estimator in :data:`PRODUCT_ORDER` (then any other that ran), or,
+        when none is trusted, the first that ran, marked untrusted. (name, trusted, why)."""
+        order = [n for n in PRODUCT_ORDER if n in self.histories]
+        order += [n for n in self.histories if n not in PRODUCT_ORDER]
+        if not order:
+            raise ValueError("no estimator ran")
+        for n in order:
+            ok, _ = self.trusted(n)
+            if ok:
+                return n, True, "the first consistent estimator in the order " + ", ".join(order)
+        ok, why = self.trusted(order[0])
+        return order[0], False, f"no estimator is consistent; {order[0]}: {why}"
+
+    def run_filter(self, estimator: ScaleEstimator) -> ScaleHistory:
         """One more estimator over the same measurements and settings (a second reading of a
         filter, say), without preparing them again."""
-        return run_fusion(estimator, self.inputs, self.cfg, self.origin_ns)
+        return estimator.run(self)
 
 
 def measured_imu_noise(imu: ImuData, smoothing_samples: float = 10.0) -> tuple[float, float]:
@@ -96,43 +150,12 @@ def measured_position_noise(sTc: Trajectory) -> float:
     return float(np.sqrt(np.mean(mad**2)) / np.sqrt(6.0))
 
 
-def initial_scale_from_motion(inputs: FusionInputs, window_s: float = 6.0) -> float | None:
-    """A first guess of lambda from the first seconds of motion, by linear least squares.
-
-    Over the window, ``lambda x_k = p0 + v0 (t_k - t0) + D_k`` at every pose, with ``D_k``
-    the IMU's nav-frame acceleration (attitude from the poses, Slerp-interpolated)
-    integrated twice from t0. Unknowns lambda, p0, v0: 3N equations, 7 unknowns. Returns
-    None if the window is too short or the answer is not a positive scale.
-    """
-    from scipy.spatial.transform import Rotation, Slerp
-
-    t0 = int(inputs.vision_t[0])
-    v = inputs.vision_t <= t0 + int(window_s * 1e9)
-    i = (inputs.imu_t >= t0) & (inputs.imu_t <= int(inputs.vision_t[v][-1]))
-    if v.sum() < 10 or i.sum() < 50:
-        return None
-    tv = (inputs.vision_t[v] - t0) * 1e-9
-    ti = (inputs.imu_t[i] - t0) * 1e-9
-    rot = Slerp(tv, Rotation.from_euler("ZYX", inputs.vision_z[v][:, 5:2:-1]))(np.clip(ti, tv[0], tv[-1]))
-    a_n = rot.apply(inputs.imu_accel_v[i]) + GRAVITY_N
-    dt = np.diff(ti)[:, None]
-    vel = np.vstack([np.zeros(3), np.cumsum(0.5 * (a_n[1:] + a_n[:-1]) * dt, axis=0)])
-    pos = np.vstack([np.zeros(3), np.cumsum(0.5 * (vel[1:] + vel[:-1]) * dt, axis=0)])
-    D = np.stack([np.interp(tv, ti, pos[:, k]) for k in range(3)], axis=1)
-    x = inputs.vision_z[v][:, 0:3]
-    n = tv.size
-    A = np.zeros((3 * n, 7))
-    for k in range(3):
-        A[k::3, 0] = x[:, k]
-        A[k::3, 1 + k] = -1.0
-        A[k::3, 4 + k] = -tv
-    sol, *_ = np.linalg.lstsq(A, D.reshape(-1), rcond=None)
-    lam = float(sol[0])
-    return lam if np.isfinite(lam) and lam > 0 else None
-
-
 class UnobservableScaleError(ValueError):
     """The poses do not move enough for the scale to be observable."""
+
+
+class EstimatorFailedError(ValueError):
+    """One estimator could not run on these inputs (the others may)."""
 
 
 def check_coverage(imu: ImuData, sTc: Trajectory, start_ns: int, max_gap_s: float) -> None:
@@ -164,17 +187,63 @@ def check_excitation(sTc: Trajectory, start_ns: int, min_excitation: float) -> N
                                      "scale is not observable from them; nothing was estimated")  # fmt: skip
 
 
+def trim_to_imu(sTc: Trajectory, imu: ImuData, segments: np.ndarray | None, notes: list[str]
+                ) -> tuple[Trajectory, np.ndarray | None]:  # fmt: skip
+    """The poses inside the IMU's time span; those outside are dropped with a note."""
+    t0 = int(sTc.timestamps_ns[0])
+    inside = (sTc.timestamps_ns >= imu.timestamps_ns[0]) & (sTc.timestamps_ns <= imu.timestamps_ns[-1])
+    if inside.sum() < 2:
+        raise AlignmentError("the poses and the IMU do not overlap in time")
+    if not inside.all():
+        before = int(np.sum(sTc.timestamps_ns < imu.timestamps_ns[0]))
+        after = int(np.sum(sTc.timestamps_ns > imu.timestamps_ns[-1]))
+        kept = sTc.timestamps_ns[inside]
+        a, b = (kept[0] - t0) * 1e-9, (kept[-1] - t0) * 1e-9
+        notes.append(f"{before + after} poses outside the IMU's time span were dropped ({before} before it, {after} "
+                     f"after it): the scale is estimated from {a:.2f} to {b:.2f} s after the first pose")  # fmt: skip
+    return sTc.subset(inside), None if segments is None else np.asarray(segments)[inside]
+
+
+def scale_guess(sTc: Trajectory, imu: ImuData, bTc: np.ndarray, from_ns: int, window_s: float) -> float | None:
+    """A first lambda from the motion fit of ``window_s`` seconds from ``from_ns`` (twice
+    that, and so on, while the motion does not show it to 20 %); None if it never does."""
+    end = int(sTc.timestamps_ns[-1])
+    w = window_s
+    while True:
+        sub = sTc.subset((sTc.timestamps_ns >= from_ns) & (sTc.timestamps_ns <= from_ns + int(w * 1e9)))
+        fit = fit_motion(sub, imu, bTc) if len(sub) >= 10 else None
+        if fit is not None and fit.scale > 0 and fit.relative_sigma < 0.2:
+            return fit.scale
+        if from_ns + int(w * 1e9) >= end:
+            return None
+        w *= 2.0
+
+
 def estimate_scale(
     sTc: Trajectory, imu: ImuData, bTc: np.ndarray, filters: list[str], cfg: ScaleConfig | None = None,
-    segments: np.ndarray | None = None,
+    segments: np.ndarray | None = None, position_sigma: np.ndarray | None = None,
 ) -> ScaleRun:
-    """Each filter's scale history over the poses ``sTc`` (camera in an up-to-scale SLAM
+    """Each estimator's scale history over the poses ``sTc`` (camera in an up-to-scale SLAM
     frame) and the IMU. ``segments`` (one id per pose, non-decreasing) marks the maps of a
     re-initialised front end: each new one starts a new scale (its lambda re-initialised,
-    from its own first seconds of motion when ``initial.scale_from_motion``)."""
+    from its own first seconds of motion when ``initial.scale_from_motion``). ``position_sigma``
+    (one per pose, SLAM units): the pose source's own position uncertainty, which the
+    filters then use instead of a constant vision R (NaN: the constant).
+
+    The recipe: the noises measured from the data; the poses cut to the IMU's span; the
+    gyroscope checked against the poses' rotation (its bias, and a clock offset applied);
+    the frames aligned; the fusion's start at motion onset; the IMU's coverage and the
+    poses' excitation checked; the positions checked against the IMU (and the scale's first
+    guess); every estimator; the consistency monitor on each."""
+    from scale import consistency
+
     cfg = copy.deepcopy(cfg or ScaleConfig())
     if segments is not None and len(segments) != len(sTc):
         raise ValueError(f"{len(segments)} segment ids for {len(sTc)} poses")
+    if len(sTc) < 2:
+        raise AlignmentError("the pose trajectory needs at least two poses")
+    origin = int(sTc.timestamps_ns[0])
+    report = CheckReport()
     if cfg.measurement.imu_from_data and imu.timestamps_ns.size > 100:
         sa, sg = measured_imu_noise(imu)
         cfg.measurement.acceleration = max(cfg.measurement.acceleration, sa)
@@ -182,7 +251,22 @@ def estimate_scale(
     if cfg.measurement.vision_from_data and len(sTc) > 20:
         # the units of a pose source are arbitrary: never trust it more than its own noise
         cfg.measurement.position = max(cfg.measurement.position, measured_position_noise(sTc))
+    rates = None
+    if cfg.checks.enabled:
+        inside, seg_inside = trim_to_imu(sTc, imu, segments, [])
+        first_map = inside if seg_inside is None else inside.subset(seg_inside == seg_inside[0])
+        rates = check_rotation(first_map, imu, bTc, cfg.checks, report)
+        if report.time_offset_applied_s:  # the IMU on the poses' clock
+            imu = ImuData(imu.timestamps_ns - round(report.time_offset_applied_s * 1e9), imu.gyro, imu.accel)
+    if position_sigma is not None:  # carried through the cut as a segment id would be
+        sTc_all, position_sigma = sTc, np.asarray(position_sigma, np.float64)
+        sTc, segments = trim_to_imu(sTc, imu, segments, report.notes)
+        position_sigma = position_sigma[np.isin(sTc_all.timestamps_ns, sTc.timestamps_ns)]
+    else:
+        sTc, segments = trim_to_imu(sTc, imu, segments, report.notes)
     alignment = align_frames(sTc, imu.timestamps_ns, imu.gyro, imu.accel, bTc, cfg.rest_s)
+    if rates is not None:  # the gyroscope's bias from the rotation it saw, not only from a rest
+        alignment = dataclasses.replace(alignment, gyro_bias=rates.gyro_bias)
     # the scale is not observable while the vehicle rests: the filter starts at motion onset
     start = None
     if cfg.start_at_motion:
@@ -193,20 +277,62 @@ def estimate_scale(
     fused_from = start if start is not None else int(sTc.timestamps_ns[0])
     check_coverage(imu, sTc, fused_from, cfg.safeguards.max_imu_gap_s)
     check_excitation(sTc, fused_from, cfg.safeguards.min_excitation)
-    inputs = fusion_inputs(alignment, sTc, imu, start, segments)
+    if cfg.checks.enabled:
+        gyro_corrected = ImuData(imu.timestamps_ns, imu.gyro - alignment.gyro_bias, imu.accel)
+        first_map = sTc if segments is None else sTc.subset(segments == segments[0])
+        fit = check_motion(first_map, gyro_corrected, bTc, fused_from, cfg.checks, report)
+        good_fit = fit is not None and fit.scale > 0 and fit.explained > 0.9 and \
+            fit.relative_sigma < cfg.checks.observable_sigma
+        if good_fit:
+            assert fit is not None
+            up_rest = alignment.R_ns.T @ np.array([0.0, 0.0, 1.0])
+            turned = float(np.degrees(np.arccos(np.clip(up_rest @ fit.up_s, -1.0, 1.0))))
+            # At rest "up" is the accelerometer's, bias included, which the filters then cancel
+            # while the attitude stays near the rest's: keep it unless the first seconds of
+            # motion put gravity further away than a bias explains: then the first pose is
+            # turned against the later map (3 deg on the MH_05 replay), or there was no rest
+            if turned > cfg.checks.max_rest_motion_deg or not alignment.rest_is_static:
+                alignment = dataclasses.replace(alignment, R_ns=rotation_between(fit.up_s, np.array([0.0, 0.0, 1.0])))
+                why = "the IMU does not rest at the start" if not alignment.rest_is_static else \
+                    f"it is {turned:.1f} deg from the first pose's"
+                report.notes.append(f"gravity's direction in the poses' frame is taken from their first "
+                                    f"{(fit.t1_ns - fit.t0_ns) * 1e-9:.0f} s of motion ({why})")  # fmt: skip
+        elif not alignment.rest_is_static:
+            report.notes.append("the IMU does not rest at the start and the motion does not show gravity's direction: "
+                                "the frame alignment may be off")  # fmt: skip
+    report.observable_from_s = report.observable_from_s if cfg.checks.enabled else None
+    inputs = fusion_inputs(alignment, sTc, imu, start, segments, position_sigma)
+    if cfg.checks.enabled and report.motion is not None and report.motion.explained > 0.9:
+        # the first pose's velocity from the motion fit: a run that starts in flight is not at rest
+        inputs = dataclasses.replace(inputs, initial_velocity=alignment.R_ns @ report.motion.velocity_s)
+    gyro_corrected = ImuData(imu.timestamps_ns, imu.gyro - alignment.gyro_bias, imu.accel)
     if cfg.initial.scale_from_motion and inputs.segment_starts().size:
         guesses = np.full(inputs.vision_t.size, np.nan)
         for k in inputs.segment_starts():
-            guesses[k] = initial_scale_from_motion(inputs.from_pose(int(k))) or np.nan
+            seg_poses = sTc.subset(sTc.timestamps_ns >= inputs.vision_t[k])
+            guesses[k] = scale_guess(seg_poses, gyro_corrected, bTc, int(inputs.vision_t[k]),
+                                     cfg.checks.motion_window_s) or np.nan  # fmt: skip
         inputs = dataclasses.replace(inputs, segment_scale=guesses)
     if cfg.initial.scale_from_motion:
-        guess = initial_scale_from_motion(inputs)
+        first_map = sTc if segments is None else sTc.subset(segments == segments[0])
+        guess = scale_guess(first_map, gyro_corrected, bTc, fused_from, cfg.checks.motion_window_s)
         if guess is not None:
             cfg.initial.scale = guess
             cfg.initial.sigma_scale = 0.5 * guess  # a rough guess: +-50 %
             # with a scale in hand, the vision sigma is set in metres (0.02 m = the paper's
             # sigma_v with a margin for the model) and converted to SLAM units
             cfg.measurement.position = max(cfg.measurement.position_metres / guess, measured_position_noise(sTc))
-    run = ScaleRun(alignment, {}, cfg, inputs, int(sTc.timestamps_ns[0]))
-    run.histories = {name: run.run_filter(make_filter(name, cfg.svsf)) for name in filters}
+    fused = sTc.timestamps_ns >= (start or 0)
+    run = ScaleRun(alignment, {}, cfg, inputs, origin, sTc.subset(fused), imu, bTc,
+                   None if segments is None else np.asarray(segments)[fused], report)  # fmt: skip
+    for name in filters:
+        cancel.check()  # a safe point: between estimators
+        try:
+            run.histories[name] = run.run_filter(make_filter(name, cfg.svsf))
+        except EstimatorFailedError as e:  # the others stand; the run says which one did not
+            report.notes.append(f"{name} did not run: {e}")
+    if not run.histories:
+        raise UnobservableScaleError("no estimator could run: " + "; ".join(report.notes[-len(filters):]))
+    for h in run.histories.values():
+        consistency.apply(h, cfg.consistency)
     return run

@@ -5,38 +5,89 @@
 this module is its compiled twin for long runs and Monte-Carlo studies. Python's
 per-call overhead caps the reference at ~12,000 steps/s on one core (30 small numpy
 calls per step); compiled, a step costs a few microseconds. ``tests/test_scale_fast.py``
-runs both on the same inputs and requires them to agree.
+runs both on the same inputs and requires them to agree, resets included (by their codes,
+:class:`scale.resets.Reset`).
 
 Exploits what the reference leaves general: both measurement matrices select rows of
-the state (eqs. 7 and 10), so ``H P = P[rows]`` and ``K H`` scatters K's columns.
+the state (eqs. 7 and 10), so ``H P = P[rows]`` and ``K H`` scatters K's columns. The
+state layout is :mod:`scale.model`'s (``X0``, ``V0``, ... where each block starts).
+
+The loop's inputs, settings and outputs are three named tuples (:class:`KernelInputs`,
+:class:`KernelParams`, :class:`KernelOutput`): a field cannot be passed in the wrong place.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+from typing import NamedTuple
 
 import numpy as np
 from numba import njit
 
 from datasets.sequence import GRAVITY
 from scale.filters.base import Kernel
-from scale.model import IMU_ROWS, LAM, N_STATES, VISION_ROWS
+from scale.model import A0, DPHI0, IMU_ROWS, LAM, N_STATES, PHI0, V0, VISION_ROWS, X0
+from scale.resets import Reset
 
 # the branches of _correct, one per scale.filters.base.Kernel (a filter declares its own)
 EKF, SVSF, SVSF_EKF, ASVSF = (int(k) for k in (Kernel.EKF, Kernel.SVSF, Kernel.SVSF_EKF, Kernel.ASVSF))
-REASONS = (
-    "",
-    "NaN or inf in the state",
-    "divergent scale",
-    "covariance lost positive definiteness (non-positive scale variance)",
-    "NaN or inf in the covariance",
-    "covariance lost positive definiteness (Cholesky failed)",
-    "re-anchored on the vision pose after a run of gated poses",  # scale.fusion.REANCHORED
-    "a new segment (map): re-anchored on its first pose, lambda re-initialised",  # scale.fusion.NEW_SEGMENT
-)
-REANCHOR_CODE = 6
-SEGMENT_CODE = 7
+# reset codes, as plain ints for the compiled code
+R_NAN_STATE, R_DIVERGENT, R_NONPOSITIVE, R_NAN_COV, R_CHOLESKY, R_REANCHORED, R_SEGMENT, R_SINGULAR = (
+    int(r) for r in (Reset.NAN_STATE, Reset.DIVERGENT, Reset.NONPOSITIVE_VARIANCE, Reset.NAN_COVARIANCE,
+                     Reset.CHOLESKY, Reset.REANCHORED, Reset.NEW_SEGMENT, Reset.SINGULAR_INNOVATION)
+)  # fmt: skip
+
+
+class KernelInputs(NamedTuple):
+    """The merged measurement stream of :func:`scale.fusion.run_fusion`."""
+
+    times: np.ndarray  # (E,) int64 ns, the events in time order
+    kinds: np.ndarray  # (E,) int64: 0 vision, 1 IMU
+    row: np.ndarray  # (E,) int64: the row of each event in its sensor's arrays
+    t0: int  # the first vision pose's time
+    vision_z: np.ndarray  # (N, 6)
+    imu_gyro: np.ndarray  # (M, 3)
+    imu_accel: np.ndarray  # (M, 3)
+    seg_lam: np.ndarray  # (N,) the scale a new segment starts from (NaN: keep it)
+    seg_sigma: np.ndarray  # (N,) its sigma (NaN: not a segment's first pose)
+    vision_sigma: np.ndarray  # (N,) a position sigma replacing R_v's (NaN: R_v's)
+
+
+class KernelParams(NamedTuple):
+    """The filter and its settings (scale.config.ScaleConfig, scale.filters.base.SVSFParams)."""
+
+    kind: int  # a Kernel
+    q: np.ndarray  # (16,) process noise densities
+    R_v: np.ndarray  # (6, 6)
+    R_i: np.ndarray  # (6, 6)
+    P0: np.ndarray  # (16, 16)
+    lam0: float
+    v0: np.ndarray  # (3,) the first pose's velocity (navigation frame, m/s); a reset restarts at rest
+    lam_lo: float
+    lam_hi: float
+    gamma: float
+    pi: float
+    psi_sig: float
+    psi_max_sig: float
+    pi_weighted: bool
+    check_every: int
+    gate: float
+    reanchor_after: int
+
+
+class KernelOutput(NamedTuple):
+    scale: np.ndarray
+    sigma: np.ndarray
+    nis_imu: np.ndarray
+    vis_states: np.ndarray
+    vis_t: np.ndarray
+    nis_vis: np.ndarray
+    n_sat: int
+    n_comp: int
+    reset_t: np.ndarray
+    reset_code: np.ndarray
+    n_gated: int
 
 
 @njit(cache=True)
@@ -69,7 +120,7 @@ def _new_segment(Y: np.ndarray, P: np.ndarray, z: np.ndarray, P0: np.ndarray, ro
 
 @njit(cache=True)
 def _log_reset(reset_t: np.ndarray, reset_code: np.ndarray, n: int, t: int, code: int) -> int:
-    """Record a reset (its time and a code of REASONS); the count after it."""
+    """Record a reset (its time and a code of scale.resets.Reset); the count after it."""
     reset_t[n] = t
     reset_code[n] = code
     return n + 1
@@ -94,13 +145,14 @@ def _cholesky(S: np.ndarray) -> tuple[np.ndarray, bool]:
 
 
 @njit(cache=True)
-def _solve_spd(S: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """S^-1 B by Cholesky; a general solve if S is not positive definite."""
+def _solve_spd(S: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, bool]:
+    """S^-1 B by Cholesky, and whether S was positive definite (if not, the caller resets,
+    as the numpy loop does on :func:`scale.kalman.solve_spd`'s LinAlgError)."""
     L, ok = _cholesky(S)
-    if not ok:
-        return np.linalg.solve(S, B)
-    m = S.shape[0]
     X = B.copy()
+    if not ok:
+        return X, False
+    m = S.shape[0]
     for c in range(B.shape[1]):
         for i in range(m):
             s = X[i, c]
@@ -112,7 +164,7 @@ def _solve_spd(S: np.ndarray, B: np.ndarray) -> np.ndarray:
             for k in range(i + 1, m):
                 s -= L[k, i] * X[k, c]
             X[i, c] = s / L[i, i]
-    return X
+    return X, True
 
 
 @njit(cache=True)
@@ -123,34 +175,34 @@ def _wrap(a: float) -> float:
 @njit(cache=True)
 def _predict(Y: np.ndarray, P: np.ndarray, T: float, q: np.ndarray) -> None:
     """Eqs. (2)-(4) in place: F P F^T + diag(q) T with F of eq. (3), by row and column operations."""
-    lam = Y[15]
+    lam = Y[LAM]
     a, b = T / lam, 0.5 * T * T / lam
     c = np.empty(3)
     for i in range(3):
-        c[i] = -(T * Y[3 + i] + 0.5 * T * T * Y[6 + i]) / (lam * lam)
-    n = 16
-    # rows: FP (sources 3:6, 6:9, 12:15, 15 are read before they are changed)
+        c[i] = -(T * Y[V0 + i] + 0.5 * T * T * Y[A0 + i]) / (lam * lam)
+    n = N_STATES
+    # rows: FP (the source rows V, A, DPHI and LAM are read before they are changed)
     for i in range(3):
         for j in range(n):
-            P[i, j] += a * P[3 + i, j] + b * P[6 + i, j] + c[i] * P[15, j]
+            P[X0 + i, j] += a * P[V0 + i, j] + b * P[A0 + i, j] + c[i] * P[LAM, j]
     for i in range(3):
         for j in range(n):
-            P[3 + i, j] += T * P[6 + i, j]
-            P[9 + i, j] += T * P[12 + i, j]
+            P[V0 + i, j] += T * P[A0 + i, j]
+            P[PHI0 + i, j] += T * P[DPHI0 + i, j]
     # columns: (FP) F^T
     for j in range(3):
         for i in range(n):
-            P[i, j] += a * P[i, 3 + j] + b * P[i, 6 + j] + c[j] * P[i, 15]
+            P[i, X0 + j] += a * P[i, V0 + j] + b * P[i, A0 + j] + c[j] * P[i, LAM]
     for j in range(3):
         for i in range(n):
-            P[i, 3 + j] += T * P[i, 6 + j]
-            P[i, 9 + j] += T * P[i, 12 + j]
+            P[i, V0 + j] += T * P[i, A0 + j]
+            P[i, PHI0 + j] += T * P[i, DPHI0 + j]
     for i in range(n):
         P[i, i] += q[i] * T
     for i in range(3):
-        Y[i] += a * Y[3 + i] + b * Y[6 + i]
-        Y[3 + i] += T * Y[6 + i]
-        Y[9 + i] += T * Y[12 + i]
+        Y[X0 + i] += a * Y[V0 + i] + b * Y[A0 + i]
+        Y[V0 + i] += T * Y[A0 + i]
+        Y[PHI0 + i] += T * Y[DPHI0 + i]
 
 
 @njit(cache=True)
@@ -182,18 +234,19 @@ def _residual(z: np.ndarray, Y: np.ndarray, rows: np.ndarray, angles: bool) -> n
 
 
 @njit(cache=True)
-def _nis(Y: np.ndarray, P: np.ndarray, z: np.ndarray, rows: np.ndarray, R: np.ndarray) -> float:
-    """The vision NIS before the update (for the gate): e^T (H P H^T + R)^-1 e."""
+def _nis(Y: np.ndarray, P: np.ndarray, z: np.ndarray, rows: np.ndarray, R: np.ndarray) -> tuple[float, bool]:
+    """The vision NIS before the update (for the gate): e^T (H P H^T + R)^-1 e, and whether
+    S was positive definite."""
     e = _residual(z, Y, rows, True)
     S = np.empty((6, 6))
     for a in range(6):
         for b in range(6):
             S[a, b] = P[rows[a], rows[b]] + R[a, b]
-    sol = _solve_spd(S, e.reshape(6, 1).copy())
+    sol, ok = _solve_spd(S, e.reshape(6, 1).copy())
     nis = 0.0
     for a in range(6):
         nis += e[a] * sol[a, 0]
-    return nis
+    return nis, ok
 
 
 @njit(cache=True)
@@ -201,7 +254,9 @@ def _correct(
     kind: int, Y: np.ndarray, P: np.ndarray, z: np.ndarray, rows: np.ndarray, R: np.ndarray,
     angles: bool, e_prev: np.ndarray, gamma: float, pi: float, psi_sig: float, psi_max_sig: float,
     pi_weighted: bool,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, float]:  # fmt: skip
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, float, bool]:  # fmt: skip
+    """One correction; the last output says whether every covariance it inverted was
+    positive definite (if not, the others are not to be used: the caller resets)."""
     m, n = rows.size, N_STATES
     e = _residual(z, Y, rows, angles)
     HP = np.empty((m, n))
@@ -215,7 +270,9 @@ def _correct(
     rhs = np.empty((m, n + 1))
     rhs[:, :n] = HP
     rhs[:, n] = e
-    sol = _solve_spd(S, rhs)
+    sol, ok = _solve_spd(S, rhs)
+    if not ok:
+        return Y, P, e, 0, np.nan, False
     K_kf = sol[:, :n].T.copy()
     s_inv_e = sol[:, n].copy()
     nis = float(e @ s_inv_e)
@@ -255,7 +312,10 @@ def _correct(
                         limit[j] = k_j
         else:  # ASVSF: eq. (38) inside the bound psi_max, eq. (22) with psi_max beyond it
             y = HPHt @ s_inv_e
-            ShI = _solve_spd(HPHt, S.T.copy()).T  # S (H P H^T)^-1: diag(Psi_opt) = diag(ShI) o A
+            ShI_t, ok = _solve_spd(HPHt, S.T.copy())  # (S (H P H^T)^-1)^T: diag(Psi_opt) = diag(ShI) o A
+            if not ok:
+                return Y, P, e, 0, np.nan, False
+            ShI = ShI_t.T
             for j in range(m):
                 A[j] = max(A[j], 1e-15)
                 y[j] /= A[j]
@@ -275,7 +335,10 @@ def _correct(
         K = K_kf
         dY = K_kf @ e
     else:
-        Hp = _solve_spd(HPHt, HP).T.copy()
+        Hp_t, ok = _solve_spd(HPHt, HP)
+        if not ok:
+            return Y, P, e, 0, np.nan, False
+        Hp = Hp_t.T.copy()
         K = np.empty((n, m))
         for j in range(m):
             r = limit[j] if abs(e[j]) < 1e-12 else delta[j] / e[j]
@@ -289,41 +352,47 @@ def _correct(
             IKH[i, rows[j]] -= K[i, j]
     Pn = IKH @ P @ IKH.T + K @ R @ K.T
     Pn = 0.5 * (Pn + Pn.T)
-    return Yn, Pn, _residual(z, Yn, rows, angles), n_sat, nis
+    return Yn, Pn, _residual(z, Yn, rows, angles), n_sat, nis, True
 
 
 @njit(cache=True)
 def _check(Y: np.ndarray, P: np.ndarray, lam_lo: float, lam_hi: float, full: bool) -> int:
+    """:func:`scale.fusion._check`: 0, or the code of the reason to reset."""
     if not np.isfinite(Y.sum()):
-        return 1
+        return R_NAN_STATE
     if not (lam_lo < Y[LAM] < lam_hi):
-        return 2
+        return R_DIVERGENT
     if P[LAM, LAM] <= 0:
-        return 3
+        return R_NONPOSITIVE
     if full:
         if not np.isfinite(P.sum()):
-            return 4
+            return R_NAN_COV
         _, ok = _cholesky(P)
         if not ok:
-            return 5
+            return R_CHOLESKY
     return 0
 
 
 @njit(cache=True)
-def run_kernel(
-    kind: int, times: np.ndarray, kinds: np.ndarray, index: np.ndarray, t0: int,
-    vision_z: np.ndarray, imu_gyro: np.ndarray, imu_accel: np.ndarray,
-    q: np.ndarray, R_v: np.ndarray, R_i: np.ndarray, P0: np.ndarray, lam0: float,
-    lam_lo: float, lam_hi: float, gamma: float, pi: float, psi_sig: float, psi_max_sig: float,
-    pi_weighted: bool, check_every: int, gate: float, reanchor_after: int, seg_lam: np.ndarray,
-    seg_sigma: np.ndarray,
-):  # type: ignore[no-untyped-def]  # fmt: skip
+def _initial(z: np.ndarray, lam0: float, v: np.ndarray) -> np.ndarray:
+    """:func:`scale.fusion.initial_state`: the pose ``z``, velocity ``v``, lambda_0."""
+    Y = np.zeros(N_STATES)
+    for a in range(6):
+        Y[VISION_ROWS[a]] = z[a]
+    for a in range(3):
+        Y[V0 + a] = v[a]
+    Y[LAM] = lam0
+    return Y
+
+
+@njit(cache=True)
+def run_kernel(inp: KernelInputs, p: KernelParams) -> KernelOutput:
     """The loop of :func:`scale.fusion.run_fusion` (same event order, same safeguards)."""
-    n_ev = times.size
+    n_ev = inp.times.size
     n_imu = 0
     n_vis = 1
     for k in range(n_ev):
-        if kinds[k] == 1:
+        if inp.kinds[k] == 1:
             n_imu += 1
         else:
             n_vis += 1
@@ -339,21 +408,14 @@ def run_kernel(
     reset_code = np.empty(2 * n_ev + 1, np.int64)
     n_resets = 0
 
-    def init(z: np.ndarray) -> np.ndarray:
-        Y = np.zeros(N_STATES)
-        for a in range(6):
-            Y[rows_v[a]] = z[a]
-        Y[LAM] = lam0
-        return Y
-
-    Y = init(vision_z[0])
-    P = P0.copy()
+    Y = _initial(inp.vision_z[0], p.lam0, p.v0)
+    P = p.P0.copy()
     e_v = np.zeros(6)
     e_i = np.zeros(6)
     vis_states[0] = Y
-    vis_t[0] = t0
+    vis_t[0] = inp.t0
     nis_vis[0] = np.nan
-    t_last = t0
+    t_last = inp.t0
     last_vision = 0
     k_imu = 0
     k_vis = 1
@@ -362,57 +424,75 @@ def run_kernel(
     n_gated = 0
     run_gated = 0
     for step in range(1, n_ev + 1):
-        t = times[step - 1]
-        kd = kinds[step - 1]
-        i = index[step - 1]
+        t = inp.times[step - 1]
+        kd = inp.kinds[step - 1]
+        i = inp.row[step - 1]
         T = (t - t_last) * 1e-9
         if T > 0:
-            _predict(Y, P, T, q)
+            _predict(Y, P, T, p.q)
         t_last = t
-        if kd == 0 and np.isfinite(seg_sigma[i]):  # the first pose of a new map: a new scale
-            _new_segment(Y, P, vision_z[i], P0, rows_v, seg_lam[i], seg_sigma[i])
+        if kd == 0 and np.isfinite(inp.seg_sigma[i]):  # the first pose of a new map: a new scale
+            _new_segment(Y, P, inp.vision_z[i], p.P0, rows_v, inp.seg_lam[i], inp.seg_sigma[i])
             e_v = np.zeros(6)
             e_i = np.zeros(6)
-            n_resets = _log_reset(reset_t, reset_code, n_resets, t, SEGMENT_CODE)
+            n_resets = _log_reset(reset_t, reset_code, n_resets, t, R_SEGMENT)
             run_gated = 0
-        if kd == 0 and gate > 0:
-            nis0 = _nis(Y, P, vision_z[i], rows_v, R_v)
-            if nis0 > gate:
+        code = 0
+        nis = np.nan
+        gated = False
+        R_v = p.R_v
+        if kd == 0 and np.isfinite(inp.vision_sigma[i]):  # scale.fusion.vision_R
+            R_v = p.R_v.copy()
+            for a in range(3):
+                R_v[a, a] = inp.vision_sigma[i] ** 2
+        if kd == 0 and p.gate > 0:
+            nis0, ok = _nis(Y, P, inp.vision_z[i], rows_v, R_v)
+            if not ok:
+                code = R_SINGULAR
+            elif nis0 > p.gate:
+                gated = True
                 n_gated += 1
                 run_gated += 1
-                if run_gated >= reanchor_after:
-                    _reanchor(Y, P, vision_z[i], P0, rows_v)
+                if run_gated >= p.reanchor_after:
+                    _reanchor(Y, P, inp.vision_z[i], p.P0, rows_v)
                     e_v = np.zeros(6)
                     e_i = np.zeros(6)
-                    n_resets = _log_reset(reset_t, reset_code, n_resets, t, REANCHOR_CODE)
+                    n_resets = _log_reset(reset_t, reset_code, n_resets, t, R_REANCHORED)
                     run_gated = 0
                     last_vision = i
                 vis_t[k_vis] = t
                 vis_states[k_vis] = Y
                 nis_vis[k_vis] = nis0
                 k_vis += 1
-                continue
-            run_gated = 0
-        if kd == 0:
-            Y, P, e_post, s, nis = _correct(kind, Y, P, vision_z[i], rows_v, R_v, True, e_v, gamma, pi, psi_sig,
-                                            psi_max_sig, pi_weighted)
-            if kind != EKF:
-                e_v = e_post
-        else:
-            z = _imu_z(Y[9:12], imu_accel[i], imu_gyro[i])
-            Y, P, e_post, s, nis = _correct(kind, Y, P, z, rows_i, R_i, False, e_i, gamma, pi, psi_sig,
-                                            psi_max_sig, pi_weighted)
-            if kind != EKF:
-                e_i = e_post
-        n_sat += s
-        n_comp += 6
-        code = _check(Y, P, lam_lo, lam_hi, step % check_every == 0)
+            else:
+                run_gated = 0
+        if gated:
+            continue
+        if code == 0:
+            if kd == 0:
+                Yn, Pn, e_post, s, nis, ok = _correct(p.kind, Y, P, inp.vision_z[i], rows_v, R_v, True, e_v,
+                                                      p.gamma, p.pi, p.psi_sig, p.psi_max_sig, p.pi_weighted)
+                if ok and p.kind != EKF:
+                    e_v = e_post
+            else:
+                z = _imu_z(Y[PHI0 : PHI0 + 3], inp.imu_accel[i], inp.imu_gyro[i])
+                Yn, Pn, e_post, s, nis, ok = _correct(p.kind, Y, P, z, rows_i, p.R_i, False, e_i, p.gamma, p.pi,
+                                                      p.psi_sig, p.psi_max_sig, p.pi_weighted)
+                if ok and p.kind != EKF:
+                    e_i = e_post
+            if ok:
+                Y, P = Yn, Pn
+                n_sat += s
+                n_comp += 6
+                code = _check(Y, P, p.lam_lo, p.lam_hi, step % p.check_every == 0)
+            else:
+                code = R_SINGULAR
         if code != 0:
             n_resets = _log_reset(reset_t, reset_code, n_resets, t, code)
             e_v = np.zeros(6)
             e_i = np.zeros(6)
-            Y = init(vision_z[last_vision])
-            P = P0.copy()
+            Y = _initial(inp.vision_z[last_vision], p.lam0, np.zeros(3))  # a restart knows no velocity
+            P = p.P0.copy()
             nis = np.nan
         if kd == 0:
             last_vision = i
@@ -425,8 +505,8 @@ def run_kernel(
             sigma[k_imu] = np.sqrt(max(P[LAM, LAM], 0.0))
             nis_imu[k_imu] = nis
             k_imu += 1
-    return (scale, sigma, nis_imu, vis_states, vis_t, nis_vis, n_sat, n_comp, reset_t[:n_resets],
-            reset_code[:n_resets], n_gated)  # fmt: skip
+    return KernelOutput(scale, sigma, nis_imu, vis_states, vis_t, nis_vis, n_sat, n_comp, reset_t[:n_resets],
+                        reset_code[:n_resets], n_gated)  # fmt: skip
 
 
 _warm = False
@@ -453,8 +533,10 @@ def warm_up() -> None:
             "compiling the scale filters' loop (numba; first use only, about 30 s; cached in %s)",
             run_kernel._cache.cache_path)  # type: ignore[attr-defined]  # fmt: skip
     eye6, eye16 = np.eye(6), np.eye(N_STATES)
-    run_kernel(EKF, np.array([1, 2], np.int64), np.array([1, 0], np.int64), np.array([0, 1], np.int64), 0,
-               np.zeros((2, 6)), np.zeros((1, 3)), np.zeros((1, 3)), np.full(N_STATES, 1e-6), 1e-4 * eye6, 1e-2 * eye6,
-               eye16, 1.0, 1e-3, 1e3, 0.5, 0.9, 3.0, 20.0, False, 200, 0.0, 20, np.full(2, np.nan),
-               np.full(2, np.nan))  # fmt: skip
+    inp = KernelInputs(np.array([1, 2], np.int64), np.array([1, 0], np.int64), np.array([0, 1], np.int64), 0,
+                       np.zeros((2, 6)), np.zeros((1, 3)), np.zeros((1, 3)), np.full(2, np.nan), np.full(2, np.nan),
+                       np.full(2, np.nan))  # fmt: skip
+    par = KernelParams(EKF, np.full(N_STATES, 1e-6), 1e-4 * eye6, 1e-2 * eye6, eye16, 1.0, np.zeros(3), 1e-3, 1e3,
+                       0.5, 0.9, 3.0, 20.0, False, 200, 0.0, 20)  # fmt: skip
+    run_kernel(inp, par)
     _warm = True

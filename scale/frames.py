@@ -23,7 +23,7 @@ measurement model; without it the scale is biased by up to about 1 % on MAV moti
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -64,6 +64,7 @@ class FrameAlignment:
     rest_samples: int
     rest_is_static: bool  # False if the "rest" window was visibly moving
     bTc: np.ndarray
+    accel_bias: np.ndarray = field(default_factory=lambda: np.zeros(3))  # m/s^2, body frame
 
     def vision_measurements(self, sTc: Trajectory) -> np.ndarray:
         """Eq. (8) without the zero padding: (N, 6) = [x_n (SLAM units), phi (ZYX of C_nv)]."""

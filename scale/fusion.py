@@ -18,11 +18,14 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
+from datasets.trajectory import Trajectory
 from scale.config import ScaleConfig
 from scale.filters.base import Estimator, Kernel, Measurement
+from scale.kalman import solve_spd
 from scale.model import (
     H_IMU,
     H_VISION,
@@ -30,10 +33,12 @@ from scale.model import (
     N_STATES,
     PHI,
     VISION_ROWS,
+    V,
     imu_measurement,
     predict_state,
     process_jacobian,
 )  # fmt: skip
+from scale.resets import FilterReset, Reset
 
 
 @dataclass(frozen=True)
@@ -50,6 +55,12 @@ class FusionInputs:
     # first pose (NaN: keep the estimate; its sigma is reset all the same)
     vision_segment: np.ndarray | None = None
     segment_scale: np.ndarray | None = None
+    # the first pose's velocity (navigation frame, m/s) when the run does not start at rest
+    # (from the motion fit, scale.initial); None: at rest
+    initial_velocity: np.ndarray | None = None
+    # per vision pose, a position sigma (SLAM units) that replaces R's (the pose source's own
+    # uncertainty); None, or NaN for a pose: R's
+    vision_sigma: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if self.vision_t.size < 2:
@@ -74,15 +85,9 @@ class FusionInputs:
         t = int(self.vision_t[i])
         k = self.imu_t >= t
         seg = self.vision_segment[i:] if self.vision_segment is not None else None
+        sig = self.vision_sigma[i:] if self.vision_sigma is not None else None
         return FusionInputs(self.vision_t[i:], self.vision_z[i:], self.imu_t[k], self.imu_gyro_v[k],
-                            self.imu_accel_v[k], seg)  # fmt: skip
-
-
-@dataclass(frozen=True)
-class FilterReset:
-    t_ns: int
-    filter: str
-    reason: str
+                            self.imu_accel_v[k], seg, vision_sigma=sig)  # fmt: skip
 
 
 @dataclass
@@ -106,6 +111,18 @@ class ScaleHistory:
     # t = 0 of every time this history reports (times_s, converged_s, figures): the first
     # pose of the up-to-scale trajectory, whenever the filter itself started
     origin_ns: int = 0
+    # the estimator's own metric camera trajectory, when it is not lambda(t) x(t) in the
+    # navigation frame of the filters' state (the fixed-lag smoother's)
+    metric: Trajectory | None = None
+    nis_t_ns: np.ndarray | None = None  # the time of each nis_vision entry (None: vision_t_ns)
+    # set by the consistency monitor (scale.consistency.apply): the estimator's own sigma
+    # (``sigma`` is then the reported one, inflated where the innovations say so) and the verdict
+    sigma_filter: np.ndarray | None = None
+    consistency: Any = None
+
+    @property
+    def nis_times_ns(self) -> np.ndarray:
+        return self.vision_t_ns if self.nis_t_ns is None else self.nis_t_ns
 
     @property
     def times_s(self) -> np.ndarray:
@@ -175,15 +192,26 @@ def segment_priors(inputs: FusionInputs, cfg: ScaleConfig) -> tuple[np.ndarray, 
     return lam, sigma
 
 
-def _initial_state(z: np.ndarray, cfg: ScaleConfig) -> np.ndarray:
+def vision_R(R_v: np.ndarray, sigma: np.ndarray, i: int) -> np.ndarray:
+    """R of vision pose ``i``: ``R_v``, its position block replaced by ``sigma[i]^2`` where finite."""
+    if not np.isfinite(sigma[i]):
+        return R_v
+    R = R_v.copy()
+    R[[0, 1, 2], [0, 1, 2]] = sigma[i] ** 2
+    return R
+
+
+def initial_state(z: np.ndarray, lam0: float, velocity: np.ndarray | None = None) -> np.ndarray:
+    """Y0 at the vision pose ``z``: that pose, ``velocity`` (None: at rest), lambda_0; the
+    acceleration and the rates start at zero."""
     Y = np.zeros(N_STATES)
     Y[VISION_ROWS] = z
-    Y[LAM] = cfg.initial.scale
+    if velocity is not None:
+        Y[V] = velocity
+    Y[LAM] = lam0
     return Y
 
 
-REANCHORED = "re-anchored on the vision pose after a run of gated poses"
-NEW_SEGMENT = "a new segment (map): re-anchored on its first pose, lambda re-initialised"
 
 
 def new_segment(Y: np.ndarray, P: np.ndarray, z: np.ndarray, P0: np.ndarray, lam: float, sigma: float
@@ -201,10 +229,11 @@ def new_segment(Y: np.ndarray, P: np.ndarray, z: np.ndarray, P0: np.ndarray, lam
 
 
 def vision_nis(Y: np.ndarray, P: np.ndarray, m: Measurement) -> float:
-    """The NIS of a measurement before the update: e^T (H P H^T + R)^-1 e."""
+    """The NIS of a measurement before the update: e^T (H P H^T + R)^-1 e (LinAlgError if
+    that covariance is not positive definite)."""
     e = m.residual(Y)
     S = m.H @ P @ m.H.T + m.R
-    return float(e @ np.linalg.solve(S, e))
+    return float(e @ solve_spd(S, e[:, None])[:, 0])
 
 
 def reanchor(Y: np.ndarray, P: np.ndarray, z: np.ndarray, P0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -249,7 +278,8 @@ def run_fusion(
 
     scale_rows = ScaleRows.make(inputs, R_v, R_i, angle_rows) if estimator.literal else None
     seg_lam, seg_sigma = segment_priors(inputs, cfg)
-    Y, P = _initial_state(inputs.vision_z[0], cfg), P0.copy()
+    vision_sigma = inputs.vision_sigma if inputs.vision_sigma is not None else np.full(inputs.vision_t.size, np.nan)
+    Y, P = initial_state(inputs.vision_z[0], cfg.initial.scale, inputs.initial_velocity), P0.copy()
     t_last = t0
     last_vision = 0
     n_imu = inputs.imu_t.size - imu_start
@@ -273,48 +303,54 @@ def run_fusion(
             P = F @ P @ F.T
             P[np.diag_indices(N_STATES)] += q * T
         t_last = t
+        reason: tuple[Reset, str] | None = None
         if kind == 0:
-            m = Measurement("vision", inputs.vision_z[i], H_VISION, R_v, angle_rows)
+            m = Measurement("vision", inputs.vision_z[i], H_VISION, vision_R(R_v, vision_sigma, i), angle_rows)
             if np.isfinite(seg_sigma[i]):  # the first pose of a new map: a new scale
                 Y, P = new_segment(Y, P, inputs.vision_z[i], P0, seg_lam[i], seg_sigma[i])
                 estimator.reset()
-                resets.append(FilterReset(t, estimator.name, NEW_SEGMENT))
+                resets.append(FilterReset(t, estimator.name, Reset.NEW_SEGMENT))
                 run_gated = 0
             if scale_rows is not None:
                 m = scale_rows.with_scale(m, i)
             if gate > 0:
-                nis0 = vision_nis(Y, P, m)
-                if nis0 > gate:  # not used; a persistent jump is re-anchored
-                    gated += 1
-                    run_gated += 1
-                    if run_gated >= reanchor_after:
-                        Y, P = reanchor(Y, P, inputs.vision_z[i], P0)
-                        estimator.reset()
-                        resets.append(FilterReset(t, estimator.name, REANCHORED))
-                        run_gated = 0
-                        last_vision = i
-                    vis_t.append(t)
-                    vis_states.append(Y.copy())
-                    nis_vis.append(nis0)
-                    continue
-                run_gated = 0
+                try:
+                    nis0 = vision_nis(Y, P, m)
+                except np.linalg.LinAlgError:
+                    reason = (Reset.SINGULAR_INNOVATION, "")
+                else:
+                    if nis0 > gate:  # not used; a persistent jump is re-anchored
+                        gated += 1
+                        run_gated += 1
+                        if run_gated >= reanchor_after:
+                            Y, P = reanchor(Y, P, inputs.vision_z[i], P0)
+                            estimator.reset()
+                            resets.append(FilterReset(t, estimator.name, Reset.REANCHORED))
+                            run_gated = 0
+                            last_vision = i
+                        vis_t.append(t)
+                        vis_states.append(Y.copy())
+                        nis_vis.append(nis0)
+                        continue
+                    run_gated = 0
         else:
             z = imu_measurement(Y[PHI], inputs.imu_accel_v[i], inputs.imu_gyro_v[i])
             m = Measurement("imu", z, H_IMU, R_i)
         nis = math.nan
-        try:
-            r = estimator.correct(Y, P, m)
-        except np.linalg.LinAlgError:  # a singular innovation covariance: reset as for any other failure
-            reason = "singular innovation covariance"
-        else:
-            Y, P, nis = r.Y, r.P, r.nis
-            saturated += int(r.saturated.sum())
-            total_components += r.saturated.size
-            reason = _check(Y, P, lam_lo, lam_hi, step % check_every == 0)
-        if reason:
-            resets.append(FilterReset(t, estimator.name, reason))
+        if reason is None:
+            try:
+                r = estimator.correct(Y, P, m)
+            except np.linalg.LinAlgError:  # S (or H P H^T) not positive definite: reset as for any other failure
+                reason = (Reset.SINGULAR_INNOVATION, "")
+            else:
+                Y, P, nis = r.Y, r.P, r.nis
+                saturated += int(r.saturated.sum())
+                total_components += r.saturated.size
+                reason = _check(Y, P, lam_lo, lam_hi, step % check_every == 0)
+        if reason is not None:
+            resets.append(FilterReset(t, estimator.name, *reason))
             estimator.reset()
-            Y, P, nis = _initial_state(inputs.vision_z[last_vision], cfg), P0.copy(), math.nan
+            Y, P, nis = initial_state(inputs.vision_z[last_vision], cfg.initial.scale), P0.copy(), math.nan
         if kind == 0:
             last_vision = i
             vis_t.append(t)
@@ -326,22 +362,11 @@ def run_fusion(
             k_imu += 1
     runtime = time.perf_counter() - start
     return ScaleHistory(
-        estimator.name,
-        inputs.imu_t[imu_start:],
-        scale,
-        sigma,
-        np.asarray(vis_t, np.int64),
-        np.asarray(vis_states),
-        np.asarray(nis_vis),
-        nis_imu,
-        saturated / max(total_components, 1),
-        int(order.size),
-        runtime,
-        resets,
-        imu_start,
-        gated,
-        origin,
-    )
+        filter=estimator.name, t_ns=inputs.imu_t[imu_start:], scale=scale, sigma=sigma,
+        vision_t_ns=np.asarray(vis_t, np.int64), vision_states=np.asarray(vis_states), nis_vision=np.asarray(nis_vis),
+        nis_imu=nis_imu, saturated_fraction=saturated / max(total_components, 1), steps=int(order.size),
+        runtime_s=runtime, resets=resets, skipped_imu=imu_start, gated_vision=gated, origin_ns=origin,
+    )  # fmt: skip
 
 
 def _run_compiled(
@@ -353,42 +378,49 @@ def _run_compiled(
 
     fast.warm_up()  # the compile (or cache load) is not the filter's time
     p = estimator.params
-    args = (
-        int(kernel), times.astype(np.int64), kinds.astype(np.int64), index.astype(np.int64), t0,
-        np.ascontiguousarray(inputs.vision_z), np.ascontiguousarray(inputs.imu_gyro_v),
-        np.ascontiguousarray(inputs.imu_accel_v), cfg.process.diagonal(), cfg.measurement.vision(),
-        cfg.measurement.imu(), cfg.initial.covariance(), cfg.initial.scale,
-        cfg.safeguards.scale_min * cfg.initial.scale, cfg.safeguards.scale_max * cfg.initial.scale,
-        p.gamma, p.pi, p.psi_sigmas, p.psi_max_sigmas, p.combined == "pi-weighted", cfg.safeguards.check_every,
-        cfg.safeguards.vision_gate_nis, cfg.safeguards.reanchor_after, *segment_priors(inputs, cfg),
+    seg_lam, seg_sigma = segment_priors(inputs, cfg)
+    inp = fast.KernelInputs(
+        times=times.astype(np.int64), kinds=kinds.astype(np.int64), row=index.astype(np.int64), t0=t0,
+        vision_z=np.ascontiguousarray(inputs.vision_z), imu_gyro=np.ascontiguousarray(inputs.imu_gyro_v),
+        imu_accel=np.ascontiguousarray(inputs.imu_accel_v), seg_lam=seg_lam, seg_sigma=seg_sigma,
+        vision_sigma=np.full(inputs.vision_t.size, np.nan) if inputs.vision_sigma is None else
+        np.asarray(inputs.vision_sigma, np.float64),
+    )  # fmt: skip
+    par = fast.KernelParams(
+        kind=int(kernel), q=cfg.process.diagonal(), R_v=cfg.measurement.vision(), R_i=cfg.measurement.imu(),
+        P0=cfg.initial.covariance(), lam0=cfg.initial.scale,
+        v0=np.zeros(3) if inputs.initial_velocity is None else np.asarray(inputs.initial_velocity, np.float64),
+        lam_lo=cfg.safeguards.scale_min * cfg.initial.scale, lam_hi=cfg.safeguards.scale_max * cfg.initial.scale,
+        gamma=p.gamma, pi=p.pi, psi_sig=p.psi_sigmas, psi_max_sig=p.psi_max_sigmas,
+        pi_weighted=p.combined == "pi-weighted", check_every=cfg.safeguards.check_every,
+        gate=cfg.safeguards.vision_gate_nis, reanchor_after=cfg.safeguards.reanchor_after,
     )  # fmt: skip
     start = time.perf_counter()
-    (scale, sigma, nis_imu, vis_states, vis_t, nis_vis, n_sat, n_comp, reset_t, reset_code,
-     gated) = fast.run_kernel(*args)  # fmt: skip
+    o = fast.run_kernel(inp, par)
     runtime = time.perf_counter() - start
-    resets = [
-        FilterReset(int(t), estimator.name, fast.REASONS[int(c)]) for t, c in zip(reset_t, reset_code, strict=True)
-    ]
+    resets = [FilterReset(int(t), estimator.name, Reset(int(c))) for t, c in zip(o.reset_t, o.reset_code, strict=True)]
     return ScaleHistory(
-        estimator.name, inputs.imu_t[imu_start:], scale, sigma, vis_t, vis_states, nis_vis, nis_imu,
-        n_sat / max(n_comp, 1), int(times.size), runtime, resets, imu_start, int(gated), origin,
+        filter=estimator.name, t_ns=inputs.imu_t[imu_start:], scale=o.scale, sigma=o.sigma, vision_t_ns=o.vis_t,
+        vision_states=o.vis_states, nis_vision=o.nis_vis, nis_imu=o.nis_imu,
+        saturated_fraction=o.n_sat / max(o.n_comp, 1), steps=int(times.size), runtime_s=runtime, resets=resets,
+        skipped_imu=imu_start, gated_vision=int(o.n_gated), origin_ns=origin,
     )  # fmt: skip
 
 
-def _check(Y: np.ndarray, P: np.ndarray, lam_lo: float, lam_hi: float, full: bool) -> str:
+def _check(Y: np.ndarray, P: np.ndarray, lam_lo: float, lam_hi: float, full: bool) -> tuple[Reset, str] | None:
     """Cheap checks every step (a NaN in P reaches Y at the next correction); the
-    covariance in full every ``check_every`` steps."""
+    covariance in full every ``check_every`` steps. The reason to reset, or None."""
     if not math.isfinite(Y.sum()):
-        return "NaN or inf in the state"
+        return Reset.NAN_STATE, ""
     if not (lam_lo < Y[LAM] < lam_hi):
-        return f"divergent scale {Y[LAM]:.4g}"
+        return Reset.DIVERGENT, f"{Y[LAM]:.4g}"
     if P[LAM, LAM] <= 0:
-        return "covariance lost positive definiteness (non-positive scale variance)"
+        return Reset.NONPOSITIVE_VARIANCE, ""
     if full:
         if not math.isfinite(P.sum()):
-            return "NaN or inf in the covariance"
+            return Reset.NAN_COVARIANCE, ""
         try:
             np.linalg.cholesky(P)
         except np.linalg.LinAlgError:
-            return "covariance lost positive definiteness (Cholesky failed)"
-    return ""
+            return Reset.CHOLESKY, ""
+    return None

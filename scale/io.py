@@ -13,8 +13,10 @@ from datasets.formats.euroc import EUROC_bTc0, read_imu
 from datasets.sequence import ImuData, formats, open_sequence
 from datasets.trajio import ns_to_seconds_str, read_poses, write_tum
 from scale.config import ScaleConfig
+from scale.consistency import inconsistent_at
 from scale.estimate import ScaleRun, estimate_scale
 from scale.frames import ImuError
+from scale.fusion import ScaleHistory
 
 
 @dataclass(frozen=True)
@@ -47,18 +49,22 @@ def read_imu_source(path: str | Path) -> ImuSource:
                      stream.folder / "data.csv")  # fmt: skip
 
 
-def write_scale_csv(path: Path, t_ns: np.ndarray, scale: np.ndarray, sigma: np.ndarray) -> None:
+def write_scale_csv(path: Path, h: ScaleHistory) -> None:
+    """t, lambda, the reported sigma, the estimator's own sigma, and whether the consistency
+    monitor called the estimate inconsistent at that time (1) or not (0)."""
+    own = h.sigma if h.sigma_filter is None else h.sigma_filter
+    bad = inconsistent_at(h.consistency, h.t_ns) if h.consistency is not None else np.zeros(h.t_ns.size, bool)
     with atomic_open(path) as f:
-        f.write("# t [s], lambda [m per SLAM unit], sigma\n")
-        for t, lam, s in zip(t_ns, scale, sigma, strict=True):
-            f.write(f"{ns_to_seconds_str(int(t))},{lam:.9g},{s:.6g}\n")
+        f.write("# t [s], lambda [m per SLAM unit], sigma, sigma of the estimator itself, inconsistent\n")
+        for t, lam, s, s_own, b in zip(h.t_ns, h.scale, h.sigma, own, bad, strict=True):
+            f.write(f"{ns_to_seconds_str(int(t))},{lam:.9g},{s:.6g},{s_own:.6g},{int(b)}\n")
 
 
 def write_outputs(out: Path, run: ScaleRun) -> list[Path]:
     written = []
     for name, h in run.histories.items():
         folder = out / name
-        write_scale_csv(folder / "scale.csv", h.t_ns, h.scale, h.sigma)
+        write_scale_csv(folder / "scale.csv", h)
         write_tum(folder / "trajectory.tum", run.metric(name))
         written += [folder / "scale.csv", folder / "trajectory.tum"]
     return written

@@ -19,10 +19,12 @@ def eye(n: int) -> np.ndarray:
 
 def solve_spd(S: np.ndarray, B: np.ndarray) -> np.ndarray:
     """S^-1 B for a symmetric positive-definite S (LAPACK dposv: 3x less overhead than
-    ``np.linalg.solve`` at this size); falls back to a general solve if S is not SPD."""
+    ``np.linalg.solve`` at this size). A covariance that is not positive definite is a
+    failure, not a system to solve otherwise: ``LinAlgError``, on which the fusion loop resets
+    (the compiled loop does the same, :func:`scale.fast._solve_spd`)."""
     _, x, info = lapack.dposv(S, B)
     if info != 0:
-        return np.linalg.solve(S, B)
+        raise np.linalg.LinAlgError("not positive definite")
     return x
 
 

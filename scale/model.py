@@ -29,8 +29,8 @@ import numpy as np
 from datasets.sequence import GRAVITY
 
 N_STATES = 16
-X, V, A, PHI, DPHI = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12), slice(12, 15)
-LAM = 15
+X0, V0, A0, PHI0, DPHI0, LAM = 0, 3, 6, 9, 12, 15  # where each block starts (the compiled loop indexes by these)
+X, V, A, PHI, DPHI = (slice(k, k + 3) for k in (X0, V0, A0, PHI0, DPHI0))
 GRAVITY_N = np.array([0.0, 0.0, -GRAVITY])  # g in the navigation frame (z up)
 
 # rows of Y that each sensor measures (eq. 7 and eq. 10): a measurement holds only

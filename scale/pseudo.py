@@ -26,6 +26,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from scale.inertial import displacement
 from scale.model import GRAVITY_N
 
 
@@ -55,14 +56,11 @@ def scale_pseudo_measurements(
     a = nav_acceleration(imu_t, accel_v, vision_t, phi)
     ts = (imu_t - imu_t[0]) * 1e-9
     dt = np.diff(ts, prepend=ts[0])
-    # V(t), P(t): running single and double integrals of a (rectangle rule), from imu_t[0]
-    V = np.cumsum(a * dt[:, None], axis=0)
-    Pd = np.cumsum(V * dt[:, None], axis=0)
     tv = (vision_t - imu_t[0]) * 1e-9
     inside = (vision_t >= imu_t[0]) & (vision_t <= imu_t[-1])
-    # IMU-rate D(t) relative to t0 needs P(t) - P(t0) - V(t0) (t - t0)
-    Pv = np.column_stack([np.interp(tv, ts, Pd[:, k]) for k in range(3)])
-    Vv = np.column_stack([np.interp(tv, ts, V[:, k]) for k in range(3)])
+    # the displacement and velocity change from the IMU's first sample at each pose (scale.inertial);
+    # from any t0 on, D(t) = Pv(t) - Pv(t0) - Vv(t0) (t - t0)
+    Pv, Vv = displacement(ts, a, 0.0, tv)
     g = float(np.linalg.norm(GRAVITY_N))
     half = window_s / 2
     rate = 1.0 / max(float(np.median(dt[1:])), 1e-6) if dt.size > 1 else 200.0

@@ -1,4 +1,6 @@
-"""A GTSAM batch smoother for the scale: the offline reference for the four filters.
+"""A GTSAM smoother for the scale: the offline reference for the four filters, and the
+factors the online fixed-lag smoother (:mod:`scale.filters.fixed_lag`) adds one keyframe
+at a time.
 
 Factor graph over keyframes (every ``keyframe_every``-th pose):
 
@@ -9,9 +11,10 @@ Factor graph over keyframes (every ``keyframe_every``-th pose):
   random walk included);
 - one ``CustomFactor`` per keyframe tying the up-to-scale SLAM pose to the metric pose:
   ``T^-1 wTb_k bTc = (sRc_k, s * sPc_k)``, residual = (rotation log, position difference in
-  SLAM units), with numerical Jacobians (central differences on the tangent spaces);
-- priors fixing the gauge: ``X_0`` (yaw and position), ``V_0 = 0`` (the run starts at rest),
-  ``B_0`` (gyro bias from the rest, zero accelerometer bias).
+  SLAM units), with analytic Jacobians (:func:`pose_error`), a Huber loss beyond 3 sigma;
+- priors fixing the gauge: ``X_0`` (yaw and position), ``V_0`` (the fitted initial
+  velocity, zero for a run that starts at rest), ``B_0`` (the gyro bias found by
+  comparing the gyroscope with the poses' rotation, zero accelerometer bias).
 
 Levenberg-Marquardt, then the scale's marginal sigma.
 
@@ -25,8 +28,9 @@ measurements):
   with noise-free poses.
 - The IMU is low-passed (zero phase, 10 Hz) before the preintegration. The rotors' vibration
   (0.5-1.1 m/s^2 above 4 Hz on the MH flights) is not white noise; preintegrated as if it were,
-  it pulled the scale low by another 1-2 %. An offline smoother can filter without delay, and
-  a flight's motion lies below 10 Hz.
+  it pulled the scale low by another 1-2 %. The low-pass is a linear-phase FIR filter whose
+  output at ``t`` needs the IMU up to ``t + LOWPASS_TAPS // 2`` samples (0.25 s at 200 Hz):
+  the online smoother runs that far behind the IMU, the offline one sees all of it.
 """
 
 from __future__ import annotations
@@ -39,14 +43,18 @@ import numpy as np
 
 from datasets.sequence import GRAVITY, ImuData
 from datasets.trajectory import Trajectory
-from scale.estimate import fusion_inputs, initial_scale_from_motion, measured_imu_noise
-from scale.frames import align_frames
+from scale.estimate import measured_imu_noise
+from scale.frames import FrameAlignment, align_frames
+from scale.initial import fit_motion
 
 X = partial(gtsam.symbol, "x")
 V = partial(gtsam.symbol, "v")
 B = partial(gtsam.symbol, "b")
 S_KEY = gtsam.symbol("s", 0)
 T_KEY = gtsam.symbol("t", 0)
+
+HUBER_K = 3.0  # the pose factor's Huber threshold, in its sigmas
+LOWPASS_TAPS = 101  # a Kaiser-windowed FIR (beta 6): passband to ~6.5 Hz at a 10 Hz cut-off, stopband from ~14 Hz
 
 
 @dataclass
@@ -58,119 +66,206 @@ class SmootherResult:
     error_initial: float
     error_final: float
     initial_scale: float
+    keyframe_t_ns: np.ndarray | None = None  # the keyframes' times
+    accel_bias: np.ndarray | None = None  # (K, 3) m/s^2, body frame, at each keyframe
+    gyro_bias: np.ndarray | None = None  # (K, 3) rad/s, body frame
 
 
-def lowpass_imu(imu: ImuData, cutoff_hz: float, order: int = 4) -> ImuData:
-    """The IMU through a zero-phase Butterworth low-pass (forward and backward: no delay)."""
-    from scipy.signal import butter, sosfiltfilt
+@dataclass(frozen=True)
+class SmootherSettings:
+    """The noise model of both smoothers (ADIS16448 densities by default: white noise and
+    bias random walks per sqrt(Hz), raised to what the IMU's data shows)."""
 
-    rate = 1e9 / float(np.median(np.diff(imu.timestamps_ns)))
-    if cutoff_hz >= rate / 2 or imu.timestamps_ns.size <= 6 * (order + 1):
+    keyframe_every: int = 10  # poses between keyframes (2 Hz at EuRoC's 20 Hz)
+    sigma_position_m: float = 0.02  # the poses' position sigma at the first guess of the scale
+    sigma_rotation: float = 0.01  # rad
+    gyro_density: float = 1.6968e-4
+    accel_density: float = 2.0e-3
+    gyro_walk: float = 1.9393e-5
+    accel_walk: float = 3.0e-3
+    imu_lowpass_hz: float | None = 10.0
+
+
+def lowpass_imu(imu: ImuData, cutoff_hz: float, taps: int = LOWPASS_TAPS) -> ImuData:
+    """The IMU through a zero-phase (linear-phase, delay-compensated) FIR low-pass; the ends
+    are extended by odd reflection, as ``scipy.signal.filtfilt`` does."""
+    from scipy.signal import firwin
+
+    n = imu.timestamps_ns.size
+    rate = 1e9 / float(np.median(np.diff(imu.timestamps_ns))) if n > 1 else 0.0
+    if cutoff_hz >= rate / 2 or n <= taps:
         return imu  # nothing to remove, or too short to filter
-    sos = butter(order, cutoff_hz, fs=rate, output="sos")
-    return ImuData(imu.timestamps_ns, sosfiltfilt(sos, imu.gyro, axis=0), sosfiltfilt(sos, imu.accel, axis=0))
+    h = firwin(taps, cutoff_hz, fs=rate, window=("kaiser", 6.0))
+    half = taps // 2
+
+    def run(x: np.ndarray) -> np.ndarray:
+        ext = np.concatenate([2 * x[0] - x[half:0:-1], x, 2 * x[-1] - x[-2 : -half - 2 : -1]])
+        return np.stack([np.convolve(ext[:, k], h, mode="valid") for k in range(x.shape[1])], axis=1)
+
+    return ImuData(imu.timestamps_ns, run(imu.gyro), run(imu.accel))
 
 
-def _predicted_body(T: gtsam.Pose3, s: float, sRc: np.ndarray, sPc: np.ndarray, cTb: gtsam.Pose3) -> gtsam.Pose3:
-    wTc = T.compose(gtsam.Pose3(gtsam.Rot3(sRc), s * sPc))
-    return wTc.compose(cTb)
+def lowpass_delay_s(imu: ImuData, taps: int = LOWPASS_TAPS) -> float:
+    """How far behind the IMU a causal user of :func:`lowpass_imu` must run."""
+    rate = 1e9 / float(np.median(np.diff(imu.timestamps_ns)))
+    return (taps // 2) / rate
 
 
-def _slam_error(sRc: np.ndarray, sPc: np.ndarray, cTb: gtsam.Pose3, factor, values, jacobians):  # type: ignore[no-untyped-def]
+def pose_error(sRc: gtsam.Rot3, sPc: np.ndarray, bTc: gtsam.Pose3, factor, values, jacobians):  # type: ignore[no-untyped-def]
+    """The pose factor: ``sTc = T^-1 X bTc`` against the SLAM pose ``(sRc, s sPc)``;
+    residual ``(Log(sRc^-1 R), t / s - sPc)``, the position in SLAM units. Jacobians on
+    GTSAM's tangent spaces (a pose's ``[w, v]``: ``R Exp(w)``, ``t + R v``), to first order."""
     kx, kt, ks = factor.keys()
     x, t, s = values.atPose3(kx), values.atPose3(kt), float(values.atVector(ks)[0])
-
-    def err(x_: gtsam.Pose3, t_: gtsam.Pose3, s_: float) -> np.ndarray:
-        # the metric body pose seen from the SLAM frame: sTc = wTs^-1 wTb bTc = (sRc, s sPc)
-        sTc = t_.between(x_.compose(cTb.inverse()))
-        r = gtsam.Rot3.Logmap(gtsam.Rot3(sRc).between(sTc.rotation()))
-        return np.concatenate([r, sTc.translation() / s_ - sPc])  # in SLAM units, where the noise is
-
-    e = err(x, t, s)
+    Hx = np.zeros((6, 6), order="F")
+    wTc = x.compose(bTc, Hx, None)
+    Ht, Hw = np.zeros((6, 6), order="F"), np.zeros((6, 6), order="F")
+    sTc = t.between(wTc, Ht, Hw)
+    R, p = sTc.rotation(), sTc.translation()
+    Hlog = np.zeros((3, 3), order="F")
+    r = gtsam.Rot3.Logmap(sRc.between(R), Hlog)
     if jacobians is not None:
-        h = 1e-6
-        Jx, Jt, Js = np.zeros((6, 6)), np.zeros((6, 6)), np.zeros((6, 1))
-        for i in range(6):
-            d = np.zeros(6)
-            d[i] = h
-            Jx[:, i] = (err(x.retract(d), t, s) - err(x.retract(-d), t, s)) / (2 * h)
-            Jt[:, i] = (err(x, t.retract(d), s) - err(x, t.retract(-d), s)) / (2 * h)
-        Js[:, 0] = (err(x, t, s + h) - err(x, t, s - h)) / (2 * h)
-        jacobians[0], jacobians[1], jacobians[2] = Jx, Jt, Js
-    return e
+        Je = np.zeros((6, 6))
+        Je[:3, :3] = Hlog
+        Je[3:, 3:] = R.matrix() / s
+        jacobians[0] = Je @ Hw @ Hx
+        jacobians[1] = Je @ Ht
+        Js = np.zeros((6, 1))
+        Js[3:, 0] = -p / (s * s)
+        jacobians[2] = Js
+    return np.concatenate([r, p / s - sPc])
+
+
+class ScaleGraph:
+    """The factors of the scale smoother over keyframes of ``sTc`` (see the module
+    docstring), made one at a time: the offline smoother adds them all, the online one as
+    their keyframes arrive. ``imu`` is the low-passed IMU on the poses' clock."""
+
+    def __init__(self, sTc: Trajectory, imu: ImuData, bTc: np.ndarray, alignment: FrameAlignment,
+                 settings: SmootherSettings, s0: float, keyframes: np.ndarray) -> None:  # fmt: skip
+        self.sTc, self.imu, self.alignment, self.settings, self.s0 = sTc, imu, alignment, settings, s0
+        self.keyframes = keyframes
+        self.t_kf = sTc.timestamps_ns[keyframes]
+        self.bTc = gtsam.Pose3(bTc)
+        self.cTb = self.bTc.inverse()
+        self.sR = [gtsam.Rot3(m) for m in sTc.rotations.as_matrix()]
+        # the IMU's white noise is at least what is measured above ~4 Hz (rotor vibration)
+        sa, sg = measured_imu_noise(imu)
+        rate = 1e9 / float(np.median(np.diff(imu.timestamps_ns)))
+        p = gtsam.PreintegrationCombinedParams.MakeSharedU(GRAVITY)
+        p.setAccelerometerCovariance(np.eye(3) * max(settings.accel_density, sa / np.sqrt(rate)) ** 2)
+        p.setGyroscopeCovariance(np.eye(3) * max(settings.gyro_density, sg / np.sqrt(rate)) ** 2)
+        p.setIntegrationCovariance(np.eye(3) * 1e-8)
+        p.setBiasAccCovariance(np.eye(3) * settings.accel_walk**2)
+        p.setBiasOmegaCovariance(np.eye(3) * settings.gyro_walk**2)
+        self.params = p
+        # the poses' noise lives in SLAM units: sigma_position_m at the first guess of the scale;
+        # Huber beyond 3 sigma, so that a front end's glitch (a jump of its pose) is not a fact
+        self.slam_noise_gauss = gtsam.noiseModel.Diagonal.Sigmas(
+            np.r_[np.full(3, settings.sigma_rotation), np.full(3, settings.sigma_position_m / s0)])  # fmt: skip
+        self.slam_noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(HUBER_K),
+                                                         self.slam_noise_gauss)  # fmt: skip
+        self.bias0 = gtsam.imuBias.ConstantBias(alignment.accel_bias, alignment.gyro_bias)
+
+    def __len__(self) -> int:
+        return int(self.keyframes.size)
+
+    def initial_transform(self) -> gtsam.Pose3:
+        """``wTs`` from the frame alignment and the first guess of the scale."""
+        R_ns, p0 = self.alignment.R_ns, self.alignment.slam_origin
+        return gtsam.Pose3(gtsam.Rot3(R_ns), -self.s0 * R_ns @ p0)
+
+    def body_pose(self, k: int, T: gtsam.Pose3, s: float) -> gtsam.Pose3:
+        """The metric body pose keyframe ``k`` implies through ``T`` and ``s``."""
+        i = int(self.keyframes[k])
+        return T.compose(gtsam.Pose3(self.sR[i], s * self.sTc.positions[i])).compose(self.cTb)
+
+    def pose_factor(self, k: int, x_key: int, t_key: int = T_KEY, s_key: int = S_KEY, robust: bool = True
+                    ) -> gtsam.CustomFactor:  # fmt: skip
+        """Keyframe ``k``'s pose factor (``robust``: with the Huber loss; without, for an NIS)."""
+        i = int(self.keyframes[k])
+        return gtsam.CustomFactor(self.slam_noise if robust else self.slam_noise_gauss, [x_key, t_key, s_key],
+                                  partial(pose_error, self.sR[i], self.sTc.positions[i].copy(), self.bTc))  # fmt: skip
+
+    def preintegrate(self, k: int, bias: gtsam.imuBias.ConstantBias | None = None
+                     ) -> gtsam.PreintegratedCombinedMeasurements:  # fmt: skip
+        """The IMU between keyframes ``k`` and ``k + 1``."""
+        pim = gtsam.PreintegratedCombinedMeasurements(self.params, bias or self.bias0)
+        ti, a, b = self.imu.timestamps_ns, self.t_kf[k], self.t_kf[k + 1]
+        lo_i, hi_i = np.searchsorted(ti, a), np.searchsorted(ti, b)
+        for m in range(max(lo_i - 1, 0), min(hi_i, ti.size - 1)):
+            lo, hi = max(ti[m], a), min(ti[m + 1], b)
+            if hi > lo:
+                pim.integrateMeasurement(self.imu.accel[m], self.imu.gyro[m], (hi - lo) * 1e-9)
+        return pim
+
+    def imu_factor(self, k: int, pim: gtsam.PreintegratedCombinedMeasurements) -> gtsam.CombinedImuFactor:
+        return gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), pim)
+
+    def priors(self, x0: gtsam.Pose3, v0: np.ndarray) -> list[gtsam.NonlinearFactor]:
+        """The gauge (yaw and position of the first pose) and the first velocity and bias."""
+        return [
+            gtsam.PriorFactorPose3(X(0), x0, gtsam.noiseModel.Diagonal.Sigmas(
+                np.r_[0.05, 0.05, 1e-3, np.full(3, 1e-3)])),
+            gtsam.PriorFactorVector(V(0), v0, gtsam.noiseModel.Isotropic.Sigma(3, 0.05)),
+            gtsam.PriorFactorConstantBias(B(0), self.bias0, gtsam.noiseModel.Diagonal.Sigmas(
+                np.r_[np.full(3, 0.1), np.full(3, 0.01)])),
+        ]  # fmt: skip
+
+
+def first_guess(sTc: Trajectory, imu: ImuData, bTc: np.ndarray, alignment: FrameAlignment, window_s: float = 6.0,
+                ) -> tuple[float, np.ndarray] | None:  # fmt: skip
+    """The scale and the first body velocity (navigation frame) from the motion fit of the
+    first ``window_s`` seconds of ``sTc`` (:func:`scale.initial.fit_motion`), or of 2, 4, 8
+    times that while the motion does not show the scale to 20 %; None if none does."""
+    t0 = int(sTc.timestamps_ns[0])
+    for w in window_s * 2.0 ** np.arange(4):  # longer windows until the motion shows the scale
+        sub = sTc.subset(sTc.timestamps_ns <= t0 + int(w * 1e9))
+        fit = fit_motion(sub, imu, bTc) if len(sub) >= 10 else None
+        if fit is not None and fit.scale > 0 and fit.relative_sigma < 0.2:
+            return fit.scale, alignment.R_ns @ fit.velocity_s
+        if sub.timestamps_ns[-1] >= sTc.timestamps_ns[-1]:
+            break
+    return None
 
 
 def smooth_scale(
     sTc: Trajectory, imu: ImuData, bTc: np.ndarray, keyframe_every: int = 10, sigma_position_m: float = 0.02,
-    sigma_rotation: float = 0.01, gyro_density: float = 1.6968e-4, accel_density: float = 2.0e-3,
-    gyro_walk: float = 1.9393e-5, accel_walk: float = 3.0e-3, initial_scale: float | None = None,
-    imu_lowpass_hz: float | None = 10.0,
+    sigma_rotation: float = 0.01, initial_scale: float | None = None, imu_lowpass_hz: float | None = 10.0,
+    alignment: FrameAlignment | None = None, **noise: float,
 ) -> SmootherResult:  # fmt: skip
+    """The offline smoother over the whole of ``sTc``; ``noise`` overrides the densities of
+    :class:`SmootherSettings`; ``alignment`` (default: :func:`scale.frames.align_frames`)
+    gives the navigation frame, the gyro bias and the first velocity's frame."""
+    settings = SmootherSettings(keyframe_every, sigma_position_m, sigma_rotation, imu_lowpass_hz=imu_lowpass_hz,
+                                **noise)  # type: ignore[arg-type]  # fmt: skip
     imu = lowpass_imu(imu, imu_lowpass_hz) if imu_lowpass_hz else imu
-    alignment = align_frames(sTc, imu.timestamps_ns, imu.gyro, imu.accel, bTc)
-    inputs = fusion_inputs(alignment, sTc, imu)
-    s0 = initial_scale or initial_scale_from_motion(inputs) or 1.0
-    # the IMU's white noise is at least what is measured above ~4 Hz (rotor vibration)
-    sa, sg = measured_imu_noise(imu)
-    rate = 1e9 / float(np.median(np.diff(imu.timestamps_ns)))
-    accel_density = max(accel_density, sa / np.sqrt(rate))
-    gyro_density = max(gyro_density, sg / np.sqrt(rate))
-
-    R_ns, p0 = alignment.R_ns, alignment.slam_origin
-    cTb = gtsam.Pose3(np.linalg.inv(bTc))
-    keys = np.arange(0, len(sTc), keyframe_every)
-    t_kf = sTc.timestamps_ns[keys]
-    sR = sTc.rotations.as_matrix()
-    T0 = gtsam.Pose3(gtsam.Rot3(R_ns), -s0 * R_ns @ p0)
+    alignment = alignment or align_frames(sTc, imu.timestamps_ns, imu.gyro, imu.accel, bTc)
+    s0, v0 = first_guess(sTc, imu, bTc, alignment) or (1.0, np.zeros(3))
+    s0 = initial_scale or s0
+    g = ScaleGraph(sTc, imu, bTc, alignment, settings, s0, np.arange(0, len(sTc), keyframe_every))
 
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()
+    T0 = g.initial_transform()
     values.insert(S_KEY, np.array([s0]))
     values.insert(T_KEY, T0)
-    # the poses' noise lives in SLAM units: sigma_position_m at the first guess of the scale
-    slam_noise = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, sigma_rotation), np.full(3, sigma_position_m / s0)])
     poses = []
-    for k, i in enumerate(keys):
-        x0 = _predicted_body(T0, s0, sR[i], sTc.positions[i], cTb)
+    for k in range(len(g)):
+        x0 = g.body_pose(k, T0, s0)
         poses.append(x0)
         values.insert(X(k), x0)
-        values.insert(B(k), gtsam.imuBias.ConstantBias(np.zeros(3), alignment.gyro_bias))
-        graph.add(
-            gtsam.CustomFactor(slam_noise, [X(k), T_KEY, S_KEY], partial(_slam_error, sR[i], sTc.positions[i], cTb))
-        )
-    t_s = (t_kf - t_kf[0]) * 1e-9
+        values.insert(B(k), g.bias0)
+        graph.add(g.pose_factor(k, X(k)))
+    t_s = (g.t_kf - g.t_kf[0]) * 1e-9
     pos = np.array([p.translation() for p in poses])
     vel = np.gradient(pos, t_s, axis=0)
-    for k in range(len(keys)):
+    for k in range(len(g)):
         values.insert(V(k), vel[k])
-    graph.add(
-        gtsam.PriorFactorPose3(
-            X(0), poses[0], gtsam.noiseModel.Diagonal.Sigmas(np.r_[0.05, 0.05, 1e-3, np.full(3, 1e-3)])
-        )
-    )
-    graph.add(gtsam.PriorFactorVector(V(0), np.zeros(3), gtsam.noiseModel.Isotropic.Sigma(3, 0.05)))
-    bias_prior = gtsam.noiseModel.Diagonal.Sigmas(np.r_[np.full(3, 0.1), np.full(3, 0.01)])
-    graph.add(
-        gtsam.PriorFactorConstantBias(B(0), gtsam.imuBias.ConstantBias(np.zeros(3), alignment.gyro_bias), bias_prior)
-    )
-
-    params = gtsam.PreintegrationCombinedParams.MakeSharedU(GRAVITY)
-    params.setAccelerometerCovariance(np.eye(3) * accel_density**2)
-    params.setGyroscopeCovariance(np.eye(3) * gyro_density**2)
-    params.setIntegrationCovariance(np.eye(3) * 1e-8)
-    params.setBiasAccCovariance(np.eye(3) * accel_walk**2)
-    params.setBiasOmegaCovariance(np.eye(3) * gyro_walk**2)
-    ti = imu.timestamps_ns
-    for k in range(len(keys) - 1):
-        pim = gtsam.PreintegratedCombinedMeasurements(
-            params, gtsam.imuBias.ConstantBias(np.zeros(3), alignment.gyro_bias)
-        )
-        a, b = np.searchsorted(ti, t_kf[k]), np.searchsorted(ti, t_kf[k + 1])
-        for m in range(max(a - 1, 0), min(b, ti.size - 1)):
-            lo, hi = max(ti[m], t_kf[k]), min(ti[m + 1], t_kf[k + 1])
-            if hi > lo:
-                pim.integrateMeasurement(imu.accel[m], imu.gyro[m], (hi - lo) * 1e-9)
-        graph.add(gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), pim))
+    for f in g.priors(poses[0], v0):
+        graph.add(f)
+    for k in range(len(g) - 1):
+        graph.add(g.imu_factor(k, g.preintegrate(k)))
 
     lm_params = gtsam.LevenbergMarquardtParams()
     lm_params.setMaxIterations(100)
@@ -179,5 +274,7 @@ def smooth_scale(
     result = optimizer.optimize()
     marginals = gtsam.Marginals(graph, result)
     sigma = float(np.sqrt(marginals.marginalCovariance(S_KEY)[0, 0]))
-    return SmootherResult(float(result.atVector(S_KEY)[0]), sigma, len(keys), optimizer.iterations(), e0,
-                          graph.error(result), s0)  # fmt: skip
+    biases = [result.atConstantBias(B(k)) for k in range(len(g))]
+    return SmootherResult(float(result.atVector(S_KEY)[0]), sigma, len(g), optimizer.iterations(), e0,
+                          graph.error(result), s0, g.t_kf, np.array([b.accelerometer() for b in biases]),
+                          np.array([b.gyroscope() for b in biases]))  # fmt: skip

@@ -108,9 +108,10 @@ def test_an_imu_that_does_not_cover_the_poses_gives_no_scale(sim) -> None:  # ty
     gap = (t < t0 + 8 * 10**9) | (t > t0 + 10 * 10**9)  # 2 s without IMU in flight
     with pytest.raises(ImuError, match=r"a 2.0\d s gap at 8.00 s after the first pose"):
         estimate_scale(sim.poses, ImuData(t[gap], g[gap], a[gap]), sim.bTc, ["ekf"], ScaleConfig())
-    short = t < sim.poses.timestamps_ns[-1] - 3 * 10**9  # the IMU ends 3 s early
-    with pytest.raises(ImuError, match=r"ends 3.0\d s before the last pose"):
-        estimate_scale(sim.poses, ImuData(t[short], g[short], a[short]), sim.bTc, ["ekf"], ScaleConfig())
+    short = t < sim.poses.timestamps_ns[-1] - 3 * 10**9  # the IMU ends 3 s early: the poses after it are dropped
+    run = estimate_scale(sim.poses, ImuData(t[short], g[short], a[short]), sim.bTc, ["ekf"], ScaleConfig())
+    assert any("61 poses outside the IMU's time span were dropped (0 before it, 61 after it)" in n for n in run.notes)
+    assert run.histories["ekf"].vision_t_ns[-1] <= t[short][-1]
     small = (t < t0 + 8 * 10**9) | (t > t0 + 8_300_000_000)  # a 0.3 s gap is within what the filters bridge
     run = estimate_scale(sim.poses, ImuData(t[small], g[small], a[small]), sim.bTc, ["ekf"], ScaleConfig())
     assert run.histories["ekf"].scale[-1] == pytest.approx(0.5, rel=0.05)

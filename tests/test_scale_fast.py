@@ -9,9 +9,10 @@ from eval.paper.experiments import scenario_profile
 from eval.paper.simulation import simulate_run
 from scale.config import ScaleConfig
 from scale.estimate import estimate_scale
-from scale.filters import FILTERS, SVSFParams
+from scale.filters import SVSFParams, paper_filters
 
 AGREE = 1e-9  # the two formulations differ only by floating-point rounding
+FILTERS = paper_filters()  # the filters of the shared loop, which the compiled twin mirrors
 
 
 def both(sim, cfg: ScaleConfig):  # type: ignore[no-untyped-def]
@@ -19,7 +20,7 @@ def both(sim, cfg: ScaleConfig):  # type: ignore[no-untyped-def]
     ref_cfg.backend = "reference"
     fast_cfg = ScaleConfig(**{**vars(cfg)})
     fast_cfg.backend = "numba"
-    names = list(FILTERS)
+    names = FILTERS
     return (
         estimate_scale(sim.poses, sim.imu, sim.bTc, names, fast_cfg).histories,
         estimate_scale(sim.poses, sim.imu, sim.bTc, names, ref_cfg).histories,
@@ -56,8 +57,33 @@ def test_compiled_loop_resets_like_the_reference() -> None:
     cfg.safeguards.scale_max = 1.5
     fast, ref = both(sim, cfg)
     for name in FILTERS:
-        assert [(r.t_ns, r.reason.split(" ")[0]) for r in fast[name].resets] == [
-            (r.t_ns, r.reason.split(" ")[0]) for r in ref[name].resets
+        assert [(r.t_ns, r.code) for r in fast[name].resets] == [
+            (r.t_ns, r.code) for r in ref[name].resets
         ]
         assert fast[name].resets, name
+        np.testing.assert_allclose(fast[name].scale, ref[name].scale, atol=AGREE, rtol=0)
+
+
+def test_both_loops_reset_on_a_covariance_that_is_not_positive_definite() -> None:
+    """A filter made to predict a vision pose with no uncertainty at all (every sigma of the
+    pose, its rates, the process and R zero): S = H P H^T + R is singular at every vision
+    update. The numpy loop and the compiled one both reset there, with the same code, at the
+    same times (the compiled one used to call np.linalg.solve, which raises in nopython mode)."""
+    from scale.resets import Reset
+
+    sim = simulate_run(8.0, seed=1)
+    cfg = ScaleConfig()
+    cfg.measurement.position = cfg.measurement.attitude = 0.0
+    cfg.measurement.vision_from_data = False
+    for name in ("sigma_position", "sigma_velocity", "sigma_acceleration", "sigma_attitude", "sigma_attitude_rate"):
+        setattr(cfg.initial, name, 0.0)
+    for name in ("position", "velocity", "acceleration", "attitude", "attitude_rate"):
+        setattr(cfg.process, name, 0.0)
+    cfg.start_at_motion = False
+    cfg.checks.enabled = False
+    fast, ref = both(sim, cfg)
+    for name in FILTERS:
+        codes = [(r.t_ns, r.code) for r in fast[name].resets]
+        assert sum(c == Reset.SINGULAR_INNOVATION for _, c in codes) > 10, name  # (P's own checks fail too)
+        assert codes == [(r.t_ns, r.code) for r in ref[name].resets], name
         np.testing.assert_allclose(fast[name].scale, ref[name].scale, atol=AGREE, rtol=0)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from scale.filters import FILTERS, Measurement, SVSFParams, make_filter
+from scale.filters import FILTERS, Measurement, SVSFParams, make_filter, paper_filters
 from scale.filters.asvsf import ASVSF
 from scale.filters.ekf import EKF
 from scale.filters.svsf import SVSF
@@ -30,7 +30,8 @@ def textbook_kf(x, P, z, H, R):  # type: ignore[no-untyped-def]
 
 
 def test_registry_has_the_four_filters() -> None:
-    assert list(FILTERS) == ["ekf", "svsf", "svsf-ekf", "asvsf"]
+    assert list(FILTERS) == ["ekf", "svsf", "svsf-ekf", "asvsf", "fixed-lag"]
+    assert paper_filters() == ["ekf", "svsf", "svsf-ekf", "asvsf"]
     assert all(make_filter(n).name == n for n in FILTERS)
     with pytest.raises(ValueError, match="unknown filter"):
         make_filter("ukf")

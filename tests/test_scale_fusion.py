@@ -120,16 +120,16 @@ def test_position_noise_is_measured_in_the_sources_units(run30) -> None:  # type
 
 
 @pytest.mark.parametrize("lam", [0.2, 1.0, 8.0])
-def test_initial_scale_from_motion_is_within_a_factor_of_the_truth(run30, lam: float) -> None:  # type: ignore[no-untyped-def]
+def test_scale_guess_from_motion_is_within_a_few_percent_of_the_truth(run30, lam: float) -> None:  # type: ignore[no-untyped-def]
     from eval.paper.slambox import simulate_slam
-    from scale.estimate import fusion_inputs, initial_scale_from_motion, motion_onset_ns
+    from scale.estimate import motion_onset_ns, scale_guess
 
     sTc, _ = simulate_slam(run30.groundtruth, run30.bTc, run30.poses.timestamps_ns, constant_scale(lam),
                            np.random.default_rng(4))  # fmt: skip
     a = align_frames(sTc, run30.imu.timestamps_ns, run30.imu.gyro, run30.imu.accel, run30.bTc)
     start = motion_onset_ns(run30.imu, a, int(sTc.timestamps_ns[0])) - 500_000_000
-    guess = initial_scale_from_motion(fusion_inputs(a, sTc, run30.imu, start))
-    assert guess is not None and 0.7 < guess / lam < 1.4
+    guess = scale_guess(sTc, run30.imu, run30.bTc, start, 6.0)
+    assert guess is not None and 0.95 < guess / lam < 1.05
     cfg = ScaleConfig()
     cfg.initial.scale_from_motion = True
     h = estimate_scale(sTc, run30.imu, run30.bTc, ["ekf"], cfg).histories["ekf"]

@@ -11,8 +11,10 @@ from datasets.trajectory import Trajectory
 from eval.paper.simulation import simulate_run
 from scale.config import ScaleConfig
 from scale.estimate import estimate_scale
-from scale.filters import FILTERS
-from scale.fusion import REANCHORED
+from scale.filters import paper_filters
+from scale.resets import Reset
+
+FILTERS = paper_filters()  # the four of the shared loop (its gate)
 
 GATE = 200.0  # NIS of a 6-dof pose; on a real run of our front end the ungated maximum was 53
 SCALE_TOL = 0.02  # relative, at the end
@@ -60,7 +62,7 @@ def test_a_persistent_jump_is_re_anchored(sim) -> None:  # type: ignore[no-untyp
     on = run(poses, sim, GATE)
     for name in FILTERS:
         h = on[name]
-        assert [r.reason for r in h.resets] == [REANCHORED], name
+        assert [r.code for r in h.resets] == [Reset.REANCHORED], name
         assert h.gated_vision == ScaleConfig().safeguards.reanchor_after
         assert abs(h.scale[-1] / truth - 1) < SCALE_TOL, name
 
@@ -72,7 +74,7 @@ def test_the_compiled_gate_equals_the_reference(sim, n: int | None) -> None:  # 
     for name in FILTERS:
         a, b = fast[name], ref[name]
         assert a.gated_vision == b.gated_vision
-        assert [(r.t_ns, r.reason) for r in a.resets] == [(r.t_ns, r.reason) for r in b.resets]
+        assert [(r.t_ns, r.code) for r in a.resets] == [(r.t_ns, r.code) for r in b.resets]
         np.testing.assert_allclose(a.scale, b.scale, atol=AGREE, rtol=0)
         np.testing.assert_allclose(a.vision_states, b.vision_states, atol=AGREE, rtol=0)
 

@@ -35,9 +35,9 @@ from eval.scale_metrics import scale_rmse, tracking_lag
 from eval.scale_results import EvaluationConfig, ScaleReference, estimator_rows
 from scale.config import ScaleConfig
 from scale.estimate import ScaleRun, estimate_scale
-from scale.filters import FILTERS, make_filter
+from scale.filters import make_filter, paper_filters
 
-FILTER_NAMES = tuple(FILTERS)  # every registered filter: the paper's four first
+FILTER_NAMES = tuple(paper_filters())  # the paper's four (the online smoother is ours: docs/scale.md)
 
 
 @dataclass(frozen=True)

@@ -1,8 +1,9 @@
 """The estimators behind one interface, in a registry that fills itself.
 
-Every module of this package is imported here; each :class:`Estimator` subclass with a
-``name`` that it defines registers itself in :data:`FILTERS` (a new filter is one new
-file). The built-in four, in the paper's order: ekf, svsf, svsf-ekf, asvsf.
+Every module of this package is imported here; each :class:`ScaleEstimator` subclass with
+a ``name`` that it defines registers itself in :data:`FILTERS` (a new estimator is one new
+file). The paper's four filters, in its order: ekf, svsf, svsf-ekf, asvsf; then the online
+fixed-lag smoother (fixed-lag).
 
 >>> from scale.filters import make_filter
 >>> make_filter("asvsf").name
@@ -14,9 +15,9 @@ from __future__ import annotations
 import importlib
 import pkgutil
 
-from scale.filters.base import FILTERS, Estimator, Kernel, Measurement, StepResult, SVSFParams
+from scale.filters.base import FILTERS, Estimator, Kernel, Measurement, ScaleEstimator, StepResult, SVSFParams
 
-for _module in ("ekf", "svsf", "svsf_ekf", "asvsf"):  # the paper's order first
+for _module in ("ekf", "svsf", "svsf_ekf", "asvsf", "fixed_lag"):  # the paper's order first
     importlib.import_module(f"{__name__}.{_module}")
 for _info in pkgutil.iter_modules(__path__):
     importlib.import_module(f"{__name__}.{_info.name}")
@@ -27,7 +28,12 @@ def labels() -> dict[str, str]:
     return {name: cls.label or name for name, cls in FILTERS.items()}
 
 
-def make_filter(name: str, params: SVSFParams | None = None) -> Estimator:
+def paper_filters() -> list[str]:
+    """The names of the paper's four filters (what its experiments run)."""
+    return [name for name, cls in FILTERS.items() if cls.paper]
+
+
+def make_filter(name: str, params: SVSFParams | None = None) -> ScaleEstimator:
     try:
         return FILTERS[name](params)
     except KeyError:
@@ -43,5 +49,5 @@ def parse_filter_names(text: str) -> list[str]:
     return names
 
 
-__all__ = ["FILTERS", "Estimator", "Kernel", "Measurement", "SVSFParams", "StepResult", "labels", "make_filter",
-           "parse_filter_names"]  # fmt: skip
+__all__ = ["FILTERS", "Estimator", "Kernel", "Measurement", "SVSFParams", "ScaleEstimator", "StepResult", "labels",
+           "make_filter", "paper_filters", "parse_filter_names"]  # fmt: skip

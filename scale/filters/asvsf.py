@@ -40,6 +40,7 @@ from scale.kalman import sat, solve_spd
 
 class ASVSF(Estimator):
     name = "asvsf"
+    paper = True
     label = "ASVSF"
     kernel = Kernel.ASVSF
 

@@ -1,6 +1,12 @@
-"""One interface for the four estimators.
+"""One interface for the scale estimators: the four filters and the fixed-lag smoother.
 
-Each estimator turns a prior (``Y``, ``P``) and one sensor's measurement into a
+:class:`ScaleEstimator` is the seam: ``run(problem) -> ScaleHistory`` over the prepared
+measurements of one scale run (:class:`scale.estimate.ScaleRun`). The paper's four filters
+share one loop (:func:`scale.fusion.run_fusion`) and differ in one correction step
+(:class:`Estimator`, below); the online fixed-lag smoother (:mod:`scale.filters.fixed_lag`)
+is a ScaleEstimator of its own.
+
+Each filter turns a prior (``Y``, ``P``) and one sensor's measurement into a
 posterior and a :class:`StepResult` with read-only diagnostics. The prediction is
 shared (eqs. 1-4, in :mod:`scale.fusion`); only the correction differs. The SVSF
 family keeps, per sensor, the previous posterior error ``E_{k-1|k-1}`` that its gain
@@ -13,13 +19,17 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import Any, ClassVar, Literal
+from typing import TYPE_CHECKING, Any, ClassVar, Literal
 
 import numpy as np
 
 from datasets.ranges import bounded
 from scale.kalman import joseph_update, solve_spd
 from scale.model import wrap_angle
+
+if TYPE_CHECKING:
+    from scale.estimate import ScaleRun
+    from scale.fusion import ScaleHistory
 
 
 @dataclass(slots=True)
@@ -109,16 +119,43 @@ class Kernel(IntEnum):
     ASVSF = 3
 
 
-FILTERS: dict[str, type[Estimator]] = {}  # name -> class, in the order they were defined
+FILTERS: dict[str, type[ScaleEstimator]] = {}  # name -> class, in the order they were defined
 
 
-class Estimator(ABC):
-    """Base class: the correction step of one estimator (stateful only in e_post).
-
-    The contract of a filter, all of it in its own file:
+class ScaleEstimator(ABC):
+    """An estimator of the scale over one prepared run.
 
     - ``name`` (the key in configs, tables, output folders) and ``label`` (for figures);
       defining a subclass with a ``name`` registers it in :data:`FILTERS`;
+    - ``paper``: one of the paper's four filters (the paper's experiments run those);
+    - :meth:`run`: the history (lambda and sigma over time, the poses it saw, its metric
+      trajectory) from the run's measurements, poses, IMU and settings.
+    """
+
+    name: ClassVar[str] = ""
+    label: ClassVar[str] = ""
+    paper: ClassVar[bool] = False
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if cls.__dict__.get("name"):
+            FILTERS[cls.name] = cls
+
+    def __init__(self, params: SVSFParams | None = None) -> None:
+        self.params = params or SVSFParams()
+
+    @abstractmethod
+    def run(self, problem: ScaleRun) -> ScaleHistory:
+        """The scale history over ``problem``'s measurements."""
+
+
+class Estimator(ScaleEstimator):
+    """The paper's filter family: a correction step (stateful only in e_post) in the shared
+    multi-rate loop of :func:`scale.fusion.run_fusion`.
+
+    The contract of a filter, all of it in its own file:
+
+    - ``name`` and ``label``, as every :class:`ScaleEstimator`;
     - :meth:`gain_step`: the correction, in numpy (the readable definition);
     - ``kernel``: the branch of the compiled loop that computes exactly the same
       correction, or None. A filter that declares none runs in the numpy loop; a subclass
@@ -126,15 +163,8 @@ class Estimator(ABC):
       does not inherit one: :meth:`compiled_kernel`).
     """
 
-    name: ClassVar[str] = ""
-    label: ClassVar[str] = ""
     kernel: ClassVar[Kernel | None] = None
     uses_posterior_error: ClassVar[bool] = True  # the SVSF family needs e_post of the previous step
-
-    def __init_subclass__(cls, **kwargs: Any) -> None:
-        super().__init_subclass__(**kwargs)
-        if cls.__dict__.get("name"):
-            FILTERS[cls.name] = cls
 
     @classmethod
     def compiled_kernel(cls) -> Kernel | None:
@@ -143,8 +173,13 @@ class Estimator(ABC):
         return kernel
 
     def __init__(self, params: SVSFParams | None = None) -> None:
-        self.params = params or SVSFParams()
+        super().__init__(params)
         self._e_post: dict[str, np.ndarray] = {}
+
+    def run(self, problem: ScaleRun) -> ScaleHistory:
+        from scale.fusion import run_fusion
+
+        return run_fusion(self, problem.inputs, problem.cfg, problem.origin_ns)
 
     def reset(self) -> None:
         self._e_post.clear()

@@ -9,6 +9,7 @@ from scale.filters.base import Estimator, Kernel, Measurement, Prior, kalman_ste
 
 class EKF(Estimator):
     name = "ekf"
+    paper = True
     label = "EKF"
     kernel = Kernel.EKF
     uses_posterior_error = False

@@ -27,6 +27,7 @@ def svsf_correction(
 
 class SVSF(Estimator):
     name = "svsf"
+    paper = True
     label = "SVSF"
     kernel = Kernel.SVSF
 

@@ -27,6 +27,7 @@ from scale.filters.svsf import svsf_correction
 
 class SVSFEKF(Estimator):
     name = "svsf-ekf"
+    paper = True
     label = "Combined SVSF-EKF"
     kernel = Kernel.SVSF_EKF
 

@@ -1,0 +1,121 @@
+"""The consistency monitor: does an estimator's own uncertainty explain its innovations?
+
+A filter whose noise model is right sees vision innovations whose NIS ``e^T S^-1 e`` is
+chi-square with ``dof`` degrees of freedom (6 for a pose); the mean over a window of ``n``
+of them is ``chi2(n dof) / n``. Over a trailing window of ``window_s`` seconds (causal:
+the verdict at ``t`` uses the innovations up to ``t``) the monitor compares that mean with
+the chi-square bound of probability ``quantile``; above it the estimator is inconsistent:
+its innovations are larger than its covariance says, and its sigma is not to be believed.
+
+Then (``action``):
+
+- ``inflate`` (the default): the reported sigma is the estimator's own times
+  ``sqrt(mean NIS / dof)`` wherever the window is inconsistent (covariance matching: the
+  factor that would make the window's NIS consistent); the estimator's own sigma is kept
+  beside it (``ScaleHistory.sigma_filter``);
+- ``none``: the verdict only.
+
+The chi-square quantile is the Wilson-Hilferty approximation (relative error below 0.6 %
+from 12 degrees of freedom on, 0.1 % from 60), with the normal quantile from the standard library: no
+scipy.stats on this path.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from statistics import NormalDist
+
+import numpy as np
+
+from scale.config import ConsistencyConfig
+from scale.fusion import ScaleHistory
+
+
+def chi2_quantile(q: float, k: float) -> float:
+    """The q-quantile of chi-square with k degrees of freedom (Wilson-Hilferty)."""
+    z = NormalDist().inv_cdf(q)
+    h = 2.0 / (9.0 * k)
+    return k * max(1.0 - h + z * math.sqrt(h), 0.0) ** 3
+
+
+@dataclass(frozen=True)
+class Consistency:
+    """The monitor's verdict on one history."""
+
+    t_ns: np.ndarray  # the vision innovations' times
+    mean_nis: np.ndarray  # the trailing window's mean NIS at each (NaN before a full window)
+    bound: np.ndarray  # its chi-square bound
+    inconsistent: np.ndarray  # bool per innovation
+    fraction: float  # of the innovations after the first window
+    at_end: bool
+    dof: int
+    action: str
+    warn_fraction: float
+
+    @property
+    def flagged(self) -> bool:
+        """Inconsistent at the end, or over more than ``warn_fraction`` of the time."""
+        return bool(self.at_end or self.fraction > self.warn_fraction)
+
+    def worst(self) -> float:
+        """The largest windowed mean NIS over its dof (1: consistent on average)."""
+        m = self.mean_nis[np.isfinite(self.mean_nis)]
+        return float(m.max() / self.dof) if m.size else float("nan")
+
+
+def monitor(h: ScaleHistory, cfg: ConsistencyConfig, dof: int = 6) -> Consistency:
+    """The windowed NIS verdict of ``h`` (see the module docstring)."""
+    t = np.asarray(h.nis_times_ns, np.int64)
+    nis = np.asarray(h.nis_vision, np.float64)
+    ok = np.isfinite(nis)
+    t, nis = t[ok], nis[ok]
+    n = t.size
+    mean = np.full(n, np.nan)
+    bound = np.full(n, np.nan)
+    if n:
+        csum = np.concatenate([[0.0], np.cumsum(nis)])
+        lo = np.searchsorted(t, t - int(cfg.window_s * 1e9), side="right")
+        count = np.arange(1, n + 1) - lo
+        full = t - t[0] >= int(cfg.window_s * 1e9)
+        count_safe = np.maximum(count, 1)
+        mean = np.where(full, (csum[1:] - csum[lo]) / count_safe, np.nan)
+        bound = np.array([chi2_quantile(cfg.quantile, c * dof) / c for c in count_safe])
+    bad = np.isfinite(mean) & (mean > bound)
+    judged = np.isfinite(mean)
+    fraction = float(bad[judged].mean()) if judged.any() else 0.0
+    at_end = bool(bad[-1]) if n else False
+    return Consistency(t, mean, bound, bad, fraction, at_end, dof, cfg.action, cfg.warn_fraction)
+
+
+def inconsistent_at(c: Consistency, t_ns: np.ndarray) -> np.ndarray:
+    """Whether the newest window at or before each of ``t_ns`` is inconsistent."""
+    if not c.t_ns.size:
+        return np.zeros(t_ns.size, bool)
+    j = np.searchsorted(c.t_ns, t_ns, side="right") - 1
+    return (j >= 0) & c.inconsistent[np.clip(j, 0, c.t_ns.size - 1)]
+
+
+def inflation(h: ScaleHistory, c: Consistency) -> np.ndarray:
+    """Per scale sample, ``sqrt(mean NIS / dof)`` of the newest inconsistent window at or
+    before its time (1 where the window is consistent)."""
+    f = np.ones(h.t_ns.size)
+    if not c.t_ns.size:
+        return f
+    j = np.searchsorted(c.t_ns, h.t_ns, side="right") - 1
+    has = j >= 0
+    jj = np.clip(j, 0, c.t_ns.size - 1)
+    ratio = np.where(c.inconsistent[jj], c.mean_nis[jj] / c.dof, 1.0)
+    f[has] = np.sqrt(np.maximum(ratio[has], 1.0))
+    return f
+
+
+def apply(h: ScaleHistory, cfg: ConsistencyConfig, dof: int = 6) -> Consistency:
+    """Monitor ``h`` and, with ``action: inflate``, inflate its reported sigma in place
+    (its own stays in ``h.sigma_filter``)."""
+    c = monitor(h, cfg, dof)
+    h.sigma_filter = h.sigma.copy()
+    if cfg.action == "inflate":
+        h.sigma = h.sigma * inflation(h, c)
+    h.consistency = c
+    return c
