@@ -21,9 +21,10 @@ from eval.tables import fmt, markdown
 from scale.estimate import ScaleRun
 from scale.filters import labels
 
-SCALE_COLUMNS = ("label", "scale", "sigma", "converged_s", "scale_ratio", "final_scale_error", "scale_rmse",
-                 "scale_rmse_local", "ate_se3", "ate_posyaw", "steps_per_s")  # fmt: skip
-NIS_COLUMNS = ("label", "nis_vision_median", "nis_vision_max", "gated_vision", "resets", "saturated_fraction")
+SCALE_COLUMNS = ("label", "scale", "sigma", "trusted", "converged_s", "scale_ratio", "final_scale_error", "scale_rmse",
+                 "scale_rmse_local", "ate_se3", "ate_posyaw", "realtime_factor")  # fmt: skip
+NIS_COLUMNS = ("label", "nis_vision_median", "nis_vision_max", "nis_window_worst", "inconsistent_fraction",
+               "sigma_filter", "gated_vision", "resets", "saturated_fraction")  # fmt: skip
 
 
 def frontend_line(f: dict[str, Any]) -> str:
@@ -54,6 +55,14 @@ def write_run_report(
             lines += [f"Front-end scale drift: the {reference.window_s:g} s windowed Sim(3) scale spans "
                       f"{s.min():.4f}-{s.max():.4f} ({100 * (reference.drift or 0):.0f} %); 'local' errors below are "
                       "against it.", ""]  # fmt: skip
+    if m.get("product"):
+        p = m["product"]
+        verdict = "trusted" if p["trusted"] else f"**not to be trusted**: {p['why']}"
+        label = labels().get(p["estimator"], p["estimator"])
+        lines += [f"Metric trajectory (`{p['trajectory']}`): {label}, {verdict}.", ""]
+    checks = m.get("scale_checks") or {}
+    if checks.get("notes"):
+        lines += ["Scale input checks:", ""] + [f"- {n}" for n in checks["notes"]] + [""]
     rows = m.get("filters") or []
     if rows:
         titles = column_titles(cfg, tolerance)
@@ -66,7 +75,9 @@ def write_run_report(
         if nis:
             header, body = table(nis, NIS_COLUMNS, titles)
             lines += ["", markdown(header, body, "Vision innovations (NIS of a 6-dof pose before the update; "
-                                   "consistent: about 6); saturated: the fraction of measurement components "
+                                   "consistent: about 6; the worst windowed mean over its dof and the time the "
+                                   "consistency monitor called inconsistent, where the reported sigma is inflated "
+                                   "from the estimator's own); saturated: the fraction of measurement components "
                                    "outside the SVSF family's layer (the ASVSF: beyond its bound)", 3)]  # fmt: skip
     if run is not None and run.histories:
         lines += _figures(run_dir, run, reference, cfg)

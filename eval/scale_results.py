@@ -7,14 +7,18 @@ table all build their rows here, so that a column means the same everywhere:
 key                  definition
 ===================  ===========================================================================
 scale, sigma         the estimate lambda and its sigma at the last IMU step (metres per SLAM unit)
-converged_s          the time from which lambda stays within ``tolerance`` of its own final value
+converged_s          the time from which lambda stays within ``tolerance`` of its own final value, and
+                     not before the motion shows the scale (observable_from_s); None if it never does
 scale_ratio          final scale / reference scale (1 is right)
 final_scale_error    scale_ratio - 1, signed; the only error an offline estimator (the smoother) has
 scale_rmse           relative RMSE of lambda(t) against the reference scale over t >= after_s
 scale_rmse_local     the same against the windowed Sim(3) scale of the moment (a drifting front end)
 ate_se3, ate_posyaw  ATE RMSE (m) of the metric trajectory lambda(t) x(t) after SE(3) / position+yaw
 steps_per_s          filter steps (one prediction + one correction) per second, compiler excluded
+realtime_factor      seconds of flight the estimator went through per second of its run
 saturated_fraction   measurement components outside the SVSF family's boundary layer
+trusted              consistent (scale.consistency) and observable (scale.checks); trust_note says why not
+sigma, sigma_filter  the reported sigma (inflated where inconsistent) and the estimator's own
 ===================  ===========================================================================
 
 Every time is in seconds since the first pose of the up-to-scale trajectory (the
@@ -83,12 +87,24 @@ def reference_from_groundtruth(sTc: Trajectory, gt_cam0: Trajectory, cfg: Evalua
 def filter_row(
     h: ScaleHistory, run: ScaleRun, reference: ScaleReference | None, cfg: EvaluationConfig,
 ) -> dict[str, Any]:  # fmt: skip
+    observable = run.checks.observable_from_s
+    converged = h.converged_s(None, run.cfg.convergence_tolerance)
+    if run.cfg.checks.enabled:  # never converged before the motion shows the scale
+        converged = None if observable is None or converged is None else max(converged, observable)
+    trusted, why = run.trusted(h.filter)
+    span = (h.t_ns[-1] - h.t_ns[0]) * 1e-9 if h.t_ns.size > 1 else 0.0
     row: dict[str, Any] = {
         "filter": h.filter, "label": labels().get(h.filter, h.filter), "scale": float(h.scale[-1]),
-        "sigma": float(h.sigma[-1]), "converged_s": h.converged_s(None, run.cfg.convergence_tolerance),
-        "steps_per_s": h.steps_per_second, "saturated_fraction": h.saturated_fraction,
-        "gated_vision": h.gated_vision, "resets": len(h.resets),
+        "sigma": float(h.sigma[-1]), "converged_s": converged, "observable_from_s": observable,
+        "steps_per_s": h.steps_per_second, "realtime_factor": round(span / h.runtime_s) if h.runtime_s > 0 else None,
+        "saturated_fraction": h.saturated_fraction, "gated_vision": h.gated_vision, "resets": len(h.resets),
+        "trusted": trusted, "trust_note": why,
     }  # fmt: skip
+    if h.sigma_filter is not None:
+        row["sigma_filter"] = float(h.sigma_filter[-1])
+    if h.consistency is not None:
+        row["inconsistent_fraction"] = h.consistency.fraction
+        row["nis_window_worst"] = h.consistency.worst()
     nis = h.nis_vision[np.isfinite(h.nis_vision)]
     if nis.size:  # the vision innovations' consistency (6 dof)
         row["nis_vision_median"], row["nis_vision_max"] = float(np.median(nis)), float(nis.max())
@@ -109,6 +125,24 @@ def filter_row(
             else:
                 row[f"ate_{mode}"] = e.ate["rmse"]
     return row
+
+
+def checks_summary(run: ScaleRun) -> dict[str, Any]:
+    """What the input checks found (scale.checks), for metrics.json and --json."""
+    c = run.checks
+    out: dict[str, Any] = {"notes": list(c.notes), "time_offset_applied_s": c.time_offset_applied_s,
+                           "observable_from_s": c.observable_from_s}  # fmt: skip
+    if c.rates is not None:
+        r = c.rates
+        out["gyroscope"] = {"time_offset_s": r.time_offset_s, "bias": r.gyro_bias.tolist(), "gain": r.gain,
+                            "axes_deg": r.axes_deg, "explained": r.explained,
+                            "rotation_rms": r.rotation_rms}  # fmt: skip
+    if c.motion is not None:
+        f = c.motion
+        out["motion_fit"] = {"window_s": (f.t1_ns - f.t0_ns) * 1e-9, "scale": f.scale,
+                             "relative_sigma": f.relative_sigma, "explained": f.explained,
+                             "manoeuvre_m": f.manoeuvre_m, "residual_m": f.residual_m}  # fmt: skip
+    return out
 
 
 def smoother_row(sm: SmootherResult, reference: ScaleReference | None) -> dict[str, Any]:
@@ -143,7 +177,9 @@ def column_titles(cfg: EvaluationConfig | None = None, tolerance: float = 0.01) 
         "scale_rmse_local": f"local scale RMSE rel. (t >= {after} s)", "ate_se3": "ATE SE(3) (m)",
         "ate_posyaw": "ATE pos+yaw (m)", "steps_per_s": "steps/s", "saturated_fraction": "saturated",
         "nis_vision_median": "vision NIS median", "nis_vision_max": "vision NIS max", "gated_vision": "poses gated",
-        "resets": "resets",
+        "resets": "resets", "trusted": "trusted", "sigma_filter": "its own sigma",
+        "inconsistent_fraction": "time inconsistent", "nis_window_worst": "worst windowed NIS / dof",
+        "observable_from_s": "observable from (s)", "realtime_factor": "x real time",
     }  # fmt: skip
 
 

@@ -15,6 +15,8 @@ def fmt(x: Any, digits: int = 4) -> str:
     """A table cell: None as '-', floats with ``digits`` decimals (large ones in %g)."""
     if x is None:
         return "-"
+    if isinstance(x, bool):
+        return "yes" if x else "no"
     if isinstance(x, float):
         if abs(x) < 1e5:
             return f"{x:.{digits}f}"

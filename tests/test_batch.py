@@ -42,7 +42,7 @@ def check_outcome(out: Path, result, seeds: int) -> None:  # type: ignore[no-unt
         assert (out / "tasks" / o.task.id / "error.txt").is_file()
         assert not (out / "tasks" / o.task.id / "result.json").exists()
     rows = {(r["sequence"], r["filter"]): r for r in result.table}
-    filters = ("ekf", "svsf", "svsf-ekf", "asvsf")
+    filters = ("ekf", "svsf", "svsf-ekf", "asvsf", "fixed-lag")
     assert set(rows) == {(s, f) for s in ("MH_01_easy", "MH_05_difficult") for f in filters}
     for r in rows.values():
         assert r["runs"] == seeds and r["scale_rmse_mean"] < 0.1  # the real-IMU study: within 10 %

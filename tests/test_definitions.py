@@ -44,9 +44,12 @@ def test_every_time_counts_from_the_first_pose(sim20) -> None:  # type: ignore[n
 
 
 def test_the_convergence_tolerance_is_the_configured_one(sim20) -> None:  # type: ignore[no-untyped-def]
+    plain = ScaleConfig()
+    plain.checks.enabled = False  # else both are the time the motion first shows the scale (observable_from_s)
     loose = ScaleConfig()
+    loose.checks.enabled = False
     loose.convergence_tolerance = 0.2
-    tight = estimator_rows(estimate_scale(sim20.poses, sim20.imu, sim20.bTc, ["ekf"], ScaleConfig()), None)
+    tight = estimator_rows(estimate_scale(sim20.poses, sim20.imu, sim20.bTc, ["ekf"], plain), None)
     wide = estimator_rows(estimate_scale(sim20.poses, sim20.imu, sim20.bTc, ["ekf"], loose), None)
     assert wide[0]["converged_s"] < tight[0]["converged_s"]
 
@@ -136,10 +139,11 @@ def test_scale_and_run_agree_on_the_same_poses(flight8: Path, tmp_path: Path) ->
     s = runner.invoke(app, ["scale", "--poses", str(poses), "--imu", str(flight8), "--out", str(tmp_path / "s"),
                             "--json"])  # fmt: skip
     assert s.exit_code == 0, s.output
-    by_scale = json.loads(s.stdout)
+    by_scale = json.loads(s.stdout)["filters"]
     by_run = {row["filter"]: row for row in json.loads((latest / "metrics.json").read_text())["filters"]}
     assert set(by_scale) == set(by_run)
-    assert all(row["gated_vision"] >= 10 for row in by_run.values())  # the gate acted, in both
+    # the filters' gate acted, in both (the fixed-lag smoother has its Huber loss instead)
+    assert all(row["gated_vision"] >= 10 for name, row in by_run.items() if name != "fixed-lag")
     for name, v in by_scale.items():
         assert v["scale"] == pytest.approx(by_run[name]["scale"], rel=1e-12), name
         a = np.loadtxt(latest / "scale" / name / "scale.csv", delimiter=",", comments="#")

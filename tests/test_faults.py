@@ -224,7 +224,8 @@ def test_a_run_killed_midway_leaves_only_whole_files(seq: Path, tmp_path: Path, 
     if sig in (signal.SIGINT, signal.SIGTERM):  # SIGTERM is Ctrl-C: the frames tracked so far are kept
         assert p.returncode == 130 and b"interrupted" in err, err.decode()[-2500:]
         assert "report" not in s or s["report"] != "ok"
-        assert s["frontend"] == "failed" and (out / "latest" / "frontend" / "frames.csv").is_file()
+        assert s["frontend"] == "interrupted" and (out / "latest" / "frontend" / "frames.csv").is_file()
+        assert all(s[k] == "not run" for k in ("scale", "evaluate", "report")), s
 
 
 @pytest.mark.slow

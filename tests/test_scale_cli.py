@@ -44,10 +44,13 @@ def test_scale_command_writes_outputs_and_json(inputs, tmp_path: Path) -> None: 
         app, ["scale", "--poses", str(poses), "--imu", str(seq), "--out", str(out), "--json", "--scale0", "0.5"]
     )
     assert r.exit_code == 0, r.output
-    summary = json.loads(r.stdout)
-    assert set(summary) == {"ekf", "svsf", "svsf-ekf", "asvsf"}
+    doc = json.loads(r.stdout)
+    summary = doc["filters"]
+    assert set(summary) == {"ekf", "svsf", "svsf-ekf", "asvsf", "fixed-lag"}
+    assert doc["product"]["estimator"] == "fixed-lag" and doc["product"]["trusted"] is True
+    assert "gyroscope" in doc["checks"] and doc["checks"]["observable_from_s"] is not None
     for name, v in summary.items():
-        assert set(v) >= {"scale", "sigma", "converged_s"}
+        assert set(v) >= {"scale", "sigma", "converged_s", "trusted"} and v["trusted"] is True
         assert (out / name / "scale.csv").is_file() and (out / name / "trajectory.tum").is_file()
     assert summary["ekf"]["scale"] == pytest.approx(0.25, rel=0.02)
     metric = read_tum(out / "ekf" / "trajectory.tum")
@@ -62,7 +65,7 @@ def test_scale_command_writes_outputs_and_json(inputs, tmp_path: Path) -> None: 
     assert table.exit_code == 0 and "asvsf" in table.stdout and "svsf-ekf" not in table.stdout
     auto = runner.invoke(app, ["scale", "--poses", str(poses), "--imu", str(seq), "--out", str(out), "--json",
                                "--filters", "ekf"])  # fmt: skip  # lambda_0 fitted to the first seconds of motion
-    assert json.loads(auto.stdout)["ekf"]["scale"] == pytest.approx(0.25, rel=0.02)
+    assert json.loads(auto.stdout)["filters"]["ekf"]["scale"] == pytest.approx(0.25, rel=0.02)
 
 
 def test_scale_command_bad_input_is_one_line(inputs, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]

@@ -199,9 +199,11 @@ def finish_recording(recorder: Any) -> None:
         console.print(f"wrote {recorder.path} (open it with: rerun {recorder.path})")
     if recorder.url is not None:
         err_console.print("serving the recording to the web viewer at http://localhost:9090 (Ctrl-C to stop)")
+        from datasets import cancel
+
         try:
-            while True:
-                time.sleep(1.0)
+            while not cancel.requested():
+                time.sleep(0.2)
         except KeyboardInterrupt:
             pass
 
@@ -324,7 +326,7 @@ def scale_cmd(
 
     Example: mono-slam scale --poses ORB_traj.txt --imu ~/euroc/MH_01_easy --out runs/scale --filters ekf,asvsf
     """
-    from eval.scale_results import column_titles, estimator_rows, table
+    from eval.scale_results import checks_summary, column_titles, estimator_rows, table
     from mono_slam.app.config import load_config
     from scale.filters import parse_filter_names
     from scale.io import run_scale
@@ -336,19 +338,25 @@ def scale_cmd(
     check_outputs((out, True))
     run, source = run_scale(poses, imu, out, names, cfg.scale)
     rows = estimator_rows(run, None)
+    product, trusted, why = run.product()
     if json_out:
-        keys = ("scale", "sigma", "converged_s", "steps_per_s", "resets", "saturated_fraction")
-        _write_json({r["filter"]: {k: r.get(k) for k in keys} for r in rows})
+        keys = ("scale", "sigma", "sigma_filter", "trusted", "trust_note", "converged_s", "observable_from_s",
+                "inconsistent_fraction", "steps_per_s", "realtime_factor", "resets", "saturated_fraction")  # fmt: skip
+        _write_json({"filters": {r["filter"]: {k: r.get(k) for k in keys} for r in rows},
+                     "product": {"estimator": product, "trusted": trusted, "why": why},
+                     "checks": checks_summary(run)})  # fmt: skip
         return
-    if not run.alignment.rest_is_static:
-        err_console.print("[yellow]warning:[/] the IMU does not look static at the start; the frame alignment "
-                          "may be off")  # fmt: skip
+    for note in run.notes:
+        err_console.print(f"[yellow]note:[/] {escape(note)}")
     tol = cfg.scale.convergence_tolerance
-    header, body = table(rows, ("filter", "scale", "sigma", "converged_s", "steps_per_s", "resets"),
+    header, body = table(rows, ("filter", "scale", "sigma", "trusted", "converged_s", "realtime_factor", "resets"),
                          column_titles(cfg.evaluation, tol))  # fmt: skip
     console.print(rows_table(f"scale (times since the first pose; converged: within {100 * tol:g} % of the final "
                              "value from then on)", header, body))  # fmt: skip
-    console.print(f"wrote {out}/<filter>/scale.csv and trajectory.tum (T_BS from {source.bTc_from})")
+    if not trusted:
+        err_console.print(f"[yellow]warning:[/] the metric scale is not to be trusted: {escape(why)}")
+    console.print(f"wrote {out}/<filter>/scale.csv and trajectory.tum (T_BS from {source.bTc_from}); the product's "
+                  f"estimate: {product}")  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- front ends
@@ -587,8 +595,8 @@ def ensure_default_sequence() -> Path:
         return ensure(lambda done, total: bar.update(task, completed=done, total=total), err_console.print)
 
 
-RUN_COLUMNS = ("filter", "scale", "sigma", "scale_rmse", "scale_rmse_local", "final_scale_error", "ate_se3",
-               "ate_posyaw")  # fmt: skip
+RUN_COLUMNS = ("filter", "scale", "sigma", "trusted", "scale_rmse", "scale_rmse_local", "final_scale_error",
+               "ate_se3", "ate_posyaw")  # fmt: skip
 
 
 @app.command("run")
@@ -630,6 +638,7 @@ def run(
     from eval.scale_results import column_titles, table
     from mono_slam.app.config import load_config, with_overrides
     from mono_slam.app.pipeline import run_pipeline
+    from scale.filters import labels
 
     cfg = with_overrides(load_config(config), {
         "frontend.start_s": start, "frontend.end_s": end, "frontend.every": every, "smoother.enabled": smoother,
@@ -655,6 +664,12 @@ def run(
     err_console.print(f"finished in {time.perf_counter() - t0:.1f} s")
     header, body = table(result.summary, RUN_COLUMNS, column_titles(cfg.evaluation, cfg.scale.convergence_tolerance))
     console.print(rows_table(f"mono-slam run: {result.run_dir}", header, body))
+    if result.product is not None:
+        p = result.product
+        label = labels().get(p["estimator"], p["estimator"])
+        console.print(f"metric trajectory: {result.run_dir / p['trajectory']} ({label})")
+        if not p["trusted"]:
+            err_console.print(f"[yellow]warning:[/] the metric scale is not to be trusted: {escape(p['why'])}")
     console.print(f"report: {result.run_dir / 'report.md'}")
     finish_recording(recorder)
     failed = [s for s in result.steps if s.status == "failed"]
@@ -715,14 +730,10 @@ def batch(
         raise typer.Exit(1)
 
 
-def _terminate(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt  # SIGTERM (timeout, docker stop, SLURM) is handled as Ctrl-C
-
-
 def main() -> None:
-    import signal
+    from datasets import cancel
 
-    signal.signal(signal.SIGTERM, _terminate)
+    cancel.install()  # Ctrl-C and SIGTERM (timeout, docker stop, SLURM) stop the work at its next safe point
     app()
 
 

@@ -2,7 +2,7 @@
 
     load      open and validate the sequence (any format)          -> dataset_info.json
     frontend  the configured pose source (frontend.source)         -> frontend/trajectory.tum ...
-    scale     the filters on the up-to-scale poses + the IMU       -> scale/<filter>/scale.csv ...
+    scale     the estimators on the up-to-scale poses + the IMU    -> scale/<filter>/..., metric_trajectory.tum
     smoother  the GTSAM offline scale (unless --no-smoother)       -> smoother.json
     evaluate  against the ground truth, when the sequence has one  -> metrics.json
     report    summary table and figures                            -> report.md, figures/*.png
@@ -25,13 +25,15 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+from datasets import cancel
 from datasets.atomic import atomic_write_text
 from datasets.errors import DatasetError
 from datasets.jsonio import write_json
 from datasets.sequence import Sequence, open_sequence
 from datasets.trajectory import Trajectory, TrajectoryError
+from datasets.trajio import write_tum
 from eval.frontend import frontend_accuracy
-from eval.scale_results import ScaleReference, estimator_rows, reference_from_groundtruth
+from eval.scale_results import ScaleReference, checks_summary, estimator_rows, reference_from_groundtruth
 from mono_slam.app.config import Config, dump_yaml
 from mono_slam.frontend.sources import PoseSourceResult, make_source, write_outputs
 from scale.estimate import ScaleRun, estimate_scale
@@ -45,7 +47,7 @@ Log = Callable[[str], Any]
 @dataclass
 class StepRecord:
     name: str
-    status: str = "pending"  # ok, failed, skipped
+    status: str = "pending"  # ok, failed, skipped, interrupted, not run (after an interrupt)
     seconds: float = 0.0
     message: str = ""
 
@@ -55,6 +57,7 @@ class RunResult:
     run_dir: Path
     steps: list[StepRecord] = field(default_factory=list)
     summary: list[dict[str, Any]] = field(default_factory=list)
+    product: dict[str, Any] | None = None  # the metric trajectory handed out: its estimator, trusted, why
 
     def step(self, name: str) -> StepRecord:
         return next(s for s in self.steps if s.name == name)
@@ -134,13 +137,17 @@ def run_pipeline(
         else:
             t0 = time.perf_counter()
             try:
+                cancel.check()  # a safe point: between steps
                 fn()
                 rec.status = "ok"
             except (DatasetError, TrajectoryError, ValueError) as e:
                 rec.status, rec.message = "failed", str(e).splitlines()[0]
-            except KeyboardInterrupt:
-                rec.status, rec.message = "failed", "interrupted"
+            except KeyboardInterrupt:  # Ctrl-C or SIGTERM: this step is cut short, the rest never runs
+                rec.status, rec.seconds = "interrupted", time.perf_counter() - t0
+                for later in result.steps[result.steps.index(rec) + 1 :]:
+                    later.status = "not run"
                 _write_steps(result)
+                say(f"{name}: interrupted [{rec.seconds:.1f} s]")
                 raise
             except Exception as e:  # a bug: keep the traceback in the log, go on with the rest
                 rec.status, rec.message = "failed", f"{type(e).__name__}: {e}"
@@ -216,8 +223,14 @@ def _scale(run_dir: Path, cfg: Config, st: RunState) -> None:
     segments = st.frontend.segments if st.frontend.map_starts else None
     st.scale = estimate_scale(st.poses, _imu(st), st.seq.bTc, list(cfg.filters), cfg.scale, segments)
     write_scale_outputs(run_dir / "scale", st.scale)
+    for note in st.scale.notes:  # in the report too
+        logger.info("scale: %s", note)
     for name, h in st.scale.histories.items():
         logger.debug("scale %s: final %.4f, sigma %.4f, %d steps", name, h.scale[-1], h.sigma[-1], h.steps)
+    name, trusted, why = st.scale.product()
+    write_tum(run_dir / "metric_trajectory.tum", st.scale.metric(name))
+    if not trusted:
+        logger.warning("the metric scale is not to be trusted: %s", why)
 
 
 def _smoother(run_dir: Path, cfg: Config, st: RunState) -> None:
@@ -230,8 +243,12 @@ def _smoother(run_dir: Path, cfg: Config, st: RunState) -> None:
         poses = poses.subset(st.frontend.segments == 0)
         logger.warning("the front end made %d maps: the smoother estimates the first one's scale only",
                        len(st.frontend.map_starts) + 1)  # fmt: skip
-    st.smoother = smooth_scale(poses, _imu(st), st.seq.bTc, keyframe_every=s.keyframe_every,
-                               sigma_position_m=s.sigma_position_m, sigma_rotation=s.sigma_rotation)  # fmt: skip
+    imu, alignment = _imu(st), None
+    if st.scale is not None and st.scale.imu is not None:  # the IMU on the poses' clock, the frames as the filters'
+        imu, alignment = st.scale.imu, st.scale.alignment
+    st.smoother = smooth_scale(poses, imu, st.seq.bTc, keyframe_every=s.keyframe_every,
+                               sigma_position_m=s.sigma_position_m, sigma_rotation=s.sigma_rotation,
+                               alignment=alignment)  # fmt: skip
     write_json(run_dir / "smoother.json", st.smoother)
 
 
@@ -261,9 +278,14 @@ def _evaluate(run_dir: Path, cfg: Config, st: RunState, result: RunResult) -> No
                 t, s = st.reference.windowed
                 m["windowed_scale"] = {"t_s": t.tolist(), "scale": s.tolist(), "window_s": ev.window_s}
                 m["frontend_scale_drift"] = st.reference.drift
+    if st.scale is not None:
+        m["scale_checks"] = checks_summary(st.scale)
+        name, trusted, why = st.scale.product()
+        m["product"] = {"estimator": name, "trusted": trusted, "why": why, "trajectory": "metric_trajectory.tum"}
     if st.scale is not None or st.smoother is not None:
         m["filters"] = estimator_rows(st.scale, st.reference, ev, st.smoother)
     result.summary = m.get("filters", [])
+    result.product = m.get("product")
     st.metrics = m
     write_json(run_dir / "metrics.json", m)
 
