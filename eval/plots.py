@@ -18,8 +18,8 @@ from matplotlib.figure import Figure
 
 from datasets.atomic import follow_umask
 
-COLORS = {"ekf": "tab:blue", "svsf": "tab:orange", "svsf-ekf": "tab:green", "asvsf": "tab:red", "fixed-lag": "tab:purple",
-          "truth": "black"}
+COLORS = {"ekf": "tab:blue", "svsf": "tab:orange", "svsf-ekf": "tab:green", "asvsf": "tab:red",
+          "fixed-lag": "tab:purple", "truth": "black"}
 
 
 def scale_vs_time(

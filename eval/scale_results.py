@@ -39,7 +39,7 @@ from eval.metrics import evaluate
 from eval.scale_metrics import reference_scale, scale_rmse, windowed_scale
 from scale.estimate import ScaleRun
 from scale.filters import labels
-from scale.fusion import ScaleHistory
+from scale.history import ScaleHistory
 
 if TYPE_CHECKING:  # gtsam is imported only where the smoother runs
     from scale.smoother import SmootherResult

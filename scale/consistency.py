@@ -29,7 +29,7 @@ from statistics import NormalDist
 import numpy as np
 
 from scale.config import ConsistencyConfig
-from scale.fusion import ScaleHistory
+from scale.history import ScaleHistory
 
 
 def chi2_quantile(q: float, k: float) -> float:

@@ -20,10 +20,13 @@ from datasets.trajectory import Trajectory
 from scale.checks import CheckReport, check_motion, check_rotation
 from scale.config import ScaleConfig
 from scale.filters import ScaleEstimator, make_filter
+from scale.filters.base import Estimator, EstimatorFailedError
 from scale.frames import AlignmentError, FrameAlignment, ImuError, align_frames, rotation_between
-from scale.fusion import FusionInputs, ScaleHistory
+from scale.fusion import FusionInputs, run_fusion
+from scale.history import ScaleHistory
 from scale.initial import fit_motion
 from scale.model import LAM, PHI, X
+from scale.noise import measured_imu_noise, measured_position_noise
 
 
 def motion_onset_ns(
@@ -127,35 +130,15 @@ class ScaleRun:
 
     def run_filter(self, estimator: ScaleEstimator) -> ScaleHistory:
         """One more estimator over the same measurements and settings (a second reading of a
-        filter, say), without preparing them again."""
+        filter, say), without preparing them again: a filter of the paper's family through
+        the shared loop, any other estimator by its own ``run``."""
+        if isinstance(estimator, Estimator):
+            return run_fusion(estimator, self.inputs, self.cfg, self.origin_ns)
         return estimator.run(self)
-
-
-def measured_imu_noise(imu: ImuData, smoothing_samples: float = 10.0) -> tuple[float, float]:
-    """RMS (over axes) of the accelerometer and gyro above ~4 Hz at 200 Hz: what the motion
-    model cannot explain, i.e. vibration and white noise."""
-    from scipy.ndimage import gaussian_filter1d
-
-    a = imu.accel - gaussian_filter1d(imu.accel, smoothing_samples, axis=0)
-    w = imu.gyro - gaussian_filter1d(imu.gyro, smoothing_samples, axis=0)
-    return float(np.sqrt(np.mean(a**2))), float(np.sqrt(np.mean(w**2)))
-
-
-def measured_position_noise(sTc: Trajectory) -> float:
-    """Position noise of a pose source in its own units, from second differences:
-    ``x[k+1] - 2 x[k] + x[k-1]`` of white noise has variance 6 sigma^2, while smooth motion
-    contributes only ``a dt^2``. Median absolute deviation, so outliers do not count."""
-    d2 = sTc.positions[2:] - 2.0 * sTc.positions[1:-1] + sTc.positions[:-2]
-    mad = np.median(np.abs(d2 - np.median(d2, axis=0)), axis=0) * 1.4826
-    return float(np.sqrt(np.mean(mad**2)) / np.sqrt(6.0))
 
 
 class UnobservableScaleError(ValueError):
     """The poses do not move enough for the scale to be observable."""
-
-
-class EstimatorFailedError(ValueError):
-    """One estimator could not run on these inputs (the others may)."""
 
 
 def check_coverage(imu: ImuData, sTc: Trajectory, start_ns: int, max_gap_s: float) -> None:

@@ -16,7 +16,7 @@ from scale.config import ScaleConfig
 from scale.consistency import inconsistent_at
 from scale.estimate import ScaleRun, estimate_scale
 from scale.frames import ImuError
-from scale.fusion import ScaleHistory
+from scale.history import ScaleHistory
 
 
 @dataclass(frozen=True)

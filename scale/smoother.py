@@ -43,9 +43,9 @@ import numpy as np
 
 from datasets.sequence import GRAVITY, ImuData
 from datasets.trajectory import Trajectory
-from scale.estimate import measured_imu_noise
 from scale.frames import FrameAlignment, align_frames
 from scale.initial import fit_motion
+from scale.noise import measured_imu_noise
 
 X = partial(gtsam.symbol, "x")
 V = partial(gtsam.symbol, "v")

@@ -111,7 +111,7 @@ def test_frames_with_an_arbitrary_slam_frame_and_scale(run30) -> None:  # type: 
 
 def test_position_noise_is_measured_in_the_sources_units(run30) -> None:  # type: ignore[no-untyped-def]
     from eval.paper.slambox import simulate_slam
-    from scale.estimate import measured_position_noise
+    from scale.noise import measured_position_noise
 
     for lam in (0.37, 1.0, 4.0):
         sTc, _ = simulate_slam(run30.groundtruth, run30.bTc, run30.poses.timestamps_ns, constant_scale(lam),

@@ -1,10 +1,12 @@
 """One interface for the scale estimators: the four filters and the fixed-lag smoother.
 
-:class:`ScaleEstimator` is the seam: ``run(problem) -> ScaleHistory`` over the prepared
-measurements of one scale run (:class:`scale.estimate.ScaleRun`). The paper's four filters
-share one loop (:func:`scale.fusion.run_fusion`) and differ in one correction step
-(:class:`Estimator`, below); the online fixed-lag smoother (:mod:`scale.filters.fixed_lag`)
-is a ScaleEstimator of its own.
+:class:`ScaleEstimator` is the seam: a name in the registry, and ``run(problem) ->
+ScaleHistory`` over the prepared measurements of one scale run
+(:class:`scale.estimate.ScaleRun`). The paper's four filters share one loop
+(:func:`scale.fusion.run_fusion`) and differ in one correction step (:class:`Estimator`,
+below); the online fixed-lag smoother (:mod:`scale.filters.fixed_lag`) is a
+ScaleEstimator with a ``run`` of its own. This module imports nothing of the scale module
+above it.
 
 Each filter turns a prior (``Y``, ``P``) and one sensor's measurement into a
 posterior and a :class:`StepResult` with read-only diagnostics. The prediction is
@@ -19,17 +21,13 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from enum import IntEnum
-from typing import TYPE_CHECKING, Any, ClassVar, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 
 from datasets.ranges import bounded
 from scale.kalman import joseph_update, solve_spd
 from scale.model import wrap_angle
-
-if TYPE_CHECKING:
-    from scale.estimate import ScaleRun
-    from scale.fusion import ScaleHistory
 
 
 @dataclass(slots=True)
@@ -119,17 +117,24 @@ class Kernel(IntEnum):
     ASVSF = 3
 
 
+class EstimatorFailedError(ValueError):
+    """One estimator could not run on these inputs (the others may: the run says which)."""
+
+
 FILTERS: dict[str, type[ScaleEstimator]] = {}  # name -> class, in the order they were defined
 
 
-class ScaleEstimator(ABC):
+class ScaleEstimator:
     """An estimator of the scale over one prepared run.
 
     - ``name`` (the key in configs, tables, output folders) and ``label`` (for figures);
       defining a subclass with a ``name`` registers it in :data:`FILTERS`;
     - ``paper``: one of the paper's four filters (the paper's experiments run those);
-    - :meth:`run`: the history (lambda and sigma over time, the poses it saw, its metric
-      trajectory) from the run's measurements, poses, IMU and settings.
+    - :meth:`run`: the history (a :class:`scale.history.ScaleHistory`: lambda and sigma over
+      time, the poses it saw, its metric trajectory) from a prepared
+      :class:`scale.estimate.ScaleRun` (its measurements, poses, IMU and settings). A filter
+      of the paper's family (:class:`Estimator`) does not define it: the shared loop of
+      :mod:`scale.fusion` runs its correction (``ScaleRun.run_filter`` dispatches).
     """
 
     name: ClassVar[str] = ""
@@ -144,12 +149,12 @@ class ScaleEstimator(ABC):
     def __init__(self, params: SVSFParams | None = None) -> None:
         self.params = params or SVSFParams()
 
-    @abstractmethod
-    def run(self, problem: ScaleRun) -> ScaleHistory:
-        """The scale history over ``problem``'s measurements."""
+    def run(self, problem: Any) -> Any:
+        """The scale history over ``problem``'s measurements (a whole estimator's own loop)."""
+        raise NotImplementedError(f"{type(self).__name__} is run by the shared loop (scale.fusion.run_fusion)")
 
 
-class Estimator(ScaleEstimator):
+class Estimator(ScaleEstimator, ABC):
     """The paper's filter family: a correction step (stateful only in e_post) in the shared
     multi-rate loop of :func:`scale.fusion.run_fusion`.
 
@@ -176,10 +181,6 @@ class Estimator(ScaleEstimator):
         super().__init__(params)
         self._e_post: dict[str, np.ndarray] = {}
 
-    def run(self, problem: ScaleRun) -> ScaleHistory:
-        from scale.fusion import run_fusion
-
-        return run_fusion(self, problem.inputs, problem.cfg, problem.origin_ns)
 
     def reset(self) -> None:
         self._e_post.clear()

@@ -39,12 +39,11 @@ from scipy.spatial.transform import Rotation
 
 from datasets import cancel
 from datasets.trajectory import Trajectory
-from scale.filters.base import ScaleEstimator
+from scale.filters.base import EstimatorFailedError, ScaleEstimator
 from scale.resets import FilterReset, Reset
 
 if TYPE_CHECKING:
-    from scale.estimate import ScaleRun
-    from scale.fusion import ScaleHistory
+    from scale.history import ScaleHistory
 
 
 @dataclass
@@ -64,8 +63,8 @@ class FixedLagSmoother(ScaleEstimator):
     name = "fixed-lag"
     label = "fixed-lag smoother (online)"
 
-    def run(self, problem: ScaleRun) -> ScaleHistory:
-        from scale.fusion import ScaleHistory
+    def run(self, problem: Any) -> ScaleHistory:  # a scale.estimate.ScaleRun
+        from scale.history import ScaleHistory
         from scale.smoother import lowpass_delay_s, lowpass_imu
 
         assert problem.poses is not None and problem.imu is not None and problem.bTc is not None
@@ -90,8 +89,6 @@ class FixedLagSmoother(ScaleEstimator):
                 out.resets.append((int(poses.timestamps_ns[idx[done]]), Reset.SMOOTHER_RESTARTED))
                 idx = idx[done:]
         if not out.scale:
-            from scale.estimate import EstimatorFailedError
-
             raise EstimatorFailedError("the smoother never had a well-posed window (too few keyframes, or a scale the "
                                   "motion does not show)")  # fmt: skip
         runtime = time.perf_counter() - start
@@ -117,7 +114,7 @@ class FixedLagSmoother(ScaleEstimator):
         )  # fmt: skip
 
 
-def _smooth(poses: Trajectory, imu: Any, problem: ScaleRun, hint: float | None, delay_ns: int, out: _Output) -> int:
+def _smooth(poses: Trajectory, imu: Any, problem: Any, hint: float | None, delay_ns: int, out: _Output) -> int:
     """The smoother over ``poses`` (one map); appends what it emits to ``out`` and returns
     how many of the poses it got through (all of them, or the keyframe where iSAM2 failed)."""
     import gtsam
