@@ -1,5 +1,5 @@
 """``python -m mono_slam``: the same command line as ``mono-slam``."""
 
-from mono_slam.app.cli import main
+from mono_slam.cli_entry import main
 
 main()

@@ -236,3 +236,40 @@ def test_gapped_imu_is_reported_and_the_run_goes_on(seq: Path, tmp_path: Path) -
     info = json.loads((latest / "dataset_info.json").read_text())
     assert info["imu0"]["gaps"] >= 1, info["imu0"]
     assert f.is_file()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("delay_s", [0.3, 0.8, 1.5, 3.0])
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "term"])
+def test_an_interrupt_at_any_moment_is_one_line_and_exit_130(seq: Path, tmp_path: Path, sig: int,
+                                                              delay_s: float) -> None:  # fmt: skip
+    """From the interpreter's start on, through the imports, into the scale step: exit 130 with
+    one 'interrupted' line and no traceback (or 0 if the run had finished), only whole files,
+    and steps.json with 'interrupted' then 'not run'. benchmarks/interrupt_sweep.py sweeps
+    more moments, both commands, five tries each."""
+    from datasets.sequence import open_sequence
+    from datasets.trajectory import Trajectory
+    from datasets.trajio import write_tum
+
+    gt = open_sequence(seq).groundtruth_cam0()
+    assert gt is not None
+    poses = tmp_path / "poses.tum"
+    write_tum(poses, Trajectory(gt.timestamps_ns, gt.positions / 2, gt.quaternions, "slam"))
+    out = tmp_path / "runs"
+    p = subprocess.Popen([sys.executable, "-m", "mono_slam", "run", str(seq), "--out", str(out), "--poses", str(poses)],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, env={**os.environ, "MPLBACKEND": "Agg"})  # fmt: skip
+    time.sleep(delay_s)
+    p.send_signal(sig)
+    _, err_b = p.communicate(timeout=120)
+    err = err_b.decode(errors="replace")
+    assert "Traceback" not in err, err[-2500:]
+    assert p.returncode in (0, 130), err[-2500:]
+    assert_no_partial_files(tmp_path)
+    if p.returncode == 130:
+        lines = error_lines(err)
+        assert len(lines) == 1 and "interrupted" in lines[0], err[-2500:]
+        if (out / "latest" / "steps.json").is_file():
+            status = list(steps(out / "latest").values())
+            assert "pending" not in status, status
+            if "interrupted" in status:
+                assert set(status[status.index("interrupted") + 1 :]) <= {"not run"}, status

@@ -71,8 +71,12 @@ def handle_errors(fn: F) -> F:
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
+        from datasets import cancel
+
         try:
-            return fn(*args, **kwargs)
+            out = fn(*args, **kwargs)
+            cancel.check()  # a signal that came after the last safe point still ends as an interrupt
+            return out
         except (DatasetError, ValueError, FileExistsError) as e:  # bad input, or a library's refusal
             raise _fail(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
         except PermissionError as e:
@@ -80,7 +84,7 @@ def handle_errors(fn: F) -> F:
         except OSError as e:
             raise _fail(f"{e.filename or ''}: {e.strerror or e}") from None
         except KeyboardInterrupt:
-            raise _fail("interrupted; nothing half-written was left behind", 130) from None
+            raise _fail("interrupted; what finished is kept, nothing half-written was left behind", 130) from None
 
     return wrapper  # type: ignore[return-value]
 
@@ -206,6 +210,7 @@ def finish_recording(recorder: Any) -> None:
                 time.sleep(0.2)
         except KeyboardInterrupt:
             pass
+        cancel.clear()  # that Ctrl-C was the way to stop serving, not an interrupt of the work
 
 
 def _str(path: Path | None) -> str | None:
