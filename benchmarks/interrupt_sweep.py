@@ -5,9 +5,11 @@ of two commands (``run`` on the built-in sequence, and ``run --poses`` on the sa
 with a trajectory file: no front end, so the scale step and the smoother are where the
 signal lands), ``--tries`` times: the process must end with exit 130 and exactly one
 ``error: interrupted...`` line and no traceback, or, if the run had finished before the
-signal, with exit 0; no temporary file may be left, and where a run directory exists its
-``steps.json`` must say ``interrupted`` for the step that was cut and ``not run`` for every
-step after it. Prints one line per case and a summary; exits 1 if any case failed.
+signal, with exit 0 (a signal in the interpreter's own start, before the first line of ours
+runs, is counted apart: no handler of ours can exist yet); no temporary file may be left,
+and where a run directory exists its ``steps.json`` must say ``interrupted`` for the step
+that was cut and ``not run`` for every step after it. Prints one line per case and a
+summary; exits 1 if any case failed.
 
 Run: ``.venv/bin/python benchmarks/interrupt_sweep.py [--tries 5]`` (about 20 minutes at 5).
 ``tests/test_faults.py`` runs one try of a few moments.
@@ -28,10 +30,17 @@ from pathlib import Path
 DELAYS_S = (0.1, 0.3, 0.5, 1.0, 2.0, 5.0, 10.0)
 
 
+def before_our_code(err: str) -> bool:
+    """A KeyboardInterrupt raised in the interpreter's own start (runpy finding the module),
+    before the first line of ours could install a handler: nothing of ours can answer it."""
+    frames = [ln for ln in err.splitlines() if ln.strip().startswith("File ")]
+    return bool(frames) and all("<frozen" in ln for ln in frames) and err.rstrip().endswith("KeyboardInterrupt")
+
+
 def check(code: int, err: str, out: Path) -> str:
     """'' when the outcome is right, else why not."""
     if "Traceback" in err:
-        return "a traceback"
+        return "the interpreter's start (before our code)" if before_our_code(err) else "a traceback"
     if code == 0:
         return ""  # finished before the signal
     if code != 130:
@@ -64,6 +73,7 @@ def main() -> None:
     seq = ensure_default_sequence(log=print)
     failures = 0
     total = 0
+    startup = 0
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         # a trajectory for `run --poses`: the built-in sequence's ground truth, halved in scale
@@ -92,10 +102,13 @@ def main() -> None:
                         _, err_b = p.communicate(timeout=300)
                         why = check(p.returncode, err_b.decode(errors="replace"), out)
                         total += 1
-                        failures += bool(why)
+                        early = why.startswith("the interpreter's start")
+                        startup += early
+                        failures += bool(why) and not early
                         print(f"{name:<12} {sig.name:<8} {delay:>5.1f} s try {k}: exit {p.returncode:>4} "
                               f"{'ok' if not why else 'FAILED: ' + why}", flush=True)  # fmt: skip
-    print(f"{total - failures} of {total} cases ended as they should")
+    print(f"{total - failures - startup} of {total} cases ended as they should; {startup} landed in the interpreter's "
+          "own start, before the first line of ours (no handler can be there yet), and {failures} failed")  # fmt: skip
     sys.exit(1 if failures else 0)
 
 
