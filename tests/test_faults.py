@@ -256,8 +256,8 @@ def test_an_interrupt_at_any_moment_is_one_line_and_exit_130(seq: Path, tmp_path
     poses = tmp_path / "poses.tum"
     write_tum(poses, Trajectory(gt.timestamps_ns, gt.positions / 2, gt.quaternions, "slam"))
     out = tmp_path / "runs"
-    p = subprocess.Popen([sys.executable, "-m", "mono_slam", "run", str(seq), "--out", str(out), "--poses", str(poses)],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, env={**os.environ, "MPLBACKEND": "Agg"})  # fmt: skip
+    cmd = [sys.executable, "-m", "mono_slam", "run", str(seq), "--out", str(out), "--poses", str(poses)]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env={**os.environ, "MPLBACKEND": "Agg"})
     time.sleep(delay_s)
     p.send_signal(sig)
     _, err_b = p.communicate(timeout=120)
