@@ -1,9 +1,11 @@
-"""Scale-module benchmark: estimation steps per second of each filter on one core.
+"""Scale-module benchmark: estimation steps per second of each estimator on one core.
 
 Run: ``.venv/bin/python benchmarks/bench_scale.py``. A 180 s simulated flight (36,000
 IMU + 3,600 vision updates, the size of a long EuRoC sequence); each filter runs it
-with the compiled loop (best of 3) and with the plain-numpy reference (once).
-Targets (issue 3): >= 20,000 steps/s per filter, so a 180 s sequence takes < 2 s per filter.
+with the compiled loop (best of 3) and with the plain-numpy reference (once); the online
+fixed-lag smoother (its own loop) best of 3, with how many times faster than the flight.
+Targets: >= 20,000 steps/s per filter (issue 3), so a 180 s sequence takes < 2 s per filter;
+the fixed-lag smoother at least 10 times faster than real time (issue 19).
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ from __future__ import annotations
 from eval.paper.simulation import simulate_run
 from scale.config import ScaleConfig
 from scale.estimate import estimate_scale
-from scale.filters import FILTERS
+from scale.filters import paper_filters
 
 
 def main() -> None:
@@ -20,7 +22,7 @@ def main() -> None:
     for backend, repeats in (("numba", 3), ("reference", 1)):
         cfg = ScaleConfig()
         cfg.backend = backend
-        for name in FILTERS:
+        for name in paper_filters():
             best = None
             for _ in range(repeats):  # the first compiled run includes JIT compilation
                 h = estimate_scale(sim.poses, sim.imu, sim.bTc, [name], cfg).histories[name]
@@ -32,6 +34,12 @@ def main() -> None:
                 f"{name:<10} {backend:<10} {best.steps:>8} {best.runtime_s:>9.2f}s {rate:>10,.0f} {20000:>8,} "
                 f"{rate / 20000:>5.2f}x"
             )
+    runs = [estimate_scale(sim.poses, sim.imu, sim.bTc, ["fixed-lag"], ScaleConfig()).histories["fixed-lag"]
+            for _ in range(3)]  # fmt: skip
+    best = min(runs, key=lambda h: h.runtime_s)
+    flight = (sim.poses.timestamps_ns[-1] - sim.poses.timestamps_ns[0]) * 1e-9
+    print(f"fixed-lag  its loop   {best.steps:>8} {best.runtime_s:>9.2f}s {best.steps_per_second:>10,.0f} "
+          f"({flight / best.runtime_s:,.0f} x real time over {best.t_ns.size} keyframes; target 10 x)")  # fmt: skip
 
 
 if __name__ == "__main__":
