@@ -76,3 +76,24 @@ def test_an_accelerometer_bias_step_is_flagged(sim: SimulatedRun, name: str) -> 
     delay = _first_flag_after(run, name, t0, INJECT_AT_S)
     assert delay is not None and delay < FLAG_WITHIN_S
     assert _first_flag_after(run, name, t0, 0.0) == pytest.approx(INJECT_AT_S + delay)
+
+
+def test_a_front_end_that_loses_its_scale_is_never_trusted() -> None:
+    """Issue 19's Vicon-room case: the front end's unit grows 80-fold in 2 s at 25 s and keeps
+    it (the back end's chain collapsing). Every estimator is flagged within a second, none is
+    trusted, and the product says so (it used to report a scale 70 times off, small sigma)."""
+    from eval.paper.slambox import ScaleProfile
+
+    def collapse(t: np.ndarray) -> np.ndarray:
+        return np.where(t < 25.0, 0.03, 0.03 * np.clip(1 + (t - 25.0) / 2.0 * 79, 1, 80))
+
+    profile: ScaleProfile = collapse
+    sim = simulate_run(60.0, seed=8, scale=profile)
+    run = estimate_scale(sim.poses, sim.imu, sim.bTc, ALL, application_scale())
+    t0 = int(sim.poses.timestamps_ns[0])
+    for name in ALL:
+        delay = _first_flag_after(run, name, t0, 25.0)
+        assert delay is not None and delay < 1.0, (name, delay)
+        assert not run.trusted(name)[0], name
+    name, trusted, why = run.product()
+    assert not trusted and "no estimator is consistent" in why
