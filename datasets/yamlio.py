@@ -33,8 +33,20 @@ _Loader.add_multi_constructor("tag:yaml.org,2002:", _construct_unknown)
 _Loader.add_multi_constructor("!", _construct_unknown)
 
 
-def read_yaml(path: str | Path) -> dict[str, Any]:
-    """Parse a YAML mapping, tolerating the OpenCV header. Line numbers are kept."""
+class _NoAliasLoader(_Loader):
+    """The same, refusing anchors and aliases (``&a`` / ``*a``): a configuration has no need
+    of them, and a few hundred bytes of nested aliases expand to gigabytes."""
+
+    def compose_node(self, parent: yaml.Node | None, index: Any) -> yaml.Node | None:  # type: ignore[override]
+        if self.check_event(yaml.AliasEvent):
+            mark = self.peek_event().start_mark
+            raise yaml.composer.ComposerError(None, None, "YAML aliases (*name) are not allowed here", mark)
+        return super().compose_node(parent, index)  # type: ignore[no-any-return]
+
+
+def read_yaml(path: str | Path, aliases: bool = True) -> dict[str, Any]:
+    """Parse a YAML mapping, tolerating the OpenCV header. Line numbers are kept.
+    ``aliases=False`` refuses YAML anchors and aliases (a configuration file)."""
     path = Path(path)
     if not path.is_file():
         raise MissingPathError(path, "file not found" if not path.exists() else "is not a regular file")
@@ -47,7 +59,7 @@ def read_yaml(path: str | Path) -> dict[str, Any]:
         # OpenCV writes "%YAML:1.0", which is not a valid YAML directive; keep the line count.
         text = "#" + text
     try:
-        doc = yaml.load(text, Loader=_Loader)
+        doc = yaml.load(text, Loader=_Loader if aliases else _NoAliasLoader)  # both are safe loaders
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         problem = getattr(e, "problem", None) or str(e).splitlines()[0]

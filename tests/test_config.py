@@ -8,7 +8,7 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from datasets.errors import ConfigError
+from datasets.errors import ConfigError, DatasetError
 from mono_slam.app.cli import app
 from mono_slam.app.config import Config, dump_yaml, from_dict, load_config, to_dict
 
@@ -54,6 +54,9 @@ def test_a_partial_file_overrides_only_what_it_names(tmp_path: Path) -> None:
         ("frontend:\n  backend:\n    fixed: 12\n", "'frontend.backend': fixed must be at least 2 and below window"),
         ("frontend:\n  backend:\n    kind: bogus\n", "'frontend.backend.kind': expected one of ['none', 'window']"),
         ("scale:\n  svsf:\n    combined: sideways\n", "'scale.svsf.combined': expected one of"),
+        # issue 21: a list's length is the schema's, a patch has a size a template can have
+        ("frontend:\n  tracker:\n    grid: [8, 6, 4]\n", "'frontend.tracker.grid': expected 2 values, got 3"),
+        ("frontend:\n  tracker:\n    patch: 1000001\n", "an odd number of pixels from 3 to 63"),
     ],
 )
 def test_bad_values_name_the_file_and_the_key(tmp_path: Path, text: str, words: str) -> None:
@@ -85,3 +88,36 @@ def test_config_dump_cli_and_a_bad_config_is_one_line(tmp_path: Path) -> None:
 def test_verbose_flag_is_accepted() -> None:
     r = CliRunner().invoke(app, ["-v", "config", "dump"])
     assert r.exit_code == 0
+
+
+def test_yaml_12_floats_are_numbers(tmp_path: Path) -> None:
+    """PyYAML reads 1e-4 (no dot) as a string (YAML 1.1); a configuration means a number."""
+    f = tmp_path / "c.yaml"
+    f.write_text("scale:\n  process:\n    velocity: 1e-4\n    scale: -2E+3\n")
+    with pytest.raises(ConfigError, match=r"'scale\.process\.scale': must be in"):  # a number, out of range
+        load_config(f)
+    f.write_text("scale:\n  process:\n    velocity: 1e-4\n")
+    assert load_config(f).scale.process.velocity == pytest.approx(1e-4)
+
+
+def test_yaml_aliases_are_refused_at_once(tmp_path: Path) -> None:
+    """A 320-byte file of nested aliases expands to gigabytes (85 s and a MemoryError, when
+    the reader built its error text from the whole value): refused before it is built."""
+    lines = ["a: &a [1, 1, 1, 1, 1, 1, 1, 1, 1]"]
+    for k in range(1, 9):
+        prev, cur = chr(ord("a") + k - 1), chr(ord("a") + k)
+        lines.append(f"{cur}: &{cur} [*{prev}, *{prev}, *{prev}, *{prev}, *{prev}, *{prev}, *{prev}, *{prev}]")
+    lines.append("frontend:\n  tracker:\n    grid: *i")
+    f = tmp_path / "bomb.yaml"
+    f.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DatasetError) as e:
+        load_config(f)
+    assert "aliases" in str(e.value) and str(e.value).startswith(str(f)) and len(str(e.value)) < 300
+
+
+def test_an_error_line_shows_a_short_preview_of_a_large_value(tmp_path: Path) -> None:
+    f = tmp_path / "c.yaml"
+    f.write_text("scale:\n  process:\n    velocity: [" + ", ".join(["1"] * 5000) + "]\n")
+    with pytest.raises(ConfigError, match="expected float") as e:
+        load_config(f)
+    assert len(str(e.value)) < 300

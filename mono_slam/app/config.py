@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
+import reprlib
 import types
 import typing
 from dataclasses import dataclass, field
@@ -138,7 +140,7 @@ def _apply(obj: Any, data: Any, source: Path, prefix: str) -> Any:
 
 def _coerce(value: Any, tp: Any, source: Path, key: str) -> Any:
     origin, args = typing.get_origin(tp), typing.get_args(tp)
-    bad = ConfigError(source, f"'{key}': expected {_name(tp)}, got {value!r}")
+    bad = ConfigError(source, f"'{key}': expected {_name(tp)}, got {_preview(value)}")
     if origin in (typing.Union, types.UnionType):
         if value is None and type(None) in args:
             return None
@@ -153,12 +155,15 @@ def _coerce(value: Any, tp: Any, source: Path, key: str) -> Any:
     if origin is Literal:
         if value in args:
             return value
-        raise ConfigError(source, f"'{key}': expected one of {list(args)}, got {value!r}")
+        raise ConfigError(source, f"'{key}': expected one of {list(args)}, got {_preview(value)}")
     if origin in (list, tuple):
         if not isinstance(value, list | tuple):
             raise bad
-        item = args[0] if args else Any
-        items = [_coerce(v, item, source, f"{key}[{i}]") for i, v in enumerate(value)]
+        fixed = origin is tuple and args and args[-1] is not Ellipsis
+        if fixed and len(value) != len(args):  # tuple[int, int]: exactly two
+            raise ConfigError(source, f"'{key}': expected {len(args)} values, got {len(value)}: {_preview(value)}")
+        item_types = args if fixed else [args[0] if args else Any] * len(value)
+        items = [_coerce(v, t, source, f"{key}[{i}]") for i, (v, t) in enumerate(zip(value, item_types, strict=False))]
         return items if origin is list else tuple(items)
     if tp is bool:
         if isinstance(value, bool):
@@ -169,9 +174,11 @@ def _coerce(value: Any, tp: Any, source: Path, key: str) -> Any:
             return value
         raise bad
     if tp is float:
+        if isinstance(value, str) and _YAML12_FLOAT.fullmatch(value.strip()):
+            value = float(value)  # YAML 1.2 reads 1e-4 as a number; PyYAML (YAML 1.1) as a string
         if isinstance(value, int | float) and not isinstance(value, bool):
             if not math.isfinite(value):
-                raise ConfigError(source, f"'{key}': must be finite, got {value!r}")
+                raise ConfigError(source, f"'{key}': must be finite, got {_preview(value)}")
             return float(value)
         raise bad
     if tp is str:
@@ -179,6 +186,17 @@ def _coerce(value: Any, tp: Any, source: Path, key: str) -> Any:
             return value
         raise bad
     return value
+
+
+_YAML12_FLOAT = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?")
+
+
+def _preview(value: Any, limit: int = 80) -> str:
+    """A short repr of ``value`` for an error line (never the whole of a large value)."""
+    r = reprlib.Repr()  # (its keyword arguments are Python 3.12's)
+    r.maxlevel, r.maxlist, r.maxtuple, r.maxdict, r.maxstring, r.maxother = 2, 6, 6, 6, 40, 40
+    text = r.repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _name(tp: Any) -> str:
@@ -190,7 +208,7 @@ def load_config(path: str | Path | None) -> Config:
     """The defaults, overridden by the YAML file ``path`` (None: the defaults)."""
     if path is None:
         return Config()
-    data = read_yaml(Path(path))
+    data = read_yaml(Path(path), aliases=False)
     return from_dict(Config, data or {}, path)  # type: ignore[no-any-return]
 
 

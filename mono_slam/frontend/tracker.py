@@ -50,6 +50,7 @@ from mono_slam.frontend.state import BatchProjection, MonoSlamState
 
 CHI2_2_99 = 9.21
 STEPS = ("predict", "prior", "project", "match", "ransac", "update", "manage")
+MAX_PATCH = 63  # px: a template beyond this is no feature of a 752x480 image (and costs its square per match)
 
 
 @dataclass
@@ -86,8 +87,9 @@ class TrackerConfig:
     seed: int = bounded(0, 0)
 
     def __post_init__(self) -> None:
-        if self.patch < 3 or self.patch % 2 == 0:
-            raise ValueError(f"'frontend.tracker.patch': an odd number of pixels >= 3, got {self.patch}")
+        if self.patch < 3 or self.patch % 2 == 0 or self.patch > MAX_PATCH:
+            raise ValueError(f"'frontend.tracker.patch': an odd number of pixels from 3 to {MAX_PATCH}, got "
+                             f"{self.patch}")  # fmt: skip
 
 
 @dataclass
