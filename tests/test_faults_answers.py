@@ -335,3 +335,25 @@ def test_numerical_failures_name_their_file_and_cause(seq: Path, tmp_path: Path)
     imu.write_text("\n".join([rows[0], "99999999999999999999" + rows[1][rows[1].index(","):], *rows[2:]]) + "\n")
     r = runner.invoke(app, ["dataset", "info", str(seq)])
     assert r.exit_code == 1 and f"{imu}:2:" in one_error_line(r.stderr) and "does not fit int64" in r.stderr
+
+
+# ----------------------------------------------------------------------------- 17. outputs never clobber inputs
+def test_an_output_that_is_an_input_or_another_output_is_refused_before_the_work(seq: Path, tmp_path: Path) -> None:
+    gt_file = seq / "mav0" / "state_groundtruth_estimate0" / "data.csv"
+    before = gt_file.read_bytes()
+    out = tmp_path / "o"
+    cases = [
+        (["slam", str(seq), "--out", str(out), "--rerun", str(out / "trajectory.tum")], "a file this command writes"),
+        (["slam", str(seq), "--out", str(out), "--rerun", str(gt_file)], "is an input of this command"),
+        (["slam", str(seq), "--out", str(seq / "mav0")], "is an input of this command"),
+        (["slam", str(seq), "--out", str(out), "--video", str(tmp_path / "v.mp4"), "--rerun", str(tmp_path / "v.mp4")],
+         "is given for two outputs"),
+    ]
+    for args, words in cases:
+        r = runner.invoke(app, args)
+        assert r.exit_code == 1 and words in one_error_line(r.stderr), (args, r.output)
+    link = tmp_path / "link"
+    link.symlink_to(seq, target_is_directory=True)  # the same folder under another name
+    r = runner.invoke(app, ["slam", str(seq), "--out", str(out), "--rerun", str(link / "x.rrd")])
+    assert r.exit_code == 1 and "is an input of this command" in one_error_line(r.stderr)
+    assert gt_file.read_bytes() == before and not out.exists()

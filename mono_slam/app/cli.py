@@ -173,13 +173,35 @@ Backend = Annotated[
 ]  # fmt: skip
 
 
-def check_outputs(*paths: tuple[Path | None, bool]) -> None:
-    """Before the work: each (path, is_folder) can be written, or one line says why."""
+def check_outputs(*paths: tuple[Path | None, bool], inputs: tuple[Path | None, ...] = (),
+                  writes: dict[Path, tuple[str, ...]] | None = None) -> None:  # fmt: skip
+    """Before the work: each (path, is_folder) can be written, or one line says why; and no
+    output is an input or inside one (``inputs``: files or folders the command reads), no two
+    outputs are one path, and no output file is one of the files the command writes into an
+    output folder (``writes``: folder -> names). Paths are compared resolved, symlinks followed."""
     from datasets.atomic import check_output_path
+    from datasets.errors import DatasetError
 
     for path, folder in paths:
         if path is not None:
             check_output_path(path, folder)
+    outs = [(p.resolve(), p) for p, _ in paths if p is not None]
+    for inp in inputs:
+        if inp is None or not inp.exists():
+            continue
+        r_in = inp.resolve()
+        for r_out, shown in outs:
+            if r_out == r_in or (r_in.is_dir() and r_in in r_out.parents):
+                raise DatasetError(shown, f"is an input of this command ({inp}), or inside one: outputs go elsewhere")
+    for k, (r_a, a) in enumerate(outs):
+        for r_b, _b in outs[k + 1 :]:
+            if r_a == r_b:
+                raise DatasetError(a, "is given for two outputs")
+    for folder, names in (writes or {}).items():
+        taken = {(folder.resolve() / n) for n in names}
+        for (r_out, shown), (_p, is_folder) in zip(outs, [x for x in paths if x[0] is not None], strict=True):
+            if not is_folder and r_out in taken:
+                raise DatasetError(shown, f"is a file this command writes into {folder}: another output's name")
 
 
 def recorder_for(path: Path | None, serve: bool) -> Any:
@@ -340,7 +362,7 @@ def scale_cmd(
     if scale0 is not None:
         cfg.scale.initial.scale, cfg.scale.initial.scale_from_motion = scale0, False
     names = parse_filter_names(filters) if filters else list(cfg.filters)
-    check_outputs((out, True))
+    check_outputs((out, True), inputs=(poses, imu, config))
     run, source = run_scale(poses, imu, out, names, cfg.scale)
     rows = estimator_rows(run, None)
     product, trusted, why = run.product()
@@ -410,7 +432,8 @@ def slam_cmd(
     if backend is not None:
         cfg.backend = BackendConfig(kind=backend)  # type: ignore[arg-type]  # checked by one_of
     options = SequenceOptions(_str(calib), _str(gt))
-    check_outputs((out, True), (video, False), (overlay_dir, True), (rerun, False))
+    check_outputs((out, True), (video, False), (overlay_dir, True), (rerun, False), inputs=(path, calib, gt),
+                  writes={out: ("trajectory.tum", "trajectory.csv", "frames.csv", "map.csv")})  # fmt: skip
     seq = open_sequence(path, options)
     recorder = recorder_for(rerun, rerun_serve)  # after the input is known to open: no recording of nothing
     with recorder or contextlib.nullcontext(), progress_bar() as bar:
@@ -453,7 +476,7 @@ def colmap_cmd(
 
     cfg = FrontendConfig(source="colmap", start_s=start, end_s=end, every=every,
                          colmap=ColmapConfig(vocab_tree=vocab_tree))  # fmt: skip
-    check_outputs((out, True))
+    check_outputs((out, True), inputs=(path, vocab_tree))
     seq = open_sequence(path)
     with err_console.status("pycolmap: features, matching, mapping"):
         result = run_source(seq, out, cfg)
@@ -494,7 +517,7 @@ def evaluate_cmd(
     from eval.io import evaluate_files, evaluation_summary
     from eval.plots import ate_figures
 
-    check_outputs((plots, True))
+    check_outputs((plots, True), inputs=(est, gt))
     result = evaluate_files(est, gt, align, n, max_diff, offset, est_frame)
     summary = evaluation_summary(result)
     if plots is not None:
@@ -652,7 +675,7 @@ def run(
         "frontend.poses": str(poses) if poses is not None else None,
         "sequence.calib": _str(calib), "sequence.groundtruth": _str(gt),
     })  # fmt: skip
-    check_outputs((out, True), (rerun, False))
+    check_outputs((out, True), (rerun, False), inputs=(path, poses, config, calib, gt), writes={out: ("latest",)})
     recorder = recorder_for(rerun, rerun_serve)
     seq_path = path if path is not None else ensure_default_sequence()
     t0 = time.perf_counter()
