@@ -52,6 +52,20 @@ def _rerun() -> Any:
     return rr
 
 
+def free_port(preferred: int) -> int:
+    """``preferred`` if nothing listens on it on localhost, else a free port the system gives."""
+    import socket
+
+    for port in (preferred, 0):
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return int(s.getsockname()[1])
+    raise DatasetError("--rerun-serve", "no free port on localhost for the web viewer")
+
+
 class RerunRecorder:
     """Logs a run to ``path`` (and serves it to a local web viewer with ``serve``)."""
 
@@ -66,14 +80,17 @@ class RerunRecorder:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self.tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
             sinks.append(rr.FileSink(str(self.tmp)))
-        self.url: str | None = None
-        if serve:  # a gRPC server on localhost that the web viewer (port 9090) reads from
-            server = rr.GrpcServerSink(bind_ip="127.0.0.1")
+        self.url: str | None = None  # the gRPC server the web viewer reads from
+        self.viewer_url: str | None = None  # the web viewer itself
+        if serve:  # on localhost; Rerun's ports (9876, 9090), or free ones where those are taken
+            server = rr.GrpcServerSink(bind_ip="127.0.0.1", port=free_port(9876))
             sinks.append(server)
             self.url = server.uri
         self.rec.set_sinks(*sinks)  # the file and the server both get everything
         if serve:
-            rr.serve_web_viewer(connect_to=self.url, open_browser=False)
+            web_port = free_port(9090)
+            rr.serve_web_viewer(web_port=web_port, connect_to=self.url, open_browser=False)
+            self.viewer_url = f"http://localhost:{web_port}"
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self.rec.log("world/camera/image/features", rr.AnnotationContext(
             [(CLASS_IDS[k], k, c) for k, c in COLOURS.items()]), static=True)  # fmt: skip

@@ -76,3 +76,31 @@ def test_a_failed_recording_leaves_nothing(tmp_path: Path) -> None:
     r = runner.invoke(app, ["slam", str(tmp_path / "nowhere"), "--out", str(tmp_path / "o"), "--rerun",
                             str(tmp_path / "r.rrd")])  # fmt: skip
     assert r.exit_code == 1 and not list(tmp_path.glob("*.rrd")) and not list(tmp_path.glob(".*"))
+
+
+def test_serving_finds_free_ports_when_rerun_s_are_taken(tmp_path: Path) -> None:
+    """Rerun's own ports (9876 for the gRPC server, 9090 for the viewer) taken: the recorder
+    serves on free ones and says which (it used to raise, or print 9090 regardless). In a
+    child process: the servers it starts live as long as their process."""
+    import subprocess
+    import sys
+    import textwrap
+
+    script = textwrap.dedent("""
+        import socket
+        held = []
+        for port in (9876, 9090):
+            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            try:
+                s.bind(("127.0.0.1", port)); s.listen(1); held.append(s)
+            except OSError:
+                pass  # taken already: all the better
+        from eval.recording import RerunRecorder
+        rec = RerunRecorder(None, serve=True)
+        print(rec.viewer_url, rec.url)
+    """)
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    viewer, grpc = r.stdout.split()
+    assert viewer.startswith("http://localhost:") and not viewer.endswith(":9090")
+    assert ":9876" not in grpc

@@ -224,7 +224,7 @@ def finish_recording(recorder: Any) -> None:
     if recorder.path is not None:
         console.print(f"wrote {recorder.path} (open it with: rerun {recorder.path})")
     if recorder.url is not None:
-        err_console.print("serving the recording to the web viewer at http://localhost:9090 (Ctrl-C to stop)")
+        err_console.print(f"serving the recording to the web viewer at {recorder.viewer_url} (Ctrl-C to stop)")
         from datasets import cancel
 
         try:
