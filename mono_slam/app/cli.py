@@ -197,11 +197,11 @@ def check_outputs(*paths: tuple[Path | None, bool], inputs: tuple[Path | None, .
         for r_b, _b in outs[k + 1 :]:
             if r_a == r_b:
                 raise DatasetError(a, "is given for two outputs")
-    for folder, names in (writes or {}).items():
-        taken = {(folder.resolve() / n) for n in names}
+    for out_dir, names in (writes or {}).items():
+        taken = {(out_dir.resolve() / n) for n in names}
         for (r_out, shown), (_p, is_folder) in zip(outs, [x for x in paths if x[0] is not None], strict=True):
             if not is_folder and r_out in taken:
-                raise DatasetError(shown, f"is a file this command writes into {folder}: another output's name")
+                raise DatasetError(shown, f"is a file this command writes into {out_dir}: another output's name")
 
 
 def recorder_for(path: Path | None, serve: bool) -> Any:
@@ -476,7 +476,7 @@ def colmap_cmd(
 
     cfg = FrontendConfig(source="colmap", start_s=start, end_s=end, every=every,
                          colmap=ColmapConfig(vocab_tree=vocab_tree))  # fmt: skip
-    check_outputs((out, True), inputs=(path, vocab_tree))
+    check_outputs((out, True), inputs=(path, Path(vocab_tree) if vocab_tree else None))
     seq = open_sequence(path)
     with err_console.status("pycolmap: features, matching, mapping"):
         result = run_source(seq, out, cfg)
