@@ -8,7 +8,6 @@ from __future__ import annotations
 import copy
 import json
 import shutil
-import time
 from pathlib import Path
 
 import numpy as np
@@ -63,19 +62,23 @@ def test_the_smoother_has_a_final_error_and_no_rmse() -> None:
 
 
 def test_steps_per_second_exclude_the_compiler(sim20, monkeypatch: pytest.MonkeyPatch) -> None:  # type: ignore[no-untyped-def]
-    """The warm-up (compile or cache load) happens before the loop's clock starts."""
-    from scale import fast
+    """The warm-up (compile or cache load) happens before the loop's clock starts: on a
+    clock that only a pretend 1000 s compile moves, the loop's runtime is 0 (no wall time:
+    a timed assertion fails on a loaded machine; benchmarks/bench_scale.py times the loop)."""
+    from scale import fast, fusion
 
+    clock = [0.0]
+    monkeypatch.setattr(fusion.time, "perf_counter", lambda: clock[0])
     monkeypatch.setattr(fast, "_warm", False)
     real = fast.warm_up
 
     def slow_warm_up() -> None:
-        time.sleep(0.5)  # a compile that the filter's timing must not see
+        clock[0] += 1000.0  # a compile that the filter's timing must not see
         real()
 
     monkeypatch.setattr(fast, "warm_up", slow_warm_up)
     h = estimate_scale(sim20.poses, sim20.imu, sim20.bTc, ["ekf"], ScaleConfig()).histories["ekf"]
-    assert h.runtime_s < 0.4 and h.steps_per_second is not None and h.steps_per_second > h.steps / 0.4
+    assert clock[0] == 1000.0 and h.runtime_s == 0.0 and h.steps_per_second is None
 
 
 def test_run_scenario_leaves_its_callers_config_alone() -> None:
