@@ -124,6 +124,24 @@ class CameraSensor:
     path: Path | None = None
 
 
+def check_intrinsics(path: Path, what: str, fx: float, fy: float, cx: float, cy: float, width: int, height: int,
+                     low: float = 0.05) -> None:  # fmt: skip
+    """One line naming ``path`` and ``what`` if a pinhole's intrinsics cannot be a real camera's
+    for a ``width`` x ``height`` image: a focal length not positive, below ``low`` times the
+    image (a matrix in other units: KITTI's P scaled by 0.001 read as 0.72 px) or beyond 100
+    times it (a 100x telephoto), or a principal point outside the image."""
+    if not (fx > 0 and fy > 0):
+        raise ConfigError(path, f"{what} focal lengths must be positive, got {fx:g} and {fy:g}")
+    if max(fx, fy) > 100 * max(width, height):  # a unit or typing error, never a real camera here
+        raise ConfigError(path, f"{what} focal length {max(fx, fy):g} px is implausible for a {width}x{height} image "
+                          "(more than 100 times its size)")  # fmt: skip
+    if min(fx, fy) < low * max(width, height):
+        raise ConfigError(path, f"{what} focal length {min(fx, fy):g} px is implausible for a {width}x{height} image "
+                          f"(less than {low:g} times its size: another unit?)")  # fmt: skip
+    if not (0 <= cx <= width and 0 <= cy <= height):
+        raise ConfigError(path, f"{what} principal point ({cx:g}, {cy:g}) lies outside the {width}x{height} image")
+
+
 def read_camera_yaml(path: str | Path) -> CameraSensor:
     path = Path(path)
     doc = read_yaml(path)
@@ -139,12 +157,7 @@ def read_camera_yaml(path: str | Path) -> CameraSensor:
     res = get_vector(doc, "resolution", path, (2,))
     if np.any(res <= 0) or np.any(res != np.round(res)):
         raise ConfigError(path, f"'resolution' must be two positive integers, got {list(res)}")
-    if max(fx, fy) > 100 * max(res):  # a 100x telephoto: a unit or typing error, never a real camera here
-        raise ConfigError(path, f"'intrinsics' focal length {max(fx, fy):g} px is implausible for a "
-                          f"{int(res[0])}x{int(res[1])} image (more than 100 times its size)")  # fmt: skip
-    if not (0 <= cx <= res[0] and 0 <= cy <= res[1]):
-        raise ConfigError(path, f"'intrinsics' principal point ({cx:g}, {cy:g}) lies outside the "
-                          f"{int(res[0])}x{int(res[1])} image")  # fmt: skip
+    check_intrinsics(path, "'intrinsics'", float(fx), float(fy), float(cx), float(cy), int(res[0]), int(res[1]))
     d = get_vector(doc, "distortion_coefficients", path, (4, 5)) if "distortion_coefficients" in doc else np.zeros(4)
     d5 = tuple(float(x) for x in np.concatenate([d, np.zeros(5 - d.size)]))
     rate = get_float(doc, "rate_hz", path, positive=True)

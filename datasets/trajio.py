@@ -26,9 +26,10 @@ EUROC_COLUMNS = ("#timestamp [ns]", "p_x [m]", "p_y [m]", "p_z [m]", "q_w []", "
 SEGMENT_COLUMN = "segment []"
 
 
-# Seconds since 1970 stay below 1e10 until the year 2286; a TUM time above 1e11 is no time
-# in seconds (nanoseconds written as seconds are about 1.4e18) and would overflow int64 ns.
-MAX_TUM_SECONDS = 1e11
+# int64 nanoseconds end at 9.22e9 s (the year 2262): a time in seconds beyond that is no time
+# in seconds (nanoseconds written as seconds: 1.4e18 for a 2014 clock, 1e10 for 10 s after a
+# start) and cannot be held. (It was 1e11, which let 1e10-1e11 through to overflow int64.)
+MAX_TUM_SECONDS = (2**63 - 1) / 1e9
 
 
 def seconds_to_ns(token: str) -> int:
@@ -51,6 +52,19 @@ def seconds_to_ns(token: str) -> int:
     return -ns if neg else ns
 
 
+def parse_seconds(token: str, path: Path, row: int, what: str = "timestamp", file_kind: str = "this file") -> int:
+    """A time in seconds as int64 ns, or one line naming the file and row: not a number, or
+    not a plausible time in seconds (nanoseconds written where seconds belong overflow)."""
+    try:
+        ns = seconds_to_ns(token)
+    except ValueError:
+        raise ParseError(path, f"{what} {token[:30]!r} is not a number of seconds", row=row) from None
+    if abs(ns) > 2**63 - 1:
+        raise ParseError(path, f"{what} {token[:30]} s is not a plausible time in seconds (nanoseconds? {file_kind} "
+                         "holds seconds)", row=row)  # fmt: skip
+    return ns
+
+
 def ns_to_seconds_str(ns: int) -> str:
     sign = "-" if ns < 0 else ""
     ns = abs(int(ns))
@@ -65,15 +79,7 @@ def read_tum(path: str | Path, frame: str = "world", child: str = "cam0") -> Tra
     _, values = parse_numeric(data, 8, None, TUM_COLUMNS, first_is_int=False)
     ts = np.empty(len(data.lines), np.int64)
     for k, (line, row) in enumerate(zip(data.lines, data.line_numbers, strict=True)):
-        token = line.split(None, 1)[0]
-        try:
-            ns = seconds_to_ns(token)
-        except ValueError:
-            raise ParseError(data.path, f"timestamp {token!r} is not a number", row=int(row)) from None
-        if abs(ns) >= MAX_TUM_SECONDS * 1_000_000_000:
-            hint = " (nanoseconds? a TUM file holds seconds)" if abs(ns) >= 1e9 * 1e17 else ""
-            raise ParseError(data.path, f"timestamp {token} s is not a plausible time in seconds{hint}", row=int(row))
-        ts[k] = ns
+        ts[k] = parse_seconds(line.split(None, 1)[0], data.path, int(row), file_kind="a TUM file")
     check_timestamps(data.path, ts, data.line_numbers)
     _check_quaternions(data.path, values[:, 3:7], data.line_numbers)
     return Trajectory(ts, values[:, 0:3], values[:, 3:7], frame, child)
@@ -87,10 +93,7 @@ def read_kitti_times(path: Path) -> tuple[np.ndarray, np.ndarray]:
     check_column_count(data, 1, None)
     stamps = np.empty(len(data.lines), np.int64)
     for k, (line, row) in enumerate(zip(data.lines, data.line_numbers, strict=True)):
-        try:
-            stamps[k] = seconds_to_ns(line)
-        except ValueError:
-            raise ParseError(path, f"time {line[:30]!r} is not a number of seconds", row=int(row)) from None
+        stamps[k] = parse_seconds(line.strip(), path, int(row), "time", "a KITTI times.txt")
     bad = np.flatnonzero(np.diff(stamps) <= 0)
     if bad.size:
         raise ParseError(path, "times must increase", row=int(data.line_numbers[bad[0] + 1]))

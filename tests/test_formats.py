@@ -140,3 +140,78 @@ def test_kitti_bad_input_names_file_and_row(realseq_root: Path, tmp_path: Path) 
     poses.write_text("\n".join(rows[:-1]) + "\n")
     with pytest.raises(ParseError, match="19 poses for 20 frame times"):
         open_sequence(kitti)
+
+
+# ----------------------------------------------------------------------------- the readers as strict as EuRoC's (issue 21)
+def test_tum_times_in_nanoseconds_and_written_names(realseq_root: Path, tmp_path: Path) -> None:
+    tum = as_tum(realseq_root / "TUM_fr2_desk", tmp_path / "rgbd_dataset_freiburg2_desk")
+    rgb = tum / "rgb.txt"
+    lines = rgb.read_text().splitlines()
+    t, name = lines[4].split()
+    ns_line = f"{int(round(float(t) * 1e9))} {name}"
+    rgb.write_text("\n".join([*lines[:4], ns_line, *lines[5:]]) + "\n")
+    r = runner.invoke(app, ["dataset", "info", str(tum)])
+    err = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
+    assert r.exit_code == 1 and len(err) == 1 and "rgb.txt:5:" in err[0] and "nanoseconds?" in err[0], r.output
+    # ./rgb/x.png and rgb//x.png name the files that are there
+    written = [ln if ln.startswith("#") else ln.replace(" rgb/", " ./rgb/" if k % 2 else " rgb//")
+               for k, ln in enumerate(lines)]  # fmt: skip
+    rgb.write_text("\n".join(written) + "\n")
+    seq = open_sequence(tum)
+    assert seq.camera is not None and bool(seq.camera.on_disk.all())
+
+
+def test_slam_with_no_frame_tracked_fails(realseq_root: Path, tmp_path: Path) -> None:
+    """Every listed image 16-bit (depth images listed as colour, say): each is skipped and
+    counted, and slam says it tracked nothing, exit 1, instead of 'wrote trajectory.tum'."""
+    import cv2
+
+    tum = as_tum(realseq_root / "TUM_fr2_desk", tmp_path / "rgbd_dataset_freiburg2_desk")
+    for f in (tum / "rgb").iterdir():
+        img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+        cv2.imwrite(str(f), img.astype(np.uint16) * 256)
+    r = runner.invoke(app, ["slam", str(tum), "--out", str(tmp_path / "o")])
+    err = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
+    assert r.exit_code == 1 and len(err) == 1 and "no frame was tracked (20 of 20 skipped" in err[0], r.output
+    assert "uint16 pixels" in err[0] and "wrote" not in r.stdout
+
+
+def test_kitti_calib_and_times_are_checked(realseq_root: Path, tmp_path: Path) -> None:
+    kitti = as_kitti(realseq_root / "KITTI_00_f100", tmp_path / "dataset")
+    calib = kitti / "calib.txt"
+    good = calib.read_text().splitlines()
+    p0 = np.array([float(v) for v in good[0].split(":")[1].split()])
+    cases = [
+        (np.r_[0.0, p0[1:]], "P0's focal lengths must be positive"),
+        (p0 * 0.001, "less than 0.05 times its size"),
+    ]
+    for values, words in cases:
+        calib.write_text("\n".join([f"P0: {' '.join(f'{v:.6e}' for v in values)}", *good[1:]]) + "\n")
+        with pytest.raises(ConfigError, match=words):
+            open_sequence(kitti)
+    calib.write_text("\n".join([*good, good[0]]) + "\n")  # a second P0 line
+    with pytest.raises(ParseError, match=r"calib.txt:5: P0: given twice"):
+        open_sequence(kitti)
+    calib.write_text("\n".join(good) + "\n")
+    times = kitti / "times.txt"
+    rows = times.read_text().splitlines()
+    times.write_text("\n".join([str(int(float(r) * 1e9)) for r in rows]) + "\n")
+    with pytest.raises(ParseError, match=r"times.txt:1: time \d+ s is not a plausible time in seconds \(nanoseconds"):
+        open_sequence(kitti)
+
+
+def test_kitti_image_size_is_not_taken_from_one_odd_first_frame(realseq_root: Path, tmp_path: Path) -> None:
+    import cv2
+
+    kitti = as_kitti(realseq_root / "KITTI_00_f100", tmp_path / "dataset")
+    size = open_sequence(kitti).camera.sensor.model  # type: ignore[union-attr]
+    first = kitti / "image_0" / "000000.png"
+    img = cv2.imread(str(first), cv2.IMREAD_GRAYSCALE)
+    cv2.imwrite(str(first), cv2.resize(img, (img.shape[1] // 2, img.shape[0] // 2)))  # another size
+    m = open_sequence(kitti).camera.sensor.model  # type: ignore[union-attr]
+    assert (m.width, m.height) == (size.width, size.height)
+    first.write_bytes(b"not a png")  # corrupt: the size still comes from the others
+    m = open_sequence(kitti).camera.sensor.model  # type: ignore[union-attr]
+    assert (m.width, m.height) == (size.width, size.height)
+    r = runner.invoke(app, ["slam", str(kitti), "--out", str(tmp_path / "o")])
+    assert r.exit_code == 0 and "95 %" in r.stdout, r.output  # 19 of 20 tracked: the corrupt one counts as not tracked

@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from datasets.camera import CameraSensor, PinholeRadtan, read_camera_yaml
+from datasets.camera import CameraSensor, PinholeRadtan, check_intrinsics, read_camera_yaml
 from datasets.errors import MissingPathError, ParseError
 from datasets.sequence import CameraSequence, CameraStream, SequenceOptions
 from datasets.trajio import read_kitti_poses, read_kitti_times
@@ -36,8 +36,26 @@ def read_projections(path: Path) -> dict[str, np.ndarray]:
             raise ParseError(path, f"{name.strip()}: not 12 numbers", row=int(row)) from None
         if values.size != 12 or not np.all(np.isfinite(values)):
             raise ParseError(path, f"{name.strip()}: expected 12 finite numbers, found {values.size}", row=int(row))
+        if name.strip() in out:
+            raise ParseError(path, f"{name.strip()}: given twice", row=int(row))
         out[name.strip()] = values.reshape(3, 4)
     return out
+
+
+def image_size(folder: Path, names: list[str], sample: int = 5) -> tuple[int, int]:
+    """The image size of a sequence without a calibration file that says it: the most common
+    among the first ``sample`` images that decode (one odd or corrupt first frame does not
+    decide it); one line naming the folder when none decodes."""
+    sizes: list[tuple[int, int]] = []
+    for n in names:
+        image = cv2.imread(str(folder / n), cv2.IMREAD_UNCHANGED)
+        if image is not None:
+            sizes.append((int(image.shape[1]), int(image.shape[0])))
+            if len(sizes) == sample:
+                break
+    if not sizes:
+        raise MissingPathError(folder, f"none of its {len(names)} images decodes: no image size to take")
+    return max(set(sizes), key=sizes.count)
 
 
 class KittiOdometry(CameraSequence):
@@ -64,13 +82,12 @@ class KittiOdometry(CameraSequence):
         if options.calib:
             sensor = read_camera_yaml(options.calib)
         else:
-            first = next((folder / n for n, ok in zip(names, on_disk, strict=True) if ok), None)
-            image = cv2.imread(str(first), cv2.IMREAD_UNCHANGED) if first is not None else None
-            if image is None:
-                raise MissingPathError(folder, "no readable image to take the resolution from")
+            width, height = image_size(folder, [n for n, ok in zip(names, on_disk, strict=True) if ok])
             K = P[key][:, :3]
+            check_intrinsics(root / "calib.txt", f"{key}'s", float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
+                             float(K[1, 2]), width, height)  # fmt: skip
             rate = 1e9 / float(np.median(np.diff(stamps))) if stamps.size > 1 else 10.0
-            model = PinholeRadtan(K[0, 0], K[1, 1], K[0, 2], K[1, 2], image.shape[1], image.shape[0])
+            model = PinholeRadtan(K[0, 0], K[1, 1], K[0, 2], K[1, 2], width, height)
             sensor = CameraSensor(model, rate, np.eye(4))
         camera = CameraStream(folder, folder, sensor, stamps, names, on_disk)
         default_gt = root.parent.parent / "poses" / f"{root.name}.txt"

@@ -22,7 +22,7 @@ from datasets.csvio import check_column_count, check_timestamps, read_data_lines
 from datasets.errors import ConfigError, MissingPathError, ParseError
 from datasets.sequence import CameraSequence, CameraStream, SequenceOptions
 from datasets.trajectory import Trajectory
-from datasets.trajio import read_tum, seconds_to_ns
+from datasets.trajio import parse_seconds, read_tum
 
 # the colour cameras' published intrinsics and distortion (k1, k2, p1, p2, k3), 640x480
 KINECTS = {
@@ -71,13 +71,10 @@ class TumRgbd(CameraSequence):
         names: list[str] = []
         for k, (line, row) in enumerate(zip(data.lines, data.line_numbers, strict=True)):
             t, name = line.split()
-            try:
-                stamps[k] = seconds_to_ns(t)
-            except ValueError:
-                raise ParseError(data.path, f"timestamp {t[:30]!r} is not a number of seconds", row=int(row)) from None
+            stamps[k] = parse_seconds(t, data.path, int(row), file_kind="rgb.txt")
             if name.startswith("/") or ".." in Path(name).parts:
                 raise ParseError(data.path, f"bad image file name {name[:40]!r}", row=int(row))
-            names.append(name)
+            names.append(Path(os.path.normpath(name)).as_posix())  # ./rgb/x.png and rgb//x.png are rgb/x.png
         check_timestamps(data.path, stamps, data.line_numbers)
         folders = {str(Path(n).parent) for n in names}
         present = {f"{d}/{f}" if d != "." else f for d in folders if (root / d).is_dir() for f in os.listdir(root / d)}

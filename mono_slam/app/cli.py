@@ -445,10 +445,15 @@ def slam_cmd(
 
         recorder.results(result.trajectory, seq.groundtruth_cam0(), EvaluationConfig())
     _print_frontend(path, result, summary, why)
+    if result.interrupted:  # Ctrl-C or SIGTERM: what was tracked is written, and marked in frames.csv
+        finish_recording(recorder)
+        raise _fail("interrupted; the frames tracked so far are written", 130)
+    if not len(result.trajectory):  # frames.csv says what each frame was; there is no trajectory to hand on
+        first = f": {result.skipped[0]}" if result.skipped else ""
+        raise _fail(f"no frame was tracked ({len(result.skipped)} of {len(result.frames) + len(result.skipped)} "
+                    f"skipped{first}); {out}/frames.csv says what each frame was")  # fmt: skip
     console.print(f"wrote {out}/trajectory.tum, trajectory.csv, frames.csv, map.csv")
     finish_recording(recorder)
-    if result.interrupted:  # Ctrl-C or SIGTERM: what was tracked is written, and marked in frames.csv
-        raise _fail("interrupted; the frames tracked so far are written", 130)
 
 
 @app.command("colmap")

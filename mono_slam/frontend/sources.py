@@ -145,8 +145,10 @@ class PoseSourceResult:
 
     @property
     def tracked_fraction(self) -> float:
-        """Tracked (or registered) frames over the frames looked at."""
-        return float(self.frames.tracked.mean()) if len(self.frames) else 0.0
+        """Tracked (or registered) frames over the frames asked for: a frame skipped (missing,
+        corrupt, of another size) is not tracked."""
+        asked = len(self.frames) + len(self.skipped)
+        return float(self.frames.tracked.sum()) / asked if asked else 0.0
 
     @property
     def frames_per_s(self) -> float | None:
