@@ -17,7 +17,7 @@ from datasets.atomic import atomic_write_text
 from eval import plots
 from eval.metrics import evaluate
 from eval.scale_results import EvaluationConfig, ScaleReference, column_titles, table
-from eval.tables import fmt, markdown
+from eval.tables import fmt_kind, markdown
 from scale.estimate import ScaleRun
 from scale.filters import labels
 
@@ -29,7 +29,7 @@ NIS_COLUMNS = ("label", "nis_vision_median", "nis_vision_max", "nis_window_worst
 
 def frontend_line(f: dict[str, Any]) -> str:
     return (f"Front end ({f['source']}): {f['frames']} frames, {100 * f['tracked_fraction']:.0f} % tracked, "
-            f"{f['reinitialised']} re-initialisations, {fmt(f['frames_per_s'], 1)} frames/s.")  # fmt: skip
+            f"{f['reinitialised']} re-initialisations, {fmt_kind(f['frames_per_s'], 'fps')} frames/s.")  # fmt: skip
 
 
 def write_run_report(

@@ -37,6 +37,7 @@ from datasets.ranges import bounded
 from datasets.trajectory import Trajectory, associate
 from eval.metrics import evaluate
 from eval.scale_metrics import reference_scale, scale_rmse, windowed_scale
+from eval.tables import fmt_kind
 from scale.estimate import ScaleRun
 from scale.filters import labels
 from scale.history import ScaleHistory
@@ -183,6 +184,14 @@ def column_titles(cfg: EvaluationConfig | None = None, tolerance: float = 0.01) 
     }  # fmt: skip
 
 
+# the kind of each column's figure (eval.tables.KIND_FORMATS); the others are scales and ratios
+COLUMN_KINDS = {"steps_per_s": "rate", "realtime_factor": "rate", "converged_s": "seconds",
+                "observable_from_s": "seconds", "ate_se3": "metres", "ate_posyaw": "metres"}  # fmt: skip
+
+
 def table(rows: list[dict[str, Any]], keys: tuple[str, ...], titles: dict[str, str]) -> tuple[list[str], list[list]]:
-    """(header, rows) of the ``keys`` columns, ready for :mod:`eval.tables`."""
-    return [titles[k] for k in keys], [[r.get(k) for k in keys] for r in rows]
+    """(header, rows) of the ``keys`` columns, ready for :mod:`eval.tables`: the figures of a
+    known kind formatted as every table writes that kind (rates with thousands separators,
+    seconds and metres with fixed decimals)."""
+    return [titles[k] for k in keys], [[fmt_kind(r.get(k), COLUMN_KINDS.get(k)) if k in COLUMN_KINDS else r.get(k)
+                                        for k in keys] for r in rows]  # fmt: skip

@@ -10,6 +10,22 @@ from typing import Any
 
 from datasets.atomic import atomic_write_text
 
+# one number format per kind of figure, in every table and report
+KIND_FORMATS = {
+    "rate": "{:,.0f}",  # steps/s, x real time: thousands separated, no decimals
+    "fps": "{:,.1f}",  # frames per second
+    "seconds": "{:.2f}",
+    "metres": "{:.3f}",
+    "percent": "{:.1%}",
+}
+
+
+def fmt_kind(x: Any, kind: str | None, digits: int = 4) -> str:
+    """A cell of a known kind (:data:`KIND_FORMATS`); anything else as :func:`fmt` writes it."""
+    if kind in KIND_FORMATS and isinstance(x, int | float) and not isinstance(x, bool):
+        return KIND_FORMATS[kind].format(x)
+    return fmt(x, digits)
+
 
 def fmt(x: Any, digits: int = 4) -> str:
     """A table cell: None as '-', floats with ``digits`` decimals (large ones in %g)."""

@@ -190,3 +190,14 @@ def test_where_the_camera_calibration_of_an_imu_comes_from(short_synth: Path, tm
     shutil.rmtree(seq / "mav0" / "cam0")
     no_cam = read_imu_source(seq)
     assert "published" in no_cam.bTc_from and np.array_equal(no_cam.bTc, EUROC_bTc0)
+
+
+def test_one_number_format_per_kind_of_figure() -> None:
+    """Rates with thousands separators and no decimals, seconds and metres with fixed decimals,
+    in every table built from the rows (the run's table mixed 110,294 with 95962.6206)."""
+    from eval.scale_results import column_titles, table
+
+    rows = [{"steps_per_s": 95962.6206, "realtime_factor": 46, "converged_s": 12.6499, "ate_se3": 0.026512,
+             "scale": 1.7}]
+    _, body = table(rows, ("steps_per_s", "realtime_factor", "converged_s", "ate_se3", "scale"), column_titles())
+    assert body == [["95,963", "46", "12.65", "0.027", 1.7]]  # a scale stays a number for eval.tables.fmt

@@ -142,13 +142,13 @@ def test_kitti_bad_input_names_file_and_row(realseq_root: Path, tmp_path: Path) 
         open_sequence(kitti)
 
 
-# ----------------------------------------------------------------------------- the readers as strict as EuRoC's (issue 21)
+# ----------------------------------------------------------------------------- the readers as strict as EuRoC's
 def test_tum_times_in_nanoseconds_and_written_names(realseq_root: Path, tmp_path: Path) -> None:
     tum = as_tum(realseq_root / "TUM_fr2_desk", tmp_path / "rgbd_dataset_freiburg2_desk")
     rgb = tum / "rgb.txt"
     lines = rgb.read_text().splitlines()
     t, name = lines[4].split()
-    ns_line = f"{int(round(float(t) * 1e9))} {name}"
+    ns_line = f"{round(float(t) * 1e9)} {name}"
     rgb.write_text("\n".join([*lines[:4], ns_line, *lines[5:]]) + "\n")
     r = runner.invoke(app, ["dataset", "info", str(tum)])
     err = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]

@@ -24,6 +24,7 @@ from rich.markup import escape
 from datasets.errors import DatasetError
 from datasets.synthetic import ImuKind
 from eval.align import AlignMode
+from eval.tables import fmt_kind
 from mono_slam.app.console import console, err_console, frames_task, info_table, progress_bar, rows_table
 
 app = typer.Typer(
@@ -390,8 +391,8 @@ def scale_cmd(
 def _print_frontend(path: Path, result: Any, summary: dict[str, Any], why_no_ate: str | None) -> None:
     header = ["source", "frames", "tracked", "re-initialised", "skipped", "frames/s", "ATE Sim(3) (m)", "interrupted"]
     row = [summary["source"], summary["frames"], f"{100 * summary['tracked_fraction']:.0f} %",
-           summary["reinitialised"], summary["skipped"], summary["frames_per_s"], summary["ate_sim3_rmse"],
-           "yes" if summary["interrupted"] else "no"]  # fmt: skip
+           summary["reinitialised"], summary["skipped"], fmt_kind(summary["frames_per_s"], "fps"),
+           fmt_kind(summary["ate_sim3_rmse"], "metres"), "yes" if summary["interrupted"] else "no"]  # fmt: skip
     console.print(rows_table(f"front end on {path}", header, [row]))
     if summary["ms_per_frame"]:
         times = summary["ms_per_frame"]
