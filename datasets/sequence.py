@@ -34,7 +34,7 @@ import numpy as np
 
 from datasets.camera import CameraSensor
 from datasets.csvio import LineStats
-from datasets.errors import ImageError, MissingPathError
+from datasets.errors import ImageError, InputError, MissingPathError
 from datasets.trajectory import Trajectory, path_length
 
 
@@ -122,14 +122,14 @@ class ImuData:
     def __post_init__(self) -> None:
         n = self.timestamps_ns.size
         if self.gyro.shape != (n, 3) or self.accel.shape != (n, 3):
-            raise ValueError(f"imu: {n} timestamps but gyro {self.gyro.shape} and accel {self.accel.shape}")
+            raise InputError(f"imu: {n} timestamps but gyro {self.gyro.shape} and accel {self.accel.shape}")
         for name, arr in (("gyro", self.gyro), ("accel", self.accel)):
             bad = ~np.isfinite(arr)
             if bad.any():
-                raise ValueError(f"imu {name} sample {int(np.argwhere(bad)[0, 0])} is not finite")
+                raise InputError(f"imu {name} sample {int(np.argwhere(bad)[0, 0])} is not finite")
         if n > 1 and np.any(np.diff(self.timestamps_ns) <= 0):
             k = int(np.flatnonzero(np.diff(self.timestamps_ns) <= 0)[0]) + 1
-            raise ValueError(f"imu timestamps not increasing at sample {k}")
+            raise InputError(f"imu timestamps not increasing at sample {k}")
 
 
 # --------------------------------------------------------------------------- the interface

@@ -17,8 +17,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
+from datasets.errors import MonoSlamError
 
-class TrajectoryError(ValueError):
+
+class TrajectoryError(MonoSlamError):
     """An ill-formed trajectory or a request it cannot answer (no overlap, out of range)."""
 
 

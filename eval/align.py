@@ -18,12 +18,14 @@ from typing import Literal
 
 import numpy as np
 
+from datasets.errors import MonoSlamError
+
 # what an estimate may be aligned with before its errors: a similarity, a rigid motion,
 # position and yaw only (a gravity-aligned estimate), or nothing
 AlignMode = Literal["sim3", "se3", "posyaw", "none"]
 
 
-class DegenerateAlignmentError(ValueError):
+class DegenerateAlignmentError(MonoSlamError):
     """Too few or collinear points: the alignment is not determined."""
 
 

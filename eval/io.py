@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal
 
+from datasets.errors import DatasetError, MonoSlamError
 from datasets.sequence import Sequence
 from datasets.trajio import read_trajectory
 from eval.frontend import frontend_accuracy
@@ -26,8 +27,8 @@ def evaluate_files(
     estimate, reference = read_trajectory(est), read_trajectory(gt, est_frame)
     try:
         return evaluate(estimate, reference, align, n, max_diff_s, offset_s)
-    except ValueError as e:
-        raise ValueError(f"{est}: {e}") from None
+    except MonoSlamError as e:
+        raise DatasetError(est, str(e)) from None
 
 
 def evaluation_summary(ev: Evaluation) -> dict[str, Any]:
@@ -51,7 +52,7 @@ def source_summary(
         return out, "no ground truth with orientation"
     try:
         acc = frontend_accuracy(result.trajectory, gt, result.tracked_fraction, cfg)
-    except ValueError as e:
+    except MonoSlamError as e:
         return out, str(e)
     out.update(ate_sim3_rmse=acc.ate_rmse_m, ate_percent=acc.ate_percent, scale_drift=acc.scale_drift)
     return out, None

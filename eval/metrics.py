@@ -17,6 +17,7 @@ from typing import Literal
 
 import numpy as np
 
+from datasets.errors import InputError
 from datasets.trajectory import Trajectory, associate
 from eval.align import AlignMode, umeyama
 
@@ -50,7 +51,7 @@ def align(est: np.ndarray, ref: np.ndarray, mode: AlignMode, n: int = -1) -> tup
         return R, t, 1.0
     if mode == "none":
         return np.eye(3), np.zeros(3), 1.0
-    raise ValueError(f"unknown alignment {mode!r}: sim3, se3, posyaw or none")
+    raise InputError(f"unknown alignment {mode!r}: sim3, se3, posyaw or none")
 
 
 def _transform(T: np.ndarray, R: np.ndarray, t: np.ndarray, s: float) -> np.ndarray:
@@ -123,7 +124,7 @@ def rpe(
     else:
         i, j = pairs_by_path(P[:, :3, 3], float(delta))
     if i.size == 0:
-        raise ValueError(f"no pose pairs {delta} {unit} apart")
+        raise InputError(f"no pose pairs {delta} {unit} apart")
     rel_q = np.linalg.inv(Q[i]) @ Q[j]
     rel_p = np.linalg.inv(P[i]) @ P[j]
     E = np.linalg.inv(rel_q) @ rel_p

@@ -32,7 +32,7 @@ import numpy as np
 
 from datasets.atomic import follow_umask
 from datasets.camera import PinholeRadtan
-from datasets.errors import DatasetError
+from datasets.errors import DatasetError, MonoSlamError
 from datasets.trajectory import Trajectory
 from eval.scale_results import EvaluationConfig, ScaleReference
 from mono_slam.frontend.sources import FrameEvent
@@ -198,7 +198,7 @@ def groundtruth_in_slam_frame(est: Trajectory, gt: Trajectory, max_diff_s: float
     try:
         i, j = associate(est, gt, max_diff_s)
         R, t, s = umeyama(gt.positions[j], est.positions[i], with_scale=True)
-    except ValueError:
+    except MonoSlamError:
         return None
     span = gt.between(int(est.timestamps_ns[0]), int(est.timestamps_ns[-1]))
     return apply(R, t, s, span.positions)

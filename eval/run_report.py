@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from datasets.atomic import atomic_write_text
+from datasets.errors import MonoSlamError
 from eval import plots
 from eval.metrics import evaluate
 from eval.scale_results import EvaluationConfig, ScaleReference, column_titles, table
@@ -96,7 +97,7 @@ def metric_top_view(run: ScaleRun, reference: ScaleReference | None, cfg: Evalua
     for n in run.histories:
         try:
             e = evaluate(run.metric(n), reference.groundtruth_cam0, "se3", max_diff_s=cfg.max_diff_s)
-        except ValueError:  # too few matched poses: this filter is left out
+        except MonoSlamError:  # too few matched poses: this filter is left out
             continue
         top.setdefault("truth", e.ref[:, :3, 3])
         top[n] = e.est_aligned[:, :3, 3]

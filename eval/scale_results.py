@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from datasets.errors import MonoSlamError
 from datasets.ranges import bounded
 from datasets.trajectory import Trajectory, associate
 from eval.metrics import evaluate
@@ -121,7 +122,7 @@ def filter_row(
         for mode in ("se3", "posyaw"):
             try:
                 e = evaluate(metric, reference.groundtruth_cam0, mode, max_diff_s=cfg.max_diff_s)  # type: ignore[arg-type]
-            except ValueError:  # too few metric poses matched: no ATE, the rest of the row stands
+            except MonoSlamError:  # too few metric poses matched: no ATE, the rest of the row stands
                 row[f"ate_{mode}"] = None
             else:
                 row[f"ate_{mode}"] = e.ate["rmse"]

@@ -13,6 +13,7 @@ from typing import Literal
 
 import numpy as np
 
+from datasets.errors import InputError
 from datasets.ranges import bounded
 from scale.filters.base import SVSFParams
 from scale.model import per_block
@@ -107,7 +108,7 @@ class Safeguards:
 
     def __post_init__(self) -> None:
         if not self.scale_min < 1.0 < self.scale_max:
-            raise ValueError(f"'scale.safeguards': scale_min < 1 < scale_max, got {self.scale_min:g} and "
+            raise InputError(f"'scale.safeguards': scale_min < 1 < scale_max, got {self.scale_min:g} and "
                              f"{self.scale_max:g}")  # fmt: skip
 
 

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from datasets import cancel
+from datasets.errors import InputError, MonoSlamError
 from datasets.sequence import ImuData
 from datasets.trajectory import Trajectory
 from scale.checks import CheckReport, check_motion, check_rotation
@@ -120,7 +121,7 @@ class ScaleRun:
         order = [n for n in PRODUCT_ORDER if n in self.histories]
         order += [n for n in self.histories if n not in PRODUCT_ORDER]
         if not order:
-            raise ValueError("no estimator ran")
+            raise InputError("no estimator ran")
         for n in order:
             ok, _ = self.trusted(n)
             if ok:
@@ -137,7 +138,7 @@ class ScaleRun:
         return estimator.run(self)
 
 
-class UnobservableScaleError(ValueError):
+class UnobservableScaleError(MonoSlamError):
     """The poses do not move enough for the scale to be observable."""
 
 
@@ -222,7 +223,7 @@ def estimate_scale(
 
     cfg = copy.deepcopy(cfg or ScaleConfig())
     if segments is not None and len(segments) != len(sTc):
-        raise ValueError(f"{len(segments)} segment ids for {len(sTc)} poses")
+        raise InputError(f"{len(segments)} segment ids for {len(sTc)} poses")
     if len(sTc) < 2:
         raise AlignmentError("the pose trajectory needs at least two poses")
     origin = int(sTc.timestamps_ns[0])

@@ -28,11 +28,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from datasets.errors import MonoSlamError
 from datasets.sequence import GRAVITY
 from datasets.trajectory import Trajectory
 
 
-class AlignmentError(ValueError):
+class AlignmentError(MonoSlamError):
     """The inputs cannot be aligned (no overlap in time, no resting IMU samples...)."""
 
 

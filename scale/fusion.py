@@ -21,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from datasets.errors import InputError
 from scale.config import ScaleConfig
 from scale.filters.base import Estimator, Kernel, Measurement
 from scale.history import ScaleHistory
@@ -63,15 +64,15 @@ class FusionInputs:
 
     def __post_init__(self) -> None:
         if self.vision_t.size < 2:
-            raise ValueError("need at least two vision poses")
+            raise InputError("need at least two vision poses")
         if self.imu_t.size == 0:
-            raise ValueError("no IMU samples")
+            raise InputError("no IMU samples")
         for name, arr in (("vision", self.vision_z), ("imu gyro", self.imu_gyro_v), ("imu accel", self.imu_accel_v)):
             if not np.all(np.isfinite(arr)):
                 row = int(np.argwhere(~np.isfinite(arr))[0, 0])
-                raise ValueError(f"{name} sample {row} is not finite")
+                raise InputError(f"{name} sample {row} is not finite")
         if self.vision_segment is not None and self.vision_segment.shape != self.vision_t.shape:
-            raise ValueError(f"{self.vision_segment.size} segment ids for {self.vision_t.size} vision poses")
+            raise InputError(f"{self.vision_segment.size} segment ids for {self.vision_t.size} vision poses")
 
     def segment_starts(self) -> np.ndarray:
         """Indices of the vision poses that begin a new segment (never the first pose)."""

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from datasets.atomic import atomic_open
-from datasets.errors import DatasetError, MissingPathError
+from datasets.errors import DatasetError, MissingPathError, MonoSlamError
 from datasets.formats.euroc import EUROC_bTc0, read_imu
 from datasets.sequence import ImuData, formats, open_sequence
 from datasets.trajio import ns_to_seconds_str, read_poses, write_tum
@@ -79,7 +79,7 @@ def run_scale(poses: Path, imu: Path, out: Path, filters: list[str], cfg: ScaleC
         run = estimate_scale(traj, source.imu, source.bTc, filters, cfg, segments)
     except ImuError as e:  # the IMU's own data: name its file
         raise DatasetError(source.path, str(e)) from None
-    except ValueError as e:  # the poses do not fit the IMU (no overlap, too few, no motion, ...)
+    except MonoSlamError as e:  # the poses do not fit the IMU (no overlap, too few, no motion, ...)
         raise DatasetError(poses, str(e)) from None
     write_outputs(out, run)
     return run, source

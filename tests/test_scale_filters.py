@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from datasets.errors import InputError
 from scale.filters import FILTERS, Measurement, SVSFParams, make_filter, paper_filters
 from scale.filters.asvsf import ASVSF
 from scale.filters.ekf import EKF
@@ -33,7 +34,7 @@ def test_registry_has_the_four_filters() -> None:
     assert list(FILTERS) == ["ekf", "svsf", "svsf-ekf", "asvsf", "fixed-lag"]
     assert paper_filters() == ["ekf", "svsf", "svsf-ekf", "asvsf"]
     assert all(make_filter(n).name == n for n in FILTERS)
-    with pytest.raises(ValueError, match="unknown filter"):
+    with pytest.raises(InputError, match="unknown filter"):
         make_filter("ukf")
 
 

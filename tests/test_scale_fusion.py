@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from datasets.errors import InputError
 from datasets.sequence import ImuData
 from datasets.trajectory import Trajectory
 from eval.paper.simulation import simulate_run
@@ -78,7 +79,7 @@ def test_garbage_in_gives_clear_errors(run30) -> None:  # type: ignore[no-untype
     imu = run30.imu
     bad = imu.accel.copy()
     bad[500, 1] = np.nan
-    with pytest.raises(ValueError, match="imu accel sample 500 is not finite"):
+    with pytest.raises(InputError, match="imu accel sample 500 is not finite"):
         estimate_scale(run30.poses, ImuData(imu.timestamps_ns, imu.gyro, bad), run30.bTc, ["ekf"])
     empty = Trajectory(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros((0, 4)))
     with pytest.raises(AlignmentError, match="at least two poses"):
@@ -86,7 +87,7 @@ def test_garbage_in_gives_clear_errors(run30) -> None:  # type: ignore[no-untype
     later = Trajectory(run30.poses.timestamps_ns + 10**12, run30.poses.positions, run30.poses.quaternions)
     with pytest.raises(AlignmentError, match="do not overlap"):
         estimate_scale(later, imu, run30.bTc, ["ekf"])
-    with pytest.raises(ValueError, match="need at least two vision poses"):
+    with pytest.raises(InputError, match="need at least two vision poses"):
         FusionInputs(np.zeros(1, np.int64), np.zeros((1, 6)), imu.timestamps_ns, imu.gyro, imu.accel)
 
 

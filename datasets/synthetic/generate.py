@@ -31,7 +31,7 @@ from datasets import cancel
 from datasets.atomic import atomic_directory, atomic_write_text, check_output_folder
 from datasets.camera import PinholeRadtan
 from datasets.csvio import read_data_lines
-from datasets.errors import DatasetError, MissingPathError, ParseError
+from datasets.errors import DatasetError, MissingPathError, MonoSlamError, ParseError
 from datasets.formats.euroc import EUROC_CAM0, EUROC_bTc0, find_mav0, read_camera, read_groundtruth, read_imu
 from datasets.synthetic import ImuKind
 from datasets.synthetic.imu import ADIS16448, synthesize_imu
@@ -134,7 +134,7 @@ def _load_replay(cfg: SynthConfig) -> _Source:
 
     try:
         spline = SplineTrajectory.fit(ts[keep], pos[keep], Rotation.from_quat(quat[keep]))
-    except ValueError as e:
+    except MonoSlamError as e:
         raise DatasetError(src, str(e)) from None
     mav0 = gt_folder.parent
     cam_ts = read_camera(mav0 / "cam0").timestamps if (mav0 / "cam0" / "data.csv").is_file() else None

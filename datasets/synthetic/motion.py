@@ -23,6 +23,7 @@ from scipy.interpolate import BSpline, make_interp_spline, make_lsq_spline
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial.transform import Rotation, RotationSpline
 
+from datasets.errors import InputError
 from datasets.sequence import GRAVITY as STANDARD_GRAVITY
 
 GRAVITY = np.array([0.0, 0.0, -STANDARD_GRAVITY])  # world frame, m/s^2
@@ -104,7 +105,7 @@ class SplineTrajectory:
         try:
             pos = make_lsq_spline(t, positions, knots, k=k)
         except (ValueError, np.linalg.LinAlgError) as e:
-            raise ValueError(
+            raise InputError(
                 f"cannot fit a spline to the positions ({e}); is there a gap in the ground truth?"
             ) from None
         q = rotations.as_quat()

@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from datasets.errors import DatasetError, InputError
 from eval.paper.simulation import simulate_run
 from eval.scale_metrics import scale_rmse, tracking_lag
 from eval.scale_results import EvaluationConfig, ScaleReference, estimator_rows
@@ -90,7 +91,7 @@ def scenario_profile(k: int, duration_s: float, seed: int) -> Callable[[np.ndarr
         return lambda t: 1.0 + rng.normal(0.0, 1e-4, t.shape)
     if k == 4:
         return lambda t: 1.0 + np.sin(2 * np.pi * t / duration_s) / 40.0
-    raise ValueError(f"no scenario {k}")
+    raise InputError(f"no scenario {k}")
 
 
 @dataclass
@@ -282,7 +283,7 @@ def real_sequence(
     seq = open_sequence(path)
     gt = seq.groundtruth_body()
     if gt is None or seq.imu is None or seq.camera is None:
-        raise ValueError(f"{path}: needs camera timestamps, an IMU and a pose ground truth")
+        raise DatasetError(path, "needs camera timestamps, an IMU and a pose ground truth")
     evaluation = evaluation or EvaluationConfig()
     bTc, cam_t = seq.bTc, seq.camera.timestamps
     cam_t = cam_t[(cam_t >= gt.timestamps_ns[0]) & (cam_t <= gt.timestamps_ns[-1])]

@@ -42,7 +42,7 @@ import numpy as np
 
 from datasets import cancel
 from datasets.atomic import atomic_write_text
-from datasets.errors import MissingPathError
+from datasets.errors import InputError, MissingPathError
 from datasets.jsonio import write_json
 from datasets.sequence import locate_sequence
 from mono_slam.app.config import Config, dump_yaml, from_dict, to_dict
@@ -121,7 +121,7 @@ def run_task(task: Task, out: str, config: dict[str, Any]) -> dict[str, Any]:
     elif task.mode == "imu":
         result = _imu_task(task, cfg)
     else:
-        raise ValueError(f"unknown batch mode {task.mode!r}")
+        raise InputError(f"unknown batch mode {task.mode!r}")
     result = {"task": asdict(task), "id": task.id, **result}
     write_json(folder / "result.json", result)
     return result
@@ -242,7 +242,7 @@ def run_ray(todo: list[Task], out: Path, config: dict[str, Any], retries: int, a
     try:
         import ray
     except ImportError:
-        raise RuntimeError("--ray needs Ray: pip install 'mono-slam[cluster]'") from None
+        raise InputError("--ray needs Ray: pip install 'mono-slam[cluster]'") from None
     started = not ray.is_initialized()
     if started:
         # each task is a single-threaded process: one CPU per task, BLAS kept to one thread

@@ -21,7 +21,7 @@ from typing import Annotated, Any, Literal, TypeVar
 import typer
 from rich.markup import escape
 
-from datasets.errors import DatasetError
+from datasets.errors import DatasetError, MonoSlamError
 from datasets.synthetic import ImuKind
 from eval.align import AlignMode
 from eval.tables import fmt_kind
@@ -42,7 +42,12 @@ app.add_typer(paper_app, name="paper")
 
 F = TypeVar("F", bound=Callable[..., Any])
 WORKERS = max(1, min(2, os.cpu_count() or 1))
-
+_verbose = {"on": False}  # set by --verbose: a bug's traceback is shown rather than summarised
+# typer's own ends, not bugs: an exit status a command chose, a usage error (older typers
+# reuse click's classes, newer ones vendor them: both are reached from typer's names)
+TYPER_ENDS: tuple[type[BaseException], ...] = (
+    typer.Exit, typer.Abort, *(c for c in typer.BadParameter.__mro__ if c.__name__ == "ClickException")
+)  # fmt: skip
 
 
 @app.callback()
@@ -51,6 +56,8 @@ def main_options(
 ) -> None:
     """Monocular SLAM with IMU-based metric scale recovery on EuRoC MAV sequences."""
     import logging
+
+    _verbose["on"] = verbose
 
     from rich.logging import RichHandler
 
@@ -67,8 +74,11 @@ def _fail(message: str, code: int = 1) -> typer.Exit:
 
 
 def handle_errors(fn: F) -> F:
-    """Turn the known failures into one line on stderr and exit status 1 (130 on Ctrl-C).
-    A bad option never gets here: typer reports it as a usage error (exit 2)."""
+    """Turn the known failures (the project's :class:`MonoSlamError`, a file system's
+    refusal) into one line on stderr and exit status 1 (130 on Ctrl-C). Any other
+    exception is a bug of ours: its traceback under ``-v``, else one ``internal error``
+    line, exit status 1. A bad option never gets here: typer reports it as a usage error
+    (exit 2)."""
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
@@ -78,7 +88,7 @@ def handle_errors(fn: F) -> F:
             out = fn(*args, **kwargs)
             cancel.check()  # a signal that came after the last safe point still ends as an interrupt
             return out
-        except (DatasetError, ValueError, FileExistsError) as e:  # bad input, or a library's refusal
+        except (MonoSlamError, FileExistsError) as e:  # bad input, or data that cannot give the answer
             raise _fail(str(e).splitlines()[0] if str(e) else type(e).__name__) from None
         except PermissionError as e:
             raise _fail(f"{e.filename}: permission denied") from None
@@ -86,6 +96,13 @@ def handle_errors(fn: F) -> F:
             raise _fail(f"{e.filename or ''}: {e.strerror or e}") from None
         except KeyboardInterrupt:
             raise _fail("interrupted; what finished is kept, nothing half-written was left behind", 130) from None
+        except TYPER_ENDS:
+            raise
+        except Exception as e:  # a bug of ours: not the user's input, and not to be dressed up as it
+            if _verbose["on"]:
+                raise
+            what = f"{type(e).__name__}: {(str(e).splitlines() or [''])[0]}"
+            raise _fail(f"internal error: {what} (a bug: -v shows where; please report it)") from None
 
     return wrapper  # type: ignore[return-value]
 
@@ -181,7 +198,6 @@ def check_outputs(*paths: tuple[Path | None, bool], inputs: tuple[Path | None, .
     outputs are one path, and no output file is one of the files the command writes into an
     output folder (``writes``: folder -> names). Paths are compared resolved, symlinks followed."""
     from datasets.atomic import check_output_path
-    from datasets.errors import DatasetError
 
     for path, folder in paths:
         if path is not None:

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from datasets.errors import ConfigError
+from datasets.errors import ConfigError, InputError
 from datasets.ranges import out_of_range
 from datasets.sequence import SequenceOptions
 from datasets.yamlio import dump_yaml_text, read_yaml
@@ -62,7 +62,7 @@ class Config:
     def __post_init__(self) -> None:
         unknown = [f for f in self.filters if f not in FILTERS]
         if unknown or not self.filters:
-            raise ValueError(f"filters: unknown {unknown or '(none given)'}; choose from {list(FILTERS)}")
+            raise InputError(f"filters: unknown {unknown or '(none given)'}; choose from {list(FILTERS)}")
 
 
 def application_scale() -> ScaleConfig:
@@ -107,7 +107,7 @@ def _validate(obj: Any, source: Path | str) -> None:
     if hasattr(obj, "__post_init__"):
         try:
             obj.__post_init__()
-        except ValueError as e:
+        except InputError as e:
             raise ConfigError(source, str(e)) from None
 
 

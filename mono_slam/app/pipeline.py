@@ -27,10 +27,10 @@ from typing import Any
 
 from datasets import cancel
 from datasets.atomic import atomic_write_text
-from datasets.errors import DatasetError
+from datasets.errors import DatasetError, InputError, MonoSlamError
 from datasets.jsonio import write_json
 from datasets.sequence import Sequence, open_sequence
-from datasets.trajectory import Trajectory, TrajectoryError
+from datasets.trajectory import Trajectory
 from datasets.trajio import write_tum
 from eval.frontend import frontend_accuracy
 from eval.scale_results import ScaleReference, checks_summary, estimator_rows, reference_from_groundtruth
@@ -140,7 +140,7 @@ def run_pipeline(
                 cancel.check()  # a safe point: between steps
                 fn()
                 rec.status = "ok"
-            except (DatasetError, TrajectoryError, ValueError) as e:
+            except MonoSlamError as e:  # input or data that cannot give this step's answer
                 rec.status, rec.message = "failed", str(e).splitlines()[0]
             except KeyboardInterrupt:  # Ctrl-C or SIGTERM: this step is cut short, the rest never runs
                 rec.status, rec.seconds = "interrupted", time.perf_counter() - t0
@@ -149,8 +149,8 @@ def run_pipeline(
                 _write_steps(result)
                 say(f"{name}: interrupted [{rec.seconds:.1f} s]")
                 raise
-            except Exception as e:  # a bug: keep the traceback in the log, go on with the rest
-                rec.status, rec.message = "failed", f"{type(e).__name__}: {e}"
+            except Exception as e:  # a bug of ours: said as one, its traceback in the log; the rest go on
+                rec.status, rec.message = "failed", f"internal error: {type(e).__name__}: {e}"
                 log_lines.append(traceback.format_exc())
                 logger.debug("traceback of %s", name, exc_info=True)
             rec.seconds = time.perf_counter() - t0
@@ -200,7 +200,7 @@ def _frontend(run_dir: Path, cfg: Config, st: RunState, progress: Progress | Non
     if res.interrupted:  # its partial output is written and marked; stop the run here
         raise KeyboardInterrupt
     if len(res.trajectory) < 20:
-        raise ValueError(f"the front end ({res.source}) produced {len(res.trajectory)} poses")
+        raise InputError(f"the front end ({res.source}) produced {len(res.trajectory)} poses")
     st.frontend = res
     for line in res.skipped[:10]:
         logger.warning("skipped: %s", line)
@@ -267,7 +267,7 @@ def _evaluate(run_dir: Path, cfg: Config, st: RunState, result: RunResult) -> No
         try:
             st.reference = reference_from_groundtruth(st.poses, gt, ev)
             acc = frontend_accuracy(st.poses, gt, st.frontend.tracked_fraction, ev, st.reference)
-        except ValueError as e:  # too little overlap with the ground truth: the rest still stands
+        except MonoSlamError as e:  # too little overlap with the ground truth: the rest still stands
             st.reference = None
             m["note"] = f"the poses cannot be aligned with the ground truth ({e}): nothing is compared with it"
             logger.warning(m["note"])

@@ -41,6 +41,7 @@ from typing import Literal
 import numpy as np
 
 from datasets.camera import PinholeRadtan
+from datasets.errors import InputError
 from datasets.trajectory import Trajectory
 from mono_slam.frontend.geometry import quat_to_matrix
 from mono_slam.frontend.pointmap import RedetectConfig, RetiredMap
@@ -66,7 +67,7 @@ class BackendConfig:
 
     def __post_init__(self) -> None:
         if not 2 <= self.fixed < self.window:  # two apart hold a scale; a window of held ones never solves
-            raise ValueError(f"'frontend.backend': fixed must be at least 2 and below window, got fixed {self.fixed} "
+            raise InputError(f"'frontend.backend': fixed must be at least 2 and below window, got fixed {self.fixed} "
                              f"and window {self.window}")  # fmt: skip
 
 

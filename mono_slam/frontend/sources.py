@@ -35,7 +35,7 @@ import numpy as np
 
 from datasets.atomic import atomic_write_text
 from datasets.camera import PinholeRadtan
-from datasets.errors import DatasetError
+from datasets.errors import DatasetError, InputError
 from datasets.ranges import bounded
 from datasets.sequence import Sequence, SequenceOptions, open_sequence
 from datasets.trajectory import Trajectory
@@ -74,9 +74,9 @@ class FrontendConfig:
 
     def __post_init__(self) -> None:
         if self.source not in SOURCES:
-            raise ValueError(f"'frontend.source': expected one of {list(SOURCES)}, got {self.source!r}")
+            raise InputError(f"'frontend.source': expected one of {list(SOURCES)}, got {self.source!r}")
         if self.start_s is not None and self.end_s is not None and self.end_s <= self.start_s:
-            raise ValueError(f"'frontend.end_s' ({self.end_s:g} s) must come after 'frontend.start_s' "
+            raise InputError(f"'frontend.end_s' ({self.end_s:g} s) must come after 'frontend.start_s' "
                              f"({self.start_s:g} s)")  # fmt: skip
 
 
@@ -91,7 +91,7 @@ class FrameTable:
 
     def __post_init__(self) -> None:
         if self.columns[:2] != ("t_ns", "tracked"):
-            raise ValueError(f"a frame table starts with t_ns, tracked; got {self.columns[:2]}")
+            raise InputError(f"a frame table starts with t_ns, tracked; got {self.columns[:2]}")
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -215,7 +215,7 @@ def source_class(name: str) -> type[PoseSource]:
     try:
         module, cls = SOURCES[name].split(":")
     except KeyError:
-        raise ValueError(f"unknown pose source {name!r}; choose from {', '.join(SOURCES)}") from None
+        raise InputError(f"unknown pose source {name!r}; choose from {', '.join(SOURCES)}") from None
     found: type[PoseSource] = getattr(importlib.import_module(module), cls)
     return found
 
@@ -266,7 +266,7 @@ class TrajectoryFile(PoseSource):
 
     def run(self, seq: Sequence, progress: Progress | None = None) -> PoseSourceResult:
         if not self.cfg.poses:
-            raise ValueError("frontend.source 'file' needs frontend.poses (a TUM file or EuRoC CSV)")
+            raise InputError("frontend.source 'file' needs frontend.poses (a TUM file or EuRoC CSV)")
         t0 = time.perf_counter()
         traj, seg = read_poses(self.cfg.poses)
         starts = [int(traj.timestamps_ns[i]) for i in np.flatnonzero(np.diff(seg)) + 1] if seg is not None else []

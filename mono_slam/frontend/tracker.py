@@ -35,6 +35,7 @@ import cv2
 import numpy as np
 
 from datasets.camera import PinholeRadtan
+from datasets.errors import InputError
 from datasets.ranges import bounded
 from mono_slam.frontend.geometry import (
     inverse_depth_to_xyz,
@@ -88,7 +89,7 @@ class TrackerConfig:
 
     def __post_init__(self) -> None:
         if self.patch < 3 or self.patch % 2 == 0 or self.patch > MAX_PATCH:
-            raise ValueError(f"'frontend.tracker.patch': an odd number of pixels from 3 to {MAX_PATCH}, got "
+            raise InputError(f"'frontend.tracker.patch': an odd number of pixels from 3 to {MAX_PATCH}, got "
                              f"{self.patch}")  # fmt: skip
 
 

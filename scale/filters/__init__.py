@@ -15,6 +15,7 @@ from __future__ import annotations
 import importlib
 import pkgutil
 
+from datasets.errors import InputError
 from scale.filters.base import FILTERS, Estimator, Kernel, Measurement, ScaleEstimator, StepResult, SVSFParams
 
 for _module in ("ekf", "svsf", "svsf_ekf", "asvsf", "fixed_lag"):  # the paper's order first
@@ -37,7 +38,7 @@ def make_filter(name: str, params: SVSFParams | None = None) -> ScaleEstimator:
     try:
         return FILTERS[name](params)
     except KeyError:
-        raise ValueError(f"unknown filter {name!r}; choose from {', '.join(FILTERS)}") from None
+        raise InputError(f"unknown filter {name!r}; choose from {', '.join(FILTERS)}") from None
 
 
 def parse_filter_names(text: str) -> list[str]:
@@ -45,7 +46,7 @@ def parse_filter_names(text: str) -> list[str]:
     names = [f.strip() for f in text.split(",") if f.strip()]
     unknown = [n for n in names if n not in FILTERS]
     if unknown or not names:
-        raise ValueError(f"unknown filter(s) {', '.join(unknown) or '(none)'}; choose from {', '.join(FILTERS)}")
+        raise InputError(f"unknown filter(s) {', '.join(unknown) or '(none)'}; choose from {', '.join(FILTERS)}")
     return names
 
 

@@ -25,6 +25,7 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 
+from datasets.errors import MonoSlamError
 from datasets.ranges import bounded
 from scale.kalman import joseph_update, solve_spd
 from scale.model import wrap_angle
@@ -117,7 +118,7 @@ class Kernel(IntEnum):
     ASVSF = 3
 
 
-class EstimatorFailedError(ValueError):
+class EstimatorFailedError(MonoSlamError):
     """One estimator could not run on these inputs (the others may: the run says which)."""
 
 
