@@ -108,7 +108,7 @@ def main() -> None:
                         print(f"{name:<12} {sig.name:<8} {delay:>5.1f} s try {k}: exit {p.returncode:>4} "
                               f"{'ok' if not why else 'FAILED: ' + why}", flush=True)  # fmt: skip
     print(f"{total - failures - startup} of {total} cases ended as they should; {startup} landed in the interpreter's "
-          "own start, before the first line of ours (no handler can be there yet), and {failures} failed")  # fmt: skip
+          f"own start, before the first line of ours (no handler can be there yet), and {failures} failed")  # fmt: skip
     sys.exit(1 if failures else 0)
 
 
