@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from datasets.errors import DatasetError
 from datasets.formats.euroc import EUROC_CAM0, EUROC_bTc0
 from datasets.sequence import open_sequence
 from datasets.synthetic.generate import SynthConfig, generate_sequence
@@ -265,3 +266,28 @@ def test_interrupted_generation_leaves_nothing(tmp_path: Path) -> None:
     generate_sequence(out, SynthConfig(duration_s=0.2))
     with pytest.raises(Exception, match="already exists"):
         generate_sequence(out, SynthConfig(duration_s=0.2))
+
+
+@pytest.mark.realdata
+def test_a_replay_at_another_speed_flies_the_same_path_in_another_time(euroc_root: Path, tmp_path: Path) -> None:
+    """--speed 2 (issue 20's renders of a flight sped up): the source's poses at half their
+    times, camera frames at the configured rate (the source's were at 1x), a synthetic IMU; a
+    real IMU at 2x is refused."""
+    src = euroc_root / "MH_01_easy"
+    fast = tmp_path / "x2"
+    common = {"trajectory": str(src), "start_s": 30.0, "imu_noise": False, "render_images": False}
+    generate_sequence(fast, SynthConfig(**common, duration_s=10.0, speed=2.0))  # type: ignore[arg-type]
+    gt_src, gt = open_sequence(src).groundtruth, open_sequence(fast).groundtruth
+    t0 = int(gt_src.timestamps[0])
+    back = t0 + 2 * (gt.timestamps.astype(np.int64) - t0)  # each pose's time in the real flight
+    i = np.clip(np.searchsorted(gt_src.timestamps, back), 0, gt_src.timestamps.size - 1)
+    assert np.abs(gt_src.timestamps[i] - back).max() <= 2  # ns: one rounding each way
+    assert 59.9 < (back[0] - t0) * 1e-9 < 60.1 and 79.9 < (back[-1] - t0) * 1e-9 < 80.1  # 30-40 s at 2x
+    rms = np.sqrt(np.mean(np.sum((gt_src.positions[i] - gt.positions) ** 2, axis=1)))
+    assert rms < REPLAY_POSITION_RMS_TOL_M, rms
+    cam = open_sequence(fast).cam0.timestamps
+    assert np.abs(np.diff(cam) - 50_000_000).max() <= 1  # 20 Hz of its own
+    imu = open_sequence(fast).imu0
+    assert imu is not None and np.abs(np.diff(imu.timestamps) - 5_000_000).max() <= 1  # synthetic, 200 Hz
+    with pytest.raises(DatasetError, match="--speed 2 needs a synthetic IMU"):
+        generate_sequence(tmp_path / "bad", SynthConfig(**common, imu="real", speed=2.0))  # type: ignore[arg-type]

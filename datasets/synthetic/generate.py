@@ -64,6 +64,7 @@ class SynthConfig:
     camera_rate_hz: float = 20.0  # used when the source has no cam0 timestamps
     imu_rate_hz: float = 200.0
     trajectory: str | None = None  # ground-truth CSV (or EuRoC folder) to replay
+    speed: float = 1.0  # replay: the flight flown this many times faster (0.5: at half speed)
     imu: ImuKind = "synthetic"
     image_noise: bool = True
     imu_noise: bool = True
@@ -117,6 +118,11 @@ def _load_replay(cfg: SynthConfig) -> _Source:
         assert gt.quaternions is not None
         ts, pos, quat = gt.timestamps, gt.positions, gt.quaternions
         biases = (gt.gyro_bias, gt.accel_bias) if gt.gyro_bias is not None and gt.accel_bias is not None else None
+    if cfg.speed != 1.0:  # the same path in another time: its own camera times and a synthetic IMU
+        ts = int(ts[0]) + np.round((ts - ts[0]) / cfg.speed).astype(np.int64)
+        kept = np.concatenate([[True], np.diff(ts) > 0])  # a sped-up 200 Hz clock may repeat a stamp
+        ts, pos, quat = ts[kept], pos[kept], quat[kept]
+        biases = (biases[0][kept], biases[1][kept]) if biases is not None else None
     t0 = int(ts[0])
     start = t0 + round(cfg.start_s * 1e9)
     if cfg.end_s is not None:
@@ -137,8 +143,9 @@ def _load_replay(cfg: SynthConfig) -> _Source:
     except MonoSlamError as e:
         raise DatasetError(src, str(e)) from None
     mav0 = gt_folder.parent
-    cam_ts = read_camera(mav0 / "cam0").timestamps if (mav0 / "cam0" / "data.csv").is_file() else None
-    imu_folder = mav0 / "imu0" if (mav0 / "imu0" / "data.csv").is_file() else None
+    same_time = cfg.speed == 1.0
+    cam_ts = read_camera(mav0 / "cam0").timestamps if same_time and (mav0 / "cam0" / "data.csv").is_file() else None
+    imu_folder = mav0 / "imu0" if same_time and (mav0 / "imu0" / "data.csv").is_file() else None
     b = (biases[0][keep], biases[1][keep]) if biases is not None else None
     return _Source(spline, ts[keep], cam_ts, imu_folder, b)
 
@@ -191,6 +198,9 @@ def generate_sequence(
     out = Path(out)
     if cfg.imu == "real" and cfg.trajectory is None:
         raise DatasetError(out, "--imu real needs --trajectory (a real sequence to take imu0 from)")
+    if cfg.speed != 1.0 and (cfg.imu == "real" or cfg.trajectory is None):
+        what = "a replay (--trajectory)" if cfg.trajectory is None else "a synthetic IMU: the real one was at 1x"
+        raise DatasetError(out, f"--speed {cfg.speed:g} needs {what}")
     check_output_folder(out, overwrite)
 
     # 1-2. trajectory and timestamps
