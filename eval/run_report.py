@@ -29,8 +29,19 @@ NIS_COLUMNS = ("label", "nis_vision_median", "nis_vision_max", "nis_window_worst
 
 
 def frontend_line(f: dict[str, Any]) -> str:
-    return (f"Front end ({f['source']}): {f['frames']} frames, {100 * f['tracked_fraction']:.0f} % tracked, "
+    line = (f"Front end ({f['source']}): {f['frames']} frames, {100 * f['tracked_fraction']:.0f} % tracked, "
             f"{f['reinitialised']} re-initialisations, {fmt_kind(f['frames_per_s'], 'fps')} frames/s.")  # fmt: skip
+    if f.get("scale_lost_s"):
+        at = ", ".join(f"{t:.1f}" for t in f["scale_lost_s"][:5])
+        line += f" The map lost its scale at {at} s (a new segment each)."
+    h = f.get("health")
+    if h is None:
+        return line
+    if h["trusted"] is None:
+        return f"{line} Its scale: {h['why']}."
+    span = "" if h["ratio_span"] is None else f", its two estimates within a factor {h['ratio_span']:.2f}"
+    verdict = "trusted" if h["trusted"] else f"**not to be trusted**: {h['why']}"
+    return f"{line} Its scale ({h['solves']} bundle adjustments, {h['rejected']} rejected{span}): {verdict}."
 
 
 def write_run_report(

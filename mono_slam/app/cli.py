@@ -312,6 +312,10 @@ def dataset_synth(
         float, typer.Option(help="Camera rate (Hz) when the source has no cam0 timestamps.",
                             callback=within(high=1000.0))
     ] = 20.0,
+    speed: Annotated[
+        float, typer.Option(help="Replay: fly the path this many times faster (0.5: half speed; synthetic IMU).",
+                            callback=within(high=10.0))
+    ] = 1.0,
     exposure_changes: Annotated[bool, typer.Option(help="Vary the exposure slowly, like auto-exposure.")] = False,
     noise: Annotated[bool, typer.Option(help="Image and IMU noise (--no-noise for ideal data).")] = True,
     workers: Annotated[int, typer.Option(help="Rendering processes.")] = WORKERS,
@@ -334,6 +338,7 @@ def dataset_synth(
     cfg = SynthConfig(
         seed=seed, duration_s=duration if (duration is not None or trajectory is not None) else 60.0,
         start_s=start, end_s=end, camera_rate_hz=rate, trajectory=str(trajectory) if trajectory else None, imu=imu,
+        speed=speed,
         image_noise=noise, imu_noise=noise, exposure_changes=exposure_changes, workers=workers,
         png_compression=png_compression,
     )  # fmt: skip
@@ -470,6 +475,11 @@ def slam_cmd(
         raise _fail(f"no frame was tracked ({len(result.skipped)} of {len(result.frames) + len(result.skipped)} "
                     f"skipped{first}); {out}/frames.csv says what each frame was")  # fmt: skip
     console.print(f"wrote {out}/trajectory.tum, trajectory.csv, frames.csv, map.csv")
+    if (lost := getattr(result, "scale_lost_line", lambda: None)()) is not None:
+        err_console.print(f"[yellow]warning:[/] {escape(lost)}", highlight=False, soft_wrap=True)
+    if result.health is not None and result.health["trusted"] is False:
+        err_console.print(f"[yellow]warning:[/] the front end's scale is not to be trusted: "
+                          f"{escape(result.health['why'])}", highlight=False, soft_wrap=True)  # fmt: skip
     finish_recording(recorder)
 
 

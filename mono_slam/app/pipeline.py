@@ -207,6 +207,10 @@ def _frontend(run_dir: Path, cfg: Config, st: RunState, progress: Progress | Non
     if len(res.skipped) > 10:
         logger.warning("skipped %d more frames", len(res.skipped) - 10)
     logger.debug("front end: %s", res.summary())
+    if (lost := getattr(res, "scale_lost_line", lambda: None)()) is not None:
+        logger.warning("%s", lost)
+    if res.health is not None and res.health["trusted"] is False:
+        logger.warning("the front end's scale is not to be trusted: %s", res.health["why"])
 
 
 def _imu(st: RunState) -> Any:
@@ -227,10 +231,23 @@ def _scale(run_dir: Path, cfg: Config, st: RunState) -> None:
         logger.info("scale: %s", note)
     for name, h in st.scale.histories.items():
         logger.debug("scale %s: final %.4f, sigma %.4f, %d steps", name, h.scale[-1], h.sigma[-1], h.steps)
-    name, trusted, why = st.scale.product()
+    name, trusted, why = _product(st)
     write_tum(run_dir / "metric_trajectory.tum", st.scale.metric(name))
     if not trusted:
         logger.warning("the metric scale is not to be trusted: %s", why)
+
+
+def _product(st: RunState) -> tuple[str, bool, str]:
+    """The metric trajectory handed out: its estimator, whether it is to be trusted, and why
+    not. One scale for the whole trajectory is only as good as the front end's scale: a front
+    end that says its own is not to be trusted makes the product untrusted too."""
+    assert st.scale is not None
+    name, trusted, why = st.scale.product()
+    health = st.frontend.health if st.frontend is not None else None
+    if health is not None and health["trusted"] is False:
+        why = "; ".join(w for w in ("the front end's scale is not to be trusted", why) if w)
+        trusted = False
+    return name, trusted, why
 
 
 def _smoother(run_dir: Path, cfg: Config, st: RunState) -> None:
@@ -280,7 +297,7 @@ def _evaluate(run_dir: Path, cfg: Config, st: RunState, result: RunResult) -> No
                 m["frontend_scale_drift"] = st.reference.drift
     if st.scale is not None:
         m["scale_checks"] = checks_summary(st.scale)
-        name, trusted, why = st.scale.product()
+        name, trusted, why = _product(st)
         m["product"] = {"estimator": name, "trusted": trusted, "why": why, "trajectory": "metric_trajectory.tum"}
     if st.scale is not None or st.smoother is not None:
         m["filters"] = estimator_rows(st.scale, st.reference, ev, st.smoother)

@@ -42,8 +42,10 @@ import numpy as np
 
 from datasets.camera import PinholeRadtan
 from datasets.errors import InputError
+from datasets.ranges import bounded
 from datasets.trajectory import Trajectory
 from mono_slam.frontend.geometry import quat_to_matrix
+from mono_slam.frontend.health import FrontendHealth, Solve, assess, jumped
 from mono_slam.frontend.pointmap import RedetectConfig, RetiredMap
 from mono_slam.frontend.tracker import Retired
 
@@ -63,6 +65,13 @@ class BackendConfig:
     pixel_sigma: float = 1.0  # px
     huber: float = 1.345  # the Huber loss's threshold, in sigmas
     iterations: int = 8
+    # the front end's health (mono_slam.frontend.health): a solve whose scale against the EKF's
+    # moves by more than this factor from the last accepted one is rejected; the run's scale is
+    # not to be trusted when the two move apart by more than max_disagreement within window_s
+    max_scale_jump: float = bounded(1.5, low=1.0, low_open=True)
+    max_disagreement: float = bounded(1.5, low=1.0, low_open=True)
+    disagreement_window_s: float = 10.0
+    low_parallax: float = 0.05  # a window's baseline over its points' depth below this is reported
     redetect: RedetectConfig = field(default_factory=RedetectConfig)  # retired points found again
 
     def __post_init__(self) -> None:
@@ -125,6 +134,7 @@ class KeyframeBackend:
         self.search_s = 0.0  # looking for retired points
         self.retired = RetiredMap(self.camera, self.cfg.redetect)
         self.seen_by: dict[int, list[int]] = {}  # feature id -> the current map's keyframes observing it
+        self.history: list[Solve] = []  # every bundle adjustment: its scale against the EKF's, its parallax
 
     def new_map(self) -> None:
         """The EKF started a new map: the next frame starts a new keyframe chain."""
@@ -271,21 +281,62 @@ class KeyframeBackend:
             result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
         except RuntimeError:  # an indeterminate system (a point behind a camera, too few views)
             return
+        # the chain's scale over the EKF's, over the window's path, and the window's parallax:
+        # a solve that re-decides the scale is rejected (mono_slam.frontend.health, rule 1)
+        refined = {k: result.atPose3(X(k)).matrix() for k in kfs}
+        refined_path = ekf_path = 0.0
+        for a, b in itertools.pairwise(kfs):
+            refined_path += float(np.linalg.norm(refined[b][:3, 3] - refined[a][:3, 3]))
+            ekf_path += float(np.linalg.norm(self.keyframes[b].sTc_ekf[:3, 3] - self.keyframes[a].sTc_ekf[:3, 3]))
+        newest = self.keyframes[kfs[-1]]
+        ratio = refined_path / ekf_path if ekf_path > 0 else newest.ratio
+        centre = refined[kfs[-1]][:3, 3]
+        depth = float(np.median([np.linalg.norm(result.atPoint3(L(f)) - centre) for f in pts]))
+        baseline = float(np.linalg.norm(centre - refined[kfs[0]][:3, 3]))
+        parallax = baseline / depth if depth > 0 else 0.0
+        last = next((s for s in reversed(self.history) if s.accepted and s.map_id == self.map_id), None)
+        accepted = last is None or not jumped(ratio, last.ratio, self.cfg.max_scale_jump)
+        self.history.append(Solve(newest.t_ns, self.map_id, ratio, parallax, accepted))
+        self.solves += 1
+        self.solve_s += time.perf_counter() - t0
+        if not accepted:  # the window keeps its poses and points: the EKF's motion at the last ratio
+            return
         for k in kfs[self.cfg.fixed :]:
-            self.keyframes[k].sTc = result.atPose3(X(k)).matrix()
+            self.keyframes[k].sTc = refined[k]
         for fid in pts:
             self.points[fid] = result.atPoint3(L(fid))
         self.refined.update(pts)
-        # the chain's scale over the EKF's, over the window's path
-        refined_path = ekf_path = 0.0
-        for a, b in itertools.pairwise(kfs):
-            ka, kb = self.keyframes[a], self.keyframes[b]
-            refined_path += float(np.linalg.norm(kb.sTc[:3, 3] - ka.sTc[:3, 3]))
-            ekf_path += float(np.linalg.norm(kb.sTc_ekf[:3, 3] - ka.sTc_ekf[:3, 3]))
-        if ekf_path > 0:
-            self.keyframes[kfs[-1]].ratio = refined_path / ekf_path
-        self.solves += 1
-        self.solve_s += time.perf_counter() - t0
+        newest.ratio = ratio
+
+    def health(self, origin_ns: int = 0) -> FrontendHealth:
+        """The verdict on the scale this back end hands on (:func:`~mono_slam.frontend.health.assess`)."""
+        return assess(self.history, self.cfg.max_disagreement, self.cfg.disagreement_window_s, self.cfg.low_parallax,
+                      origin_ns)  # fmt: skip
+
+    def refusals(self, origin_ns: int = 0, at_most: int = 20) -> list[str]:
+        """A log line for each rejected solve (the first ``at_most``): when, and its jump."""
+        lines: list[str] = []
+        last: dict[int, float] = {}
+        for s in self.history:
+            if s.accepted:
+                last[s.map_id] = s.ratio
+            elif len(lines) < at_most:
+                was = last.get(s.map_id, float("nan"))
+                lines.append(f"back end: refused the bundle adjustment at {(s.t_ns - origin_ns) * 1e-9:.2f} s: its "
+                             f"scale against the EKF's went {was:.3f} -> {s.ratio:.3f} (beyond "
+                             f"{self.cfg.max_scale_jump:g}x)")  # fmt: skip
+        return lines
+
+    @property
+    def rejected(self) -> int:
+        return sum(not s.accepted for s in self.history)
+
+    def latest(self) -> tuple[float, float]:
+        """The current chain's scale against the EKF's and the last solve's parallax (NaN if none)."""
+        if not self.keyframes or self.keyframes[-1].map_id != self.map_id:
+            return float("nan"), float("nan")
+        solve = next((s for s in reversed(self.history) if s.map_id == self.map_id), None)
+        return self.keyframes[-1].ratio, solve.parallax if solve is not None else float("nan")
 
     def trajectory(self) -> Trajectory:
         """Every frame it was given: keyframes refined; a frame between two keyframes of one map

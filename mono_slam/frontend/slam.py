@@ -39,11 +39,11 @@ from mono_slam.frontend.sources import (
     Progress,
     run_source,
 )
-from mono_slam.frontend.state import Feature
 from mono_slam.frontend.tracker import STEPS, FrameStats, Tracker, TrackerConfig
 
 FRAME_COLUMNS = ("t_ns", "tracked", "visible", "matched", "inliers", "rescued", "features", "state_size", "new",
-                 *(f"ms_{k}" for k in STEPS), "sigma_position")  # fmt: skip
+                 *(f"ms_{k}" for k in STEPS), "sigma_position", "known_inliers", "backend_scale",
+                 "window_parallax")  # fmt: skip
 
 
 @dataclass
@@ -52,7 +52,23 @@ class SlamResult(PoseSourceResult):
 
     stats: list[FrameStats] = field(default_factory=list)
     read_s: float = 0.0  # time spent reading and decoding images
+    # times (ns) from which the map had lost its scale (ScaleAnchor): each also starts a segment
+    scale_lost: list[int] = field(default_factory=list)
     trajectory_ekf: Trajectory | None = None  # the EKF's own poses, when a back end made ``trajectory``
+
+    def summary(self) -> dict[str, Any]:
+        out = super().summary()
+        t0 = int(self.trajectory.timestamps_ns[0]) if len(self.trajectory) else 0
+        out["scale_lost_s"] = [(t - t0) * 1e-9 for t in self.scale_lost]
+        return out
+
+    def scale_lost_line(self) -> str | None:
+        """One line on the times the map lost its scale (None: it never did)."""
+        if not self.scale_lost:
+            return None
+        at = ", ".join(f"{t:.1f}" for t in self.summary()["scale_lost_s"][:5])
+        return (f"the map lost its scale {len(self.scale_lost)} time(s) (at {at} s: tracked on features of unknown "
+                "depth only); each starts a new segment with a scale of its own")  # fmt: skip
 
     def time_breakdown(self) -> dict[str, float]:
         """Mean milliseconds per frame of each tracker step, plus image reading."""
@@ -63,9 +79,53 @@ class SlamResult(PoseSourceResult):
         return out
 
 
-def frame_row(s: FrameStats) -> tuple[Any, ...]:
+@dataclass
+class ScaleAnchor:
+    """Does the map still hold its scale? The EKF's scale lives in the features whose depth it
+    knows (:meth:`Tracker.depth_known`); a frame gap or a fast turn can lose all of them at
+    once while the tracking goes on, on features whose depth is only the initialisation
+    prior. The camera's velocity then carries the scale alone, and it does not hold it: on a
+    render of a Vicon-room flight at twice its speed with bursts of 2-6 dropped frames, a
+    0.25 s gap left 3-5 such inliers, then none for 1.7 s, and the map came back at a scale
+    5 times off, with every frame "tracked". So: once the map has had ``anchored`` known
+    inliers, ``lost_frames`` tracked frames in a row with fewer than ``min_known`` mean the
+    scale is lost from the first of them on (:meth:`update` returns that time), and a new
+    segment with its own scale begins there, as after a re-initialisation."""
+
+    min_known: int
+    lost_frames: int
+    anchored: int = 10
+    _held: bool = False
+    _since: int | None = None
+    _count: int = 0
+
+    def update(self, st: FrameStats) -> int | None:
+        """The time (ns) from which the scale was lost, when this frame shows it; else None."""
+        if self.lost_frames <= 0 or not st.tracked:
+            return None
+        if st.known_inliers >= self.anchored:
+            self._held = True
+        if not self._held or st.known_inliers >= self.min_known:
+            self._since, self._count = None, 0
+            return None
+        self._since = st.t_ns if self._since is None else self._since
+        self._count += 1
+        if self._count < self.lost_frames:
+            return None
+        lost = self._since
+        self.reset()
+        return lost
+
+    def reset(self) -> None:
+        """A new map (or a new segment): not held until it has known features again."""
+        self._held, self._since, self._count = False, None, 0
+
+
+def frame_row(s: FrameStats, health: tuple[float, float] = (np.nan, np.nan)) -> tuple[Any, ...]:
+    """A row of ``frames.csv``; ``health``: the back end's scale against the EKF's and its
+    window's parallax after this frame (:meth:`KeyframeBackend.latest`; NaN without one)."""
     return (s.t_ns, s.tracked, s.visible, s.matched, s.inliers, s.rescued, s.features, s.state_size, s.new,
-            *(1e3 * s.times.get(k, 0.0) for k in STEPS), s.sigma_position)  # fmt: skip
+            *(1e3 * s.times.get(k, 0.0) for k in STEPS), s.sigma_position, s.known_inliers, *health)  # fmt: skip
 
 
 class MonoSlam(PoseSource):
@@ -90,6 +150,7 @@ class MonoSlam(PoseSource):
         ts, ps, qs = [], [], []
         lost = 0
         new_map = False  # the next frame is the first of a re-initialised map
+        anchor = ScaleAnchor(self.cfg.anchor_min_known, self.cfg.anchor_lost_frames)
         writers: list[ImageSequenceWriter | VideoWriter] = []
         if self.video is not None:
             size = (cam.sensor.model.width, cam.sensor.model.height)
@@ -123,6 +184,12 @@ class MonoSlam(PoseSource):
                     if backend is not None:
                         backend.new_map()
                     lost = 0
+                    anchor.reset()
+                elif (since := anchor.update(st)) is not None:  # the map goes on, its scale did not
+                    result.scale_lost.append(since)
+                    result.map_starts.append(since)
+                    if backend is not None:
+                        backend.new_map()
                 if self.observers and tracker.view is not None:
                     r, q = tracker.pose()
                     event = FrameEvent(st.t_ns, cam.image_path(int(k)), st.tracked, r, q[[1, 2, 3, 0]], tracker.view,
@@ -130,7 +197,6 @@ class MonoSlam(PoseSource):
                     for o in self.observers:
                         o.on_frame(event)
                 result.stats.append(st)
-                result.frames.rows.append(frame_row(st))
                 if st.tracked:  # the trajectory holds tracked frames only; the frame table says which
                     r, q = tracker.pose()
                     ts.append(st.t_ns)
@@ -138,6 +204,7 @@ class MonoSlam(PoseSource):
                     qs.append(q[[1, 2, 3, 0]])
                     if backend is not None and tracker.view is not None:
                         backend.add_frame(st.t_ns, r, q, *_observations(tracker), image=image)
+                result.frames.rows.append(frame_row(st, backend.latest() if backend is not None else (np.nan, np.nan)))
                 if backend is not None:
                     backend.retire(tracker.retired)
                 if writers and tracker.view is not None:
@@ -161,7 +228,10 @@ class MonoSlam(PoseSource):
             result.trajectory = backend.trajectory()
             result.log.append(f"back end: {len(backend.keyframes)} keyframes, {backend.solves} bundle adjustments, "
                               f"{backend.solve_s:.1f} s; {backend.revisits} observations of retired points found "
-                              f"again ({len(backend.retired)} retired), {backend.search_s:.1f} s")  # fmt: skip
+                              f"again ({len(backend.retired)} retired), {backend.search_s:.1f} s; {backend.rejected} "
+                              f"rejected (scale jump beyond {backend.cfg.max_scale_jump:g}x)")  # fmt: skip
+            result.log.extend(backend.refusals(ts[0]))
+            result.health = backend.health(ts[0]).summary()
         if tracker.cfg.rotation_prior:
             result.log.append(f"rotation prior: corrected the prediction of {tracker.prior_fired} frames")
         state = tracker.state
@@ -171,26 +241,16 @@ class MonoSlam(PoseSource):
         return result
 
 
-# A feature's point joins the back end once the EKF knows its inverse depth to this fraction;
-# before that its depth is the initialisation prior, and a bundle adjustment started from
-# priors inherits their scale.
-MAX_RELATIVE_DEPTH_SIGMA = 0.25
-
-
 def _observations(tracker: Tracker) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
     """The last frame's inlier pixels by feature id, and the EKF's estimate of their points."""
     view = tracker.view
     assert view is not None
     used = view.inliers | view.rescued
     obs = {i: np.asarray(view.matches[i], float) for i in used if i in view.matches}
-    state = tracker.state
-
-    def depth_known(f: Feature) -> bool:
-        rho = state.x[f.offset + 5]
-        return bool(rho > 0 and np.sqrt(state.P[f.offset + 5, f.offset + 5]) < MAX_RELATIVE_DEPTH_SIGMA * rho)
-
-    points = {f.id: tracker.point(f.id) for f in state.features
-              if f.id in obs and (f.kind == "xyz" or depth_known(f))}  # fmt: skip
+    # a feature's point joins the back end once the EKF knows its depth: before that its depth
+    # is the initialisation prior, and a bundle adjustment started from priors inherits their scale
+    points = {f.id: tracker.point(f.id) for f in tracker.state.features
+              if f.id in obs and tracker.depth_known(f)}  # fmt: skip
     return obs, points
 
 

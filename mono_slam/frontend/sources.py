@@ -67,6 +67,10 @@ class FrontendConfig:
     end_s: float | None = bounded(None, 0.0)
     every: int = 1  # every N-th frame
     lost_frames: int = 5  # mono: frames without inliers before the map is re-initialised
+    # mono: the map's scale is lost (a new segment) after this many tracked frames on fewer than
+    # anchor_min_known inliers of known depth (mono_slam.frontend.slam.ScaleAnchor); 0: never
+    anchor_lost_frames: int = bounded(10, 0.0)
+    anchor_min_known: int = 3
     poses: str | None = None  # file: the trajectory file
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)  # mono: a keyframe bundle adjustment behind it
@@ -132,6 +136,9 @@ class PoseSourceResult:
     # times (ns) from which the trajectory's poses belong to a new map, with a scale of its
     # own (a re-initialised front end); a segment continues the SLAM frame of the one before
     map_starts: list[int] = field(default_factory=list)
+    # the source's own check of its scale (mono_slam.frontend.health: trusted, why, ...); None
+    # where the source has none
+    health: dict[str, Any] | None = None
 
     def segment_of(self, timestamps_ns: np.ndarray) -> np.ndarray:
         """The segment (map) id of each time: how many maps began at or before it."""
@@ -159,7 +166,8 @@ class PoseSourceResult:
         return {"source": self.source, "frames": len(self.frames), "tracked_fraction": self.tracked_fraction,
                 "reinitialised": len(self.reinitialised), "skipped": len(self.skipped),
                 "runtime_s": self.runtime_s, "frames_per_s": self.frames_per_s, "ms_per_frame": self.ms_per_frame,
-                "interrupted": self.interrupted, "skipped_frames": self.skipped[:50]}  # fmt: skip
+                "interrupted": self.interrupted, "skipped_frames": self.skipped[:50],
+                "health": self.health}  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- the interface

@@ -47,11 +47,15 @@ from mono_slam.frontend.geometry import (
 from mono_slam.frontend.matching import search
 from mono_slam.frontend.patches import Patch, predict_templates
 from mono_slam.frontend.rotation_prior import chi2_3_quantile, follow, robust_rotation, shrink
-from mono_slam.frontend.state import BatchProjection, MonoSlamState
+from mono_slam.frontend.state import BatchProjection, Feature, MonoSlamState
 
 CHI2_2_99 = 9.21
 STEPS = ("predict", "prior", "project", "match", "ransac", "update", "manage")
 MAX_PATCH = 63  # px: a template beyond this is no feature of a 752x480 image (and costs its square per match)
+
+
+# A feature's depth is known once the EKF has its inverse depth to this fraction of itself.
+MAX_RELATIVE_DEPTH_SIGMA = 0.25
 
 
 @dataclass
@@ -125,6 +129,7 @@ class FrameStats:
     times: dict[str, float] = field(default_factory=dict)  # seconds per step (STEPS)
     tracked: bool = True  # enough inliers (TrackerConfig.min_tracked_*), or the first frame of a map
     sigma_position: float = float("nan")  # the EKF's camera position sigma (RMS over axes, SLAM units)
+    known_inliers: int = 0  # inliers whose depth the EKF knows (Tracker.depth_known): what holds the scale
 
 
 @dataclass
@@ -223,8 +228,19 @@ class Tracker:
             n_in >= self.cfg.min_tracked_inliers and n_in >= self.cfg.min_tracked_fraction * len(visible)
         )
         sigma = float(np.sqrt(max(np.trace(self.state.P[:3, :3]) / 3.0, 0.0)))
+        used = self._inliers | self._rescued
+        known = sum(self.depth_known(f) for f in self.state.features if f.id in used)
         return FrameStats(t_ns, len(visible), len(matches), inliers, rescued, len(self.state.features),
-                          self.state.x.size, new, dict(self._times), tracked, sigma)  # fmt: skip
+                          self.state.x.size, new, dict(self._times), tracked, sigma, known)  # fmt: skip
+
+    def depth_known(self, f: Feature) -> bool:
+        """Whether the EKF knows feature ``f``'s depth: an xyz feature, or an inverse depth whose
+        sigma is below MAX_RELATIVE_DEPTH_SIGMA of itself. Before that its depth is the
+        initialisation prior's, and so is the scale of anything built on it."""
+        if f.kind == "xyz":
+            return True
+        rho = self.state.x[f.offset + 5]
+        return bool(rho > 0 and np.sqrt(self.state.P[f.offset + 5, f.offset + 5]) < MAX_RELATIVE_DEPTH_SIGMA * rho)
 
     # ------------------------------------------------------------------------- steps
     def predict_visible(self) -> Visible:

@@ -1,0 +1,110 @@
+"""The front end's own check of its scale (docs/frontend.md) on flights that keep it and one that loses it.
+
+Renders of V1_01's real path (its whole-flight ground truth in ``../shared``) at half and
+twice its speed, and the twice-speed one with bursts of dropped frames (4 % of the frames
+start a burst of 2-6, seeded); the built-in sequence and the MH replays of ``bench_frontend.py`` where they are cached.
+For each: ``mono-slam slam``'s trajectory, its ATE after Sim(3) and windowed scale drift
+against the ground truth, and what the front end says without one: the span of the back
+end's scale against the EKF's over the run and within 10 s (the verdict's rule), its largest
+change between two frames, the solves rejected,
+the times the map lost its scale, and the verdict.
+
+Run: ``.venv/bin/python benchmarks/bench_frontend_health.py`` (about 15 minutes here; renders
+are cached in ``~/.cache/mono-slam``). ``MONO_SLAM_DATA`` points at the EuRoC excerpts.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from datasets.sequence import open_sequence
+from datasets.synthetic.default import cache_dir, ensure_default_sequence
+from datasets.synthetic.generate import SynthConfig, generate_sequence
+from eval.frontend import frontend_accuracy
+from mono_slam.frontend.sources import FrontendConfig, run_source
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "euroc"
+EUROC = Path(os.environ.get("MONO_SLAM_DATA") or SHARED)
+V1_01_GT = EUROC / "V1_01_easy_micro" / "groundtruth_full_flight" / "data.csv"
+DROP_START = 0.04  # a frame starts a dropped burst with this probability
+DROP_BURST = (2, 6)  # frames
+
+
+def rendered(name: str, speed: float, duration_s: float | None) -> Path:
+    out = cache_dir() / f"health-{name}"
+    if not (out / "synthetic.yaml").is_file():
+        print(f"rendering {out} ...", flush=True)
+        generate_sequence(out, SynthConfig(trajectory=str(V1_01_GT), speed=speed, duration_s=duration_s, seed=1,
+                                           workers=2, png_compression=0), overwrite=True)  # fmt: skip
+    return out
+
+
+def with_drops(src: Path, dst: Path, seed: int = 1) -> Path:
+    """``src`` with bursts of frames left out of cam0/data.csv (the images linked, not copied)."""
+    if dst.exists():
+        shutil.rmtree(dst)
+    (dst / "mav0" / "cam0").mkdir(parents=True)
+    for item in (src / "mav0").iterdir():
+        if item.name != "cam0":
+            (dst / "mav0" / item.name).symlink_to(item)
+    for item in ("sensor.yaml", "data"):
+        (dst / "mav0" / "cam0" / item).symlink_to(src / "mav0" / "cam0" / item)
+    lines = (src / "mav0" / "cam0" / "data.csv").read_text().splitlines()
+    rng, kept, k = random.Random(seed), [lines[0]], 1
+    while k < len(lines):
+        if rng.random() < DROP_START:
+            k += rng.randint(*DROP_BURST)
+            continue
+        kept.append(lines[k])
+        k += 1
+    (dst / "mav0" / "cam0" / "data.csv").write_text("\n".join(kept) + "\n")
+    return dst
+
+
+def measure(name: str, path: Path, work: Path) -> None:
+    seq = open_sequence(path)
+    gt = seq.groundtruth_cam0()
+    res = run_source(seq, work / name, FrontendConfig())
+    acc = frontend_accuracy(res.trajectory, gt, res.tracked_fraction)
+    ratio = np.array([row[res.frames.columns.index("backend_scale")] for row in res.frames.rows], float)
+    ratio = ratio[np.isfinite(ratio)]
+    jump = float(np.exp(np.abs(np.diff(np.log(ratio))).max())) if ratio.size > 1 else float("nan")
+    h = res.health or {}
+    lost = res.summary().get("scale_lost_s", [])
+    verdict = {True: "trusted", False: "NOT TO BE TRUSTED", None: "unchecked"}[h.get("trusted")]
+    drift = f"{100 * acc.scale_drift:.0f} %" if acc.scale_drift is not None else "-"
+    print(f"{name:<26} {acc.ate_rmse_m:>8.3f} {drift:>8} {h.get('ratio_span') or float('nan'):>6.2f} "
+          f"{h.get('ratio_change') or float('nan'):>6.2f} {jump:>7.2f} "
+          f"{h.get('rejected', 0):>4}/{h.get('solves', 0):<4} {','.join(f'{t:.1f}' for t in lost) or '-':<16} "
+          f"{verdict}", flush=True)  # fmt: skip
+
+
+def main() -> None:
+    if not V1_01_GT.is_file():
+        sys.exit(f"{V1_01_GT}: not found (set MONO_SLAM_DATA)")
+    flights = {
+        "V1_01 at 0.5x (45 s)": rendered("V1_01-x0.5", 0.5, 90.0),
+        "V1_01 at 2x": rendered("V1_01-x2", 2.0, None),
+    }
+    with tempfile.TemporaryDirectory() as tmp:
+        work = Path(tmp)
+        flights["V1_01 at 2x, dropped"] = with_drops(flights["V1_01 at 2x"], work / "dropped")
+        flights["built-in sequence"] = ensure_default_sequence(log=print)
+        for mh in ("MH_01_easy", "MH_03_medium", "MH_05_difficult"):
+            if (cache_dir() / f"replay-{mh}" / "synthetic.yaml").is_file():
+                flights[f"{mh} replay"] = cache_dir() / f"replay-{mh}"
+        print(f"{'flight':<26} {'ATE (m)':>8} {'drift':>8} {'span':>6} {'10 s':>6} {'jump':>7} {'rejected':>9} "
+              f"{'scale lost (s)':<16} verdict")  # fmt: skip
+        for name, path in flights.items():
+            measure(name, path, work)
+
+
+if __name__ == "__main__":
+    main()

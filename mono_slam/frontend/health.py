@@ -1,0 +1,117 @@
+"""The front end's own check of the scale it hands on (issue 20): no ground truth needed.
+
+A monocular front end cannot see its scale drift, but it has two estimates of it that fail
+in different ways: the EKF's map holds its scale through its features' inverse depths, the
+keyframe back end's chain holds it through the oldest keyframes of each window. After each
+bundle adjustment the back end records (:class:`Solve`)
+
+- ``ratio``: the chain's path across the window over the EKF's path across the same
+  keyframes, i.e. the back end's scale against the EKF's (1 when they agree);
+- ``parallax``: the window's baseline (its first to its last keyframe) over the median
+  distance of its points from the last keyframe: how well the window itself sees depth.
+
+Two rules use them:
+
+1. a solve whose ``ratio`` differs from the last accepted solve's by more than
+   ``max_scale_jump`` (a factor, either way) is rejected: one window cannot legitimately
+   re-decide the scale (consecutive windows share all but one keyframe); a chain shrinking
+   to a point, or blown up by points at infinity, does exactly that. The window keeps the
+   poses it had, the EKF's motion at the last accepted ratio;
+2. the scale handed on is *not to be trusted* when a solve was rejected, or when the two
+   estimates move apart by more than a factor ``max_disagreement`` within ``window_s``
+   seconds (the largest over the smallest accepted ``ratio`` in any such stretch of one map):
+   one of them is losing its scale, and without a ground truth nothing says which. A slow
+   drift of the EKF that the back end corrects moves them apart slowly (an EKF 75 % off
+   after 72 s on a good flight: a factor 1.08 per 10 s) and is not a verdict; the whole
+   run's span is reported (``ratio_span``) beside it.
+
+A low parallax alone is not a verdict (a hovering camera has none, and its scale holds):
+it is reported, as the fraction of solves below ``low_parallax``, to say why.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Solve:
+    """One bundle adjustment of the back end's window."""
+
+    t_ns: int  # the newest keyframe's time
+    map_id: int
+    ratio: float  # the window's scale against the EKF's (its refined path over the EKF's)
+    parallax: float  # the window's baseline over its points' median depth
+    accepted: bool
+
+
+@dataclass(frozen=True)
+class FrontendHealth:
+    """The verdict on a run's solves (:func:`assess`); ``summary`` is JSON-ready."""
+
+    trusted: bool | None  # None: nothing to judge by (no back end, or no solve)
+    why: str
+    solves: int
+    rejected: int
+    ratio_span: float | None  # largest over smallest accepted ratio, within one map
+    ratio_change: float | None  # the same within any window_s of one map: what rule 2 judges
+    low_parallax_fraction: float | None
+
+    def summary(self) -> dict[str, Any]:
+        return {"trusted": self.trusted, "why": self.why, "solves": self.solves, "rejected": self.rejected,
+                "ratio_span": self.ratio_span, "ratio_change": self.ratio_change,
+                "low_parallax_fraction": self.low_parallax_fraction}  # fmt: skip
+
+
+def jumped(ratio: float, last_ratio: float, max_scale_jump: float) -> bool:
+    """Rule 1: ``ratio`` is more than a factor ``max_scale_jump`` from ``last_ratio``."""
+    if not (np.isfinite(ratio) and ratio > 0.0):
+        return True
+    return max(ratio / last_ratio, last_ratio / ratio) > max_scale_jump
+
+
+def _spans(t_ns: np.ndarray, ratio: np.ndarray, window_s: float) -> tuple[float, float, int]:
+    """The whole span of ``ratio`` (largest over smallest), the largest span within any
+    ``window_s``, and the time at which that one ends."""
+    log_r = np.log(ratio)
+    worst, at = 1.0, int(t_ns[0])
+    start = np.searchsorted(t_ns, t_ns - round(window_s * 1e9))
+    for i in range(log_r.size):
+        stretch = log_r[start[i] : i + 1]
+        change = float(np.exp(stretch.max() - stretch.min()))
+        if change > worst:
+            worst, at = change, int(t_ns[i])
+    return float(np.exp(log_r.max() - log_r.min())), worst, at
+
+
+def assess(solves: list[Solve], max_disagreement: float, window_s: float, low_parallax: float,
+           origin_ns: int = 0) -> FrontendHealth:  # fmt: skip
+    """Rule 2 over a run's solves (times said in seconds after ``origin_ns``)."""
+    if not solves:
+        return FrontendHealth(None, "no bundle adjustment ran: the EKF's scale is unchecked", 0, 0, None, None, None)
+    rejected = [s for s in solves if not s.accepted]
+    span = change = None
+    change_at = 0
+    for m in sorted({s.map_id for s in solves}):
+        kept = [s for s in solves if s.accepted and s.map_id == m]
+        if not kept:
+            continue
+        whole, worst, at = _spans(np.array([s.t_ns for s in kept]), np.array([s.ratio for s in kept]), window_s)
+        span = whole if span is None else max(span, whole)
+        if change is None or worst > change:
+            change, change_at = worst, at
+    low = float(np.mean([s.parallax < low_parallax for s in solves]))
+    why = []
+    if rejected:
+        first = rejected[0]
+        why.append(f"{len(rejected)} of {len(solves)} bundle adjustments rejected (their scale jumped against the "
+                   f"window before; first at {(first.t_ns - origin_ns) * 1e-9:.2f} s)")  # fmt: skip
+    if change is not None and change > max_disagreement:
+        why.append(f"the back end's scale and the EKF's moved apart by a factor {change:.2f} within {window_s:g} s "
+                   f"(up to {(change_at - origin_ns) * 1e-9:.1f} s; more than {max_disagreement:g})")  # fmt: skip
+    if why and low > 0:
+        why.append(f"{100 * low:.0f} % of the windows had a parallax below {low_parallax:g}")
+    return FrontendHealth(not why, "; ".join(why), len(solves), len(rejected), span, change, low)

@@ -1,0 +1,241 @@
+"""The front end's own check of its scale (mono_slam.frontend.health, issue 20): a back end
+whose chain shrinks to a point is refused, and a run whose two scale estimates drift apart
+says so, without a ground truth."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from datasets.formats.euroc import EUROC_CAM0
+from mono_slam.frontend.backend import BackendConfig, KeyframeBackend
+from mono_slam.frontend.health import FrontendHealth, Solve, assess, jumped
+from mono_slam.frontend.slam import ScaleAnchor
+from mono_slam.frontend.tracker import FrameStats
+
+DISAGREE = 1.5  # within WINDOW_S
+WINDOW_S = 10.0
+LOW = 0.05
+
+
+def _solves(ratios: list[float], accepted: list[bool] | None = None, maps: list[int] | None = None,
+            parallax: float = 0.2) -> list[Solve]:  # fmt: skip
+    n = len(ratios)
+    acc = accepted or [True] * n
+    ids = maps or [0] * n
+    return [Solve(k * 10**9, ids[k], r, parallax, acc[k]) for k, r in enumerate(ratios)]
+
+
+def test_a_jump_is_a_factor_either_way() -> None:
+    assert not jumped(1.4, 1.0, 1.5) and not jumped(1 / 1.4, 1.0, 1.5)
+    assert jumped(1.6, 1.0, 1.5) and jumped(1 / 1.6, 1.0, 1.5)
+    assert jumped(0.0, 1.0, 1.5) and jumped(float("nan"), 1.0, 1.5)
+
+
+def test_no_solve_is_nothing_to_judge_by() -> None:
+    h = assess([], DISAGREE, WINDOW_S, LOW)
+    assert h.trusted is None and "unchecked" in h.why
+
+
+def test_a_slow_drift_is_trusted_and_a_fast_one_is_not() -> None:
+    """One solve a second: 1 -> 0.5 over 60 s moves 1.12x per 10 s (an EKF drifting as on a
+    good flight, the back end holding); 1 -> 0.2 in 20 s moves 2.2x per 10 s."""
+    slow = assess(_solves(list(np.geomspace(1.0, 0.5, 61))), DISAGREE, WINDOW_S, LOW)
+    assert slow.trusted is True and slow.why == "" and slow.ratio_span == pytest.approx(2.0)
+    assert slow.ratio_change == pytest.approx(2.0 ** (10 / 60))
+    fast = assess(_solves([1.0] * 20 + list(np.geomspace(1.0, 0.2, 21)) + [0.2] * 20), DISAGREE, WINDOW_S, LOW)
+    assert fast.trusted is False and "moved apart by a factor 2.24 within 10 s (up to 30.0 s" in fast.why, fast.why
+
+
+def test_a_rejected_solve_is_said_with_its_time() -> None:
+    acc = [True] * 10 + [False] + [True] * 5
+    h = assess(_solves([1.0] * 16, acc), DISAGREE, WINDOW_S, LOW, origin_ns=2 * 10**9)
+    assert h.trusted is False and h.rejected == 1 and "first at 8.00 s" in h.why
+
+
+def test_each_map_keeps_its_own_scale() -> None:
+    """A re-initialised map's scale is its own: ratios of 1 and 3 in two maps agree within each."""
+    h = assess(_solves([1.0] * 10 + [3.0] * 10, maps=[0] * 10 + [1] * 10), DISAGREE, WINDOW_S, LOW)
+    assert h.trusted is True and h.ratio_span == pytest.approx(1.0)
+
+
+def test_low_parallax_is_a_reason_given_not_a_verdict() -> None:
+    hover = assess(_solves([1.0] * 10, parallax=0.01), DISAGREE, WINDOW_S, LOW)
+    assert hover.trusted is True and hover.low_parallax_fraction == 1.0
+    bad = assess(_solves(list(np.geomspace(1.0, 0.2, 10)), parallax=0.01), DISAGREE, WINDOW_S, LOW)
+    assert bad.trusted is False and "100 % of the windows had a parallax below 0.05" in bad.why
+
+
+# ----------------------------------------------------------------------------- through the back end
+def _scene_points(rng: np.random.Generator) -> np.ndarray:
+    return np.column_stack([rng.uniform(-1.5, 1.5, 200), rng.uniform(-1.0, 1.0, 200), rng.uniform(1.5, 3.0, 200)])
+
+
+def _observe(T: np.ndarray, pts: np.ndarray, rng: np.random.Generator) -> dict[int, np.ndarray]:
+    pc = (pts - T[:3, 3]) @ T[:3, :3]
+    uv = EUROC_CAM0.project(pc) + rng.normal(0, 0.3, (len(pts), 2))
+    ok = (pc[:, 2] > 0.1) & EUROC_CAM0.in_image(uv, 5)
+    return {int(i): uv[i] for i in np.flatnonzero(ok)}
+
+
+def _pose(x: float) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = [x, 0.01 * np.sin(20 * x), 0.0]
+    return T
+
+
+def _feed(be: KeyframeBackend, true_x: list[float], ekf_x: list[float], rng: np.random.Generator) -> None:
+    """Frames whose pixels come from the true camera centres, whose EKF poses and points are
+    the EKF's (its frame: the truth scaled by ekf_x / true_x at each frame)."""
+    pts = _scene_points(np.random.default_rng(7))
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    for k, (xt, xe) in enumerate(zip(true_x, ekf_x, strict=True)):
+        T = _pose(xt)
+        obs = _observe(T, pts, rng)
+        s = xe / xt if xt > 0 else 1.0
+        guesses = {i: pts[i] * s + rng.normal(0, 0.02, 3) for i in obs}
+        be.add_frame(k * 50_000_000, _pose(xe)[:3, 3], q, obs, guesses)
+
+
+def _backend() -> KeyframeBackend:
+    return KeyframeBackend(EUROC_CAM0, BackendConfig(kind="window", window=8, fixed=3, parallax=0.0))
+
+
+def test_an_ekf_that_agrees_with_the_pixels_is_trusted() -> None:
+    x = [0.04 * k for k in range(30)]
+    be = _backend()
+    _feed(be, x, x, np.random.default_rng(1))
+    h = be.health()
+    assert h.trusted is True and h.rejected == 0 and h.solves > 20
+    assert h.ratio_span is not None and h.ratio_span < 1.1
+
+
+def test_an_ekf_whose_scale_grows_against_the_pixels_is_flagged() -> None:
+    """The EKF's steps grow 4-fold while the pixels keep the true steps: the back end keeps the
+    scale its held keyframes have, and the two drift apart: not to be trusted."""
+    true_x = [0.04 * k for k in range(40)]
+    steps = np.diff(true_x, prepend=0.0) * np.geomspace(1.0, 4.0, 40)
+    ekf_x = list(np.cumsum(steps))
+    be = _backend()
+    _feed(be, true_x, ekf_x, np.random.default_rng(2))
+    h = be.health()
+    assert h.trusted is False and "moved apart" in h.why, h
+
+
+def test_a_chain_that_shrinks_to_a_point_is_refused() -> None:
+    """The camera stops while the EKF says it goes on: the pixels pull each new keyframe to
+    the last place, the window's scale against the EKF's falls, and the solve that would
+    re-decide it at once is rejected; the keyframes keep the EKF's motion."""
+    true_x = [0.04 * k for k in range(12)] + [0.44] * 16
+    ekf_x = [0.04 * k for k in range(28)]
+    be = _backend()
+    _feed(be, true_x, ekf_x, np.random.default_rng(3))
+    h = be.health()
+    assert h.rejected > 0 and h.trusted is False and "rejected" in h.why, h
+    last = be.keyframes[-1]
+    assert np.linalg.norm(last.sTc[:3, 3] - be.keyframes[-2].sTc[:3, 3]) > 0.0
+
+
+# ----------------------------------------------------------------------------- what the user is told
+def _untrusted(self: KeyframeBackend, origin_ns: int = 0) -> FrontendHealth:
+    return FrontendHealth(False, "3 of 9 bundle adjustments rejected (pretend)", 9, 3, 1.2, 1.1, 0.0)
+
+
+def test_slam_writes_the_check_per_frame_and_warns_in_one_line(short_synth: Path, tmp_path: Path,
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
+    from typer.testing import CliRunner
+
+    from mono_slam.app.cli import app
+
+    out = tmp_path / "ok"
+    r = CliRunner().invoke(app, ["slam", str(short_synth), "--out", str(out)])
+    assert r.exit_code == 0 and "not to be trusted" not in r.stderr, r.output
+    header = (out / "frames.csv").read_text().splitlines()[0]
+    assert "backend_scale" in header and "window_parallax" in header
+    monkeypatch.setattr(KeyframeBackend, "health", _untrusted)
+    r = CliRunner().invoke(app, ["slam", str(short_synth), "--out", str(tmp_path / "bad")])
+    warned = [ln for ln in r.stderr.splitlines() if "not to be trusted" in ln]
+    assert r.exit_code == 0 and len(warned) == 1 and "(pretend)" in warned[0], r.stderr
+
+
+def test_a_front_end_that_distrusts_its_scale_makes_the_metric_product_untrusted() -> None:
+    from eval.paper.simulation import simulate_run
+    from eval.paper.slambox import constant_scale
+    from mono_slam.app.pipeline import RunState, _product
+    from mono_slam.frontend.sources import FrameTable, PoseSourceResult
+    from scale.estimate import estimate_scale
+
+    sim = simulate_run(12.0, seed=4, scale=constant_scale(0.5))
+    front = PoseSourceResult("mono", sim.poses, FrameTable(("t_ns", "tracked")), health=None)
+    st = RunState(frontend=front, scale=estimate_scale(sim.poses, sim.imu, sim.bTc, ["ekf"]))
+    name, trusted, why = _product(st)
+    assert name == "ekf" and trusted, why
+    front.health = _untrusted(None).summary()  # type: ignore[arg-type]
+    name, trusted, why = _product(st)
+    assert name == "ekf" and not trusted and why.startswith("the front end's scale is not to be trusted")
+
+
+# ----------------------------------------------------------------------------- the map's scale anchor
+def _frame(t: int, known: int, tracked: bool = True) -> FrameStats:
+    return FrameStats(t, 40, 35, 30, 0, 60, 400, 0, tracked=tracked, known_inliers=known)
+
+
+def test_a_map_that_tracks_on_prior_depths_alone_has_lost_its_scale_from_the_first_such_frame() -> None:
+    anchor = ScaleAnchor(min_known=3, lost_frames=10)
+    said = [anchor.update(_frame(t, k)) for t, k in enumerate([25] * 20 + [2] * 9 + [25] * 5 + [1] * 12)]
+    assert said[:20] == [None] * 20
+    assert all(s is None for s in said[20:34])  # 9 such frames are not yet 10
+    lost = [s for s in said if s is not None]
+    assert lost == [34]  # the first of the ten, not the tenth
+
+
+def test_a_new_map_holds_no_scale_until_it_has_known_depths() -> None:
+    anchor = ScaleAnchor(min_known=3, lost_frames=10)
+    assert all(anchor.update(_frame(t, 0)) is None for t in range(50))  # a map's start: all priors
+    assert all(anchor.update(_frame(t, 20)) is None for t in range(50, 60))
+    assert [anchor.update(_frame(t, 0)) for t in range(60, 70)][-1] == 60
+    assert all(anchor.update(_frame(t, 0)) is None for t in range(70, 100))  # said once, then a new start
+
+
+def test_untracked_frames_and_a_zero_count_leave_the_anchor_alone() -> None:
+    anchor = ScaleAnchor(min_known=3, lost_frames=10)
+    anchor.update(_frame(0, 20))
+    assert all(anchor.update(_frame(t, 0, tracked=False)) is None for t in range(1, 40))
+    off = ScaleAnchor(min_known=3, lost_frames=0)
+    off.update(_frame(0, 20))
+    assert all(off.update(_frame(t, 0)) is None for t in range(1, 40))
+
+
+def test_a_lost_scale_starts_a_segment_and_says_so(short_synth: Path, tmp_path: Path,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
+    """The wiring: the time ScaleAnchor names starts a segment in trajectory.csv, and slam says
+    so in one line."""
+    from typer.testing import CliRunner
+
+    from mono_slam.app.cli import app
+
+    seen: list[int] = []
+
+    def at_frame_40(self: ScaleAnchor, st: FrameStats) -> int | None:
+        seen.append(st.t_ns)
+        return seen[30] if len(seen) == 40 else None
+
+    monkeypatch.setattr(ScaleAnchor, "update", at_frame_40)
+    out = tmp_path / "lost"
+    r = CliRunner().invoke(app, ["slam", str(short_synth), "--out", str(out)])
+    warned = [ln for ln in r.stderr.splitlines() if "lost its scale" in ln]
+    assert r.exit_code == 0 and len(warned) == 1, r.output
+    rows = [ln.split(",") for ln in (out / "trajectory.csv").read_text().splitlines()[1:]]
+    segment = {int(x[0]): int(x[-1]) for x in rows}
+    assert segment[seen[29]] == 0 and segment[seen[30]] == 1 and segment[seen[-1]] == 1
+
+
+def test_each_refused_solve_is_logged_with_its_jump() -> None:
+    true_x = [0.04 * k for k in range(12)] + [0.44] * 16
+    be = _backend()
+    _feed(be, true_x, [0.04 * k for k in range(28)], np.random.default_rng(3))
+    lines = be.refusals()
+    assert len(lines) == be.rejected > 0
+    assert all("refused the bundle adjustment at" in ln and "beyond 1.5x" in ln for ln in lines)
