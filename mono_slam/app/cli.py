@@ -202,21 +202,21 @@ def check_outputs(*paths: tuple[Path | None, bool], inputs: tuple[Path | None, .
     for path, folder in paths:
         if path is not None:
             check_output_path(path, folder)
-    outs = [(p.resolve(), p) for p, _ in paths if p is not None]
+    outs = [(p.resolve(), p, folder) for p, folder in paths if p is not None]
     for inp in inputs:
         if inp is None or not inp.exists():
             continue
         r_in = inp.resolve()
-        for r_out, shown in outs:
+        for r_out, shown, _ in outs:
             if r_out == r_in or (r_in.is_dir() and r_in in r_out.parents):
                 raise DatasetError(shown, f"is an input of this command ({inp}), or inside one: outputs go elsewhere")
-    for k, (r_a, a) in enumerate(outs):
-        for r_b, _b in outs[k + 1 :]:
+    for k, (r_a, a, _) in enumerate(outs):
+        for r_b, _b, _ in outs[k + 1 :]:
             if r_a == r_b:
                 raise DatasetError(a, "is given for two outputs")
     for out_dir, names in (writes or {}).items():
         taken = {(out_dir.resolve() / n) for n in names}
-        for (r_out, shown), (_p, is_folder) in zip(outs, [x for x in paths if x[0] is not None], strict=True):
+        for r_out, shown, is_folder in outs:
             if not is_folder and r_out in taken:
                 raise DatasetError(shown, f"is a file this command writes into {out_dir}: another output's name")
 
@@ -448,14 +448,14 @@ def slam_cmd(
     from datasets.sequence import SequenceOptions, open_sequence
     from eval.io import source_summary
     from mono_slam.frontend.backend import BackendConfig
-    from mono_slam.frontend.sources import FrontendConfig, run_source
+    from mono_slam.frontend.sources import OUTPUT_FILES, FrontendConfig, run_source
 
     cfg = FrontendConfig(source="mono", start_s=start, end_s=end, every=every)
     if backend is not None:
         cfg.backend = BackendConfig(kind=backend)  # type: ignore[arg-type]  # checked by one_of
     options = SequenceOptions(_str(calib), _str(gt))
     check_outputs((out, True), (video, False), (overlay_dir, True), (rerun, False), inputs=(path, calib, gt),
-                  writes={out: ("trajectory.tum", "trajectory.csv", "frames.csv", "map.csv")})  # fmt: skip
+                  writes={out: OUTPUT_FILES})  # fmt: skip
     seq = open_sequence(path, options)
     recorder = recorder_for(rerun, rerun_serve)  # after the input is known to open: no recording of nothing
     with recorder or contextlib.nullcontext(), progress_bar() as bar:
@@ -474,12 +474,9 @@ def slam_cmd(
         first = f": {result.skipped[0]}" if result.skipped else ""
         raise _fail(f"no frame was tracked ({len(result.skipped)} of {len(result.frames) + len(result.skipped)} "
                     f"skipped{first}); {out}/frames.csv says what each frame was")  # fmt: skip
-    console.print(f"wrote {out}/trajectory.tum, trajectory.csv, frames.csv, map.csv")
-    if (lost := getattr(result, "scale_lost_line", lambda: None)()) is not None:
-        err_console.print(f"[yellow]warning:[/] {escape(lost)}", highlight=False, soft_wrap=True)
-    if result.health is not None and result.health["trusted"] is False:
-        err_console.print(f"[yellow]warning:[/] the front end's scale is not to be trusted: "
-                          f"{escape(result.health['why'])}", highlight=False, soft_wrap=True)  # fmt: skip
+    console.print(f"wrote {out}/{', '.join(OUTPUT_FILES)}")
+    for line in result.warnings():
+        err_console.print(f"[yellow]warning:[/] {escape(line)}", highlight=False, soft_wrap=True)
     finish_recording(recorder)
 
 

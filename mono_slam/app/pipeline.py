@@ -207,10 +207,8 @@ def _frontend(run_dir: Path, cfg: Config, st: RunState, progress: Progress | Non
     if len(res.skipped) > 10:
         logger.warning("skipped %d more frames", len(res.skipped) - 10)
     logger.debug("front end: %s", res.summary())
-    if (lost := getattr(res, "scale_lost_line", lambda: None)()) is not None:
-        logger.warning("%s", lost)
-    if res.health is not None and res.health["trusted"] is False:
-        logger.warning("the front end's scale is not to be trusted: %s", res.health["why"])
+    for line in res.warnings():
+        logger.warning("%s", line)
 
 
 def _imu(st: RunState) -> Any:

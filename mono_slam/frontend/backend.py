@@ -284,6 +284,7 @@ class KeyframeBackend:
         # the chain's scale over the EKF's, over the window's path, and the window's parallax:
         # a solve that re-decides the scale is rejected (mono_slam.frontend.health, rule 1)
         refined = {k: result.atPose3(X(k)).matrix() for k in kfs}
+        solved = {fid: result.atPoint3(L(fid)) for fid in pts}
         refined_path = ekf_path = 0.0
         for a, b in itertools.pairwise(kfs):
             refined_path += float(np.linalg.norm(refined[b][:3, 3] - refined[a][:3, 3]))
@@ -291,7 +292,7 @@ class KeyframeBackend:
         newest = self.keyframes[kfs[-1]]
         ratio = refined_path / ekf_path if ekf_path > 0 else newest.ratio
         centre = refined[kfs[-1]][:3, 3]
-        depth = float(np.median([np.linalg.norm(result.atPoint3(L(f)) - centre) for f in pts]))
+        depth = float(np.median([np.linalg.norm(p - centre) for p in solved.values()]))
         baseline = float(np.linalg.norm(centre - refined[kfs[0]][:3, 3]))
         parallax = baseline / depth if depth > 0 else 0.0
         last = next((s for s in reversed(self.history) if s.accepted and s.map_id == self.map_id), None)
@@ -303,8 +304,7 @@ class KeyframeBackend:
             return
         for k in kfs[self.cfg.fixed :]:
             self.keyframes[k].sTc = refined[k]
-        for fid in pts:
-            self.points[fid] = result.atPoint3(L(fid))
+        self.points.update(solved)
         self.refined.update(pts)
         newest.ratio = ratio
 

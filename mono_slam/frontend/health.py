@@ -31,7 +31,7 @@ it is reported, as the fraction of solves below ``low_parallax``, to say why.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
@@ -61,9 +61,7 @@ class FrontendHealth:
     low_parallax_fraction: float | None
 
     def summary(self) -> dict[str, Any]:
-        return {"trusted": self.trusted, "why": self.why, "solves": self.solves, "rejected": self.rejected,
-                "ratio_span": self.ratio_span, "ratio_change": self.ratio_change,
-                "low_parallax_fraction": self.low_parallax_fraction}  # fmt: skip
+        return asdict(self)
 
 
 def jumped(ratio: float, last_ratio: float, max_scale_jump: float) -> bool:

@@ -52,23 +52,7 @@ class SlamResult(PoseSourceResult):
 
     stats: list[FrameStats] = field(default_factory=list)
     read_s: float = 0.0  # time spent reading and decoding images
-    # times (ns) from which the map had lost its scale (ScaleAnchor): each also starts a segment
-    scale_lost: list[int] = field(default_factory=list)
     trajectory_ekf: Trajectory | None = None  # the EKF's own poses, when a back end made ``trajectory``
-
-    def summary(self) -> dict[str, Any]:
-        out = super().summary()
-        t0 = int(self.trajectory.timestamps_ns[0]) if len(self.trajectory) else 0
-        out["scale_lost_s"] = [(t - t0) * 1e-9 for t in self.scale_lost]
-        return out
-
-    def scale_lost_line(self) -> str | None:
-        """One line on the times the map lost its scale (None: it never did)."""
-        if not self.scale_lost:
-            return None
-        at = ", ".join(f"{t:.1f}" for t in self.summary()["scale_lost_s"][:5])
-        return (f"the map lost its scale {len(self.scale_lost)} time(s) (at {at} s: tracked on features of unknown "
-                "depth only); each starts a new segment with a scale of its own")  # fmt: skip
 
     def time_breakdown(self) -> dict[str, float]:
         """Mean milliseconds per frame of each tracker step, plus image reading."""

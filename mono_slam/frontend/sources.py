@@ -139,6 +139,8 @@ class PoseSourceResult:
     # the source's own check of its scale (mono_slam.frontend.health: trusted, why, ...); None
     # where the source has none
     health: dict[str, Any] | None = None
+    # times (ns) from which the map had lost its scale (mono: ScaleAnchor); each also starts a segment
+    scale_lost: list[int] = field(default_factory=list)
 
     def segment_of(self, timestamps_ns: np.ndarray) -> np.ndarray:
         """The segment (map) id of each time: how many maps began at or before it."""
@@ -167,7 +169,23 @@ class PoseSourceResult:
                 "reinitialised": len(self.reinitialised), "skipped": len(self.skipped),
                 "runtime_s": self.runtime_s, "frames_per_s": self.frames_per_s, "ms_per_frame": self.ms_per_frame,
                 "interrupted": self.interrupted, "skipped_frames": self.skipped[:50],
-                "health": self.health}  # fmt: skip
+                "health": self.health, "scale_lost_s": self._seconds(self.scale_lost)}  # fmt: skip
+
+    def _seconds(self, times_ns: list[int]) -> list[float]:
+        t0 = int(self.trajectory.timestamps_ns[0]) if len(self.trajectory) else 0
+        return [(t - t0) * 1e-9 for t in times_ns]
+
+    def warnings(self) -> list[str]:
+        """What the source says of its own scale, a line each: the times its map lost it, and
+        its check's verdict when that is not to be trusted."""
+        out = []
+        if self.scale_lost:
+            at = ", ".join(f"{t:.1f}" for t in self._seconds(self.scale_lost)[:5])
+            out.append(f"the map lost its scale {len(self.scale_lost)} time(s) (at {at} s: tracked on features of "
+                       "unknown depth only); each starts a new segment with a scale of its own")  # fmt: skip
+        if self.health is not None and self.health["trusted"] is False:
+            out.append(f"the front end's scale is not to be trusted: {self.health['why']}")
+        return out
 
 
 # ----------------------------------------------------------------------------- the interface
@@ -244,6 +262,10 @@ def run_source(
     result = make_source(cfg, out, **options).run(opened, progress)
     write_outputs(out, result)
     return result
+
+
+# what write_outputs may write into its folder
+OUTPUT_FILES = ("trajectory.tum", "trajectory.csv", "frames.csv", "map.csv")
 
 
 def write_outputs(out: Path, result: PoseSourceResult) -> list[Path]:
