@@ -154,3 +154,44 @@ def test_retired_points_found_again_tie_a_revisit_to_the_first_visit() -> None:
     err_loose = np.linalg.norm(np.array([kf.sTc[:3, 3] for kf in loose.keyframes[-2:]]) - truth, axis=1)
     assert err_tied.max() < REVISIT_TOL_M
     assert err_loose.min() > 0.05  # without them the drift stays
+
+
+# ----------------------------------------------------------------------------- the early map
+EARLY_SCALE_TOL = 0.01  # the joined early frames' scale against the refined map's (the EKF's was 15 % off)
+EARLY_POSITION_TOL_M = 0.0015  # each joined early frame from its anchor against the truth's (EKF's: up to 5 mm)
+
+
+def _early_map(parallax: float) -> tuple[KeyframeBackend, np.ndarray, np.ndarray]:
+    """A camera bobbing 3 cm up and down for 40 frames (no keyframe: far below the parallax),
+    then sliding sideways 5 cm a frame. The EKF's map has a scale of its own early on (1.15
+    of the truth's at the start, 1.0 from frame 40: its first depths converging), its camera
+    always right relative to it; its poses from frame 40 on are the truth's, so the chain's
+    keyframes, held at the EKF's poses, give the refined map the truth's scale and frame.
+    Returns the back end, the true positions and the output's."""
+    rng = np.random.default_rng(3)
+    pts = np.column_stack([rng.uniform(-1.5, 2.5, 200), rng.uniform(-1.0, 1.0, 200), rng.uniform(1.5, 3.0, 200)])
+    be = KeyframeBackend(EUROC_CAM0, BackendConfig(kind="window", early_map_parallax=parallax))
+    truth = []
+    for k in range(70):
+        r = np.array([0.0, 0.03 * np.sin(0.3 * k), 0.0]) if k < 40 else np.array([0.05 * (k - 40), 0.0, 0.0])
+        T = np.eye(4)
+        T[:3, 3] = r
+        s_ekf = 1.15 - 0.15 * min(k, 40) / 40  # the EKF's scale: it scales the camera and its points alike
+        obs = _observe(T, pts, rng, 0.3)
+        be.add_frame(k * 50_000_000, s_ekf * r, np.array([1.0, 0, 0, 0]), obs, {i: s_ekf * pts[i] for i in obs})
+        truth.append(r)
+    return be, np.array(truth), be.trajectory().positions
+
+
+def test_the_early_map_joins_the_refined_map_s_scale() -> None:
+    be, truth, out = _early_map(parallax=0.3)
+    assert be.joined and be.early_joined >= 40
+    early = slice(0, 40)
+    scale = np.linalg.norm(out[early] - out[early].mean(0)) / np.linalg.norm(truth[early] - truth[early].mean(0))
+    assert abs(scale - 1.0) < EARLY_SCALE_TOL
+    # placed from the first frame that solved keyframes place (frame 40): no step there
+    assert np.abs((out[early] - out[40]) - (truth[early] - truth[40])).max() < EARLY_POSITION_TOL_M
+    # without joining, the early frames are the EKF's: 15 % too large at the start
+    _, _, alone = _early_map(parallax=0.0)
+    scale_alone = np.linalg.norm(alone[:20] - alone[:20].mean(0)) / np.linalg.norm(truth[:20] - truth[:20].mean(0))
+    assert scale_alone > 1.1

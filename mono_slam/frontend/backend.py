@@ -39,10 +39,12 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from datasets.camera import PinholeRadtan
 from datasets.errors import InputError
 from datasets.ranges import bounded
+from datasets.sim3 import DegenerateAlignmentError, apply, umeyama
 from datasets.trajectory import Trajectory
 from mono_slam.frontend.geometry import quat_to_matrix
 from mono_slam.frontend.health import FrontendHealth, Solve, assess, jumped
@@ -72,6 +74,11 @@ class BackendConfig:
     max_disagreement: float = bounded(1.5, low=1.0, low_open=True)
     disagreement_window_s: float = 10.0
     low_parallax: float = 0.05  # a window's baseline over its points' depth below this is reported
+    # the early map (frames placed from keyframes held at the EKF's poses since the chain began)
+    # joins the refined map once a solve's window parallax reaches this (0: never)
+    early_map_parallax: float = bounded(0.3, 0.0)
+    early_map_min_points: int = bounded(8, 3)  # refined points a frame must see for its similarity
+    early_map_smoothing_s: float = bounded(0.5, 0.0, low_open=True)  # the similarities' Gaussian smoothing in time
     redetect: RedetectConfig = field(default_factory=RedetectConfig)  # retired points found again
 
     def __post_init__(self) -> None:
@@ -89,6 +96,7 @@ class _Keyframe:
     map_id: int
     ratio: float = 1.0  # the chain's scale over the EKF's (refined steps / EKF steps) after its solve
     revisits: set[int] = field(default_factory=set)  # ids in ``obs`` that are retired points found again
+    solved: bool = False  # a bundle adjustment has placed it (else it is where the EKF put it, held)
 
     def place(self, sTc_ekf: np.ndarray) -> np.ndarray:
         """A pose the EKF gives, in the refined chain: this keyframe's refined pose composed
@@ -104,10 +112,37 @@ class _Keyframe:
 
 
 @dataclass
+class _Joined:
+    """An early frame's place once the early map joined the refined one (``_join_early_map``)."""
+
+    anchor: int  # the frame it is placed from: the first one placed by solved keyframes
+    offset: np.ndarray  # its position minus the anchor's: the EKF's steps between, scaled, in the EKF's frame
+
+
+@dataclass
 class _Frame:
     t_ns: int
     sTc_ekf: np.ndarray
     keyframe: int  # index of the last keyframe at or before it
+    ekf_points: dict[int, np.ndarray] | None = None  # the EKF's points it saw, kept until the early map joins
+    joined: _Joined | None = None  # placed by the early map's join (else by its keyframes)
+
+
+MAX_EARLY_FRAMES = 5000  # frames whose EKF points are kept while the early map waits to join (a bound on memory)
+
+
+def _robust_similarity(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, float] | None:
+    """(R, t, s) with y ~ s R x + t (Umeyama), refitted without the points beyond 3 times the
+    median residual (a point the EKF has wrong); None when not determined."""
+    try:
+        R, t, s = umeyama(x, y)
+        r = np.linalg.norm(apply(R, t, s, x) - y, axis=1)
+        keep = r <= 3.0 * np.median(r)
+        if 3 <= keep.sum() < len(r):
+            R, t, s = umeyama(x[keep], y[keep])
+    except DegenerateAlignmentError:
+        return None
+    return (R, t, s) if np.isfinite(s) and s > 0 else None
 
 
 def _pose_matrix(r: np.ndarray, q_wxyz: np.ndarray) -> np.ndarray:
@@ -135,6 +170,8 @@ class KeyframeBackend:
         self.retired = RetiredMap(self.camera, self.cfg.redetect)
         self.seen_by: dict[int, list[int]] = {}  # feature id -> the current map's keyframes observing it
         self.history: list[Solve] = []  # every bundle adjustment: its scale against the EKF's, its parallax
+        self.joined = False  # the current chain's early map has joined the refined map
+        self.early_joined = 0  # frames placed by joining the early map, over all chains
 
     def new_map(self) -> None:
         """The EKF started a new map: the next frame starts a new keyframe chain."""
@@ -144,6 +181,9 @@ class KeyframeBackend:
         self.retired.clear()
         self.seen_by.clear()
         self.since_keyframe = 0
+        self.joined = False
+        for f in self.frames:  # the last map's early frames can no longer join theirs
+            f.ekf_points = None
 
     def retire(self, retired: list[Retired]) -> None:
         """Features the EKF removed: those that left the view, that a bundle adjustment has
@@ -213,12 +253,13 @@ class KeyframeBackend:
                 obs = {i: uv[k] for k, i in enumerate(ids)}
             else:
                 obs = {}
-            self.keyframes.append(_Keyframe(t_ns, T, refined, obs, self.map_id, ratio, set(found)))
+            self.keyframes.append(_Keyframe(t_ns, T, refined, obs, self.map_id, ratio=ratio, revisits=set(found)))
             for fid in obs:
                 self.seen_by.setdefault(fid, []).append(len(self.keyframes) - 1)
             self.since_keyframe = 0
             self._solve()
-        self.frames.append(_Frame(t_ns, T, len(self.keyframes) - 1))
+        keep_points = not self.joined and self.cfg.early_map_parallax > 0 and len(self.frames) < MAX_EARLY_FRAMES
+        self.frames.append(_Frame(t_ns, T, len(self.keyframes) - 1, dict(points) if keep_points else None))
 
     def _solve(self) -> None:
         import gtsam
@@ -304,9 +345,66 @@ class KeyframeBackend:
             return
         for k in kfs[self.cfg.fixed :]:
             self.keyframes[k].sTc = refined[k]
+            self.keyframes[k].solved = True
         self.points.update(solved)
         self.refined.update(pts)
         newest.ratio = ratio
+        if not self.joined and 0 < self.cfg.early_map_parallax <= parallax:
+            self._join_early_map(solved)
+
+    def _join_early_map(self, solved: dict[int, np.ndarray]) -> None:
+        """The early map joins the refined one.
+
+        A chain's first keyframes are held where the EKF put them, and every frame placed from
+        them (until the first keyframe a bundle adjustment placed) moves with the EKF's motion
+        at the EKF's scale of its time. That scale moves while the map's first depths converge:
+        on the MH_03 replay the take-off's frames were 11 % larger than the map after it
+        (docs/frontend.md, "The early map"). Once a window has ``early_map_parallax``, each such
+        frame is placed by the similarity that maps the EKF's points it saw onto their refined
+        estimates in that window (``solved``): the EKF's camera is right relative to its own map
+        of the same instant (only that map's scale and frame move), so joining the map carries
+        the camera with it. The similarities' scales are smoothed in time
+        (``early_map_smoothing_s``), and only they are used: each early frame's position is the
+        EKF's steps, scaled, summed back from the first frame that solved keyframes place (no
+        step there); its orientation is the EKF's as its keyframe places it (unchanged).
+        A frame that saw fewer than ``early_map_min_points`` of the window's points weighs
+        nothing; when none saw enough (the window no longer sees the early map), nothing joins.
+        """
+        self.joined = True
+        early = [f for f in self.frames if f.ekf_points is not None and not self.keyframes[f.keyframe].solved
+                 and self.keyframes[f.keyframe].map_id == self.map_id]  # fmt: skip
+        fit_t, fits = [], []
+        for f in early:
+            assert f.ekf_points is not None
+            ids = [i for i in f.ekf_points if i in solved]
+            if len(ids) >= self.cfg.early_map_min_points:
+                x, y = np.array([f.ekf_points[i] for i in ids]), np.array([solved[i] for i in ids])
+                S = _robust_similarity(x, y)
+                if S is not None:
+                    fit_t.append(f.t_ns)
+                    fits.append(S)
+        for f in self.frames:
+            f.ekf_points = None
+        last = self.frames.index(early[-1]) if early else -1
+        if not fits or last + 1 >= len(self.frames):  # no frame yet placed by solved keyframes to join at
+            return
+        at = np.array(fit_t, np.float64) * 1e-9
+        log_scales = np.log([s for _, _, s in fits])
+
+        def smoothed(t_ns: int) -> float:  # a Gaussian-weighted mean of the fits' scales near t
+            logw = -0.5 * ((t_ns * 1e-9 - at) / self.cfg.early_map_smoothing_s) ** 2
+            w = np.exp(logw - logw.max())
+            return float(np.exp(w @ log_scales / w.sum()))
+
+        # the EKF's steps, scaled, summed back from the anchor: the first frame after them,
+        # placed by solved keyframes (so the join has no step there)
+        offset = np.zeros(3)
+        later = self.frames[last + 1]
+        for f in reversed(early):
+            offset = offset - smoothed(f.t_ns) * (later.sTc_ekf[:3, 3] - f.sTc_ekf[:3, 3])
+            f.joined = _Joined(last + 1, offset.copy())
+            later = f
+        self.early_joined += len(early)
 
     def health(self, origin_ns: int = 0) -> FrontendHealth:
         """The verdict on the scale this back end hands on (:func:`~mono_slam.frontend.health.assess`)."""
@@ -343,7 +441,7 @@ class KeyframeBackend:
         placed by the EKF's motion from each (at the chain's scale) and blended by time, so that
         the output has no step where a keyframe's refinement starts (the filters downstream
         would take a step for motion)."""
-        from scipy.spatial.transform import Rotation, Slerp
+        from scipy.spatial.transform import Slerp
 
         if not self.frames:
             return Trajectory.empty()
@@ -360,4 +458,9 @@ class KeyframeBackend:
             w = (f.t_ns - a.t_ns) / (b.t_ns - a.t_ns)
             positions[n] = (1.0 - w) * Pa[:3, 3] + w * Pb[:3, 3]
             quats[n] = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([Pa[:3, :3], Pb[:3, :3]])))(w).as_quat()
+        for n, f in enumerate(self.frames):
+            if (j := f.joined) is not None:  # its orientation as placed; its position from its anchor's
+                anchor = self.frames[j.anchor]
+                turn = Rotation.from_quat(quats[j.anchor]).as_matrix() @ anchor.sTc_ekf[:3, :3].T
+                positions[n] = positions[j.anchor] + turn @ j.offset
         return Trajectory(np.array([f.t_ns for f in self.frames], np.int64), positions, quats, "slam", "cam0")

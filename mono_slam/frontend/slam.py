@@ -213,7 +213,8 @@ class MonoSlam(PoseSource):
             result.log.append(f"back end: {len(backend.keyframes)} keyframes, {backend.solves} bundle adjustments, "
                               f"{backend.solve_s:.1f} s; {backend.revisits} observations of retired points found "
                               f"again ({len(backend.retired)} retired), {backend.search_s:.1f} s; {backend.rejected} "
-                              f"rejected (scale jump beyond {backend.cfg.max_scale_jump:g}x)")  # fmt: skip
+                              f"rejected (scale jump beyond {backend.cfg.max_scale_jump:g}x); "
+                              f"{backend.early_joined} early frames joined to the refined map")  # fmt: skip
             result.log.extend(backend.refusals(ts[0]))
             result.health = backend.health(ts[0]).summary()
         if tracker.cfg.rotation_prior:
