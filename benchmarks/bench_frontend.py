@@ -107,10 +107,11 @@ def cost_vs_features(seq: Path, out: Path) -> None:
         print(f"  {target:>6} {vis:>7.0f} {n:>5.0f} {fps(r):>8.1f}  {breakdown(r)}")
 
 
-BACKENDS = {  # the EKF alone, the bundle adjustment without re-detection, the default
+BACKENDS = {  # the EKF alone, the bundle adjustment without re-detection, the default, and it without the join
     "none": BackendConfig(kind="none"),
     "window-only": BackendConfig(redetect=RedetectConfig(enabled=False)),
     "window": BackendConfig(),
+    "no-join": BackendConfig(early_map_parallax=0.0),  # the default without joining the early map
 }
 
 
@@ -119,9 +120,10 @@ def accuracy(data: Path, out: Path, builtin: Path) -> None:
 
     print("accuracy on rendered replays of the real flights and the built-in sequence (Sim(3) ATE), the EKF "
           "alone (--backend none), with the keyframe bundle adjustment without re-detection (window-only) and "
-          "with it (window, the default):")  # fmt: skip
+          "with it (window, the default), and the default without joining the early map (no-join):")  # fmt: skip
     print(f"  {'sequence':<16} {'back end':<11} {'poses':>6} {'tracked':>8} {'path (m)':>8} {'ATE (m)':>8} "
-          f"{'ATE %':>6} {'drift':>6} {'p5-p95':>6} {'frames/s':>8}  anchors ORB-SLAM3 / DSO (m)")  # fmt: skip
+          f"{'ATE %':>6} {'drift':>6} {'p5-p95':>6} {'first':>6} {'frames/s':>8}  "
+          "anchors ORB-SLAM3 / DSO (m)")  # fmt: skip
     for name, (orb, dso) in {**ANCHORS, "built-in": (None, None)}.items():
         seq = builtin if name == "built-in" else cache_dir() / f"replay-{name}"
         if not (seq / "synthetic.yaml").is_file():
@@ -138,14 +140,18 @@ def accuracy(data: Path, out: Path, builtin: Path) -> None:
             drift = "-" if a.scale_drift is None else f"{100 * a.scale_drift:.1f} %"
             p5, p95 = np.percentile(ref.windowed[1], [5, 95]) if ref.windowed is not None else (np.nan, np.nan)
             spread = f"{100 * (p95 / p5 - 1):.1f} %"
+            w = ref.windowed[1] if ref.windowed is not None else np.array([np.nan])
+            first = f"{100 * (w[0] / np.median(w) - 1):+.1f} %"
             anchors = f"{orb:.3f} / {dso:.3f}" if orb is not None else ""
             print(f"  {name:<16} {kind:<11} {a.frames:>6} {100 * a.tracked_fraction:>7.1f}% {a.path_m:>8.1f} "
-                  f"{a.ate_rmse_m:>8.3f} {a.ate_percent:>5.2f}% {drift:>6} {spread:>6} {fps(r):>8.1f}  {anchors}",
+                  f"{a.ate_rmse_m:>8.3f} {a.ate_percent:>5.2f}% {drift:>6} {spread:>6} {first:>6} {fps(r):>8.1f}  "
+                  f"{anchors}",
                   flush=True)  # fmt: skip
     print(
         "  drift: max / min of the 10 s windowed Sim(3) scale - 1 (windows every 1 s with >= 1 m of motion; the "
         "definition of eval.scale_results, which mono-slam run reports); p5-p95: its 95th / 5th percentile - 1 "
-        "(what most of the flight sees, where the drift figure is set by its worst window)"
+        "(what most of the flight sees, where the drift figure is set by its worst window); first: the first window's "
+        "scale against their median - 1 (the early map)"
     )
 
 

@@ -76,7 +76,7 @@ class BackendConfig:
     low_parallax: float = 0.05  # a window's baseline over its points' depth below this is reported
     # the early map (frames placed from keyframes held at the EKF's poses since the chain began)
     # joins the refined map once a solve's window parallax reaches this (0: never)
-    early_map_parallax: float = bounded(0.3, 0.0)
+    early_map_parallax: float = bounded(0.3, 0.0)  # while the window still holds the chain's first solved keyframe
     early_map_min_points: int = bounded(8, 3)  # refined points a frame must see for its similarity
     early_map_smoothing_s: float = bounded(0.5, 0.0, low_open=True)  # the similarities' Gaussian smoothing in time
     redetect: RedetectConfig = field(default_factory=RedetectConfig)  # retired points found again
@@ -349,8 +349,18 @@ class KeyframeBackend:
         self.points.update(solved)
         self.refined.update(pts)
         newest.ratio = ratio
-        if not self.joined and 0 < self.cfg.early_map_parallax <= parallax:
-            self._join_early_map(solved)
+        if not self.joined and self.cfg.early_map_parallax > 0:
+            chain = [k for k in range(len(self.keyframes)) if self.keyframes[k].map_id == self.map_id]
+            first_solved = next(k for k in chain if self.keyframes[k].solved)
+            if first_solved not in kfs:  # the window no longer reaches the early map: it cannot join
+                self._give_up_early_map()
+            elif parallax >= self.cfg.early_map_parallax:
+                self._join_early_map(solved)
+
+    def _give_up_early_map(self) -> None:
+        self.joined = True
+        for f in self.frames:
+            f.ekf_points = None
 
     def _join_early_map(self, solved: dict[int, np.ndarray]) -> None:
         """The early map joins the refined one.
@@ -359,7 +369,9 @@ class KeyframeBackend:
         them (until the first keyframe a bundle adjustment placed) moves with the EKF's motion
         at the EKF's scale of its time. That scale moves while the map's first depths converge:
         on the MH_03 replay the take-off's frames were 11 % larger than the map after it
-        (docs/frontend.md, "The early map"). Once a window has ``early_map_parallax``, each such
+        (docs/frontend.md, "The early map"). Once a window that still holds the chain's first
+        solved keyframe has ``early_map_parallax`` (a later window no longer sees the early map,
+        and the early map then stays the EKF's: ``_give_up_early_map``), each such
         frame is placed by the similarity that maps the EKF's points it saw onto their refined
         estimates in that window (``solved``): the EKF's camera is right relative to its own map
         of the same instant (only that map's scale and frame move), so joining the map carries
@@ -370,7 +382,6 @@ class KeyframeBackend:
         A frame that saw fewer than ``early_map_min_points`` of the window's points weighs
         nothing; when none saw enough (the window no longer sees the early map), nothing joins.
         """
-        self.joined = True
         early = [f for f in self.frames if f.ekf_points is not None and not self.keyframes[f.keyframe].solved
                  and self.keyframes[f.keyframe].map_id == self.map_id]  # fmt: skip
         fit_t, fits = [], []
@@ -383,8 +394,7 @@ class KeyframeBackend:
                 if S is not None:
                     fit_t.append(f.t_ns)
                     fits.append(S)
-        for f in self.frames:
-            f.ekf_points = None
+        self._give_up_early_map()  # done: the EKF's points are no longer needed
         last = self.frames.index(early[-1]) if early else -1
         if not fits or last + 1 >= len(self.frames):  # no frame yet placed by solved keyframes to join at
             return
