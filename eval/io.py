@@ -10,12 +10,12 @@ from pathlib import Path
 from typing import Any, Literal
 
 from datasets.errors import DatasetError, MonoSlamError
+from datasets.poses import PoseSourceResult
 from datasets.sequence import Sequence
 from datasets.trajio import read_trajectory
 from eval.frontend import frontend_accuracy
 from eval.metrics import AlignMode, Evaluation, evaluate
 from eval.scale_results import EvaluationConfig
-from mono_slam.frontend.sources import PoseSourceResult
 
 
 def evaluate_files(

@@ -33,9 +33,9 @@ import numpy as np
 from datasets.atomic import follow_umask
 from datasets.camera import PinholeRadtan
 from datasets.errors import DatasetError, MonoSlamError
+from datasets.poses import FrameEvent
 from datasets.trajectory import Trajectory
 from eval.scale_results import EvaluationConfig, ScaleReference
-from mono_slam.frontend.sources import FrameEvent
 from scale.estimate import ScaleRun
 
 TIMELINE = "sensor_time"

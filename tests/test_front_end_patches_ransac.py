@@ -10,6 +10,8 @@ from mono_slam.frontend.patches import Patch
 from mono_slam.frontend.state import MonoSlamState
 from mono_slam.frontend.tracker import FeatureInfo, Tracker, TrackerConfig
 
+NOISE = TrackerConfig()  # the noise and the inverse-depth prior the tracker gives the state
+
 CAM = PinholeRadtan(400.0, 400.0, 320.0, 240.0, 640, 480)
 ROLL_DEG = 30.0
 
@@ -62,7 +64,7 @@ def test_one_point_ransac_rejects_injected_outliers_and_recovers_the_pose() -> N
     for _ in range(30):
         uv = rng.uniform([60, 60], [580, 420])
         depth = rng.uniform(2.0, 5.0)
-        fid = state.add_feature(uv, CAM, sigma_pixel=1.0)
+        fid = state.add_feature(uv, CAM, NOISE.sigma_pixel, NOISE.rho0, NOISE.sigma_rho)
         o = state.feature(fid).offset
         state.x[o + 5] = 1.0 / depth
         state.P[o + 5, :] *= 0.0

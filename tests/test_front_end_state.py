@@ -8,6 +8,9 @@ import pytest
 from datasets.formats.euroc import EUROC_CAM0
 from mono_slam.frontend.geometry import constant_velocity, init_from_pixel, inverse_depth_to_xyz
 from mono_slam.frontend.state import CAMERA, MonoSlamState
+from mono_slam.frontend.tracker import TrackerConfig
+
+NOISE = TrackerConfig()  # the noise and the inverse-depth prior the tracker gives the state
 
 
 def moving_state() -> MonoSlamState:
@@ -22,9 +25,9 @@ def moving_state() -> MonoSlamState:
 
 def test_predict_matches_the_full_jacobian_form() -> None:
     s = moving_state()
-    s.add_feature(np.array([300.0, 200.0]), EUROC_CAM0)
+    s.add_feature(np.array([300.0, 200.0]), EUROC_CAM0, NOISE.sigma_pixel, NOISE.rho0, NOISE.sigma_rho)
     x0, P0 = s.x.copy(), s.P.copy()
-    s.predict(0.05, sigma_a=4.0, sigma_alpha=6.0)
+    s.predict(0.05, NOISE.sigma_accel, NOISE.sigma_alpha)
     _, F, G = constant_velocity(x0[:CAMERA], 0.05)
     n = x0.size
     Ff = np.eye(n)
@@ -39,7 +42,7 @@ def test_predict_matches_the_full_jacobian_form() -> None:
 def test_add_feature_augments_the_covariance() -> None:
     s = moving_state()
     P0 = s.P.copy()
-    fid = s.add_feature(np.array([100.0, 380.0]), EUROC_CAM0, sigma_pixel=1.0)
+    fid = s.add_feature(np.array([100.0, 380.0]), EUROC_CAM0, NOISE.sigma_pixel, NOISE.rho0, NOISE.sigma_rho)
     f = s.feature(fid)
     y, J_pose, J_pix = init_from_pixel(np.array([100.0, 380.0]), s.r, s.q, EUROC_CAM0)
     np.testing.assert_allclose(s.x[f.offset :], y)
@@ -54,8 +57,8 @@ def test_add_feature_augments_the_covariance() -> None:
 
 def test_conversion_keeps_the_pixel_and_transforms_the_covariance() -> None:
     s = moving_state()
-    a = s.add_feature(np.array([300.0, 200.0]), EUROC_CAM0)
-    b = s.add_feature(np.array([500.0, 300.0]), EUROC_CAM0)
+    a = s.add_feature(np.array([300.0, 200.0]), EUROC_CAM0, NOISE.sigma_pixel, NOISE.rho0, NOISE.sigma_rho)
+    b = s.add_feature(np.array([500.0, 300.0]), EUROC_CAM0, NOISE.sigma_pixel, NOISE.rho0, NOISE.sigma_rho)
     o = s.feature(a).offset
     s.x[o + 5] = 0.4  # pretend it has been estimated
     uv_before, _ = s.predict_pixel(a, EUROC_CAM0)
@@ -73,9 +76,9 @@ def test_conversion_keeps_the_pixel_and_transforms_the_covariance() -> None:
 
 def test_measurement_jacobian_against_finite_differences() -> None:
     s = moving_state()
-    fid = s.add_feature(np.array([250.0, 120.0]), EUROC_CAM0)
+    fid = s.add_feature(np.array([250.0, 120.0]), EUROC_CAM0, NOISE.sigma_pixel, NOISE.rho0, NOISE.sigma_rho)
     s.x[s.feature(fid).offset + 5] = 0.3
-    s.predict(0.05)
+    s.predict(0.05, NOISE.sigma_accel, NOISE.sigma_alpha)
     _, H = s.predict_pixel(fid, EUROC_CAM0)
     num = np.zeros_like(H)
     h = 1e-6
@@ -95,7 +98,7 @@ def test_measurement_jacobian_against_finite_differences() -> None:
 
 def test_update_equals_a_textbook_kalman_update() -> None:
     s = moving_state()
-    fid = s.add_feature(np.array([250.0, 120.0]), EUROC_CAM0)
+    fid = s.add_feature(np.array([250.0, 120.0]), EUROC_CAM0, NOISE.sigma_pixel, NOISE.rho0, NOISE.sigma_rho)
     uv, H = s.predict_pixel(fid, EUROC_CAM0)
     R = np.eye(2)
     x0, P0 = s.x.copy(), s.P.copy()
@@ -113,11 +116,11 @@ def test_update_equals_a_textbook_kalman_update() -> None:
 def test_batch_projection_equals_the_per_feature_reference() -> None:
     s = moving_state()
     for uv in ([300.0, 200.0], [500.0, 300.0], [100.0, 380.0], [650.0, 60.0]):
-        s.add_feature(np.array(uv), EUROC_CAM0)
+        s.add_feature(np.array(uv), EUROC_CAM0, NOISE.sigma_pixel, NOISE.rho0, NOISE.sigma_rho)
     s.x[s.feature(1).offset + 5] = 0.4
     s.to_xyz(1)
     s.x[s.feature(2).offset + 5] = 0.25
-    s.predict(0.05)
+    s.predict(0.05, NOISE.sigma_accel, NOISE.sigma_alpha)
     proj = s.project_batch(EUROC_CAM0)
     sel = np.arange(len(s.features))
     H_dense = s.dense_rows(proj, sel)
@@ -136,7 +139,7 @@ def test_batch_projection_equals_the_per_feature_reference() -> None:
 
 def test_expanded_joseph_update_equals_the_factored_form_for_any_gain() -> None:
     s = moving_state()
-    fid = s.add_feature(np.array([250.0, 120.0]), EUROC_CAM0)
+    fid = s.add_feature(np.array([250.0, 120.0]), EUROC_CAM0, NOISE.sigma_pixel, NOISE.rho0, NOISE.sigma_rho)
     _uv, H = s.predict_pixel(fid, EUROC_CAM0)
     R = np.eye(2) * 0.7
     P0 = s.P.copy()
@@ -151,7 +154,7 @@ def test_sparse_feature_update_equals_the_dense_one_and_remove_many_equals_remov
     a, b = moving_state(), moving_state()
     for s in (a, b):
         for uv in ([300.0, 200.0], [500.0, 300.0], [100.0, 380.0]):
-            s.add_feature(np.array(uv), EUROC_CAM0)
+            s.add_feature(np.array(uv), EUROC_CAM0, NOISE.sigma_pixel, NOISE.rho0, NOISE.sigma_rho)
         s.x[s.feature(1).offset + 5] = 0.4
         s.to_xyz(1)
     proj = a.project_batch(EUROC_CAM0)
@@ -170,3 +173,20 @@ def test_sparse_feature_update_equals_the_dense_one_and_remove_many_equals_remov
     np.testing.assert_array_equal(a.x, b.x)
     np.testing.assert_array_equal(a.P, b.P)
     assert [(f.id, f.offset) for f in a.features] == [(f.id, f.offset) for f in b.features]
+
+
+def test_observers_get_the_point_the_tracker_uses_even_at_infinity() -> None:
+    """One inverse-depth-to-point conversion: ``points()`` (observers: the back end, the
+    recording) clamps rho as the tracker's ``point()`` does, so a feature whose inverse depth
+    went through zero is a far point in front of the camera, not one behind it."""
+    from mono_slam.frontend.state import MIN_RHO
+
+    s = MonoSlamState.at_rest()
+    fid = s.add_feature(np.array([300.0, 200.0]), EUROC_CAM0, NOISE.sigma_pixel, NOISE.rho0, NOISE.sigma_rho)
+    f = s.feature(fid)
+    s.x[f.offset + 5] = -0.05  # an update pushed rho through zero
+    p = s.points()[0]
+    np.testing.assert_array_equal(p, s.point(f))
+    c = s.x[f.offset : f.offset + 3]
+    assert np.linalg.norm(p - c) == pytest.approx(1.0 / MIN_RHO)
+    assert p[2] > c[2]  # in front of the first view (its ray looks along +z)

@@ -161,10 +161,10 @@ def test_slam_writes_the_check_per_frame_and_warns_in_one_line(short_synth: Path
 
 
 def test_a_front_end_that_distrusts_its_scale_makes_the_metric_product_untrusted() -> None:
+    from datasets.poses import FrameTable, PoseSourceResult
     from eval.paper.simulation import simulate_run
     from eval.paper.slambox import constant_scale
     from mono_slam.app.pipeline import RunState, _product
-    from mono_slam.frontend.sources import FrameTable, PoseSourceResult
     from scale.estimate import estimate_scale
 
     sim = simulate_run(12.0, seed=4, scale=constant_scale(0.5))

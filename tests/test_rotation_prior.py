@@ -23,6 +23,8 @@ from mono_slam.frontend.sources import FrontendConfig, run_source
 from mono_slam.frontend.state import MonoSlamState
 from mono_slam.frontend.tracker import TrackerConfig
 
+NOISE = TrackerConfig()  # the noise and the inverse-depth prior the tracker gives the state
+
 FOLLOW_TOL_PX = 0.2  # LK at half resolution on a texture shifted by whole pixels
 ROBUST_TOL_RAD = 1e-3  # 0.5 mrad bearing noise, 30 % outliers
 JERK_TRACKED = 0.99  # the jerk render: tracked fraction with the prior (without it: 0.6-0.8)
@@ -78,7 +80,7 @@ def test_follow_finds_a_shift_and_flags_what_it_cannot_follow() -> None:
 def _moving_state() -> MonoSlamState:
     s = MonoSlamState.at_rest()
     s.x[10:13] = [0.0, 0.5, 0.0]
-    s.predict(0.05)
+    s.predict(0.05, NOISE.sigma_accel, NOISE.sigma_alpha)
     return s
 
 

@@ -19,11 +19,12 @@ from typer.testing import CliRunner
 
 from datasets.errors import MissingPathError
 from datasets.formats.euroc import EUROC_CAM0
+from datasets.poses import FrameTable, PoseSourceResult
 from datasets.sequence import FORMATS, CameraSequence, CameraStream, Sequence, SequenceOptions, open_sequence
 from datasets.trajectory import Trajectory
 from datasets.trajio import read_tum, write_tum
 from mono_slam.app.cli import app
-from mono_slam.frontend.sources import SOURCES, FrameTable, PoseSource, PoseSourceResult, Progress
+from mono_slam.frontend.sources import SOURCES, PoseSource, Progress
 from scale.filters import FILTERS
 from scale.filters.base import Estimator, Measurement, Prior
 

@@ -10,6 +10,8 @@ import numpy as np
 
 from datasets.atomic import atomic_write_text
 from datasets.jsonio import write_json
+from datasets.poses import PoseSourceResult
+from datasets.sequence import Sequence
 from eval import plots
 from eval.paper import reference as paper
 from eval.paper.experiments import ESTIMATORS, FILTER_NAMES, READINGS, accuracy, real_sequence, robustness, run_scenario
@@ -19,6 +21,9 @@ from scale.filters import labels
 LABELS = {**labels(), **{r.key: r.label for r in READINGS}}
 
 Log = Callable[[str], Any]
+# runs a pose source on a sequence into a work folder: (sequence, folder, source name, every
+# N-th frame) -> its result; the application passes the front end's (eval does not import it)
+RunSource = Callable[[Sequence, Path, str, int], PoseSourceResult]
 
 
 def _pct(x: float | None) -> str:
@@ -179,30 +184,31 @@ def real_report(out: Path, data: Path, seed: int = 0, log: Log = print) -> str:
 
 
 def tables_report(
-    out: Path, data: Path, trials: int = 10, seed: int = 0, workers: int = 2, colmap: bool = True, log: Log = print
-) -> str:
-    """All of the paper's tables and figures: the simulation study, the real-IMU study, and
-    the pycolmap comparison on a rendered window of MH_01."""
+    out: Path, data: Path, trials: int = 10, seed: int = 0, workers: int = 2, colmap: RunSource | None = None,
+    log: Log = print,
+) -> str:  # fmt: skip
+    """All of the paper's tables and figures: the simulation study, the real-IMU study, and,
+    given the application's runner of pose sources (``colmap``), the pycolmap comparison on
+    a rendered window of MH_01."""
     parts = [
         simulate_report(out, trials=trials, seed=seed, workers=workers, log=log),
         real_report(out, data, seed=seed, log=log),
     ]
-    if colmap:
-        parts.append(colmap_report(out, data, log=log))
+    if colmap is not None:
+        parts.append(colmap_report(out, data, colmap, log=log))
     text = "\n".join(parts)
     atomic_write_text(out / "tables.md", text)
     return text
 
 
-def colmap_report(out: Path, data: Path, log: Log = print) -> str:
+def colmap_report(out: Path, data: Path, run_source: RunSource, log: Log = print) -> str:
     """pycolmap vs our front end on the same frames: a rendered 4 s window of the real MH_01
-    flight (every 2nd frame, the camera already moving)."""
+    flight (every 2nd frame, the camera already moving), each run by ``run_source``."""
     import tempfile
 
     from datasets.sequence import open_sequence
     from datasets.synthetic.generate import SynthConfig, generate_sequence
     from eval.frontend import frontend_accuracy
-    from mono_slam.frontend.sources import FrontendConfig, run_source
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "mh01_window"
@@ -216,7 +222,7 @@ def colmap_report(out: Path, data: Path, log: Log = print) -> str:
         for source, label in (("colmap", "pycolmap (SIFT, sequential, incremental)"),
                               ("mono", "our inverse-depth EKF front end (1-point RANSAC)")):  # fmt: skip
             log(f"{source} on the same frames")
-            r = run_source(seq, Path(tmp) / source, FrontendConfig(source=source, every=2))
+            r = run_source(seq, Path(tmp) / source, source, 2)
             acc = frontend_accuracy(r.trajectory, ref, r.tracked_fraction)
             rows.append([label, len(r.frames), f"{100 * r.tracked_fraction:.0f} %", r.runtime_s, acc.ate_rmse_m])
     header = ["front end", "frames", "registered / tracked", "runtime (s)", "ATE Sim(3) (m)"]

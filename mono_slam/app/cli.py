@@ -617,10 +617,16 @@ def paper_tables(
     Runs the simulation study, the real-IMU study and the pycolmap comparison.
     Example: mono-slam paper tables --data ~/euroc --out docs/paper --trials 20
     """
+    from datasets.poses import PoseSourceResult
+    from datasets.sequence import Sequence
     from eval.paper.report import tables_report
+    from mono_slam.frontend.sources import FrontendConfig, run_source
+
+    def run(seq: Sequence, work: Path, source: str, every: int) -> PoseSourceResult:
+        return run_source(seq, work, FrontendConfig(source=source, every=every))
 
     with err_console.status("running the experiments"):
-        md = tables_report(out, data, trials=trials, seed=seed, colmap=colmap, log=err_console.print)
+        md = tables_report(out, data, trials=trials, seed=seed, colmap=run if colmap else None, log=err_console.print)
     console.print(md)
 
 

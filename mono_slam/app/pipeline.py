@@ -29,13 +29,14 @@ from datasets import cancel
 from datasets.atomic import atomic_write_text
 from datasets.errors import DatasetError, InputError, MonoSlamError
 from datasets.jsonio import write_json
+from datasets.poses import PoseSourceResult
 from datasets.sequence import Sequence, open_sequence
 from datasets.trajectory import Trajectory
 from datasets.trajio import write_tum
 from eval.frontend import frontend_accuracy
 from eval.scale_results import ScaleReference, checks_summary, estimator_rows, reference_from_groundtruth
 from mono_slam.app.config import Config, dump_yaml
-from mono_slam.frontend.sources import PoseSourceResult, make_source, write_outputs
+from mono_slam.frontend.sources import make_source, write_outputs
 from scale.estimate import ScaleRun, estimate_scale
 from scale.io import write_outputs as write_scale_outputs
 

@@ -27,9 +27,10 @@ from scipy.spatial.transform import Rotation
 
 from datasets.camera import PinholeRadtan
 from datasets.errors import DatasetError
+from datasets.poses import FrameTable, PoseSourceResult
 from datasets.sequence import Sequence
 from datasets.trajectory import Trajectory
-from mono_slam.frontend.sources import FrameTable, PoseSource, PoseSourceResult, Progress
+from mono_slam.frontend.sources import PoseSource, Progress
 
 
 class Colmap(PoseSource):

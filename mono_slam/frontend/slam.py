@@ -25,20 +25,12 @@ from threadpoolctl import threadpool_limits
 
 from datasets import cancel
 from datasets.errors import ImageError
+from datasets.poses import FrameEvent, FrameObserver, FrameTable, PoseSourceResult
 from datasets.sequence import Sequence
 from datasets.trajectory import Trajectory
 from mono_slam.frontend.backend import BackendConfig, KeyframeBackend
 from mono_slam.frontend.overlay import ImageSequenceWriter, VideoWriter, draw
-from mono_slam.frontend.sources import (
-    FrameEvent,
-    FrameObserver,
-    FrameTable,
-    FrontendConfig,
-    PoseSource,
-    PoseSourceResult,
-    Progress,
-    run_source,
-)
+from mono_slam.frontend.sources import FrontendConfig, PoseSource, Progress, run_source
 from mono_slam.frontend.tracker import STEPS, FrameStats, Tracker, TrackerConfig
 
 FRAME_COLUMNS = ("t_ns", "tracked", "visible", "matched", "inliers", "rescued", "features", "state_size", "new",
@@ -160,7 +152,7 @@ class MonoSlam(PoseSource):
                 if new_map:
                     result.map_starts.append(st.t_ns)
                     new_map = False
-                lost = lost + 1 if st.visible >= 5 and st.inliers + st.rescued == 0 else 0
+                lost = lost + 1 if st.visible >= tracker.cfg.min_tracked_inliers and st.inliers + st.rescued == 0 else 0
                 if lost >= self.cfg.lost_frames:
                     tracker.new_map()
                     result.reinitialised.append(st.t_ns)

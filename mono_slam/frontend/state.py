@@ -8,7 +8,7 @@ Operations (each a plain method, each tested in ``tests/test_front_end_state.py`
 - :meth:`predict`: the constant-velocity model, ``P <- F P F^T + G Q G^T`` (camera block and
   camera-feature cross terms only: features are static);
 - :meth:`add_feature`: undelayed inverse-depth initialisation with the paper's prior
-  (``rho0 = 0.1``, ``sigma_rho = 0.5``) and covariance augmentation through the
+  (``TrackerConfig.rho0``, ``sigma_rho``) and covariance augmentation through the
   initialisation Jacobians;
 - :meth:`to_xyz`: conversion of a well-estimated feature to Euclidean form;
 - :meth:`predict_pixel`: the measurement prediction and its Jacobian over the whole state;
@@ -41,6 +41,7 @@ from mono_slam.frontend.geometry import (
 )
 
 CAMERA = 13
+MIN_RHO = 1e-3  # inverse depth below which a point is placed at 1 / MIN_RHO (it may be at infinity or beyond)
 
 
 @dataclass
@@ -93,8 +94,9 @@ class MonoSlamState:
             off += f.size
 
     # ------------------------------------------------------------------------- predict
-    def predict(self, dt: float, sigma_a: float = 4.0, sigma_alpha: float = 6.0) -> None:
-        """Constant velocity with white linear and angular acceleration (m/s^2, rad/s^2)."""
+    def predict(self, dt: float, sigma_a: float, sigma_alpha: float) -> None:
+        """Constant velocity with white linear and angular acceleration (m/s^2, rad/s^2; their
+        values are ``TrackerConfig``'s)."""
         xc, F, G = constant_velocity(self.x[:CAMERA], dt)
         Q = np.diag(np.r_[np.full(3, (sigma_a * dt) ** 2), np.full(3, (sigma_alpha * dt) ** 2)])
         P = self.P
@@ -108,8 +110,10 @@ class MonoSlamState:
 
     # ------------------------------------------------------------------------- features
     def add_feature(
-        self, uv: np.ndarray, cam: PinholeRadtan, sigma_pixel: float = 1.0, rho0: float = 0.1, sigma_rho: float = 0.5
+        self, uv: np.ndarray, cam: PinholeRadtan, sigma_pixel: float, rho0: float, sigma_rho: float
     ) -> int:
+        """A feature at pixel ``uv`` with the inverse-depth prior ``rho0 +- sigma_rho`` (the
+        values are ``TrackerConfig``'s); returns its id."""
         y, J_pose, J_pix = init_from_pixel(uv, self.r, self.q, cam, rho0)
         n = self.x.size
         P = self.P
@@ -136,11 +140,18 @@ class MonoSlamState:
         self.features.remove(f)
         self._reindex()
 
+    def point(self, f: Feature) -> np.ndarray:
+        """A feature's current point in the SLAM frame: an inverse-depth one converted at
+        ``rho >= MIN_RHO`` (a point at or beyond infinity is placed at ``1 / MIN_RHO``)."""
+        y = self.x[f.offset : f.offset + f.size].copy()
+        if f.kind == "xyz":
+            return y
+        y[5] = max(float(y[5]), MIN_RHO)
+        return inverse_depth_to_xyz(y)[0]
+
     def points(self) -> np.ndarray:
-        """Every feature as a Euclidean point (N, 3), SLAM frame (inverse-depth ones converted)."""
-        out = [inverse_depth_to_xyz(self.x[f.offset : f.offset + 6])[0] if f.kind == "inverse_depth"
-               else self.x[f.offset : f.offset + 3] for f in self.features]  # fmt: skip
-        return np.array(out).reshape(-1, 3)
+        """Every feature's :meth:`point` (N, 3)."""
+        return np.array([self.point(f) for f in self.features]).reshape(-1, 3)
 
     def to_xyz(self, fid: int) -> None:
         """Replace an inverse-depth feature by its Euclidean point (first-order covariance)."""

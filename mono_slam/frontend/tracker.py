@@ -38,7 +38,6 @@ from datasets.camera import PinholeRadtan
 from datasets.errors import InputError
 from datasets.ranges import bounded
 from mono_slam.frontend.geometry import (
-    inverse_depth_to_xyz,
     linearity_index,
     matrix_to_quat,
     project_many,
@@ -65,6 +64,10 @@ class TrackerConfig:
     patch: int = 11  # template size (odd)
     warp_patches: bool = True  # warp each template to the predicted view
     sigma_pixel: float = 1.0
+    # a new feature's inverse-depth prior (Civera et al. 2008: rho0 = 0.1, sigma_rho = 0.5,
+    # which covers depths from 1/(0.1 + 2 * 0.5) = 0.9 to infinity at 95 %)
+    rho0: float = bounded(0.1, 0.0, low_open=True)
+    sigma_rho: float = bounded(0.5, 0.0, low_open=True)
     sigma_accel: float = 4.0  # m/s^2 in SLAM units, white linear acceleration
     sigma_alpha: float = 6.0  # rad/s^2, white angular acceleration
     # the rotation prior (mono_slam.frontend.rotation_prior): the orientation measured from the
@@ -311,14 +314,8 @@ class Tracker:
         return out
 
     def point(self, fid: int) -> np.ndarray:
-        """A feature's current point in W (inverse-depth ones at rho >= 1e-3)."""
-        f = self.state.feature(fid)
-        y = self.state.x[f.offset : f.offset + f.size]
-        if f.kind == "xyz":
-            return y.copy()
-        y = y.copy()
-        y[5] = max(float(y[5]), 1e-3)
-        return inverse_depth_to_xyz(y)[0]
+        """A feature's current point in W (:meth:`MonoSlamState.point`)."""
+        return self.state.point(self.state.feature(fid))
 
     def one_point_ransac(self, matches: dict[int, np.ndarray], visible: Visible) -> tuple[int, int]:
         self._inliers, self._rescued = set(), set()
@@ -426,7 +423,8 @@ class Tracker:
             patch = Patch.cut(image, u, v, self.cfg.patch // 2, self.cam, self.state.r, self.state.q)
             if patch is None or patch.template.std() < 1e-3:
                 continue
-            fid = self.state.add_feature(np.array([float(u), float(v)]), self.cam, self.cfg.sigma_pixel)
+            fid = self.state.add_feature(np.array([float(u), float(v)]), self.cam, self.cfg.sigma_pixel, self.cfg.rho0,
+                                         self.cfg.sigma_rho)  # fmt: skip
             self.info[fid] = FeatureInfo(patch)
             self._new.append(np.array([u, v], float))
             added += 1
