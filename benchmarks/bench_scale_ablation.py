@@ -117,7 +117,7 @@ def main() -> None:
             seq = open_sequence(seq_path)
             gt, imu, bTc = seq.groundtruth_cam0(), seq.imu, seq.bTc
             assert gt is not None and imu is not None
-            poses, seg = fe.trajectory, (fe.segments if fe.map_starts else None)
+            poses, seg = fe.trajectory, fe.scale_segments
             ref = reference_from_groundtruth(poses, gt, EvaluationConfig())
             p_gt, r_gt = in_slam_frame(poses, gt)
             sm = smooth_scale(poses, imu, bTc)
@@ -153,7 +153,7 @@ def main() -> None:
         assert gt is not None and seq.imu is not None
         ref = reference_from_groundtruth(fe.trajectory, gt, EvaluationConfig())
         fe_ate = frontend_accuracy(fe.trajectory, gt, fe.tracked_fraction, reference=ref).ate_rmse_m
-        targets("built-in", fe.trajectory, seq.imu, seq.bTc, fe.segments if fe.map_starts else None, ref, fe_ate)
+        targets("built-in", fe.trajectory, seq.imu, seq.bTc, fe.scale_segments, ref, fe_ate)
 
 
 if __name__ == "__main__":

@@ -88,6 +88,12 @@ class PoseSourceResult:
         return self.segment_of(self.trajectory.timestamps_ns)
 
     @property
+    def scale_segments(self) -> np.ndarray | None:
+        """What the scale step takes as segments: :attr:`segments` when the source made more
+        than one map, else None (one map, one scale)."""
+        return self.segments if self.map_starts else None
+
+    @property
     def tracked_fraction(self) -> float:
         """Tracked (or registered) frames over the frames asked for: a frame skipped (missing,
         corrupt, of another size) is not tracked."""

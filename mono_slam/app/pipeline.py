@@ -30,7 +30,7 @@ from datasets.atomic import atomic_write_text
 from datasets.errors import DatasetError, InputError, MonoSlamError
 from datasets.jsonio import write_json
 from datasets.poses import PoseSourceResult
-from datasets.sequence import Sequence, open_sequence
+from datasets.sequence import ImuData, Sequence, open_sequence
 from datasets.trajectory import Trajectory
 from datasets.trajio import write_tum
 from eval.frontend import frontend_accuracy
@@ -212,19 +212,24 @@ def _frontend(run_dir: Path, cfg: Config, st: RunState, progress: Progress | Non
         logger.warning("%s", line)
 
 
-def _imu(st: RunState) -> Any:
-    assert st.seq is not None
-    if st.seq.imu is None:
-        raise DatasetError(st.seq.root, f"no IMU in this {st.seq.label} sequence ({st.seq.why_no_imu()}): the metric "
+def sequence_imu(seq: Sequence) -> ImuData:
+    """The sequence's IMU, or one line saying why the metric scale cannot be estimated."""
+    if seq.imu is None:
+        raise DatasetError(seq.root, f"no IMU in this {seq.label} sequence ({seq.why_no_imu()}): the metric "
                            "scale cannot be estimated")  # fmt: skip
-    return st.seq.imu
+    return seq.imu
+
+
+def _imu(st: RunState) -> ImuData:
+    assert st.seq is not None
+    return sequence_imu(st.seq)
 
 
 def _scale(run_dir: Path, cfg: Config, st: RunState) -> None:
     assert st.seq is not None
     assert st.frontend is not None
-    segments = st.frontend.segments if st.frontend.map_starts else None
-    st.scale = estimate_scale(st.poses, _imu(st), st.seq.bTc, list(cfg.filters), cfg.scale, segments)
+    st.scale = estimate_scale(st.poses, _imu(st), st.seq.bTc, list(cfg.filters), cfg.scale,
+                              st.frontend.scale_segments)  # fmt: skip
     write_scale_outputs(run_dir / "scale", st.scale)
     for note in st.scale.notes:  # in the report too
         logger.info("scale: %s", note)
