@@ -66,12 +66,18 @@ def free_port(preferred: int) -> int:
     raise DatasetError("--rerun-serve", "no free port on localhost for the web viewer")
 
 
-class RerunRecorder:
-    """Logs a run to ``path`` (and serves it to a local web viewer with ``serve``)."""
+JPEG_QUALITY = 75  # the frames in a recording: 0.21 of EuRoC's PNGs at 39 dB PSNR (tests/test_recording.py)
 
-    def __init__(self, path: Path | None, serve: bool = False, name: str = "mono-slam") -> None:
+
+class RerunRecorder:
+    """Logs a run to ``path`` (and serves it to a local web viewer with ``serve``). The
+    camera's frames are logged JPEG-encoded (Rerun's ``EncodedImage``; the viewer decodes
+    them), ``raw`` keeps each image file's own bytes (PNG: lossless, about 5 times larger)."""
+
+    def __init__(self, path: Path | None, serve: bool = False, name: str = "mono-slam", raw: bool = False) -> None:
         rr = _rerun()
         self.rr = rr
+        self.raw = raw
         self.path = Path(path) if path is not None else None
         self.rec = rr.RecordingStream(name)
         self.tmp: Path | None = None
@@ -115,8 +121,8 @@ class RerunRecorder:
         rec.set_time(TIMELINE, timestamp=np.datetime64(int(event.t_ns), "ns"))
         # quaternion= rather than rotation=rr.Quaternion(...): the same transform, 10x cheaper to log
         rec.log("world/camera", rr.Transform3D(translation=event.position, quaternion=event.quaternion_xyzw))
-        media = "image/png" if event.image_path.suffix.lower() == ".png" else "image/jpeg"
-        rec.log("world/camera/image", rr.EncodedImage(contents=event.image_path.read_bytes(), media_type=media))
+        rec.log("world/camera/image", rr.EncodedImage(contents=self._frame(event.image_path), media_type=self._media(
+            event.image_path)))  # fmt: skip
         by_kind = features(event.view)
         uv = np.concatenate(list(by_kind.values()))
         ids = np.concatenate([np.full(len(v), CLASS_IDS[k], np.uint16) for k, v in by_kind.items()])
@@ -124,6 +130,24 @@ class RerunRecorder:
         rec.log("world/map", rr.Points3D(event.map_points))
         if event.tracked:
             self._positions.append(np.asarray(event.position, float))
+
+    def _media(self, path: Path) -> str:
+        return "image/png" if path.suffix.lower() == ".png" and self.raw else "image/jpeg"
+
+    def _frame(self, path: Path) -> bytes:
+        """The bytes logged for one frame: the file's own when raw or already JPEG, else the
+        image JPEG-encoded at ``JPEG_QUALITY``."""
+        data = path.read_bytes()
+        if self.raw or path.suffix.lower() in (".jpg", ".jpeg"):
+            return data
+        import cv2
+
+        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        quality = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
+        ok, jpeg = (False, None) if image is None else cv2.imencode(".jpg", image, quality)
+        if not ok or jpeg is None:  # the front end read this image, so this is not expected
+            raise DatasetError(path, "could not be JPEG-encoded for the recording")
+        return jpeg.tobytes()
 
     # ------------------------------------------------------------------------- after the run
     def scale(self, histories: dict[str, Any], reference: Any = None) -> None:

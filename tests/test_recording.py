@@ -104,3 +104,45 @@ def test_serving_finds_free_ports_when_rerun_s_are_taken(tmp_path: Path) -> None
     viewer, grpc = r.stdout.split()
     assert viewer.startswith("http://localhost:") and not viewer.endswith(":9090")
     assert ":9876" not in grpc
+
+
+
+QUARTER = 0.25  # a recording with JPEG frames against the same with the PNG files' bytes (issue 22: at most)
+MIN_PSNR_DB = 33.0  # a decoded frame against its PNG (JPEG at quality 75: 36-37 dB on renders, 39 on EuRoC's)
+
+
+def _recorded(seq: Path, out: Path, *extra: str) -> tuple[int, list[dict[str, Any]]]:
+    r = runner.invoke(app, ["slam", str(seq), "--out", str(out), "--rerun", str(out / "run.rrd"), *extra])
+    assert r.exit_code == 0, r.output
+    rows = [row for row in read_rrd(out / "run.rrd")["/world/camera/image"] if "EncodedImage:blob" in row]
+    return (out / "run.rrd").stat().st_size, rows
+
+
+def test_frames_are_recorded_as_jpeg_that_decodes_close_to_the_png(short_synth: Path, tmp_path: Path) -> None:
+    """The viewer's frames are JPEG by default (decoded back here, close to the PNG they came
+    from) and the files' own bytes with --rerun-raw."""
+    import cv2
+
+    pngs = sorted((short_synth / "mav0" / "cam0" / "data").glob("*.png"))
+    _, jpeg_rows = _recorded(short_synth, tmp_path / "jpeg")
+    _, raw_rows = _recorded(short_synth, tmp_path / "raw", "--rerun-raw")
+    assert len(jpeg_rows) == len(raw_rows) == len(pngs)
+    for n in range(0, len(pngs), max(1, len(pngs) // 6)):
+        assert raw_rows[n]["EncodedImage:media_type"][0] == "image/png"
+        assert bytes(raw_rows[n]["EncodedImage:blob"][0]) == pngs[n].read_bytes()
+        assert jpeg_rows[n]["EncodedImage:media_type"][0] == "image/jpeg"
+        blob = np.frombuffer(bytes(jpeg_rows[n]["EncodedImage:blob"][0]), np.uint8)
+        decoded = cv2.imdecode(blob, cv2.IMREAD_UNCHANGED)
+        original = cv2.imread(str(pngs[n]), cv2.IMREAD_UNCHANGED)
+        assert decoded is not None and decoded.shape == original.shape and decoded.dtype == original.dtype
+        psnr = 10 * np.log10(255.0**2 / np.mean((decoded.astype(float) - original) ** 2))
+        assert psnr >= MIN_PSNR_DB
+
+
+def test_a_recording_of_real_frames_is_at_most_a_quarter_of_the_raw_one(v101_copy: Path, tmp_path: Path) -> None:
+    """EuRoC's own images (V1_01, 95 frames): the whole .rrd with JPEG frames against the same
+    run recorded with --rerun-raw."""
+    jpeg, rows = _recorded(v101_copy, tmp_path / "jpeg")
+    raw, _ = _recorded(v101_copy, tmp_path / "raw", "--rerun-raw")
+    assert len(rows) == 95
+    assert jpeg <= QUARTER * raw, (jpeg, raw)

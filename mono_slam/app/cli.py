@@ -154,6 +154,7 @@ RerunFile = Annotated[
     Path | None, typer.Option("--rerun", help="Record the run for the Rerun viewer (.rrd; needs mono-slam[viz]).")
 ]
 RerunServe = Annotated[bool, typer.Option("--rerun-serve", help="Serve the recording to a web viewer on localhost.")]
+RerunRaw = Annotated[bool, typer.Option("--rerun-raw", help="Record the frames as their files' bytes (PNG), not JPEG.")]
 
 
 def _sources() -> Any:
@@ -221,13 +222,13 @@ def check_outputs(*paths: tuple[Path | None, bool], inputs: tuple[Path | None, .
                 raise DatasetError(shown, f"is a file this command writes into {out_dir}: another output's name")
 
 
-def recorder_for(path: Path | None, serve: bool) -> Any:
+def recorder_for(path: Path | None, serve: bool, raw: bool = False) -> Any:
     """A Rerun recorder when asked for one (``--rerun``, ``--rerun-serve``), else None."""
     if path is None and not serve:
         return None
     from eval.recording import RerunRecorder
 
-    return RerunRecorder(path, serve)
+    return RerunRecorder(path, serve, raw=raw)
 
 
 def finish_recording(recorder: Any) -> None:
@@ -440,6 +441,7 @@ def slam_cmd(
     gt: GroundTruth = None,
     rerun: RerunFile = None,
     rerun_serve: RerunServe = False,
+    rerun_raw: RerunRaw = False,
 ) -> None:
     """Track the camera with the inverse-depth EKF MonoSLAM and 1-point RANSAC.
 
@@ -457,7 +459,7 @@ def slam_cmd(
     check_outputs((out, True), (video, False), (overlay_dir, True), (rerun, False), inputs=(path, calib, gt),
                   writes={out: OUTPUT_FILES})  # fmt: skip
     seq = open_sequence(path, options)
-    recorder = recorder_for(rerun, rerun_serve)  # after the input is known to open: no recording of nothing
+    recorder = recorder_for(rerun, rerun_serve, rerun_raw)  # after the input is known to open: no recording of nothing
     with recorder or contextlib.nullcontext(), progress_bar() as bar:
         result = run_source(seq, out, cfg, frames_task(bar, "tracking"), video=video, overlay_dir=overlay_dir,
                             observers=[recorder] if recorder else [])  # fmt: skip
@@ -689,6 +691,7 @@ def run(
     gt: GroundTruth = None,
     rerun: RerunFile = None,
     rerun_serve: RerunServe = False,
+    rerun_raw: RerunRaw = False,
 ) -> None:
     """The whole pipeline: front end, scale with the filters (and the smoother), evaluation, report.
 
@@ -711,7 +714,7 @@ def run(
         "sequence.calib": _str(calib), "sequence.groundtruth": _str(gt),
     })  # fmt: skip
     check_outputs((out, True), (rerun, False), inputs=(path, poses, config, calib, gt), writes={out: ("latest",)})
-    recorder = recorder_for(rerun, rerun_serve)
+    recorder = recorder_for(rerun, rerun_serve, rerun_raw)
     seq_path = path if path is not None else ensure_default_sequence()
     t0 = time.perf_counter()
     with recorder or contextlib.nullcontext(), progress_bar() as bar:
