@@ -141,6 +141,7 @@ class FrameEvent:
     view: Any  # mono_slam.frontend.tracker.FrameView: predictions, matches, verdicts
     map_points: np.ndarray  # (N, 3) SLAM frame
     camera: PinholeRadtan
+    image: np.ndarray | None = None  # the frame as the source decoded it (the recording encodes it, not the file again)
 
 
 class FrameObserver(Protocol):

@@ -121,7 +121,7 @@ class RerunRecorder:
         rec.set_time(TIMELINE, timestamp=np.datetime64(int(event.t_ns), "ns"))
         # quaternion= rather than rotation=rr.Quaternion(...): the same transform, 10x cheaper to log
         rec.log("world/camera", rr.Transform3D(translation=event.position, quaternion=event.quaternion_xyzw))
-        rec.log("world/camera/image", rr.EncodedImage(contents=self._frame(event.image_path), media_type=self._media(
+        rec.log("world/camera/image", rr.EncodedImage(contents=self._frame(event), media_type=self._media(
             event.image_path)))  # fmt: skip
         by_kind = features(event.view)
         uv = np.concatenate(list(by_kind.values()))
@@ -134,15 +134,15 @@ class RerunRecorder:
     def _media(self, path: Path) -> str:
         return "image/png" if path.suffix.lower() == ".png" and self.raw else "image/jpeg"
 
-    def _frame(self, path: Path) -> bytes:
+    def _frame(self, event: FrameEvent) -> bytes:
         """The bytes logged for one frame: the file's own when raw or already JPEG, else the
-        image JPEG-encoded at ``JPEG_QUALITY``."""
-        data = path.read_bytes()
+        image (as the source decoded it, or read again) JPEG-encoded at ``JPEG_QUALITY``."""
+        path = event.image_path
         if self.raw or path.suffix.lower() in (".jpg", ".jpeg"):
-            return data
+            return path.read_bytes()
         import cv2
 
-        image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+        image = event.image if event.image is not None else cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         quality = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
         ok, jpeg = (False, None) if image is None else cv2.imencode(".jpg", image, quality)
         if not ok or jpeg is None:  # the front end read this image, so this is not expected

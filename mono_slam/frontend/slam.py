@@ -169,7 +169,7 @@ class MonoSlam(PoseSource):
                 if self.observers and tracker.view is not None:
                     r, q = tracker.pose()
                     event = FrameEvent(st.t_ns, cam.image_path(int(k)), st.tracked, r, q[[1, 2, 3, 0]], tracker.view,
-                                       tracker.state.points(), cam.sensor.model)  # fmt: skip
+                                       tracker.state.points(), cam.sensor.model, image)  # fmt: skip
                     for o in self.observers:
                         o.on_frame(event)
                 result.stats.append(st)
