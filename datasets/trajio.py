@@ -172,6 +172,50 @@ def write_euroc_csv(path: str | Path, traj: Trajectory, segments: np.ndarray | N
             f.write(f"{int(t)},{p[0]:.9f},{p[1]:.9f},{p[2]:.9f},{q[3]:.9f},{q[0]:.9f},{q[1]:.9f},{q[2]:.9f}{tail}\n")
 
 
+def write_kitti(path: str | Path, traj: Trajectory) -> Path:
+    """KITTI odometry's poses (the format evo's ``kitti`` commands read): per pose, the 3x4
+    matrix ``[R | t]`` row by row, 12 numbers; KITTI has no stamps in that file, so they go
+    beside it (``<path>.times``, returned), in seconds one per line as KITTI's ``times.txt``."""
+    path = Path(path)
+    with atomic_open(path) as f:
+        for T in traj.matrices():
+            f.write(" ".join(f"{v:.9e}" for v in T[:3, :].ravel()) + "\n")
+    times = path.with_name(path.name + ".times")
+    with atomic_open(times) as f:  # the stamps themselves (KITTI's start at 0: ours keep the sequence's clock)
+        f.write("".join(f"{ns_to_seconds_str(int(t))}\n" for t in traj.timestamps_ns))
+    return times
+
+
+# the formats a trajectory can also be written in (TUM always is): evo reads each
+EXTRA_FORMATS = ("euroc", "kitti")
+SUFFIX = {"euroc": ".csv", "kitti": ".kitti"}
+
+
+def write_formats(tum: str | Path, traj: Trajectory, formats: tuple[str, ...] | list[str]) -> list[Path]:
+    """Beside the TUM file ``tum``, the same trajectory in each of ``formats`` (``euroc``:
+    EuRoC's CSV, ``kitti``: :func:`write_kitti` and its times), named as ``tum`` with the
+    format's suffix; the paths written."""
+    written = []
+    for fmt in formats:
+        path = Path(tum).with_suffix(SUFFIX[fmt])
+        if fmt == "euroc":
+            write_euroc_csv(path, traj)
+            written.append(path)
+        else:
+            written += [path, write_kitti(path, traj)]
+    return written
+
+
+def format_names(stem: str, formats: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """The file names :func:`write_formats` writes for ``<stem>.tum`` (for the aliasing check)."""
+    names: list[str] = []
+    for fmt in formats:
+        names.append(stem + SUFFIX[fmt])
+        if fmt == "kitti":
+            names.append(stem + SUFFIX[fmt] + ".times")
+    return tuple(names)
+
+
 def read_trajectory(path: str | Path, frame: Literal["body", "cam0"] = "body") -> Trajectory:
     """Read a TUM file or a EuRoC CSV (by content), or a sequence folder's ground truth
     as the poses of ``frame`` (a file is read as it is)."""

@@ -11,7 +11,7 @@ from datasets.atomic import atomic_open
 from datasets.errors import DatasetError, MissingPathError, MonoSlamError
 from datasets.formats.euroc import EUROC_bTc0, read_imu
 from datasets.sequence import ImuData, formats, open_sequence
-from datasets.trajio import ns_to_seconds_str, read_poses, write_tum
+from datasets.trajio import ns_to_seconds_str, read_poses, write_formats, write_tum
 from scale.config import ScaleConfig
 from scale.consistency import inconsistent_at
 from scale.estimate import ScaleRun, estimate_scale
@@ -60,17 +60,22 @@ def write_scale_csv(path: Path, h: ScaleHistory) -> None:
             f.write(f"{ns_to_seconds_str(int(t))},{lam:.9g},{s:.6g},{s_own:.6g},{int(b)}\n")
 
 
-def write_outputs(out: Path, run: ScaleRun) -> list[Path]:
+def write_outputs(out: Path, run: ScaleRun, formats: tuple[str, ...] = ()) -> list[Path]:
+    """Per estimator ``<name>/scale.csv`` and its metric ``trajectory.tum`` (and in each of
+    ``formats``: :func:`datasets.trajio.write_formats`); the paths written."""
     written = []
     for name, h in run.histories.items():
         folder = out / name
         write_scale_csv(folder / "scale.csv", h)
-        write_tum(folder / "trajectory.tum", run.metric(name))
-        written += [folder / "scale.csv", folder / "trajectory.tum"]
+        metric = run.metric(name)
+        write_tum(folder / "trajectory.tum", metric)
+        written += [folder / "scale.csv", folder / "trajectory.tum", *write_formats(folder / "trajectory.tum", metric,
+                                                                                     formats)]  # fmt: skip
     return written
 
 
-def run_scale(poses: Path, imu: Path, out: Path, filters: list[str], cfg: ScaleConfig) -> tuple[ScaleRun, ImuSource]:
+def run_scale(poses: Path, imu: Path, out: Path, filters: list[str], cfg: ScaleConfig, formats: tuple[str, ...] = ()
+              ) -> tuple[ScaleRun, ImuSource]:  # fmt: skip
     """``mono-slam scale``: the poses file and the IMU in, each filter's scale history and
     metric trajectory out (``out/<filter>/``)."""
     traj, segments = read_poses(poses)  # our trajectory.csv marks the maps of a re-initialised front end
@@ -81,5 +86,5 @@ def run_scale(poses: Path, imu: Path, out: Path, filters: list[str], cfg: ScaleC
         raise DatasetError(source.path, str(e)) from None
     except MonoSlamError as e:  # the poses do not fit the IMU (no overlap, too few, no motion, ...)
         raise DatasetError(poses, str(e)) from None
-    write_outputs(out, run)
+    write_outputs(out, run, formats)
     return run, source

@@ -215,3 +215,42 @@ def test_kitti_image_size_is_not_taken_from_one_odd_first_frame(realseq_root: Pa
     assert (m.width, m.height) == (size.width, size.height)
     r = runner.invoke(app, ["slam", str(kitti), "--out", str(tmp_path / "o")])
     assert r.exit_code == 0 and "95 %" in r.stdout, r.output  # 19 of 20 tracked: the corrupt one counts as not tracked
+
+
+# ----------------------------------------------------------------------------- --format: trajectories out
+def test_a_trajectory_written_as_kitti_and_euroc_reads_back_as_the_tum(tmp_path: Path) -> None:
+    from datasets.trajectory import Trajectory
+    from datasets.trajio import read_euroc_csv, read_kitti_poses, read_kitti_times, write_formats, write_tum
+
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(30, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    t = np.int64(1_403_636_579_763_555_584) + np.arange(30, dtype=np.int64) * 50_000_000
+    traj = Trajectory(t, rng.normal(size=(30, 3)) * 5, q, "slam", "cam0")
+    write_tum(tmp_path / "trajectory.tum", traj)
+    written = write_formats(tmp_path / "trajectory.tum", traj, ("kitti", "euroc"))
+    assert sorted(p.name for p in written) == ["trajectory.csv", "trajectory.kitti", "trajectory.kitti.times"]
+    stamps, _ = read_kitti_times(tmp_path / "trajectory.kitti.times")
+    np.testing.assert_array_equal(stamps, t)
+    for back in (read_kitti_poses(tmp_path / "trajectory.kitti", stamps), read_euroc_csv(tmp_path / "trajectory.csv")):
+        np.testing.assert_array_equal(back.timestamps_ns, t)
+        np.testing.assert_allclose(back.matrices(), traj.matrices(), atol=1e-8)
+
+
+def test_slam_and_scale_write_the_formats_asked_for_and_refuse_others(short_synth: Path, tmp_path: Path) -> None:
+    from datasets.trajio import read_kitti_poses, read_kitti_times
+
+    runner = CliRunner()
+    bad = runner.invoke(app, ["slam", str(short_synth), "--out", str(tmp_path / "bad"), "--format", "kitti,g2o"])
+    assert bad.exit_code != 0 and "--format: unknown g2o" in bad.output and not (tmp_path / "bad").exists()
+    out = tmp_path / "slam"
+    r = runner.invoke(app, ["slam", str(short_synth), "--out", str(out), "--format", "kitti"])
+    assert r.exit_code == 0, r.output
+    tum = read_tum(out / "trajectory.tum")
+    kitti = read_kitti_poses(out / "trajectory.kitti", read_kitti_times(out / "trajectory.kitti.times")[0])
+    np.testing.assert_allclose(kitti.positions, tum.positions, atol=1e-8)
+    s = runner.invoke(app, ["scale", "--poses", str(out / "trajectory.tum"), "--imu", str(short_synth), "--out",
+                            str(tmp_path / "scale"), "--filters", "ekf", "--format", "euroc,kitti"])  # fmt: skip
+    assert s.exit_code == 0, s.output
+    assert {p.name for p in (tmp_path / "scale" / "ekf").iterdir()} >= {"trajectory.tum", "trajectory.csv",
+                                                                        "trajectory.kitti", "trajectory.kitti.times"}

@@ -21,7 +21,7 @@ from typing import Annotated, Any, Literal, TypeVar
 import typer
 from rich.markup import escape
 
-from datasets.errors import DatasetError, MonoSlamError
+from datasets.errors import DatasetError, InputError, MonoSlamError
 from datasets.synthetic import ImuKind
 from eval.align import AlignMode
 from eval.tables import fmt_kind
@@ -154,6 +154,9 @@ RerunFile = Annotated[
     Path | None, typer.Option("--rerun", help="Record the run for the Rerun viewer (.rrd; needs mono-slam[viz]).")
 ]
 RerunServe = Annotated[bool, typer.Option("--rerun-serve", help="Serve the recording to a web viewer on localhost.")]
+Formats = Annotated[str | None, typer.Option(
+    "--format", help="Also write each trajectory as euroc (CSV) and/or kitti (3x4 poses and their times), "
+    "comma-separated; TUM always.")]  # fmt: skip
 RerunRaw = Annotated[bool, typer.Option("--rerun-raw", help="Record the frames as their files' bytes (PNG), not JPEG.")]
 
 
@@ -255,6 +258,17 @@ def finish_recording(recorder: Any) -> None:
 
 def _str(path: Path | None) -> str | None:
     return None if path is None else str(path)
+
+
+def _formats(value: str | None) -> tuple[str, ...]:
+    """``--format``'s comma-separated formats (besides TUM), checked."""
+    from datasets.trajio import EXTRA_FORMATS
+
+    names = tuple(dict.fromkeys(v.strip() for v in (value or "").split(",") if v.strip() and v.strip() != "tum"))
+    unknown = [n for n in names if n not in EXTRA_FORMATS]
+    if unknown:
+        raise InputError(f"--format: unknown {', '.join(unknown)}; choose from tum, {', '.join(EXTRA_FORMATS)}")
+    return names
 
 
 def _write_json(data: Any) -> None:
@@ -368,6 +382,7 @@ def scale_cmd(
     ] = None,
     config: ConfigFile = None,
     json_out: JsonOut = False,
+    formats: Formats = None,
 ) -> None:
     """Recover the metric scale of an up-to-scale trajectory from the IMU, with each filter.
 
@@ -386,7 +401,7 @@ def scale_cmd(
         cfg.scale.initial.scale, cfg.scale.initial.scale_from_motion = scale0, False
     names = parse_filter_names(filters) if filters else list(cfg.filters)
     check_outputs((out, True), inputs=(poses, imu, config))
-    run, source = run_scale(poses, imu, out, names, cfg.scale)
+    run, source = run_scale(poses, imu, out, names, cfg.scale, _formats(formats))
     rows = estimator_rows(run, None)
     product, trusted, why = run.product()
     if json_out:
@@ -442,12 +457,14 @@ def slam_cmd(
     rerun: RerunFile = None,
     rerun_serve: RerunServe = False,
     rerun_raw: RerunRaw = False,
+    formats: Formats = None,
 ) -> None:
     """Track the camera with the inverse-depth EKF MonoSLAM and 1-point RANSAC.
 
     Example: mono-slam slam ~/euroc/MH_01_easy --out runs/slam --start 0 --end 60
     """
     from datasets.sequence import SequenceOptions, open_sequence
+    from datasets.trajio import format_names, write_formats
     from eval.io import source_summary
     from mono_slam.frontend.backend import BackendConfig
     from mono_slam.frontend.sources import OUTPUT_FILES, FrontendConfig, run_source
@@ -456,8 +473,10 @@ def slam_cmd(
     if backend is not None:
         cfg.backend = BackendConfig(kind=backend)  # type: ignore[arg-type]  # checked by one_of
     options = SequenceOptions(_str(calib), _str(gt))
+    extra = tuple(f for f in _formats(formats) if f != "euroc")  # trajectory.csv is EuRoC's already
+    written = OUTPUT_FILES + format_names("trajectory", extra)
     check_outputs((out, True), (video, False), (overlay_dir, True), (rerun, False), inputs=(path, calib, gt),
-                  writes={out: OUTPUT_FILES})  # fmt: skip
+                  writes={out: written})  # fmt: skip
     seq = open_sequence(path, options)
     recorder = recorder_for(rerun, rerun_serve, rerun_raw)  # after the input is known to open: no recording of nothing
     with recorder or contextlib.nullcontext(), progress_bar() as bar:
@@ -476,7 +495,8 @@ def slam_cmd(
         first = f": {result.skipped[0]}" if result.skipped else ""
         raise _fail(f"no frame was tracked ({len(result.skipped)} of {len(result.frames) + len(result.skipped)} "
                     f"skipped{first}); {out}/frames.csv says what each frame was")  # fmt: skip
-    console.print(f"wrote {out}/{', '.join(OUTPUT_FILES)}")
+    write_formats(out / "trajectory.tum", result.trajectory, extra)
+    console.print(f"wrote {out}/{', '.join(written)}")
     for line in result.warnings():
         err_console.print(f"[yellow]warning:[/] {escape(line)}", highlight=False, soft_wrap=True)
     finish_recording(recorder)
@@ -692,6 +712,7 @@ def run(
     rerun: RerunFile = None,
     rerun_serve: RerunServe = False,
     rerun_raw: RerunRaw = False,
+    formats: Formats = None,
 ) -> None:
     """The whole pipeline: front end, scale with the filters (and the smoother), evaluation, report.
 
@@ -712,6 +733,7 @@ def run(
         "frontend.source": "file" if poses is not None else frontend,
         "frontend.poses": str(poses) if poses is not None else None,
         "sequence.calib": _str(calib), "sequence.groundtruth": _str(gt),
+        "formats": list(_formats(formats)) if formats is not None else None,
     })  # fmt: skip
     check_outputs((out, True), (rerun, False), inputs=(path, poses, config, calib, gt), writes={out: ("latest",)})
     recorder = recorder_for(rerun, rerun_serve, rerun_raw)

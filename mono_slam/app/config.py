@@ -58,8 +58,15 @@ class Config:
     filters: list[str] = field(default_factory=lambda: list(FILTERS))
     smoother: SmootherConfig = field(default_factory=SmootherConfig)
     evaluation: EvaluationConfig = field(default_factory=EvaluationConfig)
+    # each trajectory also in these formats (TUM always): euroc (CSV), kitti (3x4 poses and their times)
+    formats: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
+        from datasets.trajio import EXTRA_FORMATS
+
+        if unknown_formats := [f for f in self.formats if f not in EXTRA_FORMATS]:
+            raise InputError(f"formats: unknown {unknown_formats}; choose from {list(EXTRA_FORMATS)} (TUM is always "
+                             "written)")  # fmt: skip
         unknown = [f for f in self.filters if f not in FILTERS]
         if unknown or not self.filters:
             raise InputError(f"filters: unknown {unknown or '(none given)'}; choose from {list(FILTERS)}")

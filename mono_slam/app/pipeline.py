@@ -32,7 +32,7 @@ from datasets.jsonio import write_json
 from datasets.poses import PoseSourceResult
 from datasets.sequence import ImuData, Sequence, open_sequence
 from datasets.trajectory import Trajectory
-from datasets.trajio import write_tum
+from datasets.trajio import write_formats, write_tum
 from eval.frontend import frontend_accuracy
 from eval.scale_results import ScaleReference, checks_summary, estimator_rows, reference_from_groundtruth
 from mono_slam.app.config import Config, dump_yaml
@@ -198,6 +198,7 @@ def _frontend(run_dir: Path, cfg: Config, st: RunState, progress: Progress | Non
     observers = [recorder] if recorder is not None else []
     res = make_source(cfg.frontend, run_dir / "frontend", observers=observers).run(st.seq, frames)
     write_outputs(run_dir / "frontend", res)
+    write_formats(run_dir / "frontend" / "trajectory.tum", res.trajectory, [f for f in cfg.formats if f != "euroc"])
     if res.interrupted:  # its partial output is written and marked; stop the run here
         raise KeyboardInterrupt
     if len(res.trajectory) < 20:
@@ -230,13 +231,15 @@ def _scale(run_dir: Path, cfg: Config, st: RunState) -> None:
     assert st.frontend is not None
     st.scale = estimate_scale(st.poses, _imu(st), st.seq.bTc, list(cfg.filters), cfg.scale,
                               st.frontend.scale_segments)  # fmt: skip
-    write_scale_outputs(run_dir / "scale", st.scale)
+    write_scale_outputs(run_dir / "scale", st.scale, tuple(cfg.formats))
     for note in st.scale.notes:  # in the report too
         logger.info("scale: %s", note)
     for name, h in st.scale.histories.items():
         logger.debug("scale %s: final %.4f, sigma %.4f, %d steps", name, h.scale[-1], h.sigma[-1], h.steps)
     name, trusted, why = _product(st)
-    write_tum(run_dir / "metric_trajectory.tum", st.scale.metric(name))
+    metric = st.scale.metric(name)
+    write_tum(run_dir / "metric_trajectory.tum", metric)
+    write_formats(run_dir / "metric_trajectory.tum", metric, cfg.formats)
     if not trusted:
         logger.warning("the metric scale is not to be trusted: %s", why)
 
