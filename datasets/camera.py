@@ -122,6 +122,8 @@ class CameraSensor:
     rate_hz: float
     bTc: np.ndarray = field(repr=False)
     path: Path | None = None
+    # the camera's clock against the IMU's (Kalibr's timeshift_cam_imu): t_imu = t_cam + time_shift_s
+    time_shift_s: float = 0.0
 
 
 def check_intrinsics(path: Path, what: str, fx: float, fy: float, cx: float, cy: float, width: int, height: int,
@@ -140,6 +142,52 @@ def check_intrinsics(path: Path, what: str, fx: float, fy: float, cx: float, cy:
                           f"(less than {low:g} times its size: another unit?)")  # fmt: skip
     if not (0 <= cx <= width and 0 <= cy <= height):
         raise ConfigError(path, f"{what} principal point ({cx:g}, {cy:g}) lies outside the {width}x{height} image")
+
+
+def read_calibration(path: str | Path, rate_hz: float | None = None) -> CameraSensor:
+    """A camera calibration given with ``--calib``: a Kalibr camchain (``camchain.yaml`` or
+    ``camchain-imucam.yaml``: a ``cam0`` entry) or a EuRoC ``sensor.yaml``. ``rate_hz``: the
+    frame rate where the file has none (Kalibr's never has)."""
+    path = Path(path)
+    doc = read_yaml(path)
+    if isinstance(doc.get("cam0"), dict):
+        return read_kalibr_camchain(path, doc, rate_hz)
+    return read_camera_yaml(path)
+
+
+KALIBR_DISTORTIONS = ("radtan",)  # "equidistant" (fisheye) is not modelled yet: refused in one line
+
+
+def read_kalibr_camchain(path: Path, doc: dict[str, object], rate_hz: float | None) -> CameraSensor:
+    """Kalibr's ``cam0``: ``camera_model: pinhole``, ``intrinsics: [fu, fv, pu, pv]``,
+    ``distortion_model: radtan`` with ``distortion_coeffs: [k1, k2, p1, p2]``, ``resolution:
+    [w, h]``, and from a camera-IMU calibration ``T_cam_imu`` (the IMU's frame to the camera's:
+    ``bTc`` is its inverse, the body being the IMU as in EuRoC) and ``timeshift_cam_imu``."""
+    cam = doc["cam0"]
+    assert isinstance(cam, dict)
+    model_name = str(cam.get("camera_model", ""))
+    if model_name != "pinhole":
+        raise ConfigError(path, f"cam0.camera_model '{model_name}' is not supported (only 'pinhole')")
+    dist_model = str(cam.get("distortion_model", "none"))
+    if dist_model not in (*KALIBR_DISTORTIONS, "none"):
+        raise ConfigError(path, f"cam0.distortion_model '{dist_model}' is not supported yet (only "
+                          f"{', '.join(KALIBR_DISTORTIONS)})")  # fmt: skip
+    fx, fy, cx, cy = get_vector(cam, "intrinsics", path, (4,))
+    res = get_vector(cam, "resolution", path, (2,))
+    if np.any(res <= 0) or np.any(res != np.round(res)):
+        raise ConfigError(path, f"'cam0.resolution' must be two positive integers, got {list(res)}")
+    check_intrinsics(path, "'cam0.intrinsics'", float(fx), float(fy), float(cx), float(cy), int(res[0]), int(res[1]))
+    d = get_vector(cam, "distortion_coeffs", path, (4,)) if dist_model == "radtan" else np.zeros(4)
+    d5 = (float(d[0]), float(d[1]), float(d[2]), float(d[3]), 0.0)
+    if "T_cam_imu" in cam:
+        bTc = np.linalg.inv(get_transform(cam, "T_cam_imu", path))
+    else:  # a camera-only calibration (camchain.yaml): no camera-IMU transform
+        bTc = np.eye(4)
+    shift = get_float(cam, "timeshift_cam_imu", path) if "timeshift_cam_imu" in cam else 0.0
+    if rate_hz is None:
+        raise ConfigError(path, "a Kalibr calibration has no frame rate, and this sequence gives none")
+    model = PinholeRadtan(float(fx), float(fy), float(cx), float(cy), int(res[0]), int(res[1]), d5)
+    return CameraSensor(model, rate_hz, bTc, path, shift)
 
 
 def read_camera_yaml(path: str | Path) -> CameraSensor:

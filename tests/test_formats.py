@@ -13,7 +13,7 @@ import pytest
 from typer.testing import CliRunner
 
 from datasets.errors import ConfigError, ParseError
-from datasets.sequence import open_sequence
+from datasets.sequence import SequenceOptions, open_sequence
 from datasets.trajio import ns_to_seconds_str, read_trajectory, read_tum, write_tum
 from mono_slam.app.cli import app
 
@@ -254,3 +254,56 @@ def test_slam_and_scale_write_the_formats_asked_for_and_refuse_others(short_synt
     assert s.exit_code == 0, s.output
     assert {p.name for p in (tmp_path / "scale" / "ekf").iterdir()} >= {"trajectory.tum", "trajectory.csv",
                                                                         "trajectory.kitti", "trajectory.kitti.times"}
+
+
+# ----------------------------------------------------------------------------- Kalibr calibrations
+def _kalibr_from_sensor_yaml(seq: Path, out: Path, shift_s: float = 0.0, model: str = "radtan") -> Path:
+    """A Kalibr camchain-imucam.yaml holding the values of the sequence's cam0/sensor.yaml."""
+    from datasets.camera import read_camera_yaml
+
+    s = read_camera_yaml(seq / "mav0" / "cam0" / "sensor.yaml")
+    m = s.model
+    T_cam_imu = np.linalg.inv(s.bTc)
+    rows = "\n".join(f"    - [{', '.join(repr(float(v)) for v in r)}]" for r in T_cam_imu)
+    out.write_text(f"""cam0:
+  T_cam_imu:
+{rows}
+  camera_model: pinhole
+  distortion_coeffs: [{', '.join(repr(float(v)) for v in m.distortion[:4])}]
+  distortion_model: {model}
+  intrinsics: [{m.fx!r}, {m.fy!r}, {m.cx!r}, {m.cy!r}]
+  resolution: [{m.width}, {m.height}]
+  rostopic: /cam0/image_raw
+  timeshift_cam_imu: {shift_s!r}
+""")
+    return out
+
+
+def test_a_kalibr_camchain_gives_the_trajectory_of_the_euroc_folder(short_synth: Path, tmp_path: Path) -> None:
+    from datasets.camera import read_camera_yaml
+
+    kalibr = _kalibr_from_sensor_yaml(short_synth, tmp_path / "camchain-imucam.yaml")
+    seq = open_sequence(short_synth, SequenceOptions(calib=str(kalibr)))
+    own = read_camera_yaml(short_synth / "mav0" / "cam0" / "sensor.yaml")
+    assert seq.camera is not None and seq.camera.sensor.model == own.model
+    np.testing.assert_allclose(seq.bTc, own.bTc, atol=1e-12)
+    runner = CliRunner()
+    for name, extra in (("folder", []), ("kalibr", ["--calib", str(kalibr)])):
+        r = runner.invoke(app, ["slam", str(short_synth), "--out", str(tmp_path / name), "--backend", "none", *extra])
+        assert r.exit_code == 0, r.output
+    a, b = read_tum(tmp_path / "folder" / "trajectory.tum"), read_tum(tmp_path / "kalibr" / "trajectory.tum")
+    np.testing.assert_array_equal(a.timestamps_ns, b.timestamps_ns)
+    np.testing.assert_allclose(b.positions, a.positions, atol=1e-9, rtol=0)
+
+
+def test_kalibr_s_time_shift_moves_the_frames_onto_the_imu_clock_and_fisheye_is_one_line(
+    short_synth: Path, tmp_path: Path
+) -> None:
+    plain = open_sequence(short_synth)
+    shifted = open_sequence(short_synth, SequenceOptions(calib=str(
+        _kalibr_from_sensor_yaml(short_synth, tmp_path / "a.yaml", shift_s=0.0125))))  # fmt: skip
+    assert plain.camera is not None and shifted.camera is not None
+    np.testing.assert_array_equal(shifted.camera.timestamps - plain.camera.timestamps, 12_500_000)
+    fisheye = _kalibr_from_sensor_yaml(short_synth, tmp_path / "b.yaml", model="equidistant")
+    r = CliRunner().invoke(app, ["slam", str(short_synth), "--out", str(tmp_path / "o"), "--calib", str(fisheye)])
+    assert r.exit_code != 0 and "b.yaml" in r.output and "equidistant" in r.output and "not supported" in r.output

@@ -12,6 +12,7 @@ frame ``B`` is the IMU's (``imu0`` has ``T_BS`` = identity); ``cam0``'s ``T_BS``
 
 from __future__ import annotations
 
+import dataclasses
 import os
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -20,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from datasets.camera import PinholeRadtan, read_camera_yaml
+from datasets.camera import PinholeRadtan, read_calibration, read_camera_yaml
 from datasets.csvio import (
     INT64_MAX,
     LineStats,
@@ -136,10 +137,9 @@ class EurocSequence(Sequence):
 
     @classmethod
     def open(cls, path: Path, options: SequenceOptions) -> EurocSequence:
-        if options.calib or options.groundtruth:
-            raise MissingPathError(path, "a EuRoC folder carries its own calibration and ground truth "
-                                   "(no --calib, no --gt)")  # fmt: skip
-        return open_euroc(path)
+        if options.groundtruth:
+            raise MissingPathError(path, "a EuRoC folder carries its own ground truth (no --gt)")
+        return open_euroc(path, options.calib)
 
     @property
     def camera(self) -> CameraStream | None:
@@ -282,8 +282,10 @@ def read_groundtruth(folder: Path) -> GroundTruth:
     return gt
 
 
-def open_euroc(path: str | Path) -> EurocSequence:
-    """Open a EuRoC ASL sequence; sensors that are absent are ``None``.
+def open_euroc(path: str | Path, calib: str | Path | None = None) -> EurocSequence:
+    """Open a EuRoC ASL sequence; sensors that are absent are ``None``. ``calib`` (a Kalibr
+    camchain or a sensor.yaml: :func:`~datasets.camera.read_calibration`) replaces cam0's
+    sensor.yaml, its frame times moved onto the IMU's clock by the calibration's time shift.
 
     Raises a :class:`~datasets.errors.DatasetError` subclass for any bad file.
     """
@@ -293,6 +295,10 @@ def open_euroc(path: str | Path) -> EurocSequence:
     if not present:
         raise MissingPathError(mav0, f"no sensor folders ({', '.join(SENSOR_FOLDERS)}) in it")
     cam0 = read_camera(mav0 / "cam0") if (mav0 / "cam0").is_dir() else None
+    if cam0 is not None and calib is not None:
+        sensor = read_calibration(calib, cam0.sensor.rate_hz)
+        shifted = cam0.timestamps + round(sensor.time_shift_s * 1e9)
+        cam0 = dataclasses.replace(cam0, sensor=sensor, timestamps=shifted)
     imu0 = read_imu(mav0 / "imu0") if (mav0 / "imu0").is_dir() else None
     gts = {k: read_groundtruth(mav0 / k) for k in GROUNDTRUTH_FOLDERS if (mav0 / k).is_dir()}
     primary = next((gts[k] for k in GROUNDTRUTH_FOLDERS if k in gts and gts[k].has_orientation), None)

@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from datasets.camera import CameraSensor, PinholeRadtan, check_intrinsics, read_camera_yaml
+from datasets.camera import CameraSensor, PinholeRadtan, check_intrinsics, read_calibration
 from datasets.errors import MissingPathError, ParseError
 from datasets.sequence import CameraSequence, CameraStream, SequenceOptions
 from datasets.trajio import read_kitti_poses, read_kitti_times
@@ -79,14 +79,14 @@ class KittiOdometry(CameraSequence):
         P = read_projections(root / "calib.txt")
         if key not in P:
             raise ParseError(root / "calib.txt", f"no {key}: line for the camera of {folder.name}/")
+        rate = 1e9 / float(np.median(np.diff(stamps))) if stamps.size > 1 else 10.0
         if options.calib:
-            sensor = read_camera_yaml(options.calib)
+            sensor = read_calibration(options.calib, rate)
         else:
             width, height = image_size(folder, [n for n, ok in zip(names, on_disk, strict=True) if ok])
             K = P[key][:, :3]
             check_intrinsics(root / "calib.txt", f"{key}'s", float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
                              float(K[1, 2]), width, height)  # fmt: skip
-            rate = 1e9 / float(np.median(np.diff(stamps))) if stamps.size > 1 else 10.0
             model = PinholeRadtan(K[0, 0], K[1, 1], K[0, 2], K[1, 2], width, height)
             sensor = CameraSensor(model, rate, np.eye(4))
         camera = CameraStream(folder, folder, sensor, stamps, names, on_disk)

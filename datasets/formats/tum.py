@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datasets.camera import CameraSensor, PinholeRadtan, read_camera_yaml
+from datasets.camera import CameraSensor, PinholeRadtan, read_calibration
 from datasets.csvio import check_column_count, check_timestamps, read_data_lines
 from datasets.errors import ConfigError, MissingPathError, ParseError
 from datasets.sequence import CameraSequence, CameraStream, SequenceOptions
@@ -58,7 +58,7 @@ class TumRgbd(CameraSequence):
     def open(cls, path: Path, options: SequenceOptions) -> TumRgbd:
         root = path.resolve()
         if options.calib:
-            sensor = read_camera_yaml(options.calib)
+            sensor = read_calibration(options.calib, RATE_HZ)
         else:
             kinect = kinect_of(root.name)
             if kinect is None:

@@ -144,7 +144,8 @@ End = Annotated[float | None, typer.Option(help="Front end: end, seconds after t
 Every = Annotated[int, typer.Option(min=1, help="Front end: every N-th frame.")]
 ConfigFile = Annotated[Path | None, typer.Option(help="YAML config over the defaults (see `config dump`).")]
 Calib = Annotated[
-    Path | None, typer.Option(help="A camera sensor.yaml over the folder's own calibration (TUM, KITTI).")
+    Path | None, typer.Option(help="A camera calibration over the folder's own: a Kalibr camchain(-imucam).yaml or a "
+                                 "EuRoC sensor.yaml.")
 ]
 GroundTruth = Annotated[
     Path | None, typer.Option("--gt", help="A ground-truth file where the folder has none in its place (TUM, KITTI).")
