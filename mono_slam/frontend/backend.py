@@ -171,6 +171,7 @@ class KeyframeBackend:
         self.seen_by: dict[int, list[int]] = {}  # feature id -> the current map's keyframes observing it
         self.history: list[Solve] = []  # every bundle adjustment: its scale against the EKF's, its parallax
         self.joined = False  # the current chain's early map has joined the refined map
+        self.early_kept = 0  # the current chain's frames whose EKF points are kept for the join
         self.early_joined = 0  # frames placed by joining the early map, over all chains
 
     def new_map(self) -> None:
@@ -182,6 +183,7 @@ class KeyframeBackend:
         self.seen_by.clear()
         self.since_keyframe = 0
         self.joined = False
+        self.early_kept = 0
         for f in self.frames:  # the last map's early frames can no longer join theirs
             f.ekf_points = None
 
@@ -258,7 +260,8 @@ class KeyframeBackend:
                 self.seen_by.setdefault(fid, []).append(len(self.keyframes) - 1)
             self.since_keyframe = 0
             self._solve()
-        keep_points = not self.joined and self.cfg.early_map_parallax > 0 and len(self.frames) < MAX_EARLY_FRAMES
+        keep_points = not self.joined and self.cfg.early_map_parallax > 0 and self.early_kept < MAX_EARLY_FRAMES
+        self.early_kept += keep_points
         self.frames.append(_Frame(t_ns, T, len(self.keyframes) - 1, dict(points) if keep_points else None))
 
     def _solve(self) -> None:
@@ -382,8 +385,9 @@ class KeyframeBackend:
         A frame that saw fewer than ``early_map_min_points`` of the window's points weighs
         nothing; when none saw enough (the window no longer sees the early map), nothing joins.
         """
-        early = [f for f in self.frames if f.ekf_points is not None and not self.keyframes[f.keyframe].solved
-                 and self.keyframes[f.keyframe].map_id == self.map_id]  # fmt: skip
+        early_at = [n for n, f in enumerate(self.frames) if f.ekf_points is not None
+                    and not self.keyframes[f.keyframe].solved and self.keyframes[f.keyframe].map_id == self.map_id]
+        early = [self.frames[n] for n in early_at]
         fit_t, fits = [], []
         for f in early:
             assert f.ekf_points is not None
@@ -395,9 +399,9 @@ class KeyframeBackend:
                     fit_t.append(f.t_ns)
                     fits.append(S)
         self._give_up_early_map()  # done: the EKF's points are no longer needed
-        last = self.frames.index(early[-1]) if early else -1
-        if not fits or last + 1 >= len(self.frames):  # no frame yet placed by solved keyframes to join at
-            return
+        anchor = early_at[-1] + 1 if early_at else len(self.frames)
+        if not fits or anchor >= len(self.frames) or not self.keyframes[self.frames[anchor].keyframe].solved:
+            return  # no frame placed by solved keyframes right after the early ones to join at
         at = np.array(fit_t, np.float64) * 1e-9
         log_scales = np.log([s for _, _, s in fits])
 
@@ -409,10 +413,10 @@ class KeyframeBackend:
         # the EKF's steps, scaled, summed back from the anchor: the first frame after them,
         # placed by solved keyframes (so the join has no step there)
         offset = np.zeros(3)
-        later = self.frames[last + 1]
+        later = self.frames[anchor]
         for f in reversed(early):
             offset = offset - smoothed(f.t_ns) * (later.sTc_ekf[:3, 3] - f.sTc_ekf[:3, 3])
-            f.joined = _Joined(last + 1, offset.copy())
+            f.joined = _Joined(anchor, offset.copy())
             later = f
         self.early_joined += len(early)
 
