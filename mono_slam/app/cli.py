@@ -645,11 +645,12 @@ def paper_tables(
     from eval.paper.report import tables_report
     from mono_slam.frontend.sources import FrontendConfig, run_source
 
-    def run(seq: Sequence, work: Path, source: str, every: int) -> PoseSourceResult:
+    def run_pose_source(seq: Sequence, work: Path, source: str, every: int) -> PoseSourceResult:
         return run_source(seq, work, FrontendConfig(source=source, every=every))
 
     with err_console.status("running the experiments"):
-        md = tables_report(out, data, trials=trials, seed=seed, colmap=run if colmap else None, log=err_console.print)
+        md = tables_report(out, data, trials=trials, seed=seed, colmap=run_pose_source if colmap else None,
+                           log=err_console.print)  # fmt: skip
     console.print(md)
 
 
