@@ -34,8 +34,8 @@ def row(name: str, value: str, target: str, ratio: float | None) -> None:
 
 
 def bench_reading(data: Path) -> None:
-    from datasets.formats.euroc import read_groundtruth, read_imu
-    from datasets.sequence import open_sequence
+    from mono_slam.datasets.formats.euroc import read_groundtruth, read_imu
+    from mono_slam.datasets.sequence import open_sequence
 
     mh01 = data / "MH_01_easy" / "mav0"
     t = best_of(lambda: (read_imu(mh01 / "imu0"), read_groundtruth(mh01 / "state_groundtruth_estimate0")))
@@ -53,12 +53,12 @@ def bench_reading(data: Path) -> None:
 
 
 def bench_rendering(data: Path | None) -> None:
-    from datasets.formats.euroc import EUROC_CAM0, EUROC_bTc0
-    from datasets.synthetic.generate import png_params
-    from datasets.synthetic.motion import generate_flight
-    from datasets.synthetic.render import Renderer
-    from datasets.synthetic.textures import make_textures
-    from datasets.synthetic.world import build_hall
+    from mono_slam.datasets.formats.euroc import EUROC_CAM0, EUROC_bTc0
+    from mono_slam.datasets.synthetic.generate import png_params
+    from mono_slam.datasets.synthetic.motion import generate_flight
+    from mono_slam.datasets.synthetic.render import Renderer
+    from mono_slam.datasets.synthetic.textures import make_textures
+    from mono_slam.datasets.synthetic.world import build_hall
 
     cv2.setNumThreads(1)  # one core: the target is per core
     textures = make_textures(0)
@@ -67,7 +67,7 @@ def bench_rendering(data: Path | None) -> None:
     ts = np.arange(flight.start_ns, flight.end_ns, 50_000_000)
     worlds.append(("generated flight (default sequence)", _poses(flight, ts, EUROC_bTc0)))
     if data is not None:
-        from datasets.sequence import open_sequence
+        from mono_slam.datasets.sequence import open_sequence
 
         gt = open_sequence(data / "MH_01_easy").groundtruth.trajectory
         worlds.append(("MH_01 replay", gt.matrices()[::10] @ EUROC_bTc0))
@@ -105,7 +105,7 @@ def _poses(flight, ts: np.ndarray, bTc: np.ndarray) -> np.ndarray:  # type: igno
 
 
 def bench_generation() -> None:
-    from datasets.synthetic.generate import SynthConfig, generate_sequence
+    from mono_slam.datasets.synthetic.generate import SynthConfig, generate_sequence
 
     workers = max(1, min(2, os.cpu_count() or 1))
     with tempfile.TemporaryDirectory() as tmp:

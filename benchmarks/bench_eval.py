@@ -24,10 +24,10 @@ def main() -> None:
     default = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "euroc"
     ap.add_argument("--data", type=Path, default=Path(os.environ.get("MONO_SLAM_DATA") or default))
     args = ap.parse_args()
-    from datasets.sequence import open_sequence
-    from datasets.trajio import read_trajectory, write_tum
-    from eval.metrics import evaluate
-    from eval.paper.slambox import constant_scale, simulate_slam
+    from mono_slam.datasets.sequence import open_sequence
+    from mono_slam.datasets.trajio import read_trajectory, write_tum
+    from mono_slam.eval.metrics import evaluate
+    from mono_slam.eval.paper.slambox import constant_scale, simulate_slam
 
     seq_path = args.data / "MH_01_easy"
     gt = open_sequence(seq_path).groundtruth_body()

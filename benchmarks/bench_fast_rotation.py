@@ -35,13 +35,13 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
-from datasets.sequence import open_sequence  # noqa: E402
-from datasets.synthetic.default import cache_dir  # noqa: E402
-from datasets.synthetic.generate import SynthConfig, generate_sequence  # noqa: E402
-from datasets.synthetic.motion import hand_turn  # noqa: E402
-from datasets.trajectory import Trajectory  # noqa: E402
-from datasets.trajio import write_tum  # noqa: E402
-from eval.frontend import orientation_drift_deg  # noqa: E402
+from mono_slam.datasets.sequence import open_sequence  # noqa: E402
+from mono_slam.datasets.synthetic.default import cache_dir  # noqa: E402
+from mono_slam.datasets.synthetic.generate import SynthConfig, generate_sequence  # noqa: E402
+from mono_slam.datasets.synthetic.motion import hand_turn  # noqa: E402
+from mono_slam.datasets.trajectory import Trajectory  # noqa: E402
+from mono_slam.datasets.trajio import write_tum  # noqa: E402
+from mono_slam.eval.frontend import orientation_drift_deg  # noqa: E402
 from mono_slam.frontend.backend import BackendConfig  # noqa: E402
 from mono_slam.frontend.sources import FrontendConfig, run_source  # noqa: E402
 from mono_slam.frontend.tracker import Tracker, TrackerConfig, Visible  # noqa: E402

@@ -31,10 +31,10 @@ from pathlib import Path  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-from datasets.sequence import open_sequence  # noqa: E402
-from datasets.synthetic.default import cache_dir, ensure_default_sequence  # noqa: E402
-from eval.frontend import frontend_accuracy  # noqa: E402
-from eval.scale_results import EvaluationConfig, reference_from_groundtruth  # noqa: E402
+from mono_slam.datasets.sequence import open_sequence  # noqa: E402
+from mono_slam.datasets.synthetic.default import cache_dir, ensure_default_sequence  # noqa: E402
+from mono_slam.eval.frontend import frontend_accuracy  # noqa: E402
+from mono_slam.eval.scale_results import EvaluationConfig, reference_from_groundtruth  # noqa: E402
 from mono_slam.frontend.backend import BackendConfig  # noqa: E402
 from mono_slam.frontend.pointmap import RedetectConfig  # noqa: E402
 from mono_slam.frontend.slam import SlamResult, run_slam  # noqa: E402
@@ -79,7 +79,7 @@ def speed(seq: Path, out: Path) -> None:
 def recording_cost(seq: Path, out: Path, repeats: int = 3) -> None:
     """frames/s of the front end with and without a Rerun recording (first 30 s), best of
     ``repeats`` each, alternated so that the machine's load changes both alike."""
-    from eval.recording import RerunRecorder
+    from mono_slam.eval.recording import RerunRecorder
 
     best = {"without": 0.0, "with --rerun": 0.0}
     for k in range(repeats):
@@ -116,7 +116,7 @@ BACKENDS = {  # the EKF alone, the bundle adjustment without re-detection, the d
 
 
 def accuracy(data: Path, out: Path, builtin: Path) -> None:
-    from datasets.synthetic.generate import SynthConfig, generate_sequence
+    from mono_slam.datasets.synthetic.generate import SynthConfig, generate_sequence
 
     print("accuracy on rendered replays of the real flights and the built-in sequence (Sim(3) ATE), the EKF "
           "alone (--backend none), with the keyframe bundle adjustment without re-detection (window-only) and "

@@ -24,10 +24,10 @@ from pathlib import Path
 
 import numpy as np
 
-from datasets.sequence import open_sequence
-from datasets.synthetic.default import cache_dir, ensure_default_sequence
-from datasets.synthetic.generate import SynthConfig, generate_sequence
-from eval.frontend import frontend_accuracy
+from mono_slam.datasets.sequence import open_sequence
+from mono_slam.datasets.synthetic.default import cache_dir, ensure_default_sequence
+from mono_slam.datasets.synthetic.generate import SynthConfig, generate_sequence
+from mono_slam.eval.frontend import frontend_accuracy
 from mono_slam.frontend.sources import FrontendConfig, run_source
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "euroc"

@@ -14,7 +14,7 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-from datasets.synthetic.default import cache_dir, ensure_default_sequence
+from mono_slam.datasets.synthetic.default import cache_dir, ensure_default_sequence
 from mono_slam.frontend.slam import run_slam
 
 

@@ -10,10 +10,10 @@ the fixed-lag smoother at least 10 times faster than real time (issue 19).
 
 from __future__ import annotations
 
-from eval.paper.simulation import simulate_run
-from scale.config import ScaleConfig
-from scale.estimate import estimate_scale
-from scale.filters import paper_filters
+from mono_slam.eval.paper.simulation import simulate_run
+from mono_slam.scale.config import ScaleConfig
+from mono_slam.scale.estimate import estimate_scale
+from mono_slam.scale.filters import paper_filters
 
 
 def main() -> None:

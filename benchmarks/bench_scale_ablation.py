@@ -41,16 +41,16 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from datasets.sequence import ImuData, open_sequence
-from datasets.synthetic.default import cache_dir, ensure_default_sequence
-from datasets.trajectory import Trajectory, associate
-from eval.align import umeyama
-from eval.frontend import frontend_accuracy
-from eval.scale_results import EvaluationConfig, estimator_rows, reference_from_groundtruth
 from mono_slam.app.config import application_scale
+from mono_slam.datasets.sequence import ImuData, open_sequence
+from mono_slam.datasets.synthetic.default import cache_dir, ensure_default_sequence
+from mono_slam.datasets.trajectory import Trajectory, associate
+from mono_slam.eval.align import umeyama
+from mono_slam.eval.frontend import frontend_accuracy
+from mono_slam.eval.scale_results import EvaluationConfig, estimator_rows, reference_from_groundtruth
 from mono_slam.frontend.slam import run_slam
-from scale.estimate import estimate_scale
-from scale.smoother import lowpass_imu, smooth_scale
+from mono_slam.scale.estimate import estimate_scale
+from mono_slam.scale.smoother import lowpass_imu, smooth_scale
 
 FLIGHTS = ("MH_01_easy", "MH_03_medium", "MH_05_difficult")
 ORB_SLAM3_VI = {"MH_01_easy": 0.032, "MH_03_medium": 0.033, "MH_05_difficult": 0.071}  # mono-inertial, real images
@@ -58,7 +58,7 @@ ESTIMATORS = ["ekf", "svsf", "svsf-ekf", "asvsf", "fixed-lag"]
 
 
 def replay(data: Path, name: str) -> Path:
-    from datasets.synthetic.generate import SynthConfig, generate_sequence
+    from mono_slam.datasets.synthetic.generate import SynthConfig, generate_sequence
 
     seq = cache_dir() / f"replay-{name}"
     if not (seq / "synthetic.yaml").is_file():

@@ -21,12 +21,12 @@ from pathlib import Path
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
-from datasets.sequence import ImuData, open_sequence
-from datasets.synthetic.imu import synthesize_imu
-from datasets.synthetic.motion import SplineTrajectory
-from datasets.trajectory import Trajectory
-from eval.paper.slambox import constant_scale, simulate_slam
-from scale.smoother import smooth_scale
+from mono_slam.datasets.sequence import ImuData, open_sequence
+from mono_slam.datasets.synthetic.imu import synthesize_imu
+from mono_slam.datasets.synthetic.motion import SplineTrajectory
+from mono_slam.datasets.trajectory import Trajectory
+from mono_slam.eval.paper.slambox import constant_scale, simulate_slam
+from mono_slam.scale.smoother import smooth_scale
 
 FLIGHTS = ("MH_01_easy", "MH_03_medium", "MH_05_difficult")
 TRUE_SCALE = 2.0

@@ -68,7 +68,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tries", type=int, default=5)
     args = ap.parse_args()
-    from datasets.synthetic.default import ensure_default_sequence
+    from mono_slam.datasets.synthetic.default import ensure_default_sequence
 
     seq = ensure_default_sequence(log=print)
     failures = 0
@@ -77,9 +77,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         # a trajectory for `run --poses`: the built-in sequence's ground truth, halved in scale
-        from datasets.sequence import open_sequence
-        from datasets.trajectory import Trajectory
-        from datasets.trajio import write_tum
+        from mono_slam.datasets.sequence import open_sequence
+        from mono_slam.datasets.trajectory import Trajectory
+        from mono_slam.datasets.trajio import write_tum
 
         gt = open_sequence(seq).groundtruth_cam0()
         assert gt is not None

@@ -60,7 +60,7 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
 
 def check_output_folder(path: str | Path, overwrite: bool = False) -> None:
     """Fail early, with one line, if ``path`` cannot be created as a new output folder."""
-    from datasets.errors import DatasetError
+    from mono_slam.datasets.errors import DatasetError
 
     path = Path(path)
     if path.exists() and not overwrite:
@@ -72,7 +72,7 @@ def check_output_path(path: str | Path, folder: bool = True) -> None:
     """Fail early, with one line naming ``path``, if it cannot be written: a folder (new or
     existing) to write into, or a file (``folder=False``). Missing parents are fine: the
     writers make them."""
-    from datasets.errors import DatasetError
+    from mono_slam.datasets.errors import DatasetError
 
     path = Path(path)
     if path.exists() and path.is_dir() != folder:

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from datasets.errors import MissingPathError, NonFiniteError, ParseError, TimestampError
+from mono_slam.datasets.errors import MissingPathError, NonFiniteError, ParseError, TimestampError
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from datasets.atomic import atomic_write_text
+from mono_slam.datasets.atomic import atomic_write_text
 
 
 def plain(x: Any) -> Any:

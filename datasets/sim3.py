@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from datasets.errors import MonoSlamError
+from mono_slam.datasets.errors import MonoSlamError
 
 
 class DegenerateAlignmentError(MonoSlamError):

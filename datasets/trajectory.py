@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from datasets.errors import MonoSlamError
+from mono_slam.datasets.errors import MonoSlamError
 
 
 class TrajectoryError(MonoSlamError):

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from datasets.errors import ConfigError, MissingPathError, ParseError
+from mono_slam.datasets.errors import ConfigError, MissingPathError, ParseError
 
 
 class _Loader(yaml.SafeLoader):

@@ -8,7 +8,7 @@ from typing import Literal
 
 import numpy as np
 
-from datasets.sim3 import DegenerateAlignmentError, apply, umeyama
+from mono_slam.datasets.sim3 import DegenerateAlignmentError, apply, umeyama
 
 __all__ = ["AlignMode", "DegenerateAlignmentError", "apply", "ate_rmse", "umeyama"]
 

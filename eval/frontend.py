@@ -13,9 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from datasets.trajectory import Trajectory, associate, path_length
-from eval.metrics import evaluate
-from eval.scale_results import EvaluationConfig, ScaleReference, reference_from_groundtruth
+from mono_slam.datasets.trajectory import Trajectory, associate, path_length
+from mono_slam.eval.metrics import evaluate
+from mono_slam.eval.scale_results import EvaluationConfig, ScaleReference, reference_from_groundtruth
 
 
 @dataclass(frozen=True)

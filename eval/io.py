@@ -9,13 +9,13 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any, Literal
 
-from datasets.errors import DatasetError, MonoSlamError
-from datasets.poses import PoseSourceResult
-from datasets.sequence import Sequence
-from datasets.trajio import read_trajectory
-from eval.frontend import frontend_accuracy
-from eval.metrics import AlignMode, Evaluation, evaluate
-from eval.scale_results import EvaluationConfig
+from mono_slam.datasets.errors import DatasetError, MonoSlamError
+from mono_slam.datasets.poses import PoseSourceResult
+from mono_slam.datasets.sequence import Sequence
+from mono_slam.datasets.trajio import read_trajectory
+from mono_slam.eval.frontend import frontend_accuracy
+from mono_slam.eval.metrics import AlignMode, Evaluation, evaluate
+from mono_slam.eval.scale_results import EvaluationConfig
 
 
 def evaluate_files(

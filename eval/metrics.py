@@ -17,9 +17,9 @@ from typing import Literal
 
 import numpy as np
 
-from datasets.errors import InputError
-from datasets.trajectory import Trajectory, associate
-from eval.align import AlignMode, umeyama
+from mono_slam.datasets.errors import InputError
+from mono_slam.datasets.trajectory import Trajectory, associate
+from mono_slam.eval.align import AlignMode, umeyama
 
 __all__ = [
     "AlignMode", "Evaluation", "align", "associate", "evaluate", "pairs_by_path",

@@ -16,7 +16,7 @@ import numpy as np
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
 
-from datasets.atomic import follow_umask
+from mono_slam.datasets.atomic import follow_umask
 
 COLORS = {"ekf": "tab:blue", "svsf": "tab:orange", "svsf-ekf": "tab:green", "asvsf": "tab:red",
           "fixed-lag": "tab:purple", "truth": "black"}

@@ -13,14 +13,14 @@ from typing import Any
 
 import numpy as np
 
-from datasets.atomic import atomic_write_text
-from datasets.errors import MonoSlamError
-from eval import plots
-from eval.metrics import evaluate
-from eval.scale_results import EvaluationConfig, ScaleReference, column_titles, table
-from eval.tables import fmt_kind, markdown
-from scale.estimate import ScaleRun
-from scale.filters import labels
+from mono_slam.datasets.atomic import atomic_write_text
+from mono_slam.datasets.errors import MonoSlamError
+from mono_slam.eval import plots
+from mono_slam.eval.metrics import evaluate
+from mono_slam.eval.scale_results import EvaluationConfig, ScaleReference, column_titles, table
+from mono_slam.eval.tables import fmt_kind, markdown
+from mono_slam.scale.estimate import ScaleRun
+from mono_slam.scale.filters import labels
 
 SCALE_COLUMNS = ("label", "scale", "sigma", "trusted", "converged_s", "scale_ratio", "final_scale_error", "scale_rmse",
                  "scale_rmse_local", "ate_se3", "ate_posyaw", "realtime_factor")  # fmt: skip

@@ -14,8 +14,8 @@ import math
 
 import numpy as np
 
-from datasets.trajectory import Trajectory, associate, path_length
-from eval.align import DegenerateAlignmentError, umeyama
+from mono_slam.datasets.trajectory import Trajectory, associate, path_length
+from mono_slam.eval.align import DegenerateAlignmentError, umeyama
 
 
 def reference_scale(est: Trajectory, ref: Trajectory, max_diff_s: float = 0.01) -> float:

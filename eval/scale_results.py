@@ -33,18 +33,18 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from datasets.errors import MonoSlamError
-from datasets.ranges import bounded
-from datasets.trajectory import Trajectory, associate
-from eval.metrics import evaluate
-from eval.scale_metrics import reference_scale, scale_rmse, windowed_scale
-from eval.tables import fmt_kind
-from scale.estimate import ScaleRun
-from scale.filters import labels
-from scale.history import ScaleHistory
+from mono_slam.datasets.errors import MonoSlamError
+from mono_slam.datasets.ranges import bounded
+from mono_slam.datasets.trajectory import Trajectory, associate
+from mono_slam.eval.metrics import evaluate
+from mono_slam.eval.scale_metrics import reference_scale, scale_rmse, windowed_scale
+from mono_slam.eval.tables import fmt_kind
+from mono_slam.scale.estimate import ScaleRun
+from mono_slam.scale.filters import labels
+from mono_slam.scale.history import ScaleHistory
 
 if TYPE_CHECKING:  # gtsam is imported only where the smoother runs
-    from scale.smoother import SmootherResult
+    from mono_slam.scale.smoother import SmootherResult
 
 
 @dataclass

@@ -8,7 +8,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from datasets.atomic import atomic_write_text
+from mono_slam.datasets.atomic import atomic_write_text
 
 # one number format per kind of figure, in every table and report
 KIND_FORMATS = {

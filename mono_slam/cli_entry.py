@@ -6,7 +6,7 @@ from __future__ import annotations
 
 
 def main() -> None:
-    from datasets import cancel
+    from mono_slam.datasets import cancel
 
     cancel.install()
     from mono_slam.app.cli import main as command_line

@@ -22,11 +22,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from datasets.sequence import ImuData
-from datasets.trajectory import Trajectory
-from scale.config import InputChecks
-from scale.frames import AlignmentError, ImuError
-from scale.initial import MotionFit, RateComparison, compare_rotation_rates, fit_motion
+from mono_slam.datasets.sequence import ImuData
+from mono_slam.datasets.trajectory import Trajectory
+from mono_slam.scale.config import InputChecks
+from mono_slam.scale.frames import AlignmentError, ImuError
+from mono_slam.scale.initial import MotionFit, RateComparison, compare_rotation_rates, fit_motion
 
 DEG_PER_RAD = 180.0 / np.pi
 

@@ -13,10 +13,10 @@ from typing import Literal
 
 import numpy as np
 
-from datasets.errors import InputError
-from datasets.ranges import bounded
-from scale.filters.base import SVSFParams
-from scale.model import per_block
+from mono_slam.datasets.errors import InputError
+from mono_slam.datasets.ranges import bounded
+from mono_slam.scale.filters.base import SVSFParams
+from mono_slam.scale.model import per_block
 
 
 @dataclass

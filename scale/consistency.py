@@ -28,8 +28,8 @@ from statistics import NormalDist
 
 import numpy as np
 
-from scale.config import ConsistencyConfig
-from scale.history import ScaleHistory
+from mono_slam.scale.config import ConsistencyConfig
+from mono_slam.scale.history import ScaleHistory
 
 
 def chi2_quantile(q: float, k: float) -> float:

@@ -14,20 +14,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from datasets import cancel
-from datasets.errors import InputError, MonoSlamError
-from datasets.sequence import ImuData
-from datasets.trajectory import Trajectory
-from scale.checks import CheckReport, check_motion, check_rotation
-from scale.config import ScaleConfig
-from scale.filters import ScaleEstimator, make_filter
-from scale.filters.base import Estimator, EstimatorFailedError
-from scale.frames import AlignmentError, FrameAlignment, ImuError, align_frames, rotation_between
-from scale.fusion import FusionInputs, run_fusion
-from scale.history import ScaleHistory
-from scale.initial import fit_motion
-from scale.model import LAM, PHI, X
-from scale.noise import measured_imu_noise, measured_position_noise
+from mono_slam.datasets import cancel
+from mono_slam.datasets.errors import InputError, MonoSlamError
+from mono_slam.datasets.sequence import ImuData
+from mono_slam.datasets.trajectory import Trajectory
+from mono_slam.scale.checks import CheckReport, check_motion, check_rotation
+from mono_slam.scale.config import ScaleConfig
+from mono_slam.scale.filters import ScaleEstimator, make_filter
+from mono_slam.scale.filters.base import Estimator, EstimatorFailedError
+from mono_slam.scale.frames import AlignmentError, FrameAlignment, ImuError, align_frames, rotation_between
+from mono_slam.scale.fusion import FusionInputs, run_fusion
+from mono_slam.scale.history import ScaleHistory
+from mono_slam.scale.initial import fit_motion
+from mono_slam.scale.model import LAM, PHI, X
+from mono_slam.scale.noise import measured_imu_noise, measured_position_noise
 
 
 def motion_onset_ns(
@@ -219,7 +219,7 @@ def estimate_scale(
     the frames aligned; the fusion's start at motion onset; the IMU's coverage and the
     poses' excitation checked; the positions checked against the IMU (and the scale's first
     guess); every estimator; the consistency monitor on each."""
-    from scale import consistency
+    from mono_slam.scale import consistency
 
     cfg = copy.deepcopy(cfg or ScaleConfig())
     if segments is not None and len(segments) != len(sTc):

@@ -25,10 +25,10 @@ from typing import NamedTuple
 import numpy as np
 from numba import njit
 
-from datasets.sequence import GRAVITY
-from scale.filters.base import Kernel
-from scale.model import A0, DPHI0, IMU_ROWS, LAM, N_STATES, PHI0, V0, VISION_ROWS, X0
-from scale.resets import Reset
+from mono_slam.datasets.sequence import GRAVITY
+from mono_slam.scale.filters.base import Kernel
+from mono_slam.scale.model import A0, DPHI0, IMU_ROWS, LAM, N_STATES, PHI0, V0, VISION_ROWS, X0
+from mono_slam.scale.resets import Reset
 
 # the branches of _correct, one per scale.filters.base.Kernel (a filter declares its own)
 EKF, SVSF, SVSF_EKF, ASVSF = (int(k) for k in (Kernel.EKF, Kernel.SVSF, Kernel.SVSF_EKF, Kernel.ASVSF))
@@ -529,7 +529,7 @@ def warm_up() -> None:
     if _warm:
         return
     if not _compiled_before():
-        logging.getLogger("scale").warning(
+        logging.getLogger(__name__).warning(
             "compiling the scale filters' loop (numba; first use only, about 30 s; cached in %s)",
             run_kernel._cache.cache_path)  # type: ignore[attr-defined]  # fmt: skip
     eye6, eye16 = np.eye(6), np.eye(N_STATES)

@@ -28,9 +28,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from datasets.errors import MonoSlamError
-from datasets.sequence import GRAVITY
-from datasets.trajectory import Trajectory
+from mono_slam.datasets.errors import MonoSlamError
+from mono_slam.datasets.sequence import GRAVITY
+from mono_slam.datasets.trajectory import Trajectory
 
 
 class AlignmentError(MonoSlamError):

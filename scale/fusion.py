@@ -21,12 +21,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from datasets.errors import InputError
-from scale.config import ScaleConfig
-from scale.filters.base import Estimator, Kernel, Measurement
-from scale.history import ScaleHistory
-from scale.kalman import solve_spd
-from scale.model import (
+from mono_slam.datasets.errors import InputError
+from mono_slam.scale.config import ScaleConfig
+from mono_slam.scale.filters.base import Estimator, Kernel, Measurement
+from mono_slam.scale.history import ScaleHistory
+from mono_slam.scale.kalman import solve_spd
+from mono_slam.scale.model import (
     H_IMU,
     H_VISION,
     LAM,
@@ -38,7 +38,7 @@ from scale.model import (
     predict_state,
     process_jacobian,
 )  # fmt: skip
-from scale.resets import FilterReset, Reset
+from mono_slam.scale.resets import FilterReset, Reset
 
 
 @dataclass(frozen=True)
@@ -102,7 +102,7 @@ class ScaleRows:
 
     @classmethod
     def make(cls, inputs: FusionInputs, R_v: np.ndarray, R_i: np.ndarray, angle_rows: np.ndarray) -> ScaleRows:
-        from scale.pseudo import scale_pseudo_measurements
+        from mono_slam.scale.pseudo import scale_pseudo_measurements
 
         lam, sigma = scale_pseudo_measurements(
             inputs.vision_t, inputs.vision_z[:, :3], inputs.vision_z[:, 3:], inputs.imu_t, inputs.imu_accel_v,
@@ -317,7 +317,7 @@ def _run_compiled(
     kinds: np.ndarray, index: np.ndarray, t0: int, imu_start: int, origin: int,
 ) -> ScaleHistory:  # fmt: skip
     """The same loop, compiled (:mod:`scale.fast`)."""
-    from scale import fast
+    from mono_slam.scale import fast
 
     fast.warm_up()  # the compile (or cache load) is not the filter's time
     p = estimator.params

@@ -8,8 +8,8 @@ from typing import Any
 
 import numpy as np
 
-from datasets.trajectory import Trajectory
-from scale.resets import FilterReset
+from mono_slam.datasets.trajectory import Trajectory
+from mono_slam.scale.resets import FilterReset
 
 
 @dataclass

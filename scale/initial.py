@@ -37,9 +37,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from datasets.sequence import GRAVITY, ImuData
-from datasets.trajectory import Trajectory
-from scale.inertial import displacement, running_integrals
+from mono_slam.datasets.sequence import GRAVITY, ImuData
+from mono_slam.datasets.trajectory import Trajectory
+from mono_slam.scale.inertial import displacement, running_integrals
 
 
 @dataclass(frozen=True)

@@ -7,16 +7,16 @@ from pathlib import Path
 
 import numpy as np
 
-from datasets.atomic import atomic_open
-from datasets.errors import DatasetError, MissingPathError, MonoSlamError
-from datasets.formats.euroc import EUROC_bTc0, read_imu
-from datasets.sequence import ImuData, formats, open_sequence
-from datasets.trajio import ns_to_seconds_str, read_poses, write_formats, write_tum
-from scale.config import ScaleConfig
-from scale.consistency import inconsistent_at
-from scale.estimate import ScaleRun, estimate_scale
-from scale.frames import ImuError
-from scale.history import ScaleHistory
+from mono_slam.datasets.atomic import atomic_open
+from mono_slam.datasets.errors import DatasetError, MissingPathError, MonoSlamError
+from mono_slam.datasets.formats.euroc import EUROC_bTc0, read_imu
+from mono_slam.datasets.sequence import ImuData, formats, open_sequence
+from mono_slam.datasets.trajio import ns_to_seconds_str, read_poses, write_formats, write_tum
+from mono_slam.scale.config import ScaleConfig
+from mono_slam.scale.consistency import inconsistent_at
+from mono_slam.scale.estimate import ScaleRun, estimate_scale
+from mono_slam.scale.frames import ImuError
+from mono_slam.scale.history import ScaleHistory
 
 
 @dataclass(frozen=True)

@@ -26,7 +26,7 @@ import math
 
 import numpy as np
 
-from datasets.sequence import GRAVITY
+from mono_slam.datasets.sequence import GRAVITY
 
 N_STATES = 16
 X0, V0, A0, PHI0, DPHI0, LAM = 0, 3, 6, 9, 12, 15  # where each block starts (the compiled loop indexes by these)

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from datasets.sequence import ImuData
-from datasets.trajectory import Trajectory
+from mono_slam.datasets.sequence import ImuData
+from mono_slam.datasets.trajectory import Trajectory
 
 
 def measured_imu_noise(imu: ImuData, smoothing_samples: float = 10.0) -> tuple[float, float]:

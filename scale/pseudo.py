@@ -26,8 +26,8 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from scale.inertial import displacement
-from scale.model import GRAVITY_N
+from mono_slam.scale.inertial import displacement
+from mono_slam.scale.model import GRAVITY_N
 
 
 def nav_acceleration(imu_t: np.ndarray, accel_v: np.ndarray, vision_t: np.ndarray, phi: np.ndarray) -> np.ndarray:

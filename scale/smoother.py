@@ -41,11 +41,11 @@ from functools import partial
 import gtsam
 import numpy as np
 
-from datasets.sequence import GRAVITY, ImuData
-from datasets.trajectory import Trajectory
-from scale.frames import FrameAlignment, align_frames
-from scale.initial import fit_motion
-from scale.noise import measured_imu_noise
+from mono_slam.datasets.sequence import GRAVITY, ImuData
+from mono_slam.datasets.trajectory import Trajectory
+from mono_slam.scale.frames import FrameAlignment, align_frames
+from mono_slam.scale.initial import fit_motion
+from mono_slam.scale.noise import measured_imu_noise
 
 X = partial(gtsam.symbol, "x")
 V = partial(gtsam.symbol, "v")

@@ -53,7 +53,7 @@ def v101_copy(euroc_root: Path, tmp_path: Path) -> Path:
 @pytest.fixture(scope="session")
 def short_synth(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A 4 s generated synthetic sequence with images (made once per test session)."""
-    from datasets.synthetic.generate import SynthConfig, generate_sequence
+    from mono_slam.datasets.synthetic.generate import SynthConfig, generate_sequence
 
     out = tmp_path_factory.mktemp("synth") / "seq"
     generate_sequence(out, SynthConfig(seed=3, duration_s=4.0, workers=1))
@@ -63,7 +63,7 @@ def short_synth(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="session")
 def flight8(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """An 8 s generated flight (3 s at rest, then 5 s of motion), made once per session."""
-    from datasets.synthetic.generate import SynthConfig, generate_sequence
+    from mono_slam.datasets.synthetic.generate import SynthConfig, generate_sequence
 
     out = tmp_path_factory.mktemp("flight8") / "seq"
     generate_sequence(out, SynthConfig(seed=3, duration_s=8.0, workers=1))

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from eval.align import DegenerateAlignmentError, apply, ate_rmse, umeyama
+from mono_slam.eval.align import DegenerateAlignmentError, apply, ate_rmse, umeyama
 
 
 def test_sim3_round_trip_recovers_a_known_transform() -> None:

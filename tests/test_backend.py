@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from datasets.formats.euroc import EUROC_CAM0
+from mono_slam.datasets.formats.euroc import EUROC_CAM0
 from mono_slam.frontend.backend import BackendConfig, KeyframeBackend
 from mono_slam.frontend.patches import Patch
 from mono_slam.frontend.tracker import Retired
@@ -90,8 +90,8 @@ def test_an_outlier_observation_does_not_move_the_solution() -> None:
 def test_the_ekf_alone_is_unchanged_by_the_back_end_and_the_back_end_is_better(flight8: Path, tmp_path: Path) -> None:
     """--backend none gives the EKF's trajectory; with the back end on, the EKF's own poses are
     the same to 1e-9 (nothing is fed back) and the output's ATE after Sim(3) is lower."""
-    from datasets.sequence import open_sequence
-    from eval.frontend import frontend_accuracy
+    from mono_slam.datasets.sequence import open_sequence
+    from mono_slam.eval.frontend import frontend_accuracy
     from mono_slam.frontend.sources import FrontendConfig, run_source
 
     seq = open_sequence(flight8)

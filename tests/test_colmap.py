@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from datasets.synthetic.generate import SynthConfig, generate_sequence
 from mono_slam.app.cli import app
+from mono_slam.datasets.synthetic.generate import SynthConfig, generate_sequence
 
 pytestmark = [pytest.mark.realdata, pytest.mark.slow]
 
@@ -58,8 +58,8 @@ def test_a_mapper_that_fails_is_tried_again_and_the_attempts_are_named(
 ) -> None:
     import pycolmap
 
-    from datasets.errors import DatasetError
-    from datasets.sequence import open_sequence
+    from mono_slam.datasets.errors import DatasetError
+    from mono_slam.datasets.sequence import open_sequence
     from mono_slam.frontend.colmap import MAPPER_ATTEMPTS, Colmap
     from mono_slam.frontend.sources import FrontendConfig
 
@@ -77,7 +77,7 @@ def test_a_mapper_that_fails_is_tried_again_and_the_attempts_are_named(
 
 def test_the_report_line_of_a_source_without_a_rate() -> None:
     """A pose source that cannot time itself (frames_per_s None) once crashed the report."""
-    from eval.run_report import frontend_line
+    from mono_slam.eval.run_report import frontend_line
 
     line = frontend_line({"source": "colmap", "frames": 40, "tracked_fraction": 1.0, "reinitialised": 0,
                           "frames_per_s": None})  # fmt: skip

@@ -8,9 +8,9 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from datasets.errors import ConfigError, DatasetError
 from mono_slam.app.cli import app
 from mono_slam.app.config import Config, dump_yaml, from_dict, load_config, to_dict
+from mono_slam.datasets.errors import ConfigError, DatasetError
 
 
 def test_dump_then_load_gives_the_defaults(tmp_path: Path) -> None:

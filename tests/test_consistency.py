@@ -6,13 +6,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datasets.sequence import ImuData
-from datasets.trajectory import Trajectory
-from eval.paper.simulation import SimulatedRun, simulate_run
-from eval.paper.slambox import constant_scale
 from mono_slam.app.config import application_scale
-from scale.consistency import chi2_quantile, inconsistent_at
-from scale.estimate import ScaleRun, estimate_scale
+from mono_slam.datasets.sequence import ImuData
+from mono_slam.datasets.trajectory import Trajectory
+from mono_slam.eval.paper.simulation import SimulatedRun, simulate_run
+from mono_slam.eval.paper.slambox import constant_scale
+from mono_slam.scale.consistency import chi2_quantile, inconsistent_at
+from mono_slam.scale.estimate import ScaleRun, estimate_scale
 
 FLAG_WITHIN_S = 5.0  # an injected inconsistency is flagged within this many seconds
 INJECT_AT_S = 20.0
@@ -82,7 +82,7 @@ def test_a_front_end_that_loses_its_scale_is_never_trusted() -> None:
     """Issue 19's Vicon-room case: the front end's unit grows 80-fold in 2 s at 25 s and keeps
     it (the back end's chain collapsing). Every estimator is flagged within a second, none is
     trusted, and the product says so (it used to report a scale 70 times off, small sigma)."""
-    from eval.paper.slambox import ScaleProfile
+    from mono_slam.eval.paper.slambox import ScaleProfile
 
     def collapse(t: np.ndarray) -> np.ndarray:
         return np.where(t < 25.0, 0.03, 0.03 * np.clip(1 + (t - 25.0) / 2.0 * 79, 1, 80))

@@ -9,9 +9,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from datasets.csvio import read_timestamped_table
-from datasets.errors import DatasetError, MissingPathError, NonFiniteError, ParseError, TimestampError
-from datasets.synthetic.writer import write_table
+from mono_slam.datasets.csvio import read_timestamped_table
+from mono_slam.datasets.errors import DatasetError, MissingPathError, NonFiniteError, ParseError, TimestampError
+from mono_slam.datasets.synthetic.writer import write_table
 
 HEADER = "#timestamp [ns],a,b,c\n"
 ROWS = ["1403636579758555392,1.5,-2.25,3e-3", "1403636579763555392,4.0,5.0,6.0", "1403636579768555392,7,8,9"]

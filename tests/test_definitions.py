@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from eval.paper.simulation import simulate_run
-from eval.paper.slambox import constant_scale
-from eval.scale_results import EvaluationConfig, ScaleReference, estimator_rows
 from mono_slam.app.cli import app
-from scale.config import ScaleConfig
-from scale.estimate import estimate_scale
+from mono_slam.eval.paper.simulation import simulate_run
+from mono_slam.eval.paper.slambox import constant_scale
+from mono_slam.eval.scale_results import EvaluationConfig, ScaleReference, estimator_rows
+from mono_slam.scale.config import ScaleConfig
+from mono_slam.scale.estimate import estimate_scale
 
 runner = CliRunner()
 
@@ -54,8 +54,8 @@ def test_the_convergence_tolerance_is_the_configured_one(sim20) -> None:  # type
 
 
 def test_the_smoother_has_a_final_error_and_no_rmse() -> None:
-    from eval.scale_results import smoother_row
-    from scale.smoother import SmootherResult
+    from mono_slam.eval.scale_results import smoother_row
+    from mono_slam.scale.smoother import SmootherResult
 
     row = smoother_row(SmootherResult(1.02, 0.01, 10, 5, 1.0, 0.1, 1.0), ScaleReference(1.0))
     assert row["final_scale_error"] == pytest.approx(0.02) and "scale_rmse" not in row
@@ -65,7 +65,7 @@ def test_steps_per_second_exclude_the_compiler(sim20, monkeypatch: pytest.Monkey
     """The warm-up (compile or cache load) happens before the loop's clock starts: on a
     clock that only a pretend 1000 s compile moves, the loop's runtime is 0 (no wall time:
     a timed assertion fails on a loaded machine; benchmarks/bench_scale.py times the loop)."""
-    from scale import fast, fusion
+    from mono_slam.scale import fast, fusion
 
     clock = [0.0]
     monkeypatch.setattr(fusion.time, "perf_counter", lambda: clock[0])
@@ -82,7 +82,7 @@ def test_steps_per_second_exclude_the_compiler(sim20, monkeypatch: pytest.Monkey
 
 
 def test_run_scenario_leaves_its_callers_config_alone() -> None:
-    from eval.paper.experiments import run_scenario
+    from mono_slam.eval.paper.experiments import run_scenario
 
     cfg = ScaleConfig()
     before = copy.deepcopy(cfg)
@@ -94,8 +94,8 @@ def test_simulate_report_gives_the_accuracy_study_all_its_trials(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """--trials N meant N robustness trials but N // 2 accuracy trials."""
-    from eval.paper import report
-    from eval.paper.experiments import AccuracyResult, RobustnessResult
+    from mono_slam.eval.paper import report
+    from mono_slam.eval.paper.experiments import AccuracyResult, RobustnessResult
 
     asked: dict[str, int] = {}
     names = report.ESTIMATORS
@@ -122,9 +122,9 @@ def test_simulate_report_gives_the_accuracy_study_all_its_trials(
 def test_scale_and_run_agree_on_the_same_poses(flight8: Path, tmp_path: Path) -> None:
     """On poses with a tracking glitch (a 10-pose jump, which the application's vision gate
     leaves out), `scale` and `run --poses` give the same scale to the last digit."""
-    from datasets.sequence import open_sequence
-    from datasets.trajectory import Trajectory
-    from datasets.trajio import write_tum
+    from mono_slam.datasets.sequence import open_sequence
+    from mono_slam.datasets.trajectory import Trajectory
+    from mono_slam.datasets.trajio import write_tum
 
     seq = open_sequence(flight8)
     gt, cam = seq.groundtruth_cam0(), seq.camera
@@ -156,8 +156,8 @@ def test_scale_and_run_agree_on_the_same_poses(flight8: Path, tmp_path: Path) ->
 
 def test_a_library_error_is_not_a_usage_error(tmp_path: Path) -> None:
     """ValueError from the library: exit 1 with its message; a bad option value: exit 2."""
-    from datasets.trajectory import Trajectory
-    from datasets.trajio import write_tum
+    from mono_slam.datasets.trajectory import Trajectory
+    from mono_slam.datasets.trajio import write_tum
 
     q = np.tile([0.0, 0.0, 0.0, 1.0], (5, 1))
     a = tmp_path / "a.tum"
@@ -176,8 +176,8 @@ def test_the_paper_commands_need_the_data_folder_named(tmp_path: Path) -> None:
 
 
 def test_where_the_camera_calibration_of_an_imu_comes_from(short_synth: Path, tmp_path: Path) -> None:
-    from datasets.formats.euroc import EUROC_bTc0
-    from scale.io import read_imu_source
+    from mono_slam.datasets.formats.euroc import EUROC_bTc0
+    from mono_slam.scale.io import read_imu_source
 
     seq = tmp_path / "seq"
     shutil.copytree(short_synth, seq)
@@ -195,7 +195,7 @@ def test_where_the_camera_calibration_of_an_imu_comes_from(short_synth: Path, tm
 def test_one_number_format_per_kind_of_figure() -> None:
     """Rates with thousands separators and no decimals, seconds and metres with fixed decimals,
     in every table built from the rows (the run's table mixed 110,294 with 95962.6206)."""
-    from eval.scale_results import column_titles, table
+    from mono_slam.eval.scale_results import column_titles, table
 
     rows = [{"steps_per_s": 95962.6206, "realtime_factor": 46, "converged_s": 12.6499, "ate_se3": 0.026512,
              "scale": 1.7}]

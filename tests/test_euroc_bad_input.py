@@ -10,9 +10,16 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from datasets.errors import ConfigError, ImageError, MissingPathError, NonFiniteError, ParseError, TimestampError
-from datasets.sequence import open_sequence
 from mono_slam.app.cli import app
+from mono_slam.datasets.errors import (
+    ConfigError,
+    ImageError,
+    MissingPathError,
+    NonFiniteError,
+    ParseError,
+    TimestampError,
+)
+from mono_slam.datasets.sequence import open_sequence
 
 pytestmark = pytest.mark.realdata
 runner = CliRunner()

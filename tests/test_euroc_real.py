@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from datasets.sequence import open_sequence
 from mono_slam.app.cli import app
+from mono_slam.datasets.sequence import open_sequence
 
 pytestmark = pytest.mark.realdata
 runner = CliRunner()

@@ -78,8 +78,8 @@ def test_missing_imu_runs_the_front_end_and_says_the_scale_was_skipped(seq: Path
 
 @pytest.mark.slow
 def test_missing_cam0_with_poses_from_elsewhere(seq: Path, tmp_path: Path) -> None:
-    from datasets.sequence import open_sequence
-    from datasets.trajio import write_tum
+    from mono_slam.datasets.sequence import open_sequence
+    from mono_slam.datasets.trajio import write_tum
 
     gt = open_sequence(seq).groundtruth
     assert gt is not None
@@ -247,9 +247,9 @@ def test_an_interrupt_at_any_moment_is_one_line_and_exit_130(seq: Path, tmp_path
     one 'interrupted' line and no traceback (or 0 if the run had finished), only whole files,
     and steps.json with 'interrupted' then 'not run'. benchmarks/interrupt_sweep.py sweeps
     more moments, both commands, five tries each."""
-    from datasets.sequence import open_sequence
-    from datasets.trajectory import Trajectory
-    from datasets.trajio import write_tum
+    from mono_slam.datasets.sequence import open_sequence
+    from mono_slam.datasets.trajectory import Trajectory
+    from mono_slam.datasets.trajio import write_tum
 
     gt = open_sequence(seq).groundtruth_cam0()
     assert gt is not None

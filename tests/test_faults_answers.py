@@ -23,15 +23,15 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
-from datasets.errors import ParseError
-from datasets.trajectory import Trajectory
-from datasets.trajio import read_tum, write_tum
-from eval.paper.simulation import simulate_run
-from eval.paper.slambox import constant_scale
 from mono_slam.app.cli import app
-from scale.config import ScaleConfig
-from scale.estimate import UnobservableScaleError, estimate_scale
-from scale.frames import ImuError
+from mono_slam.datasets.errors import ParseError
+from mono_slam.datasets.trajectory import Trajectory
+from mono_slam.datasets.trajio import read_tum, write_tum
+from mono_slam.eval.paper.simulation import simulate_run
+from mono_slam.eval.paper.slambox import constant_scale
+from mono_slam.scale.config import ScaleConfig
+from mono_slam.scale.estimate import UnobservableScaleError, estimate_scale
+from mono_slam.scale.frames import ImuError
 
 runner = CliRunner()
 
@@ -82,7 +82,7 @@ def test_batch_tasks_are_keyed_by_the_resolved_sequence(short_synth: Path, tmp_p
 
 # ----------------------------------------------------------------------------- 2. the IMU header
 def test_imu_columns_are_read_by_their_header(seq: Path) -> None:
-    from datasets.formats.euroc import read_imu
+    from mono_slam.datasets.formats.euroc import read_imu
 
     f = seq / "mav0" / "imu0" / "data.csv"
     before = read_imu(f.parent)
@@ -101,7 +101,7 @@ def test_imu_columns_are_read_by_their_header(seq: Path) -> None:
 
 # ----------------------------------------------------------------------------- 3. IMU coverage
 def test_an_imu_that_does_not_cover_the_poses_gives_no_scale(sim) -> None:  # type: ignore[no-untyped-def]
-    from datasets.sequence import ImuData
+    from mono_slam.datasets.sequence import ImuData
 
     t, g, a = sim.imu.timestamps_ns, sim.imu.gyro, sim.imu.accel
     t0 = sim.poses.timestamps_ns[0]
@@ -119,7 +119,7 @@ def test_an_imu_that_does_not_cover_the_poses_gives_no_scale(sim) -> None:  # ty
 
 # ----------------------------------------------------------------------------- 4. frames without evidence
 def test_a_blank_frame_is_not_tracked() -> None:
-    from datasets.formats.euroc import EUROC_CAM0
+    from mono_slam.datasets.formats.euroc import EUROC_CAM0
     from mono_slam.frontend.tracker import Tracker, TrackerConfig
 
     tracker = Tracker(EUROC_CAM0, TrackerConfig())
@@ -138,7 +138,7 @@ def test_motionless_poses_give_no_scale(sim, tmp_path: Path) -> None:  # type: i
 # ----------------------------------------------------------------------------- 6. a failed step loses only its own
 @pytest.mark.slow
 def test_a_ground_truth_that_cannot_be_aligned_keeps_the_scale_results(flight8: Path, tmp_path: Path) -> None:
-    from datasets.sequence import open_sequence
+    from mono_slam.datasets.sequence import open_sequence
 
     seq = tmp_path / "seq"
     shutil.copytree(flight8, seq)
@@ -187,7 +187,7 @@ def test_camera_lists_that_break_the_clock_or_are_empty(seq: Path) -> None:
 
 # ----------------------------------------------------------------------------- 8. standard JSON, no partial folders
 def test_json_outputs_hold_no_nan() -> None:
-    from datasets.jsonio import json_text
+    from mono_slam.datasets.jsonio import json_text
 
     text = json_text({"a": math.nan, "b": [math.inf, np.float64(1.5)], "c": np.array([1.0, np.nan])})
     assert json.loads(text) == {"a": None, "b": [None, 1.5], "c": [1.0, None]}
@@ -256,14 +256,14 @@ def test_numeric_options_are_checked(tmp_path: Path, args: list[str]) -> None:
 
 # ----------------------------------------------------------------------------- 12. the umask
 def test_outputs_follow_the_umask(tmp_path: Path) -> None:
-    from datasets.atomic import atomic_directory, atomic_write_text
+    from mono_slam.datasets.atomic import atomic_directory, atomic_write_text
 
     old = os.umask(0o022)
     try:
         atomic_write_text(tmp_path / "f.txt", "x")
         with atomic_directory(tmp_path / "d") as d:
             (d / "inside").write_text("y")
-        from eval import plots
+        from mono_slam.eval import plots
 
         fig, _ = plots.figure()
         plots.save(fig, tmp_path / "p.png")
@@ -313,7 +313,7 @@ def test_an_unwritable_output_is_refused_before_the_work(seq: Path, tmp_path: Pa
 
 # ----------------------------------------------------------------------------- 16. numerical failures, named
 def test_numerical_failures_name_their_file_and_cause(seq: Path, tmp_path: Path) -> None:
-    from datasets.sequence import open_sequence
+    from mono_slam.datasets.sequence import open_sequence
 
     wTc = open_sequence(seq).groundtruth_cam0()
     assert wTc is not None

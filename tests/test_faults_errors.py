@@ -14,17 +14,17 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-import datasets
-import eval as eval_pkg
 import mono_slam
-import scale
-from datasets.errors import InputError, MonoSlamError
-from eval.paper.simulation import simulate_run
-from eval.paper.slambox import constant_scale
-from eval.scale_results import EvaluationConfig, ScaleReference, estimator_rows
+import mono_slam.datasets as datasets
+import mono_slam.eval as eval_pkg
+import mono_slam.scale as scale
 from mono_slam.app.cli import app
-from scale.config import ScaleConfig
-from scale.estimate import estimate_scale
+from mono_slam.datasets.errors import InputError, MonoSlamError
+from mono_slam.eval.paper.simulation import simulate_run
+from mono_slam.eval.paper.slambox import constant_scale
+from mono_slam.eval.scale_results import EvaluationConfig, ScaleReference, estimator_rows
+from mono_slam.scale.config import ScaleConfig
+from mono_slam.scale.estimate import estimate_scale
 
 runner = CliRunner()
 BROADCAST = "operands could not be broadcast together with shapes (3,) (4,)"  # numpy's words for a bug
@@ -38,8 +38,7 @@ def _project_errors() -> list[type[BaseException]]:
                 continue
             module = importlib.import_module(info.name)
             for _, obj in inspect.getmembers(module, inspect.isclass):
-                if issubclass(obj, BaseException) and obj.__module__.split(".")[0] in {"datasets", "scale", "eval",
-                                                                                      "mono_slam"}:  # fmt: skip
+                if issubclass(obj, BaseException) and obj.__module__.split(".")[0] == "mono_slam":  # fmt: skip
                     found[f"{obj.__module__}.{obj.__qualname__}"] = obj
     return list(found.values())
 
@@ -74,7 +73,7 @@ def test_a_bug_in_a_command_is_an_internal_error_line_not_an_input_error(
     def broken(*args: object, **kwargs: object) -> None:
         raise ValueError(BROADCAST)
 
-    monkeypatch.setattr("eval.io.evaluate", broken)
+    monkeypatch.setattr("mono_slam.eval.io.evaluate", broken)
     r = runner.invoke(app, ["evaluate", "--est", str(est), "--gt", str(gt)])
     lines = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
     assert r.exit_code == 1 and "Traceback" not in r.stderr, r.stderr
@@ -110,14 +109,14 @@ def test_a_results_row_leaves_out_an_ate_only_for_a_known_reason(  # type: ignor
     def too_few(*args: object, **kwargs: object) -> None:
         raise InputError("no pose pairs 1 m apart")
 
-    monkeypatch.setattr("eval.scale_results.evaluate", too_few)
+    monkeypatch.setattr("mono_slam.eval.scale_results.evaluate", too_few)
     row = estimator_rows(run, reference, EvaluationConfig())[0]
     assert row["ate_se3"] is None and row["scale"] > 0  # the rest of the row stands
 
     def broken(*args: object, **kwargs: object) -> None:
         raise ValueError(BROADCAST)
 
-    monkeypatch.setattr("eval.scale_results.evaluate", broken)
+    monkeypatch.setattr("mono_slam.eval.scale_results.evaluate", broken)
     with pytest.raises(ValueError, match="broadcast"):  # not a silent None
         estimator_rows(run, reference, EvaluationConfig())
 

@@ -9,11 +9,11 @@ from functools import partial
 import numpy as np
 import pytest
 
-from eval.paper.simulation import simulate_run
-from eval.paper.slambox import constant_scale
-from scale.config import ScaleConfig
-from scale.estimate import estimate_scale
-from scale.smoother import smooth_scale
+from mono_slam.eval.paper.simulation import simulate_run
+from mono_slam.eval.paper.slambox import constant_scale
+from mono_slam.scale.config import ScaleConfig
+from mono_slam.scale.estimate import estimate_scale
+from mono_slam.scale.smoother import smooth_scale
 
 # relative: online with the whole flight in its window against the offline optimum (iSAM2 relinearises,
 # and so re-weighs the pose factors' Huber loss, only past its threshold: 3e-4 measured; 4e-6 without the loss)
@@ -70,7 +70,7 @@ def test_it_emits_after_its_first_window_and_places_every_pose() -> None:
 def test_the_pose_factor_jacobians_match_finite_differences() -> None:
     import gtsam
 
-    from scale.smoother import pose_error
+    from mono_slam.scale.smoother import pose_error
 
     rng = np.random.default_rng(0)
     bTc = gtsam.Pose3(gtsam.Rot3.Expmap(rng.normal(0, 0.5, 3)), rng.normal(0, 0.1, 3))
@@ -109,7 +109,7 @@ def test_a_new_segment_starts_a_new_scale() -> None:
     """A 60 s flight whose SLAM unit doubles at 30 s, marked as a new segment: the smoother
     starts again there, and each segment's scale ends within 3 % (tests/test_segments.py
     holds the filters to the same)."""
-    from eval.paper.slambox import ScaleProfile
+    from mono_slam.eval.paper.slambox import ScaleProfile
 
     def step(t: np.ndarray) -> np.ndarray:
         return np.where(t < 30.0, 2.0, 1.0)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from datasets.formats.euroc import EUROC_CAM0
+from mono_slam.datasets.formats.euroc import EUROC_CAM0
 from mono_slam.frontend.geometry import (
     d_rotate_dq,
     init_from_pixel,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from datasets.camera import PinholeRadtan
+from mono_slam.datasets.camera import PinholeRadtan
 from mono_slam.frontend.patches import Patch
 from mono_slam.frontend.state import MonoSlamState
 from mono_slam.frontend.tracker import FeatureInfo, Tracker, TrackerConfig

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from datasets.formats.euroc import EUROC_CAM0
+from mono_slam.datasets.formats.euroc import EUROC_CAM0
 from mono_slam.frontend.geometry import constant_velocity, init_from_pixel, inverse_depth_to_xyz
 from mono_slam.frontend.state import CAMERA, MonoSlamState
 from mono_slam.frontend.tracker import TrackerConfig

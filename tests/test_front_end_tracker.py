@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datasets.sequence import open_sequence
+from mono_slam.datasets.sequence import open_sequence
 from mono_slam.frontend.tracker import Tracker
 
 pytestmark = pytest.mark.realdata
@@ -36,8 +36,8 @@ def test_slam_command_writes_outputs_and_skips_bad_frames(euroc_root: Path, tmp_
 
     from typer.testing import CliRunner
 
-    from datasets.trajio import read_tum
     from mono_slam.app.cli import app
+    from mono_slam.datasets.trajio import read_tum
 
     seq = tmp_path / "v101"
     shutil.copytree(euroc_root / "V1_01_easy_micro", seq)
@@ -65,7 +65,7 @@ REAL_ATE_MAX_PERCENT = {"TUM_fr2_desk": 8.0, "KITTI_00_f100": 3.0}
 
 @pytest.mark.parametrize("name", sorted(REAL_ATE_MAX_PERCENT))
 def test_real_moving_sequences_are_tracked(realseq_root: Path, tmp_path: Path, name: str) -> None:
-    from eval.frontend import frontend_accuracy
+    from mono_slam.eval.frontend import frontend_accuracy
     from mono_slam.frontend.slam import run_slam
 
     path = realseq_root / name
@@ -82,7 +82,7 @@ SHORT_ATE_MAX_PERCENT = 1.5  # measured 0.54 % (seed 3, 8 s, 8 m of path)
 
 @pytest.mark.slow
 def test_rendered_flight_matches_ground_truth_after_sim3(flight8: Path, tmp_path: Path) -> None:
-    from eval.frontend import frontend_accuracy
+    from mono_slam.eval.frontend import frontend_accuracy
     from mono_slam.frontend.slam import run_slam
 
     seq = flight8

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datasets.formats.euroc import EUROC_CAM0
+from mono_slam.datasets.formats.euroc import EUROC_CAM0
 from mono_slam.frontend.backend import BackendConfig, KeyframeBackend
 from mono_slam.frontend.health import FrontendHealth, Solve, assess, jumped
 from mono_slam.frontend.slam import ScaleAnchor
@@ -161,11 +161,11 @@ def test_slam_writes_the_check_per_frame_and_warns_in_one_line(short_synth: Path
 
 
 def test_a_front_end_that_distrusts_its_scale_makes_the_metric_product_untrusted() -> None:
-    from datasets.poses import FrameTable, PoseSourceResult
-    from eval.paper.simulation import simulate_run
-    from eval.paper.slambox import constant_scale
     from mono_slam.app.pipeline import RunState, _product
-    from scale.estimate import estimate_scale
+    from mono_slam.datasets.poses import FrameTable, PoseSourceResult
+    from mono_slam.eval.paper.simulation import simulate_run
+    from mono_slam.eval.paper.slambox import constant_scale
+    from mono_slam.scale.estimate import estimate_scale
 
     sim = simulate_run(12.0, seed=4, scale=constant_scale(0.5))
     front = PoseSourceResult("mono", sim.poses, FrameTable(("t_ns", "tracked")), health=None)

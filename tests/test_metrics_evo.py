@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from datasets.sequence import open_sequence
-from datasets.trajectory import Trajectory
-from eval.metrics import associate, evaluate, posyaw_alignment
-from eval.paper.slambox import constant_scale, simulate_slam
+from mono_slam.datasets.sequence import open_sequence
+from mono_slam.datasets.trajectory import Trajectory
+from mono_slam.eval.metrics import associate, evaluate, posyaw_alignment
+from mono_slam.eval.paper.slambox import constant_scale, simulate_slam
 
 evo_sync = pytest.importorskip("evo.core.sync")
 from evo.core import metrics as evo_metrics  # noqa: E402
@@ -82,8 +82,8 @@ def test_evaluate_command_json(euroc_root: Path, tmp_path: Path) -> None:
 
     from typer.testing import CliRunner
 
-    from datasets.trajio import write_tum
     from mono_slam.app.cli import app
+    from mono_slam.datasets.trajio import write_tum
 
     seq = open_sequence(euroc_root / "MH_05_difficult")
     gt = seq.groundtruth.trajectory
@@ -105,7 +105,7 @@ def test_evaluate_command_json(euroc_root: Path, tmp_path: Path) -> None:
 
 @pytest.mark.realdata
 def test_rpe_over_metres_equals_evo(pair) -> None:  # type: ignore[no-untyped-def]
-    from eval.metrics import rpe
+    from mono_slam.eval.metrics import rpe
 
     est, gt = pair
     ours = evaluate(est, gt, "sim3", rpe_delta=None)
@@ -122,7 +122,7 @@ def test_rpe_over_metres_equals_evo(pair) -> None:  # type: ignore[no-untyped-de
 
 
 def test_scale_metrics_recover_a_known_drift() -> None:
-    from eval.scale_metrics import reference_scale, scale_error, scale_rmse, windowed_scale
+    from mono_slam.eval.scale_metrics import reference_scale, scale_error, scale_rmse, windowed_scale
 
     t = np.arange(0, 60, 0.05)
     ts = (t * 1e9).astype(np.int64)
@@ -156,7 +156,7 @@ def test_first_n_alignment_equals_evo_and_quaternion_sign_does_not_matter(pair) 
 
 
 def test_no_overlap_is_a_clear_error() -> None:
-    from datasets.trajectory import TrajectoryError
+    from mono_slam.datasets.trajectory import TrajectoryError
 
     q = np.tile([0.0, 0.0, 0.0, 1.0], (10, 1))
     a = Trajectory(np.arange(10) * 10**8, np.random.default_rng(0).normal(size=(10, 3)), q)
@@ -166,7 +166,7 @@ def test_no_overlap_is_a_clear_error() -> None:
 
 
 def test_tracking_lag_finds_a_known_delay() -> None:
-    from eval.scale_metrics import tracking_lag
+    from mono_slam.eval.scale_metrics import tracking_lag
 
     t = np.arange(10.0, 60.0, 0.005)
     truth = 1 + np.sin(2 * np.pi * t / 60) / 40

@@ -6,7 +6,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from datasets.formats.euroc import EUROC_CAM0
+from mono_slam.datasets.formats.euroc import EUROC_CAM0
 from mono_slam.frontend.patches import Patch
 from mono_slam.frontend.pointmap import RedetectConfig, RetiredMap
 

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from datasets.trajio import read_tum
 from mono_slam.app.cli import app
+from mono_slam.datasets.trajio import read_tum
 
 rerun = pytest.importorskip("rerun", reason="the viz extra (rerun-sdk) is not installed")
 runner = CliRunner()
@@ -95,7 +95,7 @@ def test_serving_finds_free_ports_when_rerun_s_are_taken(tmp_path: Path) -> None
                 s.bind(("127.0.0.1", port)); s.listen(1); held.append(s)
             except OSError:
                 pass  # taken already: all the better
-        from eval.recording import RerunRecorder
+        from mono_slam.eval.recording import RerunRecorder
         rec = RerunRecorder(None, serve=True)
         print(rec.viewer_url, rec.url)
     """)

@@ -14,9 +14,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from datasets.sequence import open_sequence
-from datasets.trajectory import Trajectory
-from eval.frontend import orientation_drift_deg
+from mono_slam.datasets.sequence import open_sequence
+from mono_slam.datasets.trajectory import Trajectory
+from mono_slam.eval.frontend import orientation_drift_deg
 from mono_slam.frontend.backend import BackendConfig
 from mono_slam.frontend.rotation_prior import chi2_3_quantile, follow, robust_rotation, shrink, wahba
 from mono_slam.frontend.sources import FrontendConfig, run_source
@@ -107,9 +107,9 @@ def test_an_orientation_that_disagrees_corrects_the_pose_and_the_angular_velocit
 
 
 def _hand_turn(folder: Path, jerk_rad: float) -> Path:
-    from datasets.synthetic.generate import SynthConfig, generate_sequence
-    from datasets.synthetic.motion import hand_turn
-    from datasets.trajio import write_tum
+    from mono_slam.datasets.synthetic.generate import SynthConfig, generate_sequence
+    from mono_slam.datasets.synthetic.motion import hand_turn
+    from mono_slam.datasets.trajio import write_tum
 
     t, p, R = hand_turn(2.4, 20.0, jerk_rad, duration_s=7.0)
     src = folder.parent / f"{folder.name}.tum"

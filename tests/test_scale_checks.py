@@ -14,15 +14,15 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from datasets.sequence import ImuData
-from datasets.trajectory import Trajectory
-from eval.paper.simulation import SimulatedRun, simulate_run
-from eval.paper.slambox import constant_scale
 from mono_slam.app.config import application_scale
-from scale.checks import InconsistentInputsError
-from scale.estimate import UnobservableScaleError, estimate_scale
-from scale.frames import ImuError
-from scale.initial import compare_rotation_rates, fit_motion
+from mono_slam.datasets.sequence import ImuData
+from mono_slam.datasets.trajectory import Trajectory
+from mono_slam.eval.paper.simulation import SimulatedRun, simulate_run
+from mono_slam.eval.paper.slambox import constant_scale
+from mono_slam.scale.checks import InconsistentInputsError
+from mono_slam.scale.estimate import UnobservableScaleError, estimate_scale
+from mono_slam.scale.frames import ImuError
+from mono_slam.scale.initial import compare_rotation_rates, fit_motion
 
 TRUTH = 4.0
 RIGHT = 0.02  # relative: a scale within this of the truth is the right answer here
@@ -160,7 +160,7 @@ def test_motion_fit_recovers_scale_and_gravity_of_a_simulated_flight() -> None:
     fit = fit_motion(sub, sim.imu, sim.bTc)
     assert fit is not None and fit.scale == pytest.approx(0.3, rel=0.005) and fit.explained > 0.99
     # the SLAM box's frame: up is where its rotation took the world's z
-    from eval.align import umeyama
+    from mono_slam.eval.align import umeyama
 
     i = np.searchsorted(sim.groundtruth.timestamps_ns, sim.poses.timestamps_ns)
     wTc = sim.groundtruth.matrices()[np.clip(i, 0, len(sim.groundtruth) - 1)] @ sim.bTc
@@ -174,9 +174,9 @@ def test_a_window_that_starts_in_flight_gets_the_right_scale(euroc_root) -> None
     """The real MH_01 flight and IMU, a 60 s window from 100 s in (no rest at its start),
     the SLAM box at scale 1.1: every estimator within 5 % or flagged untrusted, the product
     within 3 of its sigmas and 5 %."""
-    from datasets.sequence import open_sequence
-    from eval.paper.slambox import simulate_slam
-    from scale.filters import FILTERS as ALL
+    from mono_slam.datasets.sequence import open_sequence
+    from mono_slam.eval.paper.slambox import simulate_slam
+    from mono_slam.scale.filters import FILTERS as ALL
 
     seq = open_sequence(euroc_root / "MH_01_easy")
     gt = seq.groundtruth_body()

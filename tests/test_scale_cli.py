@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from datasets.formats.euroc import EUROC_CAM0
-from datasets.synthetic.imu import ADIS16448
-from datasets.synthetic.writer import camera_yaml, imu_yaml, write_imu_csv
-from datasets.trajio import read_tum, write_tum
-from eval.paper.simulation import simulate_run
-from eval.paper.slambox import constant_scale
 from mono_slam.app.cli import app
+from mono_slam.datasets.formats.euroc import EUROC_CAM0
+from mono_slam.datasets.synthetic.imu import ADIS16448
+from mono_slam.datasets.synthetic.writer import camera_yaml, imu_yaml, write_imu_csv
+from mono_slam.datasets.trajio import read_tum, write_tum
+from mono_slam.eval.paper.simulation import simulate_run
+from mono_slam.eval.paper.slambox import constant_scale
 
 runner = CliRunner()
 
@@ -79,7 +79,7 @@ def test_scale_command_bad_input_is_one_line(inputs, tmp_path: Path) -> None:  #
     r = runner.invoke(app, ["scale", "--poses", str(poses), "--imu", str(bad), "--out", str(tmp_path / "o")])
     assert r.exit_code == 1 and "imu0/data.csv:41:" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     far = tmp_path / "far.tum"
-    from datasets.trajectory import Trajectory
+    from mono_slam.datasets.trajectory import Trajectory
 
     write_tum(far, Trajectory(sim.poses.timestamps_ns + 10**13, sim.poses.positions, sim.poses.quaternions))
     r = runner.invoke(app, ["scale", "--poses", str(far), "--imu", str(seq), "--out", str(tmp_path / "o")])
@@ -91,7 +91,7 @@ def test_scale_command_bad_input_is_one_line(inputs, tmp_path: Path) -> None:  #
 
 
 def test_monte_carlo_pieces_on_a_coarse_grid() -> None:
-    from eval.paper.experiments import accuracy, robustness
+    from mono_slam.eval.paper.experiments import accuracy, robustness
 
     rob = robustness(trials=1, seed=0, step=0.5, workers=1)
     assert rob.contaminations.tolist() == [0.0, 0.5, 1.0]
@@ -107,8 +107,8 @@ def test_monte_carlo_pieces_on_a_coarse_grid() -> None:
 @pytest.mark.realdata
 def test_real_imu_table2_layout(euroc_root: Path) -> None:
     """MH_05 (the shortest): Length and Duration as the paper's; scale RMSE below the paper's."""
-    from eval.paper.experiments import real_sequence
-    from eval.paper.reference import TABLE2_SCALE_RMSE
+    from mono_slam.eval.paper.experiments import real_sequence
+    from mono_slam.eval.paper.reference import TABLE2_SCALE_RMSE
 
     r = real_sequence(str(euroc_root / "MH_05_difficult"))
     assert round(r.length_m, 1) == 97.6 and round(r.duration_s) == 111

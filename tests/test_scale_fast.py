@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from eval.paper.experiments import scenario_profile
-from eval.paper.simulation import simulate_run
-from scale.config import ScaleConfig
-from scale.estimate import estimate_scale
-from scale.filters import SVSFParams, paper_filters
+from mono_slam.eval.paper.experiments import scenario_profile
+from mono_slam.eval.paper.simulation import simulate_run
+from mono_slam.scale.config import ScaleConfig
+from mono_slam.scale.estimate import estimate_scale
+from mono_slam.scale.filters import SVSFParams, paper_filters
 
 AGREE = 1e-9  # the two formulations differ only by floating-point rounding
 FILTERS = paper_filters()  # the filters of the shared loop, which the compiled twin mirrors
@@ -69,7 +69,7 @@ def test_both_loops_reset_on_a_covariance_that_is_not_positive_definite() -> Non
     pose, its rates, the process and R zero): S = H P H^T + R is singular at every vision
     update. The numpy loop and the compiled one both reset there, with the same code, at the
     same times (the compiled one used to call np.linalg.solve, which raises in nopython mode)."""
-    from scale.resets import Reset
+    from mono_slam.scale.resets import Reset
 
     sim = simulate_run(8.0, seed=1)
     cfg = ScaleConfig()

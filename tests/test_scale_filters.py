@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from datasets.errors import InputError
-from scale.filters import FILTERS, Measurement, SVSFParams, make_filter, paper_filters
-from scale.filters.asvsf import ASVSF
-from scale.filters.ekf import EKF
-from scale.filters.svsf import SVSF
-from scale.filters.svsf_ekf import SVSFEKF
-from scale.kalman import weighted_pinv
-from scale.model import H_IMU, H_VISION, predict_state, process_jacobian
+from mono_slam.datasets.errors import InputError
+from mono_slam.scale.filters import FILTERS, Measurement, SVSFParams, make_filter, paper_filters
+from mono_slam.scale.filters.asvsf import ASVSF
+from mono_slam.scale.filters.ekf import EKF
+from mono_slam.scale.filters.svsf import SVSF
+from mono_slam.scale.filters.svsf_ekf import SVSFEKF
+from mono_slam.scale.kalman import weighted_pinv
+from mono_slam.scale.model import H_IMU, H_VISION, predict_state, process_jacobian
 
 EQUAL_TOL = 1e-10
 
@@ -126,9 +126,9 @@ def test_asvsf_correction_is_continuous_where_a_component_crosses_its_bound() ->
 
 
 def test_asvsf_differs_from_the_ekf_on_a_run_and_counts_its_switches() -> None:
-    from eval.paper.simulation import simulate_run
-    from scale.config import ScaleConfig
-    from scale.estimate import estimate_scale
+    from mono_slam.eval.paper.simulation import simulate_run
+    from mono_slam.scale.config import ScaleConfig
+    from mono_slam.scale.estimate import estimate_scale
 
     sim = simulate_run(20.0, seed=1)
     h = estimate_scale(sim.poses, sim.imu, sim.bTc, ["ekf", "asvsf"], ScaleConfig()).histories
@@ -275,7 +275,7 @@ def test_angle_innovations_wrap() -> None:
 
 
 def test_rotation_helpers_match_scipy() -> None:
-    from scale.model import euler_rate_matrix, rotation_nv
+    from mono_slam.scale.model import euler_rate_matrix, rotation_nv
 
     phi = np.array([0.1, -0.3, 2.0])
     ref = Rotation.from_euler("ZYX", phi[::-1]).as_matrix()

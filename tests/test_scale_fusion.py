@@ -6,15 +6,15 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from datasets.errors import InputError
-from datasets.sequence import ImuData
-from datasets.trajectory import Trajectory
-from eval.paper.simulation import simulate_run
-from eval.paper.slambox import constant_scale
-from scale.config import ScaleConfig
-from scale.estimate import estimate_scale
-from scale.frames import AlignmentError, align_frames
-from scale.fusion import FusionInputs
+from mono_slam.datasets.errors import InputError
+from mono_slam.datasets.sequence import ImuData
+from mono_slam.datasets.trajectory import Trajectory
+from mono_slam.eval.paper.simulation import simulate_run
+from mono_slam.eval.paper.slambox import constant_scale
+from mono_slam.scale.config import ScaleConfig
+from mono_slam.scale.estimate import estimate_scale
+from mono_slam.scale.frames import AlignmentError, align_frames
+from mono_slam.scale.fusion import FusionInputs
 
 # named tolerances for scenario 1 (lambda0 = 0.5, true 1), seed 0, 30 s
 CONVERGE_S = {"ekf": 8.0, "svsf": 20.0, "svsf-ekf": 8.0, "asvsf": 8.0}
@@ -29,7 +29,7 @@ def run30():  # type: ignore[no-untyped-def]
 def test_alignment_undoes_a_known_rotation(run30) -> None:  # type: ignore[no-untyped-def]
     """The SLAM frame is a random rotation of the world: R_ns must undo it up to a yaw."""
     rng = np.random.default_rng(1)
-    from eval.paper.slambox import simulate_slam
+    from mono_slam.eval.paper.slambox import simulate_slam
 
     sTc, _ = simulate_slam(run30.groundtruth, run30.bTc, run30.poses.timestamps_ns, constant_scale(2.0), rng,
                            sigma_position=0.0, sigma_attitude=0.0)  # fmt: skip
@@ -62,7 +62,7 @@ def test_all_four_converge_on_scenario_1(run30) -> None:  # type: ignore[no-unty
 
 
 def test_metric_trajectory_is_metric(run30) -> None:  # type: ignore[no-untyped-def]
-    from eval.paper.slambox import simulate_slam
+    from mono_slam.eval.paper.slambox import simulate_slam
 
     sTc, _ = simulate_slam(run30.groundtruth, run30.bTc, run30.poses.timestamps_ns, constant_scale(3.0),
                            np.random.default_rng(2))  # fmt: skip
@@ -111,8 +111,8 @@ def test_frames_with_an_arbitrary_slam_frame_and_scale(run30) -> None:  # type: 
 
 
 def test_position_noise_is_measured_in_the_sources_units(run30) -> None:  # type: ignore[no-untyped-def]
-    from eval.paper.slambox import simulate_slam
-    from scale.noise import measured_position_noise
+    from mono_slam.eval.paper.slambox import simulate_slam
+    from mono_slam.scale.noise import measured_position_noise
 
     for lam in (0.37, 1.0, 4.0):
         sTc, _ = simulate_slam(run30.groundtruth, run30.bTc, run30.poses.timestamps_ns, constant_scale(lam),
@@ -122,8 +122,8 @@ def test_position_noise_is_measured_in_the_sources_units(run30) -> None:  # type
 
 @pytest.mark.parametrize("lam", [0.2, 1.0, 8.0])
 def test_scale_guess_from_motion_is_within_a_few_percent_of_the_truth(run30, lam: float) -> None:  # type: ignore[no-untyped-def]
-    from eval.paper.slambox import simulate_slam
-    from scale.estimate import motion_onset_ns, scale_guess
+    from mono_slam.eval.paper.slambox import simulate_slam
+    from mono_slam.scale.estimate import motion_onset_ns, scale_guess
 
     sTc, _ = simulate_slam(run30.groundtruth, run30.bTc, run30.poses.timestamps_ns, constant_scale(lam),
                            np.random.default_rng(4))  # fmt: skip

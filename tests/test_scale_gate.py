@@ -7,12 +7,12 @@ import dataclasses
 import numpy as np
 import pytest
 
-from datasets.trajectory import Trajectory
-from eval.paper.simulation import simulate_run
-from scale.config import ScaleConfig
-from scale.estimate import estimate_scale
-from scale.filters import paper_filters
-from scale.resets import Reset
+from mono_slam.datasets.trajectory import Trajectory
+from mono_slam.eval.paper.simulation import simulate_run
+from mono_slam.scale.config import ScaleConfig
+from mono_slam.scale.estimate import estimate_scale
+from mono_slam.scale.filters import paper_filters
+from mono_slam.scale.resets import Reset
 
 FILTERS = paper_filters()  # the four of the shared loop (its gate)
 

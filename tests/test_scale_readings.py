@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from eval.paper.simulation import simulate_run
-from eval.paper.slambox import constant_scale
-from scale.config import ScaleConfig
-from scale.estimate import estimate_scale, fusion_inputs
-from scale.filters import Measurement, SVSFParams, make_filter
-from scale.frames import align_frames
-from scale.model import H_VISION, VISION_ROWS
-from scale.pseudo import scale_pseudo_measurements
+from mono_slam.eval.paper.simulation import simulate_run
+from mono_slam.eval.paper.slambox import constant_scale
+from mono_slam.scale.config import ScaleConfig
+from mono_slam.scale.estimate import estimate_scale, fusion_inputs
+from mono_slam.scale.filters import Measurement, SVSFParams, make_filter
+from mono_slam.scale.frames import align_frames
+from mono_slam.scale.model import H_VISION, VISION_ROWS
+from mono_slam.scale.pseudo import scale_pseudo_measurements
 
 LITERAL = SVSFParams(pseudo_inverse="moore-penrose")
 
@@ -75,8 +75,8 @@ def test_weighted_pinv_moves_lambda_harder_than_the_ekf_at_a_contaminated_pose(m
     """Why the paper's Fig. 6 ranking cannot appear under the weighted reading (docs/scale.md
     15): at the pose of the robustness study contaminated by 50 %, lambda's row of H+ (which
     maps every SVSF-family correction) is 6.5 times the EKF gain's (0.084 vs 0.013)."""
-    from eval.paper.experiments import ROBUST_DURATION_S, ROBUST_T_C, scenario_profile
-    from scale.filters import base, ekf
+    from mono_slam.eval.paper.experiments import ROBUST_DURATION_S, ROBUST_T_C, scenario_profile
+    from mono_slam.scale.filters import base, ekf
 
     rows: list[tuple[float, float, float]] = []
     original = ekf.EKF.gain_step

@@ -17,16 +17,16 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from datasets.errors import MissingPathError
-from datasets.formats.euroc import EUROC_CAM0
-from datasets.poses import FrameTable, PoseSourceResult
-from datasets.sequence import FORMATS, CameraSequence, CameraStream, Sequence, SequenceOptions, open_sequence
-from datasets.trajectory import Trajectory
-from datasets.trajio import read_tum, write_tum
 from mono_slam.app.cli import app
+from mono_slam.datasets.errors import MissingPathError
+from mono_slam.datasets.formats.euroc import EUROC_CAM0
+from mono_slam.datasets.poses import FrameTable, PoseSourceResult
+from mono_slam.datasets.sequence import FORMATS, CameraSequence, CameraStream, Sequence, SequenceOptions, open_sequence
+from mono_slam.datasets.trajectory import Trajectory
+from mono_slam.datasets.trajio import read_tum, write_tum
 from mono_slam.frontend.sources import SOURCES, PoseSource, Progress
-from scale.filters import FILTERS
-from scale.filters.base import Estimator, Measurement, Prior
+from mono_slam.scale.filters import FILTERS
+from mono_slam.scale.filters.base import Estimator, Measurement, Prior
 
 runner = CliRunner()
 
@@ -78,7 +78,7 @@ def test_a_new_filter_is_one_class(toy_filter: None, flight8: Path, tmp_path: Pa
 
 
 def test_a_subclass_that_changes_the_correction_does_not_inherit_the_kernel() -> None:
-    from scale.filters.ekf import EKF
+    from mono_slam.scale.filters.ekf import EKF
 
     class Damped(EKF):
         name = "toy-damped"
@@ -143,7 +143,7 @@ class PngFolder(CameraSequence):
 
     @classmethod
     def open(cls, path: Path, options: SequenceOptions) -> PngFolder:
-        from datasets.camera import CameraSensor
+        from mono_slam.datasets.camera import CameraSensor
 
         names = sorted(p.name for p in (path / "images").glob("*.png"))
         stamps = np.array([int(n[:-4]) for n in names], np.int64)

@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from datasets.errors import ParseError
-from datasets.trajectory import Trajectory
-from datasets.trajio import read_poses, read_trajectory, write_euroc_csv
-from eval.paper.simulation import simulate_run
-from scale.config import ScaleConfig
-from scale.estimate import estimate_scale
+from mono_slam.datasets.errors import ParseError
+from mono_slam.datasets.trajectory import Trajectory
+from mono_slam.datasets.trajio import read_poses, read_trajectory, write_euroc_csv
+from mono_slam.eval.paper.simulation import simulate_run
+from mono_slam.scale.config import ScaleConfig
+from mono_slam.scale.estimate import estimate_scale
 
 SWITCH_S = 30.0  # the second map begins here
 SCALE_TOL = 0.03  # relative: each segment's scale at its end

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import pytest
 
-from eval.paper.simulation import simulate_run
-from eval.paper.slambox import constant_scale
-from scale.smoother import smooth_scale
+from mono_slam.eval.paper.simulation import simulate_run
+from mono_slam.eval.paper.slambox import constant_scale
+from mono_slam.scale.smoother import smooth_scale
 
 SCALE_TOL = 0.005  # relative, on a 40 s simulated flight
 
@@ -28,8 +28,8 @@ def _mh_box(euroc_root, name: str, seed: int = 0):  # type: ignore[no-untyped-de
     """The real flight's ground truth and a simulated SLAM box at scale 2 (sigma 1 cm)."""
     import numpy as np
 
-    from datasets.sequence import open_sequence
-    from eval.paper.slambox import simulate_slam
+    from mono_slam.datasets.sequence import open_sequence
+    from mono_slam.eval.paper.slambox import simulate_slam
 
     seq = open_sequence(euroc_root / name)
     gt = seq.groundtruth_body()
@@ -45,11 +45,11 @@ def test_smoother_is_not_pulled_low_by_pose_noise_at_a_high_keyframe_rate(euroc_
     scale made the noise term cheaper: -1.6 % here; in SLAM units it is not pulled."""
     import numpy as np
 
-    from datasets.sequence import ImuData
-    from datasets.synthetic.imu import synthesize_imu
-    from datasets.synthetic.motion import SplineTrajectory
-    from datasets.trajectory import Trajectory
-    from eval.paper.slambox import simulate_slam
+    from mono_slam.datasets.sequence import ImuData
+    from mono_slam.datasets.synthetic.imu import synthesize_imu
+    from mono_slam.datasets.synthetic.motion import SplineTrajectory
+    from mono_slam.datasets.trajectory import Trajectory
+    from mono_slam.eval.paper.slambox import simulate_slam
 
     seq, gt, _ = _mh_box(euroc_root, "MH_01_easy")
     spline = SplineTrajectory.fit(gt.timestamps_ns, gt.positions, gt.rotations)
@@ -78,8 +78,8 @@ def test_smoother_on_the_real_imu_is_within_half_a_percent(euroc_root, name: str
 def test_imu_lowpass_keeps_the_motion_and_removes_the_vibration() -> None:
     import numpy as np
 
-    from datasets.sequence import ImuData
-    from scale.smoother import lowpass_imu
+    from mono_slam.datasets.sequence import ImuData
+    from mono_slam.scale.smoother import lowpass_imu
 
     t = np.arange(0, 20 * 200) * 5_000_000
     ts = t * 1e-9

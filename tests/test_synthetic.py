@@ -10,14 +10,14 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from datasets.errors import DatasetError
-from datasets.formats.euroc import EUROC_CAM0, EUROC_bTc0
-from datasets.sequence import open_sequence
-from datasets.synthetic.generate import SynthConfig, generate_sequence
-from datasets.synthetic.motion import GRAVITY
-from datasets.synthetic.render import Renderer, SensorModel
-from datasets.synthetic.textures import mip_pyramid
-from datasets.synthetic.world import Face, World, box_faces
+from mono_slam.datasets.errors import DatasetError
+from mono_slam.datasets.formats.euroc import EUROC_CAM0, EUROC_bTc0
+from mono_slam.datasets.sequence import open_sequence
+from mono_slam.datasets.synthetic.generate import SynthConfig, generate_sequence
+from mono_slam.datasets.synthetic.motion import GRAVITY
+from mono_slam.datasets.synthetic.render import Renderer, SensorModel
+from mono_slam.datasets.synthetic.textures import mip_pyramid
+from mono_slam.datasets.synthetic.world import Face, World, box_faces
 
 # named tolerances
 CORNER_TOL_MEAN_PX = 0.1  # rendered checker corners vs the camera model
@@ -221,7 +221,7 @@ def test_generated_sequence_loads_back(short_synth: Path) -> None:
 
 
 def test_textures_give_corners_near_and_far() -> None:
-    from datasets.synthetic.textures import make_textures
+    from mono_slam.datasets.synthetic.textures import make_textures
 
     world, _ = wall_world(texel=0.004)
     tex = make_textures(0)

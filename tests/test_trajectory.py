@@ -10,9 +10,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from datasets.errors import ParseError, TimestampError
-from datasets.trajectory import Trajectory, TrajectoryError, associate
-from datasets.trajio import (
+from mono_slam.datasets.errors import ParseError, TimestampError
+from mono_slam.datasets.trajectory import Trajectory, TrajectoryError, associate
+from mono_slam.datasets.trajio import (
     ns_to_seconds_str,
     read_euroc_csv,
     read_trajectory,

@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from datasets.camera import PinholeRadtan, read_calibration, read_camera_yaml
-from datasets.csvio import (
+from mono_slam.datasets.camera import PinholeRadtan, read_calibration, read_camera_yaml
+from mono_slam.datasets.csvio import (
     INT64_MAX,
     LineStats,
     check_column_count,
@@ -30,10 +30,10 @@ from datasets.csvio import (
     read_data_lines,
     read_timestamped_table,
 )
-from datasets.errors import MissingPathError, ParseError
-from datasets.sequence import CameraStream, ImuData, Sequence, SequenceOptions
-from datasets.trajectory import Trajectory
-from datasets.yamlio import get_float, get_transform, read_yaml
+from mono_slam.datasets.errors import MissingPathError, ParseError
+from mono_slam.datasets.sequence import CameraStream, ImuData, Sequence, SequenceOptions
+from mono_slam.datasets.trajectory import Trajectory
+from mono_slam.datasets.yamlio import get_float, get_transform, read_yaml
 
 IMU_COLUMNS = (
     "#timestamp [ns]",

@@ -15,10 +15,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from datasets.camera import CameraSensor, PinholeRadtan, check_intrinsics, read_calibration
-from datasets.errors import MissingPathError, ParseError
-from datasets.sequence import CameraSequence, CameraStream, SequenceOptions
-from datasets.trajio import read_kitti_poses, read_kitti_times
+from mono_slam.datasets.camera import CameraSensor, PinholeRadtan, check_intrinsics, read_calibration
+from mono_slam.datasets.errors import MissingPathError, ParseError
+from mono_slam.datasets.sequence import CameraSequence, CameraStream, SequenceOptions
+from mono_slam.datasets.trajio import read_kitti_poses, read_kitti_times
 
 
 def read_projections(path: Path) -> dict[str, np.ndarray]:

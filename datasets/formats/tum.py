@@ -17,12 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
-from datasets.camera import CameraSensor, PinholeRadtan, read_calibration
-from datasets.csvio import check_column_count, check_timestamps, read_data_lines
-from datasets.errors import ConfigError, MissingPathError, ParseError
-from datasets.sequence import CameraSequence, CameraStream, SequenceOptions
-from datasets.trajectory import Trajectory
-from datasets.trajio import parse_seconds, read_tum
+from mono_slam.datasets.camera import CameraSensor, PinholeRadtan, read_calibration
+from mono_slam.datasets.csvio import check_column_count, check_timestamps, read_data_lines
+from mono_slam.datasets.errors import ConfigError, MissingPathError, ParseError
+from mono_slam.datasets.sequence import CameraSequence, CameraStream, SequenceOptions
+from mono_slam.datasets.trajectory import Trajectory
+from mono_slam.datasets.trajio import parse_seconds, read_tum
 
 # the colour cameras' published intrinsics and distortion (k1, k2, p1, p2, k3), 640x480
 KINECTS = {

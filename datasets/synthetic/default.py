@@ -12,7 +12,7 @@ from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
-from datasets.synthetic.generate import SynthConfig, generate_sequence
+from mono_slam.datasets.synthetic.generate import SynthConfig, generate_sequence
 
 GENERATOR_VERSION = 1
 DEFAULT_CONFIG = SynthConfig(seed=0, duration_s=60.0)

@@ -27,19 +27,19 @@ from typing import Any
 import cv2
 import numpy as np
 
-from datasets import cancel
-from datasets.atomic import atomic_directory, atomic_write_text, check_output_folder
-from datasets.camera import PinholeRadtan
-from datasets.csvio import read_data_lines
-from datasets.errors import DatasetError, MissingPathError, MonoSlamError, ParseError
-from datasets.formats.euroc import EUROC_CAM0, EUROC_bTc0, find_mav0, read_camera, read_groundtruth, read_imu
-from datasets.synthetic import ImuKind
-from datasets.synthetic.imu import ADIS16448, synthesize_imu
-from datasets.synthetic.motion import SplineTrajectory, generate_flight
-from datasets.synthetic.render import Renderer, SensorModel
-from datasets.synthetic.textures import make_textures
-from datasets.synthetic.world import World, build_hall
-from datasets.synthetic.writer import (
+from mono_slam.datasets import cancel
+from mono_slam.datasets.atomic import atomic_directory, atomic_write_text, check_output_folder
+from mono_slam.datasets.camera import PinholeRadtan
+from mono_slam.datasets.csvio import read_data_lines
+from mono_slam.datasets.errors import DatasetError, MissingPathError, MonoSlamError, ParseError
+from mono_slam.datasets.formats.euroc import EUROC_CAM0, EUROC_bTc0, find_mav0, read_camera, read_groundtruth, read_imu
+from mono_slam.datasets.synthetic import ImuKind
+from mono_slam.datasets.synthetic.imu import ADIS16448, synthesize_imu
+from mono_slam.datasets.synthetic.motion import SplineTrajectory, generate_flight
+from mono_slam.datasets.synthetic.render import Renderer, SensorModel
+from mono_slam.datasets.synthetic.textures import make_textures
+from mono_slam.datasets.synthetic.world import World, build_hall
+from mono_slam.datasets.synthetic.writer import (
     body_yaml,
     camera_yaml,
     groundtruth_yaml,
@@ -48,7 +48,7 @@ from datasets.synthetic.writer import (
     write_groundtruth_csv,
     write_imu_csv,
 )
-from datasets.yamlio import dump_yaml_text
+from mono_slam.datasets.yamlio import dump_yaml_text
 
 Progress = Callable[[int, int], None]
 
@@ -110,7 +110,7 @@ def _load_replay(cfg: SynthConfig) -> _Source:
     assert gt_folder is not None
     gt = read_groundtruth(gt_folder) if gt_folder.name in ("state_groundtruth_estimate0", "vicon0") else None
     if gt is None:
-        from datasets.trajio import read_trajectory
+        from mono_slam.datasets.trajio import read_trajectory
 
         traj = read_trajectory(src)
         ts, pos, quat, biases = traj.timestamps_ns, traj.positions, traj.quaternions, None

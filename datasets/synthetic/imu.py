@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from datasets.formats.euroc import ImuNoise
-from datasets.synthetic.motion import SplineTrajectory
+from mono_slam.datasets.formats.euroc import ImuNoise
+from mono_slam.datasets.synthetic.motion import SplineTrajectory
 
 ADIS16448 = ImuNoise(
     gyroscope_noise_density=1.6968e-04,

@@ -23,8 +23,8 @@ from scipy.interpolate import BSpline, make_interp_spline, make_lsq_spline
 from scipy.ndimage import gaussian_filter1d
 from scipy.spatial.transform import Rotation, RotationSpline
 
-from datasets.errors import InputError
-from datasets.sequence import GRAVITY as STANDARD_GRAVITY
+from mono_slam.datasets.errors import InputError
+from mono_slam.datasets.sequence import GRAVITY as STANDARD_GRAVITY
 
 GRAVITY = np.array([0.0, 0.0, -STANDARD_GRAVITY])  # world frame, m/s^2
 

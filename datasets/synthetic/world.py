@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from datasets.synthetic.textures import MATERIALS
+from mono_slam.datasets.synthetic.textures import MATERIALS
 
 FLOOR, WALL, MACHINE, CRATE, CEILING, CLUTTER = range(len(MATERIALS))
 

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from datasets.atomic import atomic_write_text
-from datasets.camera import PinholeRadtan
-from datasets.formats.euroc import GT_COLUMNS, IMU_COLUMNS, ImuNoise
+from mono_slam.datasets.atomic import atomic_write_text
+from mono_slam.datasets.camera import PinholeRadtan
+from mono_slam.datasets.formats.euroc import GT_COLUMNS, IMU_COLUMNS, ImuNoise
 
 
 def _quoted(text: str) -> str:

@@ -30,13 +30,13 @@ from typing import Any
 
 import numpy as np
 
-from datasets.errors import DatasetError, InputError
-from eval.paper.simulation import simulate_run
-from eval.scale_metrics import scale_rmse, tracking_lag
-from eval.scale_results import EvaluationConfig, ScaleReference, estimator_rows
-from scale.config import ScaleConfig
-from scale.estimate import ScaleRun, estimate_scale
-from scale.filters import make_filter, paper_filters
+from mono_slam.datasets.errors import DatasetError, InputError
+from mono_slam.eval.paper.simulation import simulate_run
+from mono_slam.eval.scale_metrics import scale_rmse, tracking_lag
+from mono_slam.eval.scale_results import EvaluationConfig, ScaleReference, estimator_rows
+from mono_slam.scale.config import ScaleConfig
+from mono_slam.scale.estimate import ScaleRun, estimate_scale
+from mono_slam.scale.filters import make_filter, paper_filters
 
 FILTER_NAMES = tuple(paper_filters())  # the paper's four (the online smoother is ours: docs/scale.md)
 
@@ -276,9 +276,9 @@ def real_sequence(
     """The real IMU and ground truth of a sequence, with the simulated SLAM box at
     ``true_scale``: the reference scale is exact, the errors are the estimators' alone.
     ``readings`` (the paper's Table 2: :data:`READINGS`) run beside the filters."""
-    from datasets.sequence import open_sequence
-    from eval.metrics import evaluate
-    from eval.paper.slambox import constant_scale, simulate_slam
+    from mono_slam.datasets.sequence import open_sequence
+    from mono_slam.eval.metrics import evaluate
+    from mono_slam.eval.paper.slambox import constant_scale, simulate_slam
 
     seq = open_sequence(path)
     gt = seq.groundtruth_body()
@@ -291,7 +291,7 @@ def real_sequence(
     res = estimate_all(sTc, seq.imu, bTc, cfg or ScaleConfig(), readings, filters)
     sm = None
     if smoother:
-        from scale.smoother import smooth_scale
+        from mono_slam.scale.smoother import smooth_scale
 
         sm = smooth_scale(sTc, seq.imu, bTc)
     gt_cam0 = seq.groundtruth_cam0()

@@ -8,15 +8,23 @@ from typing import Any
 
 import numpy as np
 
-from datasets.atomic import atomic_write_text
-from datasets.jsonio import write_json
-from datasets.poses import PoseSourceResult
-from datasets.sequence import Sequence
-from eval import plots
-from eval.paper import reference as paper
-from eval.paper.experiments import ESTIMATORS, FILTER_NAMES, READINGS, accuracy, real_sequence, robustness, run_scenario
-from eval.tables import write_table
-from scale.filters import labels
+from mono_slam.datasets.atomic import atomic_write_text
+from mono_slam.datasets.jsonio import write_json
+from mono_slam.datasets.poses import PoseSourceResult
+from mono_slam.datasets.sequence import Sequence
+from mono_slam.eval import plots
+from mono_slam.eval.paper import reference as paper
+from mono_slam.eval.paper.experiments import (
+    ESTIMATORS,
+    FILTER_NAMES,
+    READINGS,
+    accuracy,
+    real_sequence,
+    robustness,
+    run_scenario,
+)
+from mono_slam.eval.tables import write_table
+from mono_slam.scale.filters import labels
 
 LABELS = {**labels(), **{r.key: r.label for r in READINGS}}
 
@@ -206,9 +214,9 @@ def colmap_report(out: Path, data: Path, run_source: RunSource, log: Log = print
     flight (every 2nd frame, the camera already moving), each run by ``run_source``."""
     import tempfile
 
-    from datasets.sequence import open_sequence
-    from datasets.synthetic.generate import SynthConfig, generate_sequence
-    from eval.frontend import frontend_accuracy
+    from mono_slam.datasets.sequence import open_sequence
+    from mono_slam.datasets.synthetic.generate import SynthConfig, generate_sequence
+    from mono_slam.eval.frontend import frontend_accuracy
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "mh01_window"

@@ -13,12 +13,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from datasets.formats.euroc import EUROC_bTc0
-from datasets.sequence import ImuData
-from datasets.synthetic.imu import ADIS16448, synthesize_imu
-from datasets.synthetic.motion import generate_flight
-from datasets.trajectory import Trajectory
-from eval.paper.slambox import ScaleProfile, constant_scale, simulate_slam
+from mono_slam.datasets.formats.euroc import EUROC_bTc0
+from mono_slam.datasets.sequence import ImuData
+from mono_slam.datasets.synthetic.imu import ADIS16448, synthesize_imu
+from mono_slam.datasets.synthetic.motion import generate_flight
+from mono_slam.datasets.trajectory import Trajectory
+from mono_slam.eval.paper.slambox import ScaleProfile, constant_scale, simulate_slam
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,7 @@ from collections.abc import Callable
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from datasets.trajectory import Trajectory
+from mono_slam.datasets.trajectory import Trajectory
 
 ScaleProfile = Callable[[np.ndarray], np.ndarray]  # seconds since start -> lambda(t)
 

@@ -15,17 +15,17 @@ from __future__ import annotations
 from pathlib import Path
 
 import mono_slam
-from datasets.poses import PoseSourceResult as PoseSourceResult
-from datasets.sequence import Sequence as Sequence
-from datasets.sequence import open_sequence as open_sequence
-from datasets.trajectory import Trajectory as Trajectory
-from eval.align import AlignMode
-from eval.metrics import Evaluation as Evaluation
-from eval.metrics import evaluate as evaluate
 from mono_slam.app.config import Config as Config
 from mono_slam.app.config import load_config as load_config
-from scale.estimate import ScaleRun as ScaleRun
-from scale.estimate import estimate_scale
+from mono_slam.datasets.poses import PoseSourceResult as PoseSourceResult
+from mono_slam.datasets.sequence import Sequence as Sequence
+from mono_slam.datasets.sequence import open_sequence as open_sequence
+from mono_slam.datasets.trajectory import Trajectory as Trajectory
+from mono_slam.eval.align import AlignMode
+from mono_slam.eval.metrics import Evaluation as Evaluation
+from mono_slam.eval.metrics import evaluate as evaluate
+from mono_slam.scale.estimate import ScaleRun as ScaleRun
+from mono_slam.scale.estimate import estimate_scale
 
 # the public names, listed once in mono_slam/__init__.py (which re-exports them from here)
 __all__ = list(mono_slam.__all__)

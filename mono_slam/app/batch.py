@@ -40,12 +40,12 @@ from typing import Any, Literal
 
 import numpy as np
 
-from datasets import cancel
-from datasets.atomic import atomic_write_text
-from datasets.errors import InputError, MissingPathError
-from datasets.jsonio import write_json
-from datasets.sequence import locate_sequence
 from mono_slam.app.config import Config, dump_yaml, from_dict, to_dict
+from mono_slam.datasets import cancel
+from mono_slam.datasets.atomic import atomic_write_text
+from mono_slam.datasets.errors import InputError, MissingPathError
+from mono_slam.datasets.jsonio import write_json
+from mono_slam.datasets.sequence import locate_sequence
 
 logger = logging.getLogger("mono_slam.app.batch")
 Mode = Literal["pipeline", "imu"]
@@ -139,7 +139,7 @@ def _pipeline_task(task: Task, folder: Path, cfg: Config) -> dict[str, Any]:
 
 
 def _imu_task(task: Task, cfg: Config) -> dict[str, Any]:
-    from eval.paper.experiments import real_sequence
+    from mono_slam.eval.paper.experiments import real_sequence
 
     r = real_sequence(task.sequence, seed=task.seed, cfg=cfg.scale, evaluation=cfg.evaluation, filters=cfg.filters)
     return {"filters": {row["filter"]: _kept(row) for row in r.rows}, "length_m": r.length_m,
@@ -354,7 +354,7 @@ def gather(outcomes: list[TaskOutcome]) -> list[dict[str, Any]]:
 
 def summary_titles(cfg: Config) -> dict[str, str]:
     """Column titles of the gathered table: eval.scale_results' titles with (mean) or (std)."""
-    from eval.scale_results import column_titles
+    from mono_slam.eval.scale_results import column_titles
 
     titles = column_titles(cfg.evaluation, cfg.scale.convergence_tolerance)
     out = {"sequence": "sequence", "path": "path", "filter": "filter", "label": "estimator", "runs": "runs"}
@@ -368,7 +368,7 @@ SUMMARY_COLUMNS = ("sequence", "label", "runs", "scale_ratio_mean", "scale_rmse_
 
 
 def _write_summary(out: Path, outcomes: list[TaskOutcome], table: list[dict[str, Any]], cfg: Config) -> None:
-    from eval.tables import write_table
+    from mono_slam.eval.tables import write_table
 
     titles = summary_titles(cfg)
     header = [titles[k] for k in SUMMARY_COLUMNS]

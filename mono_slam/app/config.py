@@ -32,14 +32,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from datasets.errors import ConfigError, InputError
-from datasets.ranges import out_of_range
-from datasets.sequence import SequenceOptions
-from datasets.yamlio import dump_yaml_text, read_yaml
-from eval.scale_results import EvaluationConfig
+from mono_slam.datasets.errors import ConfigError, InputError
+from mono_slam.datasets.ranges import out_of_range
+from mono_slam.datasets.sequence import SequenceOptions
+from mono_slam.datasets.yamlio import dump_yaml_text, read_yaml
+from mono_slam.eval.scale_results import EvaluationConfig
 from mono_slam.frontend.sources import FrontendConfig
-from scale.config import ScaleConfig
-from scale.filters import FILTERS
+from mono_slam.scale.config import ScaleConfig
+from mono_slam.scale.filters import FILTERS
 
 
 @dataclass
@@ -62,7 +62,7 @@ class Config:
     formats: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
-        from datasets.trajio import EXTRA_FORMATS
+        from mono_slam.datasets.trajio import EXTRA_FORMATS
 
         if unknown_formats := [f for f in self.formats if f not in EXTRA_FORMATS]:
             raise InputError(f"formats: unknown {unknown_formats}; choose from {list(EXTRA_FORMATS)} (TUM is always "

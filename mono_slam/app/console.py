@@ -11,7 +11,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from eval.tables import fmt
+from mono_slam.eval.tables import fmt
 
 console = Console()
 err_console = Console(stderr=True)

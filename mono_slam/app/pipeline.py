@@ -25,20 +25,20 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-from datasets import cancel
-from datasets.atomic import atomic_write_text
-from datasets.errors import DatasetError, InputError, MonoSlamError
-from datasets.jsonio import write_json
-from datasets.poses import PoseSourceResult
-from datasets.sequence import ImuData, Sequence, open_sequence
-from datasets.trajectory import Trajectory
-from datasets.trajio import write_formats, write_tum
-from eval.frontend import frontend_accuracy
-from eval.scale_results import ScaleReference, checks_summary, estimator_rows, reference_from_groundtruth
 from mono_slam.app.config import Config, dump_yaml
+from mono_slam.datasets import cancel
+from mono_slam.datasets.atomic import atomic_write_text
+from mono_slam.datasets.errors import DatasetError, InputError, MonoSlamError
+from mono_slam.datasets.jsonio import write_json
+from mono_slam.datasets.poses import PoseSourceResult
+from mono_slam.datasets.sequence import ImuData, Sequence, open_sequence
+from mono_slam.datasets.trajectory import Trajectory
+from mono_slam.datasets.trajio import write_formats, write_tum
+from mono_slam.eval.frontend import frontend_accuracy
+from mono_slam.eval.scale_results import ScaleReference, checks_summary, estimator_rows, reference_from_groundtruth
 from mono_slam.frontend.sources import make_source, write_outputs
-from scale.estimate import ScaleRun, estimate_scale
-from scale.io import write_outputs as write_scale_outputs
+from mono_slam.scale.estimate import ScaleRun, estimate_scale
+from mono_slam.scale.io import write_outputs as write_scale_outputs
 
 logger = logging.getLogger("mono_slam.app.pipeline")
 
@@ -258,7 +258,7 @@ def _product(st: RunState) -> tuple[str, bool, str]:
 
 
 def _smoother(run_dir: Path, cfg: Config, st: RunState) -> None:
-    from scale.smoother import smooth_scale
+    from mono_slam.scale.smoother import smooth_scale
 
     assert st.seq is not None
     s = cfg.smoother
@@ -315,7 +315,7 @@ def _evaluate(run_dir: Path, cfg: Config, st: RunState, result: RunResult) -> No
 
 
 def _report(run_dir: Path, cfg: Config, st: RunState, result: RunResult) -> None:
-    from eval.run_report import write_run_report
+    from mono_slam.eval.run_report import write_run_report
 
     write_run_report(run_dir, st.seq.name if st.seq else "?", result.steps, st.metrics, st.scale, st.reference,
                      cfg.evaluation, cfg.scale.convergence_tolerance)  # fmt: skip

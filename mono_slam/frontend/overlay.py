@@ -14,7 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from datasets.atomic import atomic_write_bytes, follow_umask
+from mono_slam.datasets.atomic import atomic_write_bytes, follow_umask
 from mono_slam.frontend.matching import CHI2_2_95
 from mono_slam.frontend.tracker import FrameView
 

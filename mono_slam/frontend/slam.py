@@ -23,11 +23,11 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from datasets import cancel
-from datasets.errors import ImageError
-from datasets.poses import FrameEvent, FrameObserver, FrameTable, PoseSourceResult
-from datasets.sequence import Sequence
-from datasets.trajectory import Trajectory
+from mono_slam.datasets import cancel
+from mono_slam.datasets.errors import ImageError
+from mono_slam.datasets.poses import FrameEvent, FrameObserver, FrameTable, PoseSourceResult
+from mono_slam.datasets.sequence import Sequence
+from mono_slam.datasets.trajectory import Trajectory
 from mono_slam.frontend.backend import BackendConfig, KeyframeBackend
 from mono_slam.frontend.overlay import ImageSequenceWriter, VideoWriter, draw
 from mono_slam.frontend.sources import FrontendConfig, PoseSource, Progress, run_source

@@ -33,12 +33,12 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from datasets.atomic import atomic_write_text
-from datasets.errors import DatasetError, InputError
-from datasets.poses import FrameObserver, FrameTable, PoseSourceResult
-from datasets.ranges import bounded
-from datasets.sequence import Sequence, SequenceOptions, open_sequence
-from datasets.trajio import read_poses, write_euroc_csv, write_tum
+from mono_slam.datasets.atomic import atomic_write_text
+from mono_slam.datasets.errors import DatasetError, InputError
+from mono_slam.datasets.poses import FrameObserver, FrameTable, PoseSourceResult
+from mono_slam.datasets.ranges import bounded
+from mono_slam.datasets.sequence import Sequence, SequenceOptions, open_sequence
+from mono_slam.datasets.trajio import read_poses, write_euroc_csv, write_tum
 from mono_slam.frontend.backend import BackendConfig
 from mono_slam.frontend.tracker import TrackerConfig
 

@@ -5,7 +5,7 @@ a ``name`` that it defines registers itself in :data:`FILTERS` (a new estimator 
 file). The paper's four filters, in its order: ekf, svsf, svsf-ekf, asvsf; then the online
 fixed-lag smoother (fixed-lag).
 
->>> from scale.filters import make_filter
+>>> from mono_slam.scale.filters import make_filter
 >>> make_filter("asvsf").name
 'asvsf'
 """
@@ -15,8 +15,8 @@ from __future__ import annotations
 import importlib
 import pkgutil
 
-from datasets.errors import InputError
-from scale.filters.base import FILTERS, Estimator, Kernel, Measurement, ScaleEstimator, StepResult, SVSFParams
+from mono_slam.datasets.errors import InputError
+from mono_slam.scale.filters.base import FILTERS, Estimator, Kernel, Measurement, ScaleEstimator, StepResult, SVSFParams
 
 for _module in ("ekf", "svsf", "svsf_ekf", "asvsf", "fixed_lag"):  # the paper's order first
     importlib.import_module(f"{__name__}.{_module}")

@@ -34,8 +34,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from scale.filters.base import Estimator, Kernel, Measurement, Prior, kalman_step
-from scale.kalman import sat, solve_spd
+from mono_slam.scale.filters.base import Estimator, Kernel, Measurement, Prior, kalman_step
+from mono_slam.scale.kalman import sat, solve_spd
 
 
 class ASVSF(Estimator):

@@ -25,10 +25,10 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 
-from datasets.errors import MonoSlamError
-from datasets.ranges import bounded
-from scale.kalman import joseph_update, solve_spd
-from scale.model import wrap_angle
+from mono_slam.datasets.errors import MonoSlamError
+from mono_slam.datasets.ranges import bounded
+from mono_slam.scale.kalman import joseph_update, solve_spd
+from mono_slam.scale.model import wrap_angle
 
 
 @dataclass(slots=True)

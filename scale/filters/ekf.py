@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from scale.filters.base import Estimator, Kernel, Measurement, Prior, kalman_step
+from mono_slam.scale.filters.base import Estimator, Kernel, Measurement, Prior, kalman_step
 
 
 class EKF(Estimator):

@@ -37,13 +37,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from datasets import cancel
-from datasets.trajectory import Trajectory
-from scale.filters.base import EstimatorFailedError, ScaleEstimator
-from scale.resets import FilterReset, Reset
+from mono_slam.datasets import cancel
+from mono_slam.datasets.trajectory import Trajectory
+from mono_slam.scale.filters.base import EstimatorFailedError, ScaleEstimator
+from mono_slam.scale.resets import FilterReset, Reset
 
 if TYPE_CHECKING:
-    from scale.history import ScaleHistory
+    from mono_slam.scale.history import ScaleHistory
 
 
 @dataclass
@@ -64,8 +64,8 @@ class FixedLagSmoother(ScaleEstimator):
     label = "fixed-lag smoother (online)"
 
     def run(self, problem: Any) -> ScaleHistory:  # a scale.estimate.ScaleRun
-        from scale.history import ScaleHistory
-        from scale.smoother import lowpass_delay_s, lowpass_imu
+        from mono_slam.scale.history import ScaleHistory
+        from mono_slam.scale.smoother import lowpass_delay_s, lowpass_imu
 
         assert problem.poses is not None and problem.imu is not None and problem.bTc is not None
         cfg = problem.cfg.fixed_lag
@@ -119,7 +119,7 @@ def _smooth(poses: Trajectory, imu: Any, problem: Any, hint: float | None, delay
     how many of the poses it got through (all of them, or the keyframe where iSAM2 failed)."""
     import gtsam
 
-    from scale.smoother import S_KEY, T_KEY, B, ScaleGraph, SmootherSettings, V, X, first_guess
+    from mono_slam.scale.smoother import S_KEY, T_KEY, B, ScaleGraph, SmootherSettings, V, X, first_guess
 
     cfg = problem.cfg.fixed_lag
     alignment, bTc = problem.alignment, problem.bTc

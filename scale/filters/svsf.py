@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from scale.filters.base import Estimator, Kernel, Measurement, Prior
-from scale.kalman import sat
+from mono_slam.scale.filters.base import Estimator, Kernel, Measurement, Prior
+from mono_slam.scale.kalman import sat
 
 
 def svsf_correction(

@@ -21,8 +21,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from scale.filters.base import Estimator, Kernel, Measurement, Prior, kalman_step
-from scale.filters.svsf import svsf_correction
+from mono_slam.scale.filters.base import Estimator, Kernel, Measurement, Prior, kalman_step
+from mono_slam.scale.filters.svsf import svsf_correction
 
 
 class SVSFEKF(Estimator):
