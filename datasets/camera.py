@@ -1,4 +1,5 @@
-"""The pinhole camera with radial-tangential distortion of EuRoC's sensor.yaml.
+"""The pinhole camera and its lenses: EuRoC's radial-tangential model and Kalibr's
+equidistant (fisheye) one.
 
 Conventions (written once, used throughout):
 - camera frame ``c``: x right, y down, z forward (optical axis);
@@ -7,12 +8,21 @@ Conventions (written once, used throughout):
 - normalised coordinates ``(x, y) = (X/Z, Y/Z)``; "distorted" ones are what the lens
   makes of them, and the intrinsics map those to pixels.
 
-The distortion is OpenCV's (Brown-Conrady) model with coefficients
-``k1, k2, p1, p2[, k3]``::
+Radial-tangential (OpenCV's Brown-Conrady model; EuRoC's and Kalibr's ``radtan``), with
+coefficients ``k1, k2, p1, p2[, k3]``::
 
     r2 = x^2 + y^2,  radial = 1 + k1 r2 + k2 r2^2 + k3 r2^3
     xd = x radial + 2 p1 x y + p2 (r2 + 2 x^2)
     yd = y radial + p1 (r2 + 2 y^2) + 2 p2 x y
+
+Equidistant (Kannala-Brandt as OpenCV's ``cv2.fisheye`` and Kalibr's ``equidistant``), with
+coefficients ``k1, k2, k3, k4``::
+
+    r = |(x, y)|,  theta = atan(r),  theta_d = theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)
+    (xd, yd) = (theta_d / r) (x, y)
+
+The front end works in distorted pixels, so each lens gives ``distort``, its Jacobian and
+``undistort``; everything else (intrinsics, projection, rays) is the pinhole's.
 """
 
 from __future__ import annotations
@@ -22,13 +32,14 @@ from pathlib import Path
 
 import numpy as np
 
-from datasets.errors import ConfigError
-from datasets.yamlio import get_float, get_transform, get_vector, read_yaml, require
+from mono_slam.datasets.errors import ConfigError
+from mono_slam.datasets.yamlio import get_float, get_transform, get_vector, read_yaml, require
 
 
 @dataclass(frozen=True)
-class PinholeRadtan:
-    """Intrinsics ``fx, fy, cx, cy``, distortion ``(k1, k2, p1, p2, k3)`` and image size."""
+class Pinhole:
+    """Intrinsics ``fx, fy, cx, cy``, the image size and the lens's coefficients; a subclass
+    gives the lens (``distort``, ``distort_jacobian``, ``undistort``)."""
 
     fx: float
     fy: float
@@ -36,11 +47,65 @@ class PinholeRadtan:
     cy: float
     width: int
     height: int
-    distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    distortion: tuple[float, ...] = ()
+
+    lens = "none"  # the model's name, as Kalibr writes it
+    colmap_model = "OPENCV"  # pycolmap's camera model of the same lens
+
+    @property
+    def colmap_params(self) -> tuple[float, ...]:
+        return (self.fx, self.fy, self.cx, self.cy, *self.distortion[:4])
+
+    def distort(self, xy: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def distort_jacobian(self, xy: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def undistort(self, xyd: np.ndarray, iterations: int = 20, tol: float = 1e-12) -> np.ndarray:
+        raise NotImplementedError
 
     @property
     def K(self) -> np.ndarray:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
+
+    # -- pixels ------------------------------------------------------------------------
+    def normalized_to_pixels(self, xyd: np.ndarray) -> np.ndarray:
+        return np.stack([self.fx * xyd[..., 0] + self.cx, self.fy * xyd[..., 1] + self.cy], axis=-1)
+
+    def pixels_to_normalized(self, uv: np.ndarray) -> np.ndarray:
+        uv = np.asarray(uv, dtype=np.float64)
+        return np.stack([(uv[..., 0] - self.cx) / self.fx, (uv[..., 1] - self.cy) / self.fy], axis=-1)
+
+    def project(self, points_c: np.ndarray) -> np.ndarray:
+        """3D points in the camera frame (N, 3), z > 0 -> distorted pixels (N, 2)."""
+        p = np.asarray(points_c, dtype=np.float64)
+        xy = p[..., :2] / p[..., 2:3]
+        return self.normalized_to_pixels(self.distort(xy))
+
+    def unproject(self, uv: np.ndarray) -> np.ndarray:
+        """Distorted pixels (N, 2) -> rays (x, y, 1) in the camera frame (N, 3)."""
+        xy = self.undistort(self.pixels_to_normalized(uv))
+        return np.concatenate([xy, np.ones((*xy.shape[:-1], 1))], axis=-1)
+
+    def in_image(self, uv: np.ndarray, margin: float = 0.0) -> np.ndarray:
+        """Whether pixels lie inside the image (``margin`` pixels in). Used by the tests."""
+        u, v = uv[..., 0], uv[..., 1]
+        return (
+            (u >= -0.5 + margin)
+            & (v >= -0.5 + margin)
+            & (u <= self.width - 0.5 - margin)
+            & (v <= self.height - 0.5 - margin)
+        )
+
+
+@dataclass(frozen=True)
+class PinholeRadtan(Pinhole):
+    """The radial-tangential lens: ``distortion = (k1, k2, p1, p2, k3)``."""
+
+    distortion: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+
+    lens = "radtan"
 
     # -- distortion in normalised coordinates -------------------------------------------
     def distort(self, xy: np.ndarray) -> np.ndarray:
@@ -84,41 +149,67 @@ class PinholeRadtan:
                 break
         return xy
 
-    # -- pixels ------------------------------------------------------------------------
-    def normalized_to_pixels(self, xyd: np.ndarray) -> np.ndarray:
-        return np.stack([self.fx * xyd[..., 0] + self.cx, self.fy * xyd[..., 1] + self.cy], axis=-1)
 
-    def pixels_to_normalized(self, uv: np.ndarray) -> np.ndarray:
-        uv = np.asarray(uv, dtype=np.float64)
-        return np.stack([(uv[..., 0] - self.cx) / self.fx, (uv[..., 1] - self.cy) / self.fy], axis=-1)
+@dataclass(frozen=True)
+class PinholeEquidistant(Pinhole):
+    """The equidistant (fisheye) lens: ``distortion = (k1, k2, k3, k4)`` (module docstring)."""
 
-    def project(self, points_c: np.ndarray) -> np.ndarray:
-        """3D points in the camera frame (N, 3), z > 0 -> distorted pixels (N, 2)."""
-        p = np.asarray(points_c, dtype=np.float64)
-        xy = p[..., :2] / p[..., 2:3]
-        return self.normalized_to_pixels(self.distort(xy))
+    distortion: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
 
-    def unproject(self, uv: np.ndarray) -> np.ndarray:
-        """Distorted pixels (N, 2) -> rays (x, y, 1) in the camera frame (N, 3)."""
-        xy = self.undistort(self.pixels_to_normalized(uv))
-        return np.concatenate([xy, np.ones((*xy.shape[:-1], 1))], axis=-1)
+    lens = "equidistant"
+    colmap_model = "OPENCV_FISHEYE"
 
-    def in_image(self, uv: np.ndarray, margin: float = 0.0) -> np.ndarray:
-        """Whether pixels lie inside the image (``margin`` pixels in). Used by the tests."""
-        u, v = uv[..., 0], uv[..., 1]
-        return (
-            (u >= -0.5 + margin)
-            & (v >= -0.5 + margin)
-            & (u <= self.width - 0.5 - margin)
-            & (v <= self.height - 0.5 - margin)
-        )
+    def _theta_d(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """theta_d(theta) and its derivative."""
+        k1, k2, k3, k4 = self.distortion
+        t2 = theta * theta
+        poly = 1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))
+        dpoly = 1.0 + t2 * (3.0 * k1 + t2 * (5.0 * k2 + t2 * (7.0 * k3 + t2 * 9.0 * k4)))
+        return theta * poly, dpoly
+
+    def distort(self, xy: np.ndarray) -> np.ndarray:
+        """Undistorted normalised (N, 2) -> distorted normalised (N, 2)."""
+        xy = np.asarray(xy, dtype=np.float64)
+        r = np.linalg.norm(xy, axis=-1)
+        theta_d, _ = self._theta_d(np.arctan(r))
+        g = np.where(r > 1e-12, theta_d / np.maximum(r, 1e-12), 1.0)  # theta_d / r -> 1 at the centre
+        return xy * g[..., None]
+
+    def distort_jacobian(self, xy: np.ndarray) -> np.ndarray:
+        """d(distorted)/d(undistorted), shape (N, 2, 2): ``g I + g'(r) x x^T / r`` with
+        ``g = theta_d / r``."""
+        xy = np.asarray(xy, dtype=np.float64)
+        r = np.linalg.norm(xy, axis=-1)
+        safe = np.maximum(r, 1e-12)
+        theta = np.arctan(r)
+        theta_d, dtheta_d = self._theta_d(theta)
+        g = np.where(r > 1e-12, theta_d / safe, 1.0)
+        dg = np.where(r > 1e-12, (dtheta_d / (1.0 + r * r) * safe - theta_d) / (safe * safe), 0.0)
+        J = g[..., None, None] * np.eye(2) + (dg / safe)[..., None, None] * (xy[..., :, None] * xy[..., None, :])
+        return J
+
+    def undistort(self, xyd: np.ndarray, iterations: int = 20, tol: float = 1e-12) -> np.ndarray:
+        """Distorted normalised -> undistorted normalised: theta from theta_d by Newton's
+        method (monotone inside the calibrated field of view), then r = tan(theta)."""
+        xyd = np.asarray(xyd, dtype=np.float64)
+        rd = np.linalg.norm(xyd, axis=-1)
+        theta = rd.copy()
+        for _ in range(iterations):
+            f, df = self._theta_d(theta)
+            step = (f - rd) / df
+            theta -= step
+            if np.max(np.abs(step), initial=0.0) < tol:
+                break
+        theta = np.clip(theta, 0.0, np.pi / 2 - 1e-9)
+        scale = np.where(rd > 1e-12, np.tan(theta) / np.maximum(rd, 1e-12), 1.0)
+        return xyd * scale[..., None]
 
 
 @dataclass(frozen=True)
 class CameraSensor:
     """cam0/sensor.yaml: the camera model, its nominal rate and ``T_BS`` (body <- camera)."""
 
-    model: PinholeRadtan
+    model: Pinhole
     rate_hz: float
     bTc: np.ndarray = field(repr=False)
     path: Path | None = None
@@ -155,12 +246,13 @@ def read_calibration(path: str | Path, rate_hz: float | None = None) -> CameraSe
     return read_camera_yaml(path)
 
 
-KALIBR_DISTORTIONS = ("radtan",)  # "equidistant" (fisheye) is not modelled yet: refused in one line
+KALIBR_LENSES: dict[str, type[Pinhole]] = {"radtan": PinholeRadtan, "equidistant": PinholeEquidistant}
 
 
 def read_kalibr_camchain(path: Path, doc: dict[str, object], rate_hz: float | None) -> CameraSensor:
     """Kalibr's ``cam0``: ``camera_model: pinhole``, ``intrinsics: [fu, fv, pu, pv]``,
-    ``distortion_model: radtan`` with ``distortion_coeffs: [k1, k2, p1, p2]``, ``resolution:
+    ``distortion_model: radtan`` with ``distortion_coeffs: [k1, k2, p1, p2]`` or
+    ``equidistant`` with ``[k1, k2, k3, k4]`` (or ``none``), ``resolution:
     [w, h]``, and from a camera-IMU calibration ``T_cam_imu`` (the IMU's frame to the camera's:
     ``bTc`` is its inverse, the body being the IMU as in EuRoC) and ``timeshift_cam_imu``."""
     cam = doc["cam0"]
@@ -169,16 +261,17 @@ def read_kalibr_camchain(path: Path, doc: dict[str, object], rate_hz: float | No
     if model_name != "pinhole":
         raise ConfigError(path, f"cam0.camera_model '{model_name}' is not supported (only 'pinhole')")
     dist_model = str(cam.get("distortion_model", "none"))
-    if dist_model not in (*KALIBR_DISTORTIONS, "none"):
-        raise ConfigError(path, f"cam0.distortion_model '{dist_model}' is not supported yet (only "
-                          f"{', '.join(KALIBR_DISTORTIONS)})")  # fmt: skip
+    if dist_model not in (*KALIBR_LENSES, "none"):
+        raise ConfigError(path, f"cam0.distortion_model '{dist_model}' is not supported (only "
+                          f"{', '.join(KALIBR_LENSES)} or none)")  # fmt: skip
     fx, fy, cx, cy = get_vector(cam, "intrinsics", path, (4,))
     res = get_vector(cam, "resolution", path, (2,))
     if np.any(res <= 0) or np.any(res != np.round(res)):
         raise ConfigError(path, f"'cam0.resolution' must be two positive integers, got {list(res)}")
     check_intrinsics(path, "'cam0.intrinsics'", float(fx), float(fy), float(cx), float(cy), int(res[0]), int(res[1]))
-    d = get_vector(cam, "distortion_coeffs", path, (4,)) if dist_model == "radtan" else np.zeros(4)
-    d5 = (float(d[0]), float(d[1]), float(d[2]), float(d[3]), 0.0)
+    d = get_vector(cam, "distortion_coeffs", path, (4,)) if dist_model != "none" else np.zeros(4)
+    lens = KALIBR_LENSES.get(dist_model, PinholeRadtan)
+    coefficients = tuple(float(x) for x in d) + ((0.0,) if lens is PinholeRadtan else ())  # radtan's k3 = 0
     if "T_cam_imu" in cam:
         bTc = np.linalg.inv(get_transform(cam, "T_cam_imu", path))
     else:  # a camera-only calibration (camchain.yaml): no camera-IMU transform
@@ -186,7 +279,7 @@ def read_kalibr_camchain(path: Path, doc: dict[str, object], rate_hz: float | No
     shift = get_float(cam, "timeshift_cam_imu", path) if "timeshift_cam_imu" in cam else 0.0
     if rate_hz is None:
         raise ConfigError(path, "a Kalibr calibration has no frame rate, and this sequence gives none")
-    model = PinholeRadtan(float(fx), float(fy), float(cx), float(cy), int(res[0]), int(res[1]), d5)
+    model = lens(float(fx), float(fy), float(cx), float(cy), int(res[0]), int(res[1]), coefficients)
     return CameraSensor(model, rate_hz, bTc, path, shift)
 
 

@@ -14,9 +14,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from datasets.camera import PinholeRadtan
-from datasets.errors import InputError
-from datasets.trajectory import Trajectory
+from mono_slam.datasets.camera import Pinhole
+from mono_slam.datasets.errors import InputError
+from mono_slam.datasets.trajectory import Trajectory
 
 
 # ----------------------------------------------------------------------------- the result
@@ -140,7 +140,7 @@ class FrameEvent:
     quaternion_xyzw: np.ndarray  # camera orientation, SLAM frame
     view: Any  # mono_slam.frontend.tracker.FrameView: predictions, matches, verdicts
     map_points: np.ndarray  # (N, 3) SLAM frame
-    camera: PinholeRadtan
+    camera: Pinhole
     image: np.ndarray | None = None  # the frame as the source decoded it (the recording encodes it, not the file again)
 
 

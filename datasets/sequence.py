@@ -32,10 +32,10 @@ from typing import Any, ClassVar
 import cv2
 import numpy as np
 
-from datasets.camera import CameraSensor
-from datasets.csvio import LineStats
-from datasets.errors import ImageError, InputError, MissingPathError
-from datasets.trajectory import Trajectory, path_length
+from mono_slam.datasets.camera import CameraSensor
+from mono_slam.datasets.csvio import LineStats
+from mono_slam.datasets.errors import ImageError, InputError, MissingPathError
+from mono_slam.datasets.trajectory import Trajectory, path_length
 
 
 # --------------------------------------------------------------------------- streams
@@ -74,6 +74,11 @@ class CameraStream:
         if not self.on_disk[index]:
             raise ImageError(path, "image listed in the frame list is not on disk")
         return load_grey_image(path, (self.sensor.model.width, self.sensor.model.height))
+
+    def export_frames(self, indices: np.ndarray, folder: Path) -> tuple[Path, list[str]]:
+        """The frames as image files, for a tool that reads files (COLMAP): these are files
+        already, so nothing is written; a stream that is not files writes them into ``folder``."""
+        return self.image_dir, [self.filenames[i] for i in indices]
 
     def select(
         self, start_s: float | None = None, end_s: float | None = None, every: int = 1, on_disk: bool = False
@@ -135,10 +140,13 @@ class ImuData:
 # --------------------------------------------------------------------------- the interface
 @dataclass
 class SequenceOptions:
-    """What a user may add to a folder as downloaded (``--calib``, ``--gt``)."""
+    """What a user may add to a folder as downloaded (``--calib``, ``--gt``, a bag's topics)."""
 
-    calib: str | None = None  # a camera sensor.yaml (EuRoC's layout) over the format's own calibration
+    calib: str | None = None  # a Kalibr camchain or a EuRoC sensor.yaml over the format's own calibration
     groundtruth: str | None = None  # a ground-truth file where the format's own place has none
+    image_topic: str | None = None  # a bag's camera topic, where it holds several
+    imu_topic: str | None = None  # a bag's IMU topic, where it holds several
+    gt_topic: str | None = None  # a bag's ground-truth topic, where it holds several
 
 
 FORMATS: dict[str, type[Sequence]] = {}
@@ -150,6 +158,7 @@ class Sequence(ABC):
     format: ClassVar[str] = ""  # short name: "euroc"
     label: ClassVar[str] = ""  # for messages: "EuRoC ASL"
     expects: ClassVar[str] = ""  # what a folder of this format holds, for the 'not recognised' error
+    first: ClassVar[bool] = False  # detected before the others (a bag file inside a EuRoC folder is a bag)
 
     root: Path
 
@@ -298,15 +307,15 @@ def stream_timing(timestamps: np.ndarray, gap_factor: float = 1.5) -> dict[str, 
 @functools.cache
 def _import_formats() -> None:
     """Import every module of ``datasets.formats``: each defines (and so registers) a format."""
-    package = importlib.import_module("datasets.formats")
+    package = importlib.import_module("mono_slam.datasets.formats")
     for module in pkgutil.iter_modules(package.__path__):
-        importlib.import_module(f"datasets.formats.{module.name}")
+        importlib.import_module(f"{package.__name__}.{module.name}")
 
 
 def formats() -> dict[str, type[Sequence]]:
-    """The registered formats, built-in ones first."""
+    """The registered formats, those that say ``first`` ahead of the others."""
     _import_formats()
-    return dict(FORMATS)
+    return dict(sorted(FORMATS.items(), key=lambda item: not item[1].first))
 
 
 def locate_sequence(path: str | Path) -> Path | None:

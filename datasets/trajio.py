@@ -14,10 +14,10 @@ from typing import Literal
 
 import numpy as np
 
-from datasets.atomic import atomic_open
-from datasets.csvio import check_column_count, check_timestamps, parse_numeric, read_data_lines
-from datasets.errors import MissingPathError, ParseError
-from datasets.trajectory import Trajectory
+from mono_slam.datasets.atomic import atomic_open
+from mono_slam.datasets.csvio import check_column_count, check_timestamps, parse_numeric, read_data_lines
+from mono_slam.datasets.errors import MissingPathError, ParseError
+from mono_slam.datasets.trajectory import Trajectory
 
 TUM_COLUMNS = ("timestamp", "tx", "ty", "tz", "qx", "qy", "qz", "qw")
 EUROC_COLUMNS = ("#timestamp [ns]", "p_x [m]", "p_y [m]", "p_z [m]", "q_w []", "q_x []", "q_y []", "q_z []")
@@ -217,8 +217,8 @@ def format_names(stem: str, formats: tuple[str, ...] | list[str]) -> tuple[str, 
 
 
 def read_trajectory(path: str | Path, frame: Literal["body", "cam0"] = "body") -> Trajectory:
-    """Read a TUM file or a EuRoC CSV (by content), or a sequence folder's ground truth
-    as the poses of ``frame`` (a file is read as it is)."""
+    """Read a TUM file or a EuRoC CSV (by content), or a sequence folder's (or ROS bag's)
+    ground truth as the poses of ``frame`` (a file is read as it is)."""
     return read_poses(path, frame)[0]
 
 
@@ -228,8 +228,8 @@ def read_poses(path: str | Path, frame: Literal["body", "cam0"] = "body") -> tup
     path = Path(path)
     if not path.exists():
         raise MissingPathError(path, "not found")
-    if path.is_dir():
-        from datasets.sequence import open_sequence
+    if path.is_dir() or path.suffix == ".bag":  # a sequence: a folder, a ROS 2 bag's folder or a ROS 1 bag
+        from mono_slam.datasets.sequence import open_sequence
 
         seq = open_sequence(path)
         gt = seq.groundtruth_cam0() if frame == "cam0" else seq.groundtruth_body()

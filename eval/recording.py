@@ -30,13 +30,13 @@ from typing import Any
 
 import numpy as np
 
-from datasets.atomic import follow_umask
-from datasets.camera import PinholeRadtan
-from datasets.errors import DatasetError, MonoSlamError
-from datasets.poses import FrameEvent
-from datasets.trajectory import Trajectory
-from eval.scale_results import EvaluationConfig, ScaleReference
-from scale.estimate import ScaleRun
+from mono_slam.datasets.atomic import follow_umask
+from mono_slam.datasets.camera import Pinhole
+from mono_slam.datasets.errors import DatasetError, MonoSlamError
+from mono_slam.datasets.poses import FrameEvent
+from mono_slam.datasets.trajectory import Trajectory
+from mono_slam.eval.scale_results import EvaluationConfig, ScaleReference
+from mono_slam.scale.estimate import ScaleRun
 
 TIMELINE = "sensor_time"
 COLOURS = {"inliers": (60, 200, 60), "rescued": (255, 220, 0), "rejected": (230, 40, 40),
@@ -107,7 +107,7 @@ class RerunRecorder:
         self._positions: list[np.ndarray] = []
 
     # ------------------------------------------------------------------------- the front end
-    def camera(self, model: PinholeRadtan) -> None:
+    def camera(self, model: Pinhole) -> None:
         rr = self.rr
         self.rec.log("world/camera/image", rr.Pinhole(focal_length=[model.fx, model.fy],
                                                       principal_point=[model.cx, model.cy],
@@ -132,15 +132,21 @@ class RerunRecorder:
             self._positions.append(np.asarray(event.position, float))
 
     def _media(self, path: Path) -> str:
-        return "image/png" if path.suffix.lower() == ".png" and self.raw else "image/jpeg"
+        raw_png = path.suffix.lower() == ".png" or not path.is_file()  # a bag's or a video's frame goes as PNG
+        return "image/png" if self.raw and raw_png else "image/jpeg"
 
     def _frame(self, event: FrameEvent) -> bytes:
         """The bytes logged for one frame: the file's own when raw or already JPEG, else the
         image (as the source decoded it, or read again) JPEG-encoded at ``JPEG_QUALITY``."""
-        path = event.image_path
-        if self.raw or path.suffix.lower() in (".jpg", ".jpeg"):
-            return path.read_bytes()
         import cv2
+
+        path = event.image_path
+        if (self.raw or path.suffix.lower() in (".jpg", ".jpeg")) and path.is_file():
+            return path.read_bytes()
+        if self.raw and event.image is not None:  # a frame of a bag or a video: no file to copy, PNG is lossless
+            ok, png = cv2.imencode(".png", event.image)
+            if ok:
+                return png.tobytes()
 
         image = event.image if event.image is not None else cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         quality = [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY]
@@ -169,7 +175,7 @@ class RerunRecorder:
     ) -> None:  # fmt: skip
         """What a run adds after its frames: the ground truth moved into the SLAM frame; with
         a scale run, each filter's scale and metric trajectory (the report's top view)."""
-        from eval.run_report import metric_top_view
+        from mono_slam.eval.run_report import metric_top_view
 
         slam = groundtruth_in_slam_frame(poses, gt_cam0, cfg.max_diff_s) if gt_cam0 is not None else None
         if run is not None:
@@ -216,8 +222,8 @@ def groundtruth_in_slam_frame(est: Trajectory, gt: Trajectory, max_diff_s: float
     """The ground truth's positions over the estimate's time span, moved into the estimate's
     (SLAM) frame: the inverse of the report's Sim(3) alignment, fitted the other way round
     (None: too little overlap)."""
-    from eval.align import apply, umeyama
-    from eval.metrics import associate
+    from mono_slam.eval.align import apply, umeyama
+    from mono_slam.eval.metrics import associate
 
     try:
         i, j = associate(est, gt, max_diff_s)

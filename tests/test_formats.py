@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from datasets.errors import ConfigError, ParseError
-from datasets.sequence import SequenceOptions, open_sequence
-from datasets.trajio import ns_to_seconds_str, read_trajectory, read_tum, write_tum
 from mono_slam.app.cli import app
+from mono_slam.datasets.errors import ConfigError, ParseError
+from mono_slam.datasets.sequence import SequenceOptions, open_sequence
+from mono_slam.datasets.trajio import ns_to_seconds_str, read_trajectory, read_tum, write_tum
 
 runner = CliRunner()
 pytestmark = pytest.mark.realdata
@@ -219,8 +219,8 @@ def test_kitti_image_size_is_not_taken_from_one_odd_first_frame(realseq_root: Pa
 
 # ----------------------------------------------------------------------------- --format: trajectories out
 def test_a_trajectory_written_as_kitti_and_euroc_reads_back_as_the_tum(tmp_path: Path) -> None:
-    from datasets.trajectory import Trajectory
-    from datasets.trajio import read_euroc_csv, read_kitti_poses, read_kitti_times, write_formats, write_tum
+    from mono_slam.datasets.trajectory import Trajectory
+    from mono_slam.datasets.trajio import read_euroc_csv, read_kitti_poses, read_kitti_times, write_formats, write_tum
 
     rng = np.random.default_rng(0)
     q = rng.normal(size=(30, 4))
@@ -238,7 +238,7 @@ def test_a_trajectory_written_as_kitti_and_euroc_reads_back_as_the_tum(tmp_path:
 
 
 def test_slam_and_scale_write_the_formats_asked_for_and_refuse_others(short_synth: Path, tmp_path: Path) -> None:
-    from datasets.trajio import read_kitti_poses, read_kitti_times
+    from mono_slam.datasets.trajio import read_kitti_poses, read_kitti_times
 
     runner = CliRunner()
     bad = runner.invoke(app, ["slam", str(short_synth), "--out", str(tmp_path / "bad"), "--format", "kitti,g2o"])
@@ -259,7 +259,7 @@ def test_slam_and_scale_write_the_formats_asked_for_and_refuse_others(short_synt
 # ----------------------------------------------------------------------------- Kalibr calibrations
 def _kalibr_from_sensor_yaml(seq: Path, out: Path, shift_s: float = 0.0, model: str = "radtan") -> Path:
     """A Kalibr camchain-imucam.yaml holding the values of the sequence's cam0/sensor.yaml."""
-    from datasets.camera import read_camera_yaml
+    from mono_slam.datasets.camera import read_camera_yaml
 
     s = read_camera_yaml(seq / "mav0" / "cam0" / "sensor.yaml")
     m = s.model
@@ -280,7 +280,7 @@ def _kalibr_from_sensor_yaml(seq: Path, out: Path, shift_s: float = 0.0, model: 
 
 
 def test_a_kalibr_camchain_gives_the_trajectory_of_the_euroc_folder(short_synth: Path, tmp_path: Path) -> None:
-    from datasets.camera import read_camera_yaml
+    from mono_slam.datasets.camera import read_camera_yaml
 
     kalibr = _kalibr_from_sensor_yaml(short_synth, tmp_path / "camchain-imucam.yaml")
     seq = open_sequence(short_synth, SequenceOptions(calib=str(kalibr)))
@@ -296,7 +296,7 @@ def test_a_kalibr_camchain_gives_the_trajectory_of_the_euroc_folder(short_synth:
     np.testing.assert_allclose(b.positions, a.positions, atol=1e-9, rtol=0)
 
 
-def test_kalibr_s_time_shift_moves_the_frames_onto_the_imu_clock_and_fisheye_is_one_line(
+def test_kalibr_s_time_shift_moves_the_frames_onto_the_imu_clock_and_an_unknown_lens_is_one_line(
     short_synth: Path, tmp_path: Path
 ) -> None:
     plain = open_sequence(short_synth)
@@ -304,6 +304,54 @@ def test_kalibr_s_time_shift_moves_the_frames_onto_the_imu_clock_and_fisheye_is_
         _kalibr_from_sensor_yaml(short_synth, tmp_path / "a.yaml", shift_s=0.0125))))  # fmt: skip
     assert plain.camera is not None and shifted.camera is not None
     np.testing.assert_array_equal(shifted.camera.timestamps - plain.camera.timestamps, 12_500_000)
-    fisheye = _kalibr_from_sensor_yaml(short_synth, tmp_path / "b.yaml", model="equidistant")
-    r = CliRunner().invoke(app, ["slam", str(short_synth), "--out", str(tmp_path / "o"), "--calib", str(fisheye)])
-    assert r.exit_code != 0 and "b.yaml" in r.output and "equidistant" in r.output and "not supported" in r.output
+    fov = _kalibr_from_sensor_yaml(short_synth, tmp_path / "b.yaml", model="fov")
+    r = CliRunner().invoke(app, ["slam", str(short_synth), "--out", str(tmp_path / "o"), "--calib", str(fov)])
+    assert r.exit_code != 0 and "b.yaml" in r.output and "'fov'" in r.output and "not supported" in r.output
+
+
+def test_a_kalibr_equidistant_calibration_reads_as_the_fisheye_lens(short_synth: Path, tmp_path: Path) -> None:
+    from mono_slam.datasets.camera import PinholeEquidistant, read_calibration
+
+    sensor = read_calibration(_kalibr_from_sensor_yaml(short_synth, tmp_path / "f.yaml", model="equidistant"), 20.0)
+    assert isinstance(sensor.model, PinholeEquidistant) and len(sensor.model.distortion) == 4
+    assert sensor.model.colmap_model == "OPENCV_FISHEYE" and len(sensor.model.colmap_params) == 8
+
+
+def test_a_sequence_seen_through_a_fisheye_lens_tracks_as_the_pinhole_one(short_synth: Path, tmp_path: Path) -> None:
+    """The synthetic flight's frames re-imaged through an equidistant lens (each fisheye pixel's
+    ray looked up in the radtan image), with a Kalibr camchain saying so: the front end must
+    undistort through the fisheye model to track it, and its trajectory then matches the
+    pinhole folder's up to the codec-free resampling (a named tolerance on the Sim(3) ATE)."""
+    import cv2
+
+    from mono_slam.datasets.camera import PinholeEquidistant, read_camera_yaml
+    from mono_slam.eval.metrics import evaluate
+
+    src = read_camera_yaml(short_synth / "mav0" / "cam0" / "sensor.yaml").model
+    fish = PinholeEquidistant(1.1 * src.fx, 1.1 * src.fy, src.cx, src.cy, src.width, src.height,
+                              (-0.02, 0.01, -0.004, 0.001))  # fmt: skip
+    uu, vv = np.meshgrid(np.arange(fish.width, dtype=np.float64), np.arange(fish.height, dtype=np.float64))
+    rays = fish.unproject(np.stack([uu, vv], axis=-1).reshape(-1, 2))
+    map_uv = src.project(rays).reshape(fish.height, fish.width, 2).astype(np.float32)
+    assert src.in_image(map_uv.reshape(-1, 2)).mean() > 0.99  # the fisheye sees what the pinhole saw
+    seq = tmp_path / "fisheye"
+    shutil.copytree(short_synth, seq)
+    for png in sorted((seq / "mav0" / "cam0" / "data").glob("*.png")):
+        img = cv2.imread(str(png), cv2.IMREAD_GRAYSCALE)
+        cv2.imwrite(str(png), cv2.remap(img, map_uv[..., 0], map_uv[..., 1], cv2.INTER_LINEAR))
+    calib = _kalibr_from_sensor_yaml(short_synth, tmp_path / "camchain-imucam.yaml", model="equidistant")
+    text = calib.read_text().replace(f"[{src.fx!r}, {src.fy!r},", f"[{fish.fx!r}, {fish.fy!r},")
+    text = text.replace(calib.read_text().split("distortion_coeffs: ")[1].split("\n")[0],
+                        "[" + ", ".join(repr(c) for c in fish.distortion) + "]")  # fmt: skip
+    calib.write_text(text)
+    runner = CliRunner()
+    for name, folder, extra in (("pinhole", short_synth, []), ("fish", seq, ["--calib", str(calib)]),
+                                ("fish-as-pinhole", seq, [])):  # fmt: skip
+        r = runner.invoke(app, ["slam", str(folder), "--out", str(tmp_path / name), "--backend", "none", *extra])
+        assert r.exit_code == 0, r.output
+    gt = open_sequence(short_synth).groundtruth_cam0()
+    assert gt is not None
+    errors = {n: evaluate(read_tum(tmp_path / n / "trajectory.tum"), gt, "sim3").ate["rmse"]
+              for n in ("pinhole", "fish", "fish-as-pinhole")}  # fmt: skip
+    assert errors["fish"] < 1.5 * errors["pinhole"] + 0.01, errors  # resampling blurs: a named margin
+    assert errors["fish"] < errors["fish-as-pinhole"], errors  # the lens model is what makes it track

@@ -10,11 +10,11 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from datasets.camera import PinholeRadtan, read_camera_yaml
-from datasets.errors import ConfigError, DatasetError, ParseError
-from datasets.formats.euroc import EUROC_CAM0, EUROC_bTc0
-from datasets.synthetic.writer import camera_yaml
-from datasets.yamlio import read_yaml
+from mono_slam.datasets.camera import PinholeEquidistant, PinholeRadtan, read_camera_yaml
+from mono_slam.datasets.errors import ConfigError, DatasetError, ParseError
+from mono_slam.datasets.formats.euroc import EUROC_CAM0, EUROC_bTc0
+from mono_slam.datasets.synthetic.writer import camera_yaml
+from mono_slam.datasets.yamlio import read_yaml
 
 CAM_YAML = camera_yaml(EUROC_CAM0, 20.0, EUROC_bTc0, "test")
 
@@ -106,3 +106,42 @@ def test_distortion_jacobian_against_finite_differences() -> None:
         d[k] = h
         num = (TUM.distort(xy + d) - TUM.distort(xy - d)) / (2 * h)
         np.testing.assert_allclose(J[:, :, k], num, atol=1e-7)
+
+
+# ------------------------------------------------------------------ the equidistant (fisheye) lens
+# TUM-VI's published cam0 calibration (Kalibr, equidistant): a 195-degree lens on 512x512 images
+FISHEYE = PinholeEquidistant(190.97847715128717, 190.9733070521226, 254.93170605935475, 256.8974428996504, 512, 512,
+                             (0.0034823894022493434, 0.0007150348452162257, -0.0020532361418706202,
+                              0.00020293673591811182))  # fmt: skip
+
+
+def test_fisheye_projection_matches_opencv_s_fisheye_model() -> None:
+    rng = np.random.default_rng(2)
+    pts = np.c_[rng.uniform(-1.5, 1.5, (300, 2)), np.ones(300)] * rng.uniform(0.5, 20, (300, 1))  # up to 65 deg
+    ours = FISHEYE.project(pts)
+    ref, _ = cv2.fisheye.projectPoints(pts[:, None], np.zeros(3), np.zeros(3), FISHEYE.K, np.array(FISHEYE.distortion))
+    np.testing.assert_allclose(ours, ref[:, 0], atol=1e-9)
+
+
+def test_fisheye_undistortion_matches_opencv_and_inverts_projection_over_the_image() -> None:
+    uu, vv = np.meshgrid(np.linspace(40, 470, 25), np.linspace(40, 470, 25))
+    uv = np.c_[uu.ravel(), vv.ravel()]
+    uv = uv[np.hypot(*(uv - [FISHEYE.cx, FISHEYE.cy]).T) < 1.35 * FISHEYE.fx]  # inside 77 degrees off axis
+    ours = FISHEYE.undistort(FISHEYE.pixels_to_normalized(uv))
+    ref = cv2.fisheye.undistortPoints(uv[:, None], FISHEYE.K, np.array(FISHEYE.distortion),
+                                      criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-14))
+    np.testing.assert_allclose(ours, ref[:, 0], rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(FISHEYE.project(FISHEYE.unproject(uv) * 2.3), uv, atol=1e-8)
+
+
+def test_fisheye_jacobian_against_finite_differences_and_at_the_centre() -> None:
+    rng = np.random.default_rng(3)
+    xy = np.r_[rng.uniform(-1.5, 1.5, (50, 2)), [[0.0, 0.0], [1e-14, 0.0]]]
+    J = FISHEYE.distort_jacobian(xy)
+    h = 1e-6
+    for k in range(2):
+        d = np.zeros(2)
+        d[k] = h
+        num = (FISHEYE.distort(xy + d) - FISHEYE.distort(xy - d)) / (2 * h)
+        np.testing.assert_allclose(J[:, :, k], num, atol=1e-7)
+    np.testing.assert_allclose(J[-2], np.eye(2), atol=1e-12)

@@ -14,7 +14,7 @@ How a frame is made (each step exact, none approximated by a screen-space trick)
 3. The canvas is resampled into the real, distorted image with one precomputed map:
    each distorted pixel is undistorted (Newton's method, exact to 1e-12) and looked
    up in the canvas (``cv2.remap``). So a world point lands exactly where
-   :meth:`PinholeRadtan.project` says.
+   :meth:`Pinhole.project` says.
 4. Optics and sensor: vignetting, exposure gain, a slight optical blur, then
    signal-dependent shot noise and read noise, quantised to 8 bits.
 """
@@ -26,8 +26,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from datasets.camera import PinholeRadtan
-from datasets.synthetic.world import World
+from mono_slam.datasets.camera import Pinhole
+from mono_slam.datasets.synthetic.world import World
 
 
 @dataclass(frozen=True)
@@ -69,7 +69,7 @@ class Renderer:
 
     def __init__(
         self,
-        camera: PinholeRadtan,
+        camera: Pinhole,
         world: World,
         textures: list[list[np.ndarray]],
         sensor: SensorModel | None = None,

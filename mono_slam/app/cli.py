@@ -21,11 +21,11 @@ from typing import Annotated, Any, Literal, TypeVar
 import typer
 from rich.markup import escape
 
-from datasets.errors import DatasetError, InputError, MonoSlamError
-from datasets.synthetic import ImuKind
-from eval.align import AlignMode
-from eval.tables import fmt_kind
 from mono_slam.app.console import console, err_console, frames_task, info_table, progress_bar, rows_table
+from mono_slam.datasets.errors import DatasetError, InputError, MonoSlamError
+from mono_slam.datasets.synthetic import ImuKind
+from mono_slam.eval.align import AlignMode
+from mono_slam.eval.tables import fmt_kind
 
 app = typer.Typer(
     help="Monocular SLAM with IMU-based metric scale recovery on EuRoC MAV sequences.",
@@ -82,7 +82,7 @@ def handle_errors(fn: F) -> F:
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
-        from datasets import cancel
+        from mono_slam.datasets import cancel
 
         try:
             out = fn(*args, **kwargs)
@@ -124,7 +124,7 @@ def one_of(registry: Callable[[], Any]) -> Callable[[Any], Any]:
 
 def within(low: float = 0.0, high: float = math.inf, low_open: bool = True) -> Callable[[Any], Any]:
     """An option callback: a finite number in the range (default: positive); None passes."""
-    from datasets.ranges import range_error
+    from mono_slam.datasets.ranges import range_error
 
     def check(value: Any) -> Any:
         why = None if value is None else range_error(value, low, high, low_open)
@@ -136,7 +136,7 @@ def within(low: float = 0.0, high: float = math.inf, low_open: bool = True) -> C
 
 
 # options that several commands share, declared once
-ImageSequence = Annotated[Path, typer.Argument(help="A sequence folder with camera images.")]
+ImageSequence = Annotated[Path, typer.Argument(help="A sequence with camera images: a folder, a ROS bag, a video.")]
 Start = Annotated[
     float | None, typer.Option(help="Front end: start, seconds after the first frame.", callback=within(low_open=False))
 ]
@@ -150,6 +150,9 @@ Calib = Annotated[
 GroundTruth = Annotated[
     Path | None, typer.Option("--gt", help="A ground-truth file where the folder has none in its place (TUM, KITTI).")
 ]
+ImageTopic = Annotated[str | None, typer.Option(help="A ROS bag's camera topic, where it holds several.")]
+ImuTopic = Annotated[str | None, typer.Option(help="A ROS bag's IMU topic, where it holds several.")]
+GtTopic = Annotated[str | None, typer.Option(help="A ROS bag's ground-truth topic, where it holds several.")]
 JsonOut = Annotated[bool, typer.Option("--json", help="Print JSON instead of a table.")]
 RerunFile = Annotated[
     Path | None, typer.Option("--rerun", help="Record the run for the Rerun viewer (.rrd; needs mono-slam[viz]).")
@@ -168,7 +171,7 @@ def _sources() -> Any:
 
 
 def _filters() -> Any:
-    from scale.filters import FILTERS
+    from mono_slam.scale.filters import FILTERS
 
     return FILTERS
 
@@ -202,7 +205,7 @@ def check_outputs(*paths: tuple[Path | None, bool], inputs: tuple[Path | None, .
     output is an input or inside one (``inputs``: files or folders the command reads), no two
     outputs are one path, and no output file is one of the files the command writes into an
     output folder (``writes``: folder -> names). Paths are compared resolved, symlinks followed."""
-    from datasets.atomic import check_output_path
+    from mono_slam.datasets.atomic import check_output_path
 
     for path, folder in paths:
         if path is not None:
@@ -230,7 +233,7 @@ def recorder_for(path: Path | None, serve: bool, raw: bool = False) -> Any:
     """A Rerun recorder when asked for one (``--rerun``, ``--rerun-serve``), else None."""
     if path is None and not serve:
         return None
-    from eval.recording import RerunRecorder
+    from mono_slam.eval.recording import RerunRecorder
 
     return RerunRecorder(path, serve, raw=raw)
 
@@ -247,7 +250,7 @@ def finish_recording(recorder: Any) -> None:
         console.print(f"wrote {recorder.path} (open it with: rerun {recorder.path})")
     if recorder.url is not None:
         err_console.print(f"serving the recording to the web viewer at {recorder.viewer_url} (Ctrl-C to stop)")
-        from datasets import cancel
+        from mono_slam.datasets import cancel
 
         try:
             while not cancel.requested():
@@ -263,7 +266,7 @@ def _str(path: Path | None) -> str | None:
 
 def _formats(value: str | None) -> tuple[str, ...]:
     """``--format``'s comma-separated formats (besides TUM), checked."""
-    from datasets.trajio import EXTRA_FORMATS
+    from mono_slam.datasets.trajio import EXTRA_FORMATS
 
     names = tuple(dict.fromkeys(v.strip() for v in (value or "").split(",") if v.strip() and v.strip() != "tum"))
     unknown = [n for n in names if n not in EXTRA_FORMATS]
@@ -273,7 +276,7 @@ def _formats(value: str | None) -> tuple[str, ...]:
 
 
 def _write_json(data: Any) -> None:
-    from datasets.jsonio import json_text
+    from mono_slam.datasets.jsonio import json_text
 
     sys.stdout.write(json_text(data))
 
@@ -282,19 +285,24 @@ def _write_json(data: Any) -> None:
 @dataset_app.command("info")
 @handle_errors
 def dataset_info(
-    path: Annotated[Path, typer.Argument(help="A sequence folder (EuRoC: the root, its mav0/, or a path inside it).")],
+    path: Annotated[Path, typer.Argument(
+        help="A sequence: a folder (EuRoC: the root, its mav0/, or a path inside it) or a ROS bag.")],
     json_out: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON instead of a table.")] = False,
     calib: Calib = None,
     gt: GroundTruth = None,
+    image_topic: ImageTopic = None,
+    imu_topic: ImuTopic = None,
+    gt_topic: GtTopic = None,
 ) -> None:
     """Summarise a sequence (EuRoC, TUM RGB-D or KITTI odometry, as downloaded): sensors,
     counts, time spans, rates, gaps, missing images, missing sensors.
 
     Example: mono-slam dataset info ~/euroc/MH_01_easy --json
     """
-    from datasets.sequence import SequenceOptions, open_sequence
+    from mono_slam.datasets.sequence import SequenceOptions, open_sequence
 
-    info = open_sequence(path, SequenceOptions(_str(calib), _str(gt))).describe()
+    options = SequenceOptions(_str(calib), _str(gt), image_topic, imu_topic, gt_topic)
+    info = open_sequence(path, options).describe()
     if json_out:
         _write_json(info)
     else:
@@ -347,8 +355,8 @@ def dataset_synth(
     Example (the real MH_01 flight, its real IMU):
     mono-slam dataset synth /tmp/mh01 --trajectory ~/euroc/MH_01_easy --imu real
     """
-    from datasets.atomic import check_output_folder
-    from datasets.synthetic.generate import SynthConfig, generate_sequence
+    from mono_slam.datasets.atomic import check_output_folder
+    from mono_slam.datasets.synthetic.generate import SynthConfig, generate_sequence
 
     check_output_folder(out, force)  # before the progress bar: a bad OUT is one line, at once
     cfg = SynthConfig(
@@ -392,10 +400,10 @@ def scale_cmd(
 
     Example: mono-slam scale --poses ORB_traj.txt --imu ~/euroc/MH_01_easy --out runs/scale --filters ekf,asvsf
     """
-    from eval.scale_results import checks_summary, column_titles, estimator_rows, table
     from mono_slam.app.config import load_config
-    from scale.filters import parse_filter_names
-    from scale.io import run_scale
+    from mono_slam.eval.scale_results import checks_summary, column_titles, estimator_rows, table
+    from mono_slam.scale.filters import parse_filter_names
+    from mono_slam.scale.io import run_scale
 
     cfg = load_config(config)
     if scale0 is not None:
@@ -455,6 +463,9 @@ def slam_cmd(
     overlay_dir: Annotated[Path | None, typer.Option(help="Write a PNG of the tracked features per frame.")] = None,
     calib: Calib = None,
     gt: GroundTruth = None,
+    image_topic: ImageTopic = None,
+    imu_topic: ImuTopic = None,
+    gt_topic: GtTopic = None,
     rerun: RerunFile = None,
     rerun_serve: RerunServe = False,
     rerun_raw: RerunRaw = False,
@@ -464,16 +475,16 @@ def slam_cmd(
 
     Example: mono-slam slam ~/euroc/MH_01_easy --out runs/slam --start 0 --end 60
     """
-    from datasets.sequence import SequenceOptions, open_sequence
-    from datasets.trajio import format_names, write_formats
-    from eval.io import source_summary
+    from mono_slam.datasets.sequence import SequenceOptions, open_sequence
+    from mono_slam.datasets.trajio import format_names, write_formats
+    from mono_slam.eval.io import source_summary
     from mono_slam.frontend.backend import BackendConfig
     from mono_slam.frontend.sources import OUTPUT_FILES, FrontendConfig, run_source
 
     cfg = FrontendConfig(source="mono", start_s=start, end_s=end, every=every)
     if backend is not None:
         cfg.backend = BackendConfig(kind=backend)  # type: ignore[arg-type]  # checked by one_of
-    options = SequenceOptions(_str(calib), _str(gt))
+    options = SequenceOptions(_str(calib), _str(gt), image_topic, imu_topic, gt_topic)
     extra = tuple(f for f in _formats(formats) if f != "euroc")  # trajectory.csv is EuRoC's already
     written = OUTPUT_FILES + format_names("trajectory", extra)
     check_outputs((out, True), (video, False), (overlay_dir, True), (rerun, False), inputs=(path, calib, gt),
@@ -485,7 +496,7 @@ def slam_cmd(
                             observers=[recorder] if recorder else [])  # fmt: skip
     summary, why = source_summary(result, seq)
     if recorder is not None:
-        from eval.scale_results import EvaluationConfig
+        from mono_slam.eval.scale_results import EvaluationConfig
 
         recorder.results(result.trajectory, seq.groundtruth_cam0(), EvaluationConfig())
     _print_frontend(path, result, summary, why)
@@ -521,9 +532,9 @@ def colmap_cmd(
 
     Example: mono-slam colmap ~/euroc/MH_01_easy --out runs/colmap --every 5 --start 60 --end 120
     """
-    from datasets.jsonio import write_json
-    from datasets.sequence import open_sequence
-    from eval.io import source_summary
+    from mono_slam.datasets.jsonio import write_json
+    from mono_slam.datasets.sequence import open_sequence
+    from mono_slam.eval.io import source_summary
     from mono_slam.frontend.sources import ColmapConfig, FrontendConfig, run_source
 
     cfg = FrontendConfig(source="colmap", start_s=start, end_s=end, every=every,
@@ -546,7 +557,8 @@ def colmap_cmd(
 @handle_errors
 def evaluate_cmd(
     est: Annotated[Path, typer.Option(help="Estimated trajectory: TUM file or EuRoC CSV.")],
-    gt: Annotated[Path, typer.Option(help="Reference: TUM file, EuRoC CSV, or a sequence folder (its ground truth).")],
+    gt: Annotated[Path, typer.Option(
+        help="Reference: TUM file, EuRoC CSV, or a sequence folder or ROS bag (its ground truth).")],
     align: Annotated[AlignMode, typer.Option(help="Alignment before the errors.")] = "sim3",
     n: Annotated[int, typer.Option(help="Align on the first N matched poses (-1: all).")] = -1,
     max_diff: Annotated[
@@ -566,8 +578,8 @@ def evaluate_cmd(
 
     Example: mono-slam evaluate --est runs/scale/ekf/trajectory.tum --gt ~/euroc/MH_01_easy --align se3
     """
-    from eval.io import evaluate_files, evaluation_summary
-    from eval.plots import ate_figures
+    from mono_slam.eval.io import evaluate_files, evaluation_summary
+    from mono_slam.eval.plots import ate_figures
 
     check_outputs((plots, True), inputs=(est, gt))
     result = evaluate_files(est, gt, align, n, max_diff, offset, est_frame)
@@ -598,7 +610,7 @@ def paper_simulate(
 
     Writes tables (Markdown, CSV, LaTeX) and PNG figures. Example: mono-slam paper simulate --out runs/paper --trials 10
     """
-    from eval.paper.report import simulate_report
+    from mono_slam.eval.paper.report import simulate_report
 
     with err_console.status("running the simulation study"):
         md = simulate_report(out, trials=trials, seed=seed, duration_s=duration, workers=workers, log=err_console.print)
@@ -619,7 +631,7 @@ def paper_real(
 
     Example: mono-slam paper real --data ~/euroc --out runs/paper
     """
-    from eval.paper.report import real_report
+    from mono_slam.eval.paper.report import real_report
 
     with err_console.status("running the four filters on MH_01, MH_03, MH_05"):
         md = real_report(out, data, seed=seed, log=err_console.print)
@@ -640,9 +652,9 @@ def paper_tables(
     Runs the simulation study, the real-IMU study and the pycolmap comparison.
     Example: mono-slam paper tables --data ~/euroc --out docs/paper --trials 20
     """
-    from datasets.poses import PoseSourceResult
-    from datasets.sequence import Sequence
-    from eval.paper.report import tables_report
+    from mono_slam.datasets.poses import PoseSourceResult
+    from mono_slam.datasets.sequence import Sequence
+    from mono_slam.eval.paper.report import tables_report
     from mono_slam.frontend.sources import FrontendConfig, run_source
 
     def run_pose_source(seq: Sequence, work: Path, source: str, every: int) -> PoseSourceResult:
@@ -672,8 +684,8 @@ def config_dump(
 # ----------------------------------------------------------------------------- run
 def ensure_default_sequence() -> Path:
     """The built-in default sequence (datasets.synthetic.default), generated with a progress bar."""
-    from datasets.synthetic.default import default_sequence_path
-    from datasets.synthetic.default import ensure_default_sequence as ensure
+    from mono_slam.datasets.synthetic.default import default_sequence_path
+    from mono_slam.datasets.synthetic.default import ensure_default_sequence as ensure
 
     if (default_sequence_path() / "synthetic.yaml").is_file():
         return default_sequence_path()
@@ -690,7 +702,7 @@ RUN_COLUMNS = ("filter", "scale", "sigma", "trusted", "scale_rmse", "scale_rmse_
 @handle_errors
 def run(
     path: Annotated[
-        Path | None, typer.Argument(help="A sequence folder (default: the built-in synthetic one).")
+        Path | None, typer.Argument(help="A sequence folder or ROS bag (default: the built-in synthetic one).")
     ] = None,
     out: Annotated[
         Path, typer.Option(help="Runs folder: a timestamped run directory and a 'latest' link go here.")
@@ -711,6 +723,9 @@ def run(
     backend: Backend = None,
     calib: Calib = None,
     gt: GroundTruth = None,
+    image_topic: ImageTopic = None,
+    imu_topic: ImuTopic = None,
+    gt_topic: GtTopic = None,
     rerun: RerunFile = None,
     rerun_serve: RerunServe = False,
     rerun_raw: RerunRaw = False,
@@ -724,17 +739,18 @@ def run(
 
     Example: mono-slam run ~/euroc/MH_01_easy --out runs --config my.yaml
     """
-    from eval.scale_results import column_titles, table
     from mono_slam.app.config import load_config, with_overrides
     from mono_slam.app.pipeline import run_pipeline
-    from scale.filters import labels
+    from mono_slam.eval.scale_results import column_titles, table
+    from mono_slam.scale.filters import labels
 
     cfg = with_overrides(load_config(config), {
         "frontend.start_s": start, "frontend.end_s": end, "frontend.every": every, "smoother.enabled": smoother,
         "frontend.backend.kind": backend,
         "frontend.source": "file" if poses is not None else frontend,
         "frontend.poses": str(poses) if poses is not None else None,
-        "sequence.calib": _str(calib), "sequence.groundtruth": _str(gt),
+        "sequence.calib": _str(calib), "sequence.groundtruth": _str(gt), "sequence.image_topic": image_topic,
+        "sequence.imu_topic": imu_topic, "sequence.gt_topic": gt_topic,
         "formats": list(_formats(formats)) if formats is not None else None,
     })  # fmt: skip
     check_outputs((out, True), (rerun, False), inputs=(path, poses, config, calib, gt), writes={out: ("latest",)})
@@ -821,7 +837,7 @@ def batch(
 
 
 def main() -> None:
-    from datasets import cancel
+    from mono_slam.datasets import cancel
 
     cancel.install()  # Ctrl-C and SIGTERM (timeout, docker stop, SLURM) stop the work at its next safe point
     app()

@@ -41,11 +41,11 @@ from typing import Literal
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from datasets.camera import PinholeRadtan
-from datasets.errors import InputError
-from datasets.ranges import bounded
-from datasets.sim3 import DegenerateAlignmentError, apply, umeyama
-from datasets.trajectory import Trajectory
+from mono_slam.datasets.camera import Pinhole
+from mono_slam.datasets.errors import InputError
+from mono_slam.datasets.ranges import bounded
+from mono_slam.datasets.sim3 import DegenerateAlignmentError, apply, umeyama
+from mono_slam.datasets.trajectory import Trajectory
 from mono_slam.frontend.geometry import quat_to_matrix
 from mono_slam.frontend.health import FrontendHealth, Solve, assess, jumped
 from mono_slam.frontend.pointmap import RedetectConfig, RetiredMap
@@ -154,7 +154,7 @@ def _pose_matrix(r: np.ndarray, q_wxyz: np.ndarray) -> np.ndarray:
 
 @dataclass
 class KeyframeBackend:
-    camera: PinholeRadtan
+    camera: Pinhole
     cfg: BackendConfig = field(default_factory=BackendConfig)
 
     def __post_init__(self) -> None:

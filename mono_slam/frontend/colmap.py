@@ -25,11 +25,11 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from datasets.camera import PinholeRadtan
-from datasets.errors import DatasetError
-from datasets.poses import FrameTable, PoseSourceResult
-from datasets.sequence import Sequence
-from datasets.trajectory import Trajectory
+from mono_slam.datasets.camera import Pinhole
+from mono_slam.datasets.errors import DatasetError
+from mono_slam.datasets.poses import FrameTable, PoseSourceResult
+from mono_slam.datasets.sequence import Sequence
+from mono_slam.datasets.trajectory import Trajectory
 from mono_slam.frontend.sources import PoseSource, Progress
 
 
@@ -46,15 +46,16 @@ class Colmap(PoseSource):
         assert cam is not None
         if idx.size < 3:
             raise DatasetError(cam.folder, f"only {idx.size} frames in the selection; COLMAP needs at least 3")
-        names = [cam.filenames[i] for i in idx]
         stamps = cam.timestamps[idx]
         if self.work_dir is not None:
-            return self._reconstruct(cam.image_dir, names, stamps, cam.sensor.model, self.work_dir / "colmap")
+            image_dir, names = cam.export_frames(idx, self.work_dir / "colmap-images")
+            return self._reconstruct(image_dir, names, stamps, cam.sensor.model, self.work_dir / "colmap")
         with tempfile.TemporaryDirectory() as tmp:
-            return self._reconstruct(cam.image_dir, names, stamps, cam.sensor.model, Path(tmp))
+            image_dir, names = cam.export_frames(idx, Path(tmp) / "images")
+            return self._reconstruct(image_dir, names, stamps, cam.sensor.model, Path(tmp) / "colmap")
 
     def _reconstruct(
-        self, image_dir: Path, names: list[str], stamps: np.ndarray, model: PinholeRadtan, work: Path
+        self, image_dir: Path, names: list[str], stamps: np.ndarray, model: Pinhole, work: Path
     ) -> PoseSourceResult:
         import pycolmap
 
@@ -66,9 +67,8 @@ class Colmap(PoseSource):
         db = work / "database.db"
         t0 = time.perf_counter()
         reader = pycolmap.ImageReaderOptions()
-        reader.camera_model = "OPENCV"
-        intrinsics = (model.fx, model.fy, model.cx, model.cy, *model.distortion[:4])
-        reader.camera_params = ",".join(f"{v:.9g}" for v in intrinsics)
+        reader.camera_model = model.colmap_model  # OPENCV (radtan) or OPENCV_FISHEYE (equidistant)
+        reader.camera_params = ",".join(f"{v:.9g}" for v in model.colmap_params)
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.sift.max_num_features = c.max_features
         extraction.num_threads = c.threads

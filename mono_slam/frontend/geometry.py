@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from datasets.camera import PinholeRadtan
+from mono_slam.datasets.camera import Pinhole
 
 
 # ----------------------------------------------------------------------------- quaternions
@@ -111,7 +111,7 @@ def linearity_index(y: np.ndarray, P_y: np.ndarray, r_wc: np.ndarray) -> float:
 
 
 def init_from_pixel(
-    uv: np.ndarray, r_wc: np.ndarray, q_wc: np.ndarray, cam: PinholeRadtan, rho0: float = 0.1
+    uv: np.ndarray, r_wc: np.ndarray, q_wc: np.ndarray, cam: Pinhole, rho0: float = 0.1
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A new feature from its first observation (undelayed initialisation).
 
@@ -152,7 +152,7 @@ def init_from_pixel(
 
 # ----------------------------------------------------------------------------- projection
 def project_point(
-    p_w: np.ndarray, r_wc: np.ndarray, q_wc: np.ndarray, cam: PinholeRadtan
+    p_w: np.ndarray, r_wc: np.ndarray, q_wc: np.ndarray, cam: Pinhole
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Distorted pixel of a Euclidean point, with d(uv)/d(r, q) (2x7) and d(uv)/dp (2x3)."""
     R = quat_to_matrix(q_wc)
@@ -166,7 +166,7 @@ def project_point(
 
 
 def project_inverse_depth(
-    y: np.ndarray, r_wc: np.ndarray, q_wc: np.ndarray, cam: PinholeRadtan
+    y: np.ndarray, r_wc: np.ndarray, q_wc: np.ndarray, cam: Pinhole
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Distorted pixel of an inverse-depth feature (eq. 11: h^C = R^CW (rho (c - r) + m)),
     with d(uv)/d(r, q) (2x7) and d(uv)/dy (2x6). Valid at rho -> 0 (points at infinity)."""
@@ -186,7 +186,7 @@ def project_inverse_depth(
     return uv, np.hstack([-J_v * rho, J_q]), J_y, h_c
 
 
-def project_camera(h_c: np.ndarray, cam: PinholeRadtan) -> tuple[np.ndarray, np.ndarray]:
+def project_camera(h_c: np.ndarray, cam: Pinhole) -> tuple[np.ndarray, np.ndarray]:
     """Pixel of a camera-frame direction (any positive multiple), and d(uv)/d(h_c) (2x3)."""
     x, y, z = h_c
     xy = np.array([x / z, y / z])
@@ -248,7 +248,7 @@ def constant_velocity(x: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray,
 
 # ----------------------------------------------------------------------------- many features at once
 def project_many(
-    y: np.ndarray, inverse: np.ndarray, r_wc: np.ndarray, q_wc: np.ndarray, cam: PinholeRadtan,
+    y: np.ndarray, inverse: np.ndarray, r_wc: np.ndarray, q_wc: np.ndarray, cam: Pinhole,
     jacobians: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray | None]:  # fmt: skip
     """:func:`project_inverse_depth` and :func:`project_point` for N features in one pass.

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from datasets.camera import PinholeRadtan
+from mono_slam.datasets.camera import Pinhole
 from mono_slam.frontend.geometry import quat_to_matrix
 
 CORNERS = np.array([[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]])
@@ -42,7 +42,7 @@ class Patch:
 
     @classmethod
     def cut(
-        cls, image: np.ndarray, u: int, v: int, half: int, cam: PinholeRadtan, r_wc: np.ndarray, q_wc: np.ndarray,
+        cls, image: np.ndarray, u: int, v: int, half: int, cam: Pinhole, r_wc: np.ndarray, q_wc: np.ndarray,
         margin: int | None = None,
     ) -> Patch | None:  # fmt: skip
         """The patch around pixel (u, v) of ``image``, or None if it leaves the image."""
@@ -61,7 +61,7 @@ class Patch:
         return self.big[m - h : m + h + 1, m - h : m + h + 1]
 
     def predict(
-        self, p_w: np.ndarray, r_wc: np.ndarray, q_wc: np.ndarray, cam: PinholeRadtan, min_warp_px: float = 0.3
+        self, p_w: np.ndarray, r_wc: np.ndarray, q_wc: np.ndarray, cam: Pinhole, min_warp_px: float = 0.3
     ) -> np.ndarray:
         """The template as the camera at (r_wc, q_wc) would see it, for the point ``p_w``."""
         return predict_templates([self], p_w[None], r_wc, q_wc, cam, min_warp_px)[0]
@@ -82,7 +82,7 @@ class Patch:
 
 
 def predict_templates(
-    patches: list[Patch], p_w: np.ndarray, r_wc: np.ndarray, q_wc: np.ndarray, cam: PinholeRadtan,
+    patches: list[Patch], p_w: np.ndarray, r_wc: np.ndarray, q_wc: np.ndarray, cam: Pinhole,
     min_warp_px: float = 0.3,
 ) -> list[np.ndarray]:  # fmt: skip
     """Every patch's template as the camera at (r_wc, q_wc) would see it (points ``p_w`` (k, 3)).

@@ -20,8 +20,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from datasets.camera import PinholeRadtan
-from datasets.ranges import bounded
+from mono_slam.datasets.camera import Pinhole
+from mono_slam.datasets.ranges import bounded
 from mono_slam.frontend.geometry import matrix_to_quat
 from mono_slam.frontend.matching import CHI2_2_95, search
 from mono_slam.frontend.patches import Patch, predict_templates
@@ -48,7 +48,7 @@ class RetiredPoint:
 
 @dataclass
 class RetiredMap:
-    camera: PinholeRadtan
+    camera: Pinhole
     cfg: RedetectConfig = field(default_factory=RedetectConfig)
 
     def __post_init__(self) -> None:

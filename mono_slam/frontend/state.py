@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import solve_triangular
 
-from datasets.camera import PinholeRadtan
+from mono_slam.datasets.camera import Pinhole
 from mono_slam.frontend.geometry import (
     constant_velocity,
     init_from_pixel,
@@ -110,7 +110,7 @@ class MonoSlamState:
 
     # ------------------------------------------------------------------------- features
     def add_feature(
-        self, uv: np.ndarray, cam: PinholeRadtan, sigma_pixel: float, rho0: float, sigma_rho: float
+        self, uv: np.ndarray, cam: Pinhole, sigma_pixel: float, rho0: float, sigma_rho: float
     ) -> int:
         """A feature at pixel ``uv`` with the inverse-depth prior ``rho0 +- sigma_rho`` (the
         values are ``TrackerConfig``'s); returns its id."""
@@ -178,7 +178,7 @@ class MonoSlamState:
         self._reindex()
 
     # ------------------------------------------------------------------------- measurement
-    def predict_pixel(self, fid: int, cam: PinholeRadtan) -> tuple[np.ndarray, np.ndarray]:
+    def predict_pixel(self, fid: int, cam: Pinhole) -> tuple[np.ndarray, np.ndarray]:
         """Predicted pixel of a feature and d(uv)/dx over the whole state (2 x n): the
         per-feature reference that :meth:`project_batch` is tested against."""
         f = self.feature(fid)
@@ -200,7 +200,7 @@ class MonoSlamState:
         inv = np.array([f.kind == "inverse_depth" for f in self.features], bool)
         return ids, offs, inv
 
-    def project_batch(self, cam: PinholeRadtan, x: np.ndarray | None = None, jacobians: bool = True) -> BatchProjection:
+    def project_batch(self, cam: Pinhole, x: np.ndarray | None = None, jacobians: bool = True) -> BatchProjection:
         """Every feature projected with the state ``x`` (default: the current one)."""
         x = self.x if x is None else x
         ids, offs, inv = self.layout()

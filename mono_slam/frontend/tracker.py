@@ -34,9 +34,9 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from datasets.camera import PinholeRadtan
-from datasets.errors import InputError
-from datasets.ranges import bounded
+from mono_slam.datasets.camera import Pinhole
+from mono_slam.datasets.errors import InputError
+from mono_slam.datasets.ranges import bounded
 from mono_slam.frontend.geometry import (
     linearity_index,
     matrix_to_quat,
@@ -166,7 +166,7 @@ class FrameView:
 
 @dataclass
 class Tracker:
-    cam: PinholeRadtan
+    cam: Pinhole
     cfg: TrackerConfig = field(default_factory=TrackerConfig)
     state: MonoSlamState = field(default_factory=MonoSlamState.at_rest)
     info: dict[int, FeatureInfo] = field(default_factory=dict)
