@@ -25,6 +25,7 @@ import functools
 import importlib
 import pkgutil
 from abc import ABC, abstractmethod
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -95,6 +96,64 @@ class CameraStream:
         return np.flatnonzero(keep)[:: max(1, every)]
 
 
+@dataclass
+class StreamedCameraStream(CameraStream):
+    """A camera whose frames are not files but decoded in order from a container (a ROS
+    bag, a video): :meth:`frames_from_start` yields them one by one, so a run holds one
+    frame at a time; a request for an earlier frame starts the container again."""
+
+    _cursor: Any = field(default=None, repr=False, compare=False)
+
+    def frames_from_start(self) -> Iterator[np.ndarray | ImageError]:
+        """The frames from the first, as 8-bit grey images, or the ImageError of one that is
+        bad (yielded, not raised: the frames after it still come)."""
+        raise NotImplementedError
+
+    def image_path(self, index: int) -> Path:
+        """Not a file: a name for the frame (``container/index``), for logs and recordings."""
+        return self.image_dir / f"{index:06d}"
+
+    def image(self, index: int) -> np.ndarray:
+        if self._cursor is None or index < self._cursor[0]:
+            self.close()
+            self._cursor = [0, self.frames_from_start()]
+        at, frames = self._cursor
+        img = None
+        while at <= index:
+            img = next(frames, None)
+            if img is None:
+                self.close()
+                raise ImageError(self.folder, f"frame {index} of {self.frames} is missing (a truncated file?)")
+            at += 1
+        self._cursor[0] = at
+        if isinstance(img, ImageError):
+            raise img
+        assert img is not None
+        size = (self.sensor.model.width, self.sensor.model.height)
+        if (img.shape[1], img.shape[0]) != size:
+            raise ImageError(self.folder, f"frame {index} is {img.shape[1]}x{img.shape[0]}, the calibration says "
+                             f"{size[0]}x{size[1]}")  # fmt: skip
+        return img
+
+    def export_frames(self, indices: np.ndarray, folder: Path) -> tuple[Path, list[str]]:
+        folder.mkdir(parents=True, exist_ok=True)
+        names = []
+        for k in indices:
+            names.append(f"{int(self.timestamps[k])}.png")
+            cv2.imwrite(str(folder / names[-1]), self.image(int(k)))
+        return folder, names
+
+    def close(self) -> None:
+        if self._cursor is not None:
+            self._cursor[1].close()  # a generator's close runs its finally: the container is closed
+            self._cursor = None
+
+    def __getstate__(self) -> dict[str, Any]:  # an open container does not pickle: the copy starts again
+        state = dict(self.__dict__)
+        state["_cursor"] = None
+        return state
+
+
 def load_grey_image(path: Path, size: tuple[int, int] | None = None) -> np.ndarray:
     """Read an 8-bit grey image (colour is converted to grey); check its size."""
     buf = np.fromfile(path, dtype=np.uint8) if path.is_file() else None
@@ -147,6 +206,11 @@ class SequenceOptions:
     image_topic: str | None = None  # a bag's camera topic, where it holds several
     imu_topic: str | None = None  # a bag's IMU topic, where it holds several
     gt_topic: str | None = None  # a bag's ground-truth topic, where it holds several
+    rate_hz: float | None = None  # frames per second of a folder of images or a video, from 0 s (--rate)
+
+    def __post_init__(self) -> None:
+        if self.rate_hz is not None and not (0 < self.rate_hz < 1e4):
+            raise InputError(f"sequence.rate_hz: frames per second in (0, 10000), got {self.rate_hz:g}")
 
 
 FORMATS: dict[str, type[Sequence]] = {}
@@ -158,7 +222,9 @@ class Sequence(ABC):
     format: ClassVar[str] = ""  # short name: "euroc"
     label: ClassVar[str] = ""  # for messages: "EuRoC ASL"
     expects: ClassVar[str] = ""  # what a folder of this format holds, for the 'not recognised' error
-    first: ClassVar[bool] = False  # detected before the others (a bag file inside a EuRoC folder is a bag)
+    # formats are tried by priority, lowest first: a bag file inside a EuRoC folder is a bag (-1),
+    # and a folder is a plain folder of images (1) only when no layout claims it
+    priority: ClassVar[int] = 0
 
     root: Path
 
@@ -313,9 +379,9 @@ def _import_formats() -> None:
 
 
 def formats() -> dict[str, type[Sequence]]:
-    """The registered formats, those that say ``first`` ahead of the others."""
+    """The registered formats in the order they are tried (by ``priority``)."""
     _import_formats()
-    return dict(sorted(FORMATS.items(), key=lambda item: not item[1].first))
+    return dict(sorted(FORMATS.items(), key=lambda item: item[1].priority))
 
 
 def locate_sequence(path: str | Path) -> Path | None:

@@ -163,6 +163,21 @@ class ConsistencyConfig:
 
 
 @dataclass
+class ImuDensities:
+    """The IMU's continuous-time noise: white noise and bias random walks per sqrt(Hz), as
+    Kalibr's imu.yaml and EuRoC's imu0/sensor.yaml write them (``--imu-calib``). Defaults:
+    the ADIS16448 of EuRoC's VI-Sensor. The smoothers' preintegration uses them as they are
+    (each white noise raised to what the data show); the filters' R_i rows are
+    ``max(measurement.acceleration, accelerometer_noise_density sqrt(rate))`` and likewise
+    for the gyro: their configured sigmas keep room for the unestimated biases."""
+
+    gyroscope_noise_density: float = bounded(1.6968e-4, 0.0, low_open=True)  # rad / s / sqrt(Hz)
+    gyroscope_random_walk: float = bounded(1.9393e-5, 0.0, low_open=True)  # rad / s^2 / sqrt(Hz)
+    accelerometer_noise_density: float = bounded(2.0e-3, 0.0, low_open=True)  # m / s^2 / sqrt(Hz)
+    accelerometer_random_walk: float = bounded(3.0e-3, 0.0, low_open=True)  # m / s^3 / sqrt(Hz)
+
+
+@dataclass
 class ScaleConfig:
     process: ProcessNoise = field(default_factory=ProcessNoise)
     measurement: MeasurementNoise = field(default_factory=MeasurementNoise)
@@ -172,6 +187,7 @@ class ScaleConfig:
     fixed_lag: FixedLagConfig = field(default_factory=FixedLagConfig)
     checks: InputChecks = field(default_factory=InputChecks)
     consistency: ConsistencyConfig = field(default_factory=ConsistencyConfig)
+    imu: ImuDensities = field(default_factory=ImuDensities)
     rest_s: float = 1.0  # seconds of IMU at rest used to align the frames
     # Start the fusion at motion onset (minus a lead): at rest lambda is unobservable and
     # a filter started there only wanders on noise (a deviation: the paper is silent)

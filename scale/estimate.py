@@ -230,8 +230,11 @@ def estimate_scale(
     report = CheckReport()
     if cfg.measurement.imu_from_data and imu.timestamps_ns.size > 100:
         sa, sg = measured_imu_noise(imu)
-        cfg.measurement.acceleration = max(cfg.measurement.acceleration, sa)
-        cfg.measurement.attitude_rate = max(cfg.measurement.attitude_rate, sg)
+        root_rate = np.sqrt(1e9 / float(np.median(np.diff(imu.timestamps_ns))))  # a density's sigma at the IMU's rate
+        cfg.measurement.acceleration = max(cfg.measurement.acceleration, sa,
+                                           cfg.imu.accelerometer_noise_density * root_rate)  # fmt: skip
+        cfg.measurement.attitude_rate = max(cfg.measurement.attitude_rate, sg,
+                                            cfg.imu.gyroscope_noise_density * root_rate)  # fmt: skip
     if cfg.measurement.vision_from_data and len(sTc) > 20:
         # the units of a pose source are arbitrary: never trust it more than its own noise
         cfg.measurement.position = max(cfg.measurement.position, measured_position_noise(sTc))

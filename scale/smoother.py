@@ -35,7 +35,7 @@ measurements):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import partial
 
 import gtsam
@@ -43,6 +43,7 @@ import numpy as np
 
 from mono_slam.datasets.sequence import GRAVITY, ImuData
 from mono_slam.datasets.trajectory import Trajectory
+from mono_slam.scale.config import ImuDensities
 from mono_slam.scale.frames import FrameAlignment, align_frames
 from mono_slam.scale.initial import fit_motion
 from mono_slam.scale.noise import measured_imu_noise
@@ -73,16 +74,13 @@ class SmootherResult:
 
 @dataclass(frozen=True)
 class SmootherSettings:
-    """The noise model of both smoothers (ADIS16448 densities by default: white noise and
-    bias random walks per sqrt(Hz), raised to what the IMU's data shows)."""
+    """The noise model of both smoothers (the IMU's densities of :class:`scale.config.ImuDensities`,
+    ADIS16448 by default, each white noise raised to what the IMU's data shows)."""
 
     keyframe_every: int = 10  # poses between keyframes (2 Hz at EuRoC's 20 Hz)
     sigma_position_m: float = 0.02  # the poses' position sigma at the first guess of the scale
     sigma_rotation: float = 0.01  # rad
-    gyro_density: float = 1.6968e-4
-    accel_density: float = 2.0e-3
-    gyro_walk: float = 1.9393e-5
-    accel_walk: float = 3.0e-3
+    imu: ImuDensities = field(default_factory=ImuDensities)
     imu_lowpass_hz: float | None = 10.0
 
 
@@ -153,11 +151,12 @@ class ScaleGraph:
         sa, sg = measured_imu_noise(imu)
         rate = 1e9 / float(np.median(np.diff(imu.timestamps_ns)))
         p = gtsam.PreintegrationCombinedParams.MakeSharedU(GRAVITY)
-        p.setAccelerometerCovariance(np.eye(3) * max(settings.accel_density, sa / np.sqrt(rate)) ** 2)
-        p.setGyroscopeCovariance(np.eye(3) * max(settings.gyro_density, sg / np.sqrt(rate)) ** 2)
+        d = settings.imu
+        p.setAccelerometerCovariance(np.eye(3) * max(d.accelerometer_noise_density, sa / np.sqrt(rate)) ** 2)
+        p.setGyroscopeCovariance(np.eye(3) * max(d.gyroscope_noise_density, sg / np.sqrt(rate)) ** 2)
         p.setIntegrationCovariance(np.eye(3) * 1e-8)
-        p.setBiasAccCovariance(np.eye(3) * settings.accel_walk**2)
-        p.setBiasOmegaCovariance(np.eye(3) * settings.gyro_walk**2)
+        p.setBiasAccCovariance(np.eye(3) * d.accelerometer_random_walk**2)
+        p.setBiasOmegaCovariance(np.eye(3) * d.gyroscope_random_walk**2)
         self.params = p
         # the poses' noise lives in SLAM units: sigma_position_m at the first guess of the scale;
         # Huber beyond 3 sigma, so that a front end's glitch (a jump of its pose) is not a fact
@@ -232,13 +231,13 @@ def first_guess(sTc: Trajectory, imu: ImuData, bTc: np.ndarray, alignment: Frame
 def smooth_scale(
     sTc: Trajectory, imu: ImuData, bTc: np.ndarray, keyframe_every: int = 10, sigma_position_m: float = 0.02,
     sigma_rotation: float = 0.01, initial_scale: float | None = None, imu_lowpass_hz: float | None = 10.0,
-    alignment: FrameAlignment | None = None, **noise: float,
+    alignment: FrameAlignment | None = None, imu_noise: ImuDensities | None = None,
 ) -> SmootherResult:  # fmt: skip
-    """The offline smoother over the whole of ``sTc``; ``noise`` overrides the densities of
-    :class:`SmootherSettings`; ``alignment`` (default: :func:`scale.frames.align_frames`)
+    """The offline smoother over the whole of ``sTc``; ``imu_noise``: the IMU's densities
+    (default: ADIS16448's); ``alignment`` (default: :func:`scale.frames.align_frames`)
     gives the navigation frame, the gyro bias and the first velocity's frame."""
-    settings = SmootherSettings(keyframe_every, sigma_position_m, sigma_rotation, imu_lowpass_hz=imu_lowpass_hz,
-                                **noise)  # type: ignore[arg-type]  # fmt: skip
+    settings = SmootherSettings(keyframe_every, sigma_position_m, sigma_rotation, imu_noise or ImuDensities(),
+                                imu_lowpass_hz)  # fmt: skip
     imu = lowpass_imu(imu, imu_lowpass_hz) if imu_lowpass_hz else imu
     alignment = alignment or align_frames(sTc, imu.timestamps_ns, imu.gyro, imu.accel, bTc)
     s0, v0 = first_guess(sTc, imu, bTc, alignment) or (1.0, np.zeros(3))

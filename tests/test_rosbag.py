@@ -132,3 +132,51 @@ def test_dataset_info_of_a_bag_names_its_topics_and_calibration(short_synth: Pat
                                                              "gt": "/groundtruth"}  # fmt: skip
     assert info["calibration"] == "EuRoC's published cam0 calibration"  # its topics are EuRoC's bags'
     assert info["cam0"]["frames"] == open_sequence(short_synth).camera.frames  # type: ignore[union-attr]
+
+
+def _tf_bag(path: Path, moving: tuple[str, ...]) -> Path:
+    """A bag with /tf only: each child in ``moving`` walks 1 m along x (world > child), and a
+    mount (kinect > camera) that stays put."""
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS1_NOETIC)  # it lacks tf2_msgs: the one-line definition is registered
+    store.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", "tf2_msgs/msg/TFMessage"))
+    T = store.types
+    with Writer(path) as w:
+        conn = w.add_connection("/tf", "tf2_msgs/msg/TFMessage", typestore=store)
+        for k in range(11):
+            stamp = T["builtin_interfaces/msg/Time"](sec=100 + k, nanosec=0)
+            tfs = []
+            for parent, child, x in [*(("world", c, 0.1 * k) for c in moving), ("kinect", "camera", 0.05)]:
+                tr = T["geometry_msgs/msg/Transform"](translation=T["geometry_msgs/msg/Vector3"](x=x, y=0.0, z=0.0),
+                                                      rotation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0,
+                                                                                                 w=1.0))  # fmt: skip
+                header = T["std_msgs/msg/Header"](seq=k, stamp=stamp, frame_id=parent)
+                tfs.append(T["geometry_msgs/msg/TransformStamped"](header=header, child_frame_id=child, transform=tr))
+            msg = T["tf2_msgs/msg/TFMessage"](transforms=tfs)
+            w.write(conn, (100 + k) * 1_000_000_000, store.serialize_ros1(msg, msg.__msgtype__))
+    return path
+
+
+def test_tf_gives_the_ground_truth_of_the_one_frame_that_moves(tmp_path: Path) -> None:
+    seq = open_sequence(_tf_bag(tmp_path / "one.bag", ("kinect",)))
+    gt = seq.groundtruth_cam0()
+    assert gt is not None and len(gt) == 11 and gt.positions[-1, 0] == pytest.approx(1.0)
+    assert seq.describe()["topics"]["gt"] == "/tf:world>kinect"
+    two = _tf_bag(tmp_path / "two.bag", ("kinect", "marker"))
+    with pytest.raises(DatasetError, match=r"2 child frames move \(world>kinect, world>marker\).*--gt-topic /tf:CHILD"):
+        open_sequence(two)
+    chosen = open_sequence(two, SequenceOptions(gt_topic="/tf:marker")).groundtruth_cam0()
+    assert chosen is not None and len(chosen) == 11
+    with pytest.raises(DatasetError, match="no child frame base"):
+        open_sequence(two, SequenceOptions(gt_topic="/tf:base"))
+
+
+def test_batch_finds_bags_as_sequences(short_synth: Path, tmp_path: Path) -> None:
+    from mono_slam.app.batch import find_sequences
+
+    (tmp_path / "bags").mkdir()
+    bag, ros2 = _bag(short_synth, tmp_path / "bags", 1), _bag(short_synth, tmp_path / "bags", 2)
+    assert find_sequences([bag]) == [bag.resolve()]
+    assert set(find_sequences([tmp_path / "bags"])) == {bag.resolve(), ros2.resolve()}

@@ -116,3 +116,32 @@ def test_real_imu_table2_layout(euroc_root: Path) -> None:
         row = r.row(name)
         assert row["scale_rmse"] < paper[2], (name, row["scale_rmse"])
         assert row["ate_se3"] < 1.0
+
+
+def test_imu_calib_sets_the_noise_of_the_filters_and_the_fixed_lag_smoother(inputs, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    """--imu-calib (issue 22, item 2): a Kalibr imu.yaml's densities reach the estimators.
+    EuRoC's sensor.yaml and Kalibr's imu.yaml of the same IMU read alike; an IMU 30 times
+    noisier than the ADIS16448 (what the data show) makes every estimator's sigma larger,
+    with its scale still right; a bad key is one line naming the file."""
+    from mono_slam.datasets.formats.euroc import read_imu_noise
+
+    poses, seq, _ = inputs
+    kalibr = tmp_path / "imu.yaml"
+    noisy = {k: 30 * v for k, v in vars(ADIS16448).items()}
+    kalibr.write_text("imu0:\n" + "".join(f"  {k}: {v!r}\n" for k, v in noisy.items()) + "  update_rate: 200.0\n"
+                      "  rostopic: /imu0\n")  # fmt: skip
+    assert vars(read_imu_noise(seq / "mav0" / "imu0" / "sensor.yaml")) == pytest.approx(vars(ADIS16448))
+    assert vars(read_imu_noise(kalibr)) == pytest.approx(noisy)
+    docs = []
+    for name, extra in (("own", []), ("noisy", ["--imu-calib", str(kalibr)])):
+        r = runner.invoke(app, ["scale", "--poses", str(poses), "--imu", str(seq), "--out", str(tmp_path / name),
+                                "--json", "--filters", "ekf,fixed-lag", *extra])  # fmt: skip
+        assert r.exit_code == 0, r.output
+        docs.append(json.loads(r.stdout)["filters"])
+    for name in ("ekf", "fixed-lag"):
+        assert docs[1][name]["sigma"] > 1.2 * docs[0][name]["sigma"], (name, docs)
+        assert docs[1][name]["scale"] == pytest.approx(0.25, rel=0.05)
+    kalibr.write_text("imu0:\n  gyroscope_noise_density: loud\n")
+    r = runner.invoke(app, ["scale", "--poses", str(poses), "--imu", str(seq), "--out", str(tmp_path / "x"),
+                            "--imu-calib", str(kalibr)])  # fmt: skip
+    assert r.exit_code != 0 and "imu.yaml" in r.output and "gyroscope_noise_density" in r.output

@@ -244,15 +244,24 @@ def read_camera(folder: Path) -> CameraStream:
     return CameraStream(folder, image_dir, sensor, ts, names, on_disk, data.stats)
 
 
+def read_imu_noise(path: Path, doc: dict[str, Any] | None = None) -> ImuNoise:
+    """The four densities of an IMU calibration: EuRoC's imu0/sensor.yaml, or Kalibr's
+    imu.yaml (the same keys under ``imu0``), given with ``--imu-calib``."""
+    doc = read_yaml(path) if doc is None else doc
+    if isinstance(doc.get("imu0"), dict):  # Kalibr's imu.yaml
+        doc = doc["imu0"]
+    return ImuNoise(
+        get_float(doc, "gyroscope_noise_density", path, positive=True),
+        get_float(doc, "gyroscope_random_walk", path, positive=True),
+        get_float(doc, "accelerometer_noise_density", path, positive=True),
+        get_float(doc, "accelerometer_random_walk", path, positive=True),
+    )
+
+
 def read_imu(folder: Path) -> ImuStream:
     yaml_path = folder / "sensor.yaml"
     doc = read_yaml(yaml_path)
-    noise = ImuNoise(
-        get_float(doc, "gyroscope_noise_density", yaml_path, positive=True),
-        get_float(doc, "gyroscope_random_walk", yaml_path, positive=True),
-        get_float(doc, "accelerometer_noise_density", yaml_path, positive=True),
-        get_float(doc, "accelerometer_random_walk", yaml_path, positive=True),
-    )
+    noise = read_imu_noise(yaml_path, doc)
     rate = get_float(doc, "rate_hz", yaml_path, positive=True)
     bTs = get_transform(doc, "T_BS", yaml_path) if "T_BS" in doc else np.eye(4)
     table = read_timestamped_table(folder / "data.csv", 7, IMU_COLUMNS)

@@ -5,7 +5,8 @@ Topics are found by message type: the camera's ``sensor_msgs/Image`` or
 ``sensor_msgs/CompressedImage``, the IMU's ``sensor_msgs/Imu``, and a ground truth from
 ``geometry_msgs/PoseStamped``, ``TransformStamped``, ``PoseWithCovarianceStamped`` or
 ``nav_msgs/Odometry`` (``geometry_msgs/PointStamped``, EuRoC's Leica, is kept as a
-positions-only extra). Where a bag holds several of a kind, the published layouts' names
+positions-only extra), else ``/tf`` (TUM RGB-D's bags): the one child frame that moves, or
+the one named ``--gt-topic /tf:CHILD``. Where a bag holds several of a kind, the published layouts' names
 choose (EuRoC's ``/cam0/image_raw``, TUM RGB-D's ``/camera/rgb/image_color``) or the user
 names one (``--image-topic``, ``--imu-topic``, ``--gt-topic``); otherwise one line names
 the bag and the candidates.
@@ -37,11 +38,10 @@ from mono_slam.datasets.camera import (
     check_intrinsics,
     read_calibration,
 )
-from mono_slam.datasets.csvio import LineStats
 from mono_slam.datasets.errors import DatasetError, ImageError, InputError, MissingPathError
 from mono_slam.datasets.formats.euroc import EUROC_CAM0, EUROC_bTc0
 from mono_slam.datasets.formats.tum import KINECTS, kinect_of
-from mono_slam.datasets.sequence import CameraStream, ImuData, Sequence, SequenceOptions
+from mono_slam.datasets.sequence import CameraStream, ImuData, Sequence, SequenceOptions, StreamedCameraStream
 from mono_slam.datasets.trajectory import Trajectory
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
@@ -49,6 +49,8 @@ IMU_TYPES = ("sensor_msgs/msg/Imu",)
 POSE_TYPES = ("geometry_msgs/msg/PoseStamped", "geometry_msgs/msg/TransformStamped",
               "geometry_msgs/msg/PoseWithCovarianceStamped", "nav_msgs/msg/Odometry")  # fmt: skip
 POINT_TYPES = ("geometry_msgs/msg/PointStamped",)
+TF_TYPES = ("tf2_msgs/msg/TFMessage",)  # /tf: used where no pose topic is, or named as /tf or /tf:CHILD_FRAME
+MOVING_M = 0.01  # a /tf child frame whose path is longer than this moves (a mocap body, not a mount)
 INFO_TYPES = ("sensor_msgs/msg/CameraInfo",)
 # the published layouts' topics, chosen when a bag holds several of a kind
 KNOWN_IMAGE_TOPICS = ("/cam0/image_raw", "/camera/rgb/image_color")
@@ -154,67 +156,26 @@ def image_to_grey(msg: Any, msgtype: str) -> np.ndarray | None:
 
 
 @dataclasses.dataclass
-class BagCameraStream(CameraStream):
-    """A camera topic of a bag: its frames decoded one at a time from the bag as the front
-    end asks for them, in order (a request for an earlier frame reopens the bag)."""
+class BagCameraStream(StreamedCameraStream):
+    """A camera topic of a bag, its frames decoded one at a time in the bag's order."""
 
     topic: str = ""
     msgtype: str = ""
-    _cursor: Any = dataclasses.field(default=None, repr=False, compare=False)
 
-    def image_path(self, index: int) -> Path:
-        """Not a file: a name for the frame (``bag/topic/index``), for logs and recordings."""
-        return self.folder / self.topic.strip("/") / f"{index:06d}"
-
-    def image(self, index: int) -> np.ndarray:
-        msg = self._message(index)
+    def frames_from_start(self) -> Iterator[np.ndarray | ImageError]:
+        reader = open_reader(self.folder)
         try:
-            img = image_to_grey(msg, self.msgtype)
-        except ValueError as e:
-            raise ImageError(self.folder, f"topic {self.topic}: message {index}: {e}") from None
-        size = (self.sensor.model.width, self.sensor.model.height)
-        if img is None:
-            raise ImageError(self.folder, f"topic {self.topic}: message {index} does not decode as an 8-bit image")
-        if (img.shape[1], img.shape[0]) != size:
-            raise ImageError(self.folder, f"topic {self.topic}: message {index} is {img.shape[1]}x{img.shape[0]}, "
-                             f"the calibration says {size[0]}x{size[1]}")  # fmt: skip
-        return img
-
-    def export_frames(self, indices: np.ndarray, folder: Path) -> tuple[Path, list[str]]:
-        """Write the frames as PNG files (for a tool that reads files: COLMAP)."""
-        folder.mkdir(parents=True, exist_ok=True)
-        names = []
-        for k in indices:
-            name = f"{int(self.timestamps[k])}.png"
-            cv2.imwrite(str(folder / name), self.image(int(k)))
-            names.append(name)
-        return folder, names
-
-    def _message(self, index: int) -> Any:
-        if self._cursor is None or index < self._cursor[1]:
-            self.close()
-            reader = open_reader(self.folder)
             connection = next(c for c in reader.connections if c.topic == self.topic)
-            self._cursor = [reader, 0, messages(reader, self.folder, connection)]
-        reader, at, stream = self._cursor
-        msg = None
-        while at <= index:
-            msg = next(stream, None)
-            if msg is None:
-                raise ImageError(self.folder, f"topic {self.topic}: message {index} is missing (truncated bag?)")
-            at += 1
-        self._cursor[1] = at
-        return msg
-
-    def close(self) -> None:
-        if self._cursor is not None:
-            self._cursor[0].close()
-            self._cursor = None
-
-    def __getstate__(self) -> dict[str, Any]:  # an open reader does not pickle: the copy reopens the bag
-        state = dict(self.__dict__)
-        state["_cursor"] = None
-        return state
+            for k, msg in enumerate(messages(reader, self.folder, connection)):
+                try:
+                    img = image_to_grey(msg, self.msgtype)
+                except ValueError as e:
+                    yield ImageError(self.folder, f"topic {self.topic}: message {k}: {e}")
+                    continue
+                yield img if img is not None else ImageError(
+                    self.folder, f"topic {self.topic}: message {k} does not decode as an 8-bit image")
+        finally:
+            reader.close()
 
 
 def info_calibration(bag: Path, msg: Any, rate_hz: float) -> CameraSensor:
@@ -240,7 +201,7 @@ class RosBag(Sequence):
     format = "rosbag"
     label = "ROS bag"
     expects = "a ROS 1 .bag file or a ROS 2 bag folder (metadata.yaml)"
-    first = True
+    priority = -1
 
     def __init__(self, root: Path, camera: CameraStream | DatasetError | None, imu: ImuData | None,
                  groundtruth: Trajectory | None,
@@ -269,7 +230,10 @@ class RosBag(Sequence):
         conns = list(reader.connections)
         image = pick_topic(bag, conns, "image", IMAGE_TYPES, options.image_topic, KNOWN_IMAGE_TOPICS)
         imu_conn = pick_topic(bag, conns, "imu", IMU_TYPES, options.imu_topic, KNOWN_IMU_TOPICS)
-        gt_conn = pick_topic(bag, conns, "gt", POSE_TYPES + POINT_TYPES, options.gt_topic)
+        gt_topic, _, tf_child = (options.gt_topic or "").partition(":")
+        gt_conn = pick_topic(bag, conns, "gt", POSE_TYPES + POINT_TYPES + TF_TYPES, gt_topic or None)
+        if gt_conn is None or (gt_conn.msgtype in TF_TYPES and not gt_topic):  # /tf only where nothing else is
+            gt_conn = pick_topic(bag, conns, "gt", POSE_TYPES + POINT_TYPES, None) or gt_conn
         topics = {k: c.topic for k, c in (("image", image), ("imu", imu_conn), ("gt", gt_conn)) if c is not None}
         imu = read_imu(bag, reader, imu_conn) if imu_conn is not None else None
         camera: CameraStream | DatasetError | None = None
@@ -286,10 +250,14 @@ class RosBag(Sequence):
             else:
                 stamps = stamps + round(sensor.time_shift_s * 1e9)
                 names = [f"{k:06d}" for k in range(stamps.size)]
-                camera = BagCameraStream(bag, bag, sensor, stamps, names, np.ones(stamps.size, bool), LineStats(),
-                                         image.topic, image.msgtype)  # fmt: skip
+                camera = BagCameraStream(bag, bag / image.topic.strip("/"), sensor, stamps, names,
+                                         np.ones(stamps.size, bool), topic=image.topic, msgtype=image.msgtype)
         gt, positions = None, None
-        if gt_conn is not None:
+        if gt_conn is not None and gt_conn.msgtype in TF_TYPES:
+            gt = read_tf(bag, reader, gt_conn, tf_child or None)
+            topics["gt"] = f"{gt_conn.topic}:{gt.frame}>{tf_child or gt.child}"
+            gt = dataclasses.replace(gt, frame="world", child="body" if imu is not None else "cam0")
+        elif gt_conn is not None:
             gt, positions = read_groundtruth(bag, reader, gt_conn, "body" if imu is not None else "cam0")
         return cls(bag, camera, imu, gt, positions, topics, calib_from)
 
@@ -422,7 +390,8 @@ def write_bag(seq: Sequence, out: Path, ros: int = 1, compressed: bool = False, 
     store = get_typestore(Stores.ROS1_NOETIC if ros == 1 else Stores.ROS2_HUMBLE)
     T = store.types
     serialize = store.serialize_ros1 if ros == 1 else store.serialize_cdr
-    header_fields = set(T["std_msgs/msg/Header"].__dataclass_fields__)
+    header_type: Any = T["std_msgs/msg/Header"]
+    header_fields = {f.name for f in dataclasses.fields(header_type)}  # ROS 1's has seq, ROS 2's not
 
     def header(t_ns: int, frame: str) -> Any:
         stamp = T["builtin_interfaces/msg/Time"](sec=t_ns // 1_000_000_000, nanosec=t_ns % 1_000_000_000)
@@ -481,3 +450,33 @@ def write_bag(seq: Sequence, out: Path, ros: int = 1, compressed: bool = False, 
                 msg = T["geometry_msgs/msg/PoseStamped"](header=header(t, "world"), pose=pose)
             writer.write(conns[kind], t, serialize(msg, msg.__msgtype__))
     return out
+
+
+def read_tf(bag: Path, reader: Any, connection: Any, child: str | None) -> Trajectory:
+    """A ``/tf`` topic's transforms of one child frame as a trajectory (``frame``: its
+    parent, ``child``: its name): the child named, or the only one that moves."""
+    series: dict[tuple[str, str], list[tuple[int, tuple[float, ...]]]] = {}
+    for m in messages(reader, bag, connection):
+        for tf in m.transforms:
+            tr, rot = tf.transform.translation, tf.transform.rotation
+            series.setdefault((str(tf.header.frame_id), str(tf.child_frame_id)), []).append(
+                (stamp_ns(tf), (tr.x, tr.y, tr.z, rot.x, rot.y, rot.z, rot.w)))
+    if child is not None:
+        keys = [k for k in series if k[1].strip("/") == child.strip("/")]
+        if not keys:
+            raise DatasetError(bag, f"{connection.topic} has no child frame {child} (it has "
+                               f"{', '.join(sorted(k[1] for k in series))})")  # fmt: skip
+    else:
+        def path(rows: list[tuple[int, tuple[float, ...]]]) -> float:
+            p = np.asarray([r[1][:3] for r in rows])
+            return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else 0.0
+
+        keys = [k for k, rows in series.items() if path(rows) > MOVING_M]
+        if len(keys) != 1:
+            moving = ", ".join(f"{a}>{b}" for a, b in keys) or "none"
+            raise DatasetError(bag, f"{connection.topic}: {len(keys)} child frames move ({moving}): name the ground "
+                               f"truth's with --gt-topic {connection.topic}:CHILD")  # fmt: skip
+    (parent, name), rows = keys[0], sorted(dict(series[keys[0]]).items())  # one transform per stamp, in time order
+    values = np.asarray([r[1] for r in rows], float)
+    quats = values[:, 3:] / np.linalg.norm(values[:, 3:], axis=1, keepdims=True)
+    return Trajectory(np.asarray([r[0] for r in rows], np.int64), values[:, :3], quats, parent or "world", name)

@@ -80,9 +80,9 @@ def find_sequences(paths: Iterable[str | Path]) -> list[Path]:
     it; ``X/mav0`` is the sequence ``X``) or holds several."""
     out: list[Path] = []
     for p in map(Path, paths):
-        if not p.is_dir():
-            raise MissingPathError(p, "not a folder")
         here = locate_sequence(p)
+        if here is None and not p.is_dir():
+            raise MissingPathError(p, "not a folder, nor a file of a known format (a ROS bag, a video)")
         found = [here] if here is not None else [q for q in map(locate_sequence, sorted(p.iterdir())) if q]
         if not found:
             raise MissingPathError(p, "no sequence here (no known format in it or in its sub-folders)")

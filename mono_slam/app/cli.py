@@ -150,6 +150,12 @@ Calib = Annotated[
 GroundTruth = Annotated[
     Path | None, typer.Option("--gt", help="A ground-truth file where the folder has none in its place (TUM, KITTI).")
 ]
+ImuCalib = Annotated[Path | None, typer.Option(
+    help="The IMU's noise densities and random walks for the filters and smoothers: a Kalibr imu.yaml or a EuRoC "
+    "imu0/sensor.yaml.")]  # fmt: skip
+Rate = Annotated[float | None, typer.Option(
+    "--rate", help="Frames per second of a folder of images or a video (times from 0 s), where the file names or the "
+    "container give none.", callback=within())]  # fmt: skip
 ImageTopic = Annotated[str | None, typer.Option(help="A ROS bag's camera topic, where it holds several.")]
 ImuTopic = Annotated[str | None, typer.Option(help="A ROS bag's IMU topic, where it holds several.")]
 GtTopic = Annotated[str | None, typer.Option(help="A ROS bag's ground-truth topic, where it holds several.")]
@@ -264,6 +270,15 @@ def _str(path: Path | None) -> str | None:
     return None if path is None else str(path)
 
 
+def _imu_calib(path: Path | None) -> dict[str, Any]:
+    """The config keys that ``--imu-calib FILE`` sets (``scale.imu``: four densities)."""
+    if path is None:
+        return {}
+    from mono_slam.datasets.formats.euroc import read_imu_noise
+
+    return {f"scale.imu.{k}": v for k, v in vars(read_imu_noise(path)).items()}
+
+
 def _formats(value: str | None) -> tuple[str, ...]:
     """``--format``'s comma-separated formats (besides TUM), checked."""
     from mono_slam.datasets.trajio import EXTRA_FORMATS
@@ -293,6 +308,7 @@ def dataset_info(
     image_topic: ImageTopic = None,
     imu_topic: ImuTopic = None,
     gt_topic: GtTopic = None,
+    rate: Rate = None,
 ) -> None:
     """Summarise a sequence (EuRoC, TUM RGB-D or KITTI odometry, as downloaded): sensors,
     counts, time spans, rates, gaps, missing images, missing sensors.
@@ -301,7 +317,7 @@ def dataset_info(
     """
     from mono_slam.datasets.sequence import SequenceOptions, open_sequence
 
-    options = SequenceOptions(_str(calib), _str(gt), image_topic, imu_topic, gt_topic)
+    options = SequenceOptions(_str(calib), _str(gt), image_topic, imu_topic, gt_topic, rate)
     info = open_sequence(path, options).describe()
     if json_out:
         _write_json(info)
@@ -390,6 +406,7 @@ def scale_cmd(
                      callback=within()),
     ] = None,
     config: ConfigFile = None,
+    imu_calib: ImuCalib = None,
     json_out: JsonOut = False,
     formats: Formats = None,
 ) -> None:
@@ -400,16 +417,16 @@ def scale_cmd(
 
     Example: mono-slam scale --poses ORB_traj.txt --imu ~/euroc/MH_01_easy --out runs/scale --filters ekf,asvsf
     """
-    from mono_slam.app.config import load_config
+    from mono_slam.app.config import load_config, with_overrides
     from mono_slam.eval.scale_results import checks_summary, column_titles, estimator_rows, table
     from mono_slam.scale.filters import parse_filter_names
     from mono_slam.scale.io import run_scale
 
-    cfg = load_config(config)
+    cfg = with_overrides(load_config(config), _imu_calib(imu_calib))
     if scale0 is not None:
         cfg.scale.initial.scale, cfg.scale.initial.scale_from_motion = scale0, False
     names = parse_filter_names(filters) if filters else list(cfg.filters)
-    check_outputs((out, True), inputs=(poses, imu, config))
+    check_outputs((out, True), inputs=(poses, imu, config, imu_calib))
     run, source = run_scale(poses, imu, out, names, cfg.scale, _formats(formats))
     rows = estimator_rows(run, None)
     product, trusted, why = run.product()
@@ -466,6 +483,7 @@ def slam_cmd(
     image_topic: ImageTopic = None,
     imu_topic: ImuTopic = None,
     gt_topic: GtTopic = None,
+    rate: Rate = None,
     rerun: RerunFile = None,
     rerun_serve: RerunServe = False,
     rerun_raw: RerunRaw = False,
@@ -484,7 +502,7 @@ def slam_cmd(
     cfg = FrontendConfig(source="mono", start_s=start, end_s=end, every=every)
     if backend is not None:
         cfg.backend = BackendConfig(kind=backend)  # type: ignore[arg-type]  # checked by one_of
-    options = SequenceOptions(_str(calib), _str(gt), image_topic, imu_topic, gt_topic)
+    options = SequenceOptions(_str(calib), _str(gt), image_topic, imu_topic, gt_topic, rate)
     extra = tuple(f for f in _formats(formats) if f != "euroc")  # trajectory.csv is EuRoC's already
     written = OUTPUT_FILES + format_names("trajectory", extra)
     check_outputs((out, True), (video, False), (overlay_dir, True), (rerun, False), inputs=(path, calib, gt),
@@ -726,6 +744,8 @@ def run(
     image_topic: ImageTopic = None,
     imu_topic: ImuTopic = None,
     gt_topic: GtTopic = None,
+    rate: Rate = None,
+    imu_calib: ImuCalib = None,
     rerun: RerunFile = None,
     rerun_serve: RerunServe = False,
     rerun_raw: RerunRaw = False,
@@ -750,10 +770,11 @@ def run(
         "frontend.source": "file" if poses is not None else frontend,
         "frontend.poses": str(poses) if poses is not None else None,
         "sequence.calib": _str(calib), "sequence.groundtruth": _str(gt), "sequence.image_topic": image_topic,
-        "sequence.imu_topic": imu_topic, "sequence.gt_topic": gt_topic,
-        "formats": list(_formats(formats)) if formats is not None else None,
+        "sequence.imu_topic": imu_topic, "sequence.gt_topic": gt_topic, "sequence.rate_hz": rate,
+        "formats": list(_formats(formats)) if formats is not None else None, **_imu_calib(imu_calib),
     })  # fmt: skip
-    check_outputs((out, True), (rerun, False), inputs=(path, poses, config, calib, gt), writes={out: ("latest",)})
+    check_outputs((out, True), (rerun, False), inputs=(path, poses, config, calib, gt, imu_calib),
+                  writes={out: ("latest",)})  # fmt: skip
     recorder = recorder_for(rerun, rerun_serve, rerun_raw)
     seq_path = path if path is not None else ensure_default_sequence()
     t0 = time.perf_counter()

@@ -272,7 +272,7 @@ def _smoother(run_dir: Path, cfg: Config, st: RunState) -> None:
         imu, alignment = st.scale.imu, st.scale.alignment
     st.smoother = smooth_scale(poses, imu, st.seq.bTc, keyframe_every=s.keyframe_every,
                                sigma_position_m=s.sigma_position_m, sigma_rotation=s.sigma_rotation,
-                               alignment=alignment)  # fmt: skip
+                               alignment=alignment, imu_noise=cfg.scale.imu)  # fmt: skip
     write_json(run_dir / "smoother.json", st.smoother)
 
 

@@ -124,7 +124,7 @@ def _smooth(poses: Trajectory, imu: Any, problem: Any, hint: float | None, delay
     cfg = problem.cfg.fixed_lag
     alignment, bTc = problem.alignment, problem.bTc
     assert bTc is not None
-    settings = SmootherSettings(cfg.keyframe_every, cfg.sigma_position_m, cfg.sigma_rotation,
+    settings = SmootherSettings(cfg.keyframe_every, cfg.sigma_position_m, cfg.sigma_rotation, problem.cfg.imu,
                                 imu_lowpass_hz=cfg.imu_lowpass_hz or None)  # fmt: skip
     t0 = int(poses.timestamps_ns[0])
     kf = np.arange(0, len(poses), cfg.keyframe_every)
