@@ -4,6 +4,7 @@ says so, without a ground truth."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -46,7 +47,11 @@ def test_a_slow_drift_is_trusted_and_a_fast_one_is_not() -> None:
     assert slow.trusted is True and slow.why == "" and slow.ratio_span == pytest.approx(2.0)
     assert slow.ratio_change == pytest.approx(2.0 ** (10 / 60))
     fast = assess(_solves([1.0] * 20 + list(np.geomspace(1.0, 0.2, 21)) + [0.2] * 20), DISAGREE, WINDOW_S, LOW)
-    assert fast.trusted is False and "moved apart by a factor 2.24 within 10 s (up to 30.0 s" in fast.why, fast.why
+    assert fast.trusted is False and "moved apart by a factor 2.24 within 10 s (up to " in fast.why, fast.why
+    # every 10 s window inside the ramp moves by the same 5 ** 0.5: which of them is reported
+    # (the first, up to 30 s, or a later one by a rounding error) is not the point
+    up_to = float(re.search(r"up to ([0-9.]+) s", fast.why).group(1))  # type: ignore[union-attr]
+    assert 30.0 <= up_to <= 40.0, fast.why
 
 
 def test_a_rejected_solve_is_said_with_its_time() -> None:
