@@ -43,3 +43,31 @@ def test_the_package_list_holds_every_package_folder() -> None:
             found.add(".".join((name, *rel)))
     listed = set(config["packages"])
     assert found == listed, f"pyproject.toml's packages differ from the folders: {sorted(found ^ listed)}"
+
+
+# what each layer may import of ours (docs/architecture.md): imports run down only
+LAYERS = {
+    "datasets": {"mono_slam.datasets"},
+    "scale": {"mono_slam.datasets", "mono_slam.scale"},
+    "mono_slam/frontend": {"mono_slam.datasets", "mono_slam.frontend"},
+    "eval": {"mono_slam.datasets", "mono_slam.scale", "mono_slam.eval"},
+}
+
+
+def test_imports_run_down_the_layers_only() -> None:
+    """The picture of docs/architecture.md, checked on every import (those inside functions
+    too): no layer imports one above it, and the front end and the scale module stand apart."""
+    up = []
+    for folder, allowed in LAYERS.items():
+        for path in (ROOT / folder).rglob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text(), str(path))):
+                if isinstance(node, ast.Import):
+                    names = [a.name for a in node.names]
+                elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                    names = [node.module]
+                else:
+                    continue
+                ours = [n for n in names if n.split(".")[0] == "mono_slam"]
+                up += [f"{path.relative_to(ROOT)}:{node.lineno}: {n}" for n in ours
+                       if not any(n == a or n.startswith(a + ".") for a in allowed)]  # fmt: skip
+    assert not up, "imports that run up (or across): " + "; ".join(up[:8])
