@@ -405,5 +405,5 @@ def open_sequence(path: str | Path, options: SequenceOptions | None = None) -> S
         if cls.detect(path):
             return cls.open(path, options or SequenceOptions())
     what = "is a file, not a sequence folder" if path.is_file() else "not a sequence folder"
-    hints = "; ".join(f"{cls.label}: {cls.expects}" for cls in known.values())
+    hints = "; ".join(f"{cls.label}: {cls.expects}" for cls in FORMATS.values())  # in the order they were defined
     raise MissingPathError(path, f"{what} of any known format ({hints})")
