@@ -24,8 +24,8 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from mono_slam.datasets import cancel
-from mono_slam.datasets.errors import ImageError
 from mono_slam.datasets.poses import FrameEvent, FrameObserver, FrameTable, PoseSourceResult
+from mono_slam.datasets.prefetch import Prefetcher
 from mono_slam.datasets.sequence import Sequence
 from mono_slam.datasets.trajectory import Trajectory
 from mono_slam.frontend.backend import BackendConfig, KeyframeBackend
@@ -43,7 +43,8 @@ class SlamResult(PoseSourceResult):
     """A :class:`PoseSourceResult` with the tracker's own statistics of every frame."""
 
     stats: list[FrameStats] = field(default_factory=list)
-    read_s: float = 0.0  # time spent reading and decoding images
+    read_s: float = 0.0  # time the tracker waited for images (all of their reading without the prefetcher)
+    decode_s: float = 0.0  # time spent reading and decoding images, on the reader's thread
     trajectory_ekf: Trajectory | None = None  # the EKF's own poses, when a back end made ``trajectory``
 
     def time_breakdown(self) -> dict[str, float]:
@@ -51,7 +52,7 @@ class SlamResult(PoseSourceResult):
         if not self.stats:
             return {}
         out = {k: 1e3 * float(np.mean([s.times.get(k, 0.0) for s in self.stats])) for k in STEPS}
-        out["read"] = 1e3 * self.read_s / len(self.stats)
+        out["read"] = 1e3 * self.read_s / len(self.stats)  # what the tracker waited: the decoding it did not hide
         return out
 
 
@@ -138,16 +139,17 @@ class MonoSlam(PoseSource):
         # The filter's matrices (a few hundred rows) are too small for BLAS threads to pay off:
         # OpenBLAS's default pool made the front end 2.4x slower on this 2-core machine.
         limits = threadpool_limits(limits=1, user_api="blas")
+        frames = Prefetcher(cam, idx, self.cfg.prefetch)  # read and decoded ahead, on the second core
         try:
-            for n, k in enumerate(idx, start=1):
-                t_read = time.perf_counter()
-                try:
-                    image = cam.image(int(k))
-                except ImageError as e:
-                    result.skipped.append(str(e))
+            for n, frame in enumerate(frames.start(), start=1):
+                k = frame.index
+                result.read_s = frames.wait_s
+                result.decode_s += frame.read_s
+                if frame.image is None:
+                    assert frame.error is not None
+                    result.skipped.append(str(frame.error))
                     continue
-                finally:
-                    result.read_s += time.perf_counter() - t_read
+                image = frame.image
                 st = tracker.process(int(cam.timestamps[k]), image)
                 if new_map:
                     result.map_starts.append(st.t_ns)
@@ -193,6 +195,8 @@ class MonoSlam(PoseSource):
         except KeyboardInterrupt:
             result.interrupted = True
         finally:
+            frames.close()
+            result.read_s = frames.wait_s
             limits.restore_original_limits()
             for w in writers:
                 w.close()

@@ -71,6 +71,8 @@ class FrontendConfig:
     anchor_lost_frames: int = bounded(10, 0.0)
     anchor_min_known: int = 3
     poses: str | None = None  # file: the trajectory file
+    # mono: frames read and decoded this many ahead on a thread of their own (0: in line, one by one)
+    prefetch: int = bounded(4, 0.0)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)  # mono: a keyframe bundle adjustment behind it
     colmap: ColmapConfig = field(default_factory=ColmapConfig)
