@@ -30,6 +30,7 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import Literal
 
 import cv2
 import numpy as np
@@ -43,7 +44,7 @@ from mono_slam.frontend.geometry import (
     project_many,
     quat_to_matrix,
 )
-from mono_slam.frontend.matching import search
+from mono_slam.frontend.matching import search, search_batch
 from mono_slam.frontend.patches import Patch, predict_templates
 from mono_slam.frontend.rotation_prior import chi2_3_quantile, follow, robust_rotation, shrink
 from mono_slam.frontend.state import BatchProjection, Feature, MonoSlamState
@@ -63,6 +64,9 @@ class TrackerConfig:
     max_new_per_frame: int = 6
     patch: int = 11  # template size (odd)
     warp_patches: bool = True  # warp each template to the predicted view
+    # the active search: "compiled" (matching.search_batch, all features in one call) or
+    # "reference" (matching.search, one OpenCV matchTemplate per feature): equal to ~1e-6 in score
+    matching: Literal["compiled", "reference"] = "compiled"
     sigma_pixel: float = 1.0
     # a new feature's inverse-depth prior (Civera et al. 2008: rho0 = 0.1, sigma_rho = 0.5,
     # which covers depths from 1/(0.1 + 2 * 0.5) = 0.9 to infinity at 95 %)
@@ -297,7 +301,6 @@ class Tracker:
         return matrix_to_quat(wRc)
 
     def search_all(self, image: np.ndarray, visible: Visible) -> dict[int, np.ndarray]:
-        img = image.astype(np.float32)
         ids = visible.ids
         patches = [self.info[fid].patch for fid in ids]
         if self.cfg.warp_patches and ids:
@@ -305,9 +308,14 @@ class Tracker:
             templates = predict_templates(patches, pts, self.state.r, self.state.q, self.cam)
         else:
             templates = [p.template for p in patches]
+        for fid in ids:
+            self.info[fid].attempts += 1
+        img = image.astype(np.float32)
+        if self.cfg.matching == "compiled" and ids:
+            found = search_batch(img, templates, visible.proj.uv[visible.rows], visible.S, self.cfg.min_ncc)
+            return {fid: found[k] for k, fid in enumerate(ids) if not np.isnan(found[k, 0])}
         out = {}
         for k, fid in enumerate(ids):
-            self.info[fid].attempts += 1
             m = search(img, templates[k], visible.proj.uv[visible.rows[k]], visible.S[k], self.cfg.min_ncc)
             if m is not None:
                 out[fid] = m.uv
