@@ -5,6 +5,10 @@ Run: ``.venv/bin/python benchmarks/bench_frontend.py [--accuracy] [--data ../sha
 
 - Speed: the built-in 60 s default sequence (752x480, generated on first use), all 1,201
   frames, one thread for BLAS and OpenCV. Targets (issue 4): >= 20 frames/s, aim 60.
+- Speed, step by step (issue 20): end to end with everything on, frames read in line or on a
+  thread of their own, the reference or the compiled matching, against decoding the frames
+  alone (the floor), on EuRoC-size frames and on KITTI-size ones (the real KITTI clip forth
+  and back). Targets: 60 frames/s on EuRoC-size frames (aim: within 2x of decoding), 30 on KITTI-size.
 - Cost vs features: the first 20 s with 25, 50 and 100 visible features wanted.
 - Bounded state: the state size and the rate in the first and the second half of the run.
 - Real footage (``--real``): TUM fr2_desk and KITTI 00 (``../shared/data/realseq``) over
@@ -74,6 +78,67 @@ def speed(seq: Path, out: Path) -> None:
           f"{13 + 6 * TrackerConfig().max_features}); first half mean {n[:half].mean():.0f}, "
           f"second half {n[half:].mean():.0f}; tracker ms/frame first half {1e3 * per_frame[:half].mean():.1f}, "
           f"second half {1e3 * per_frame[half:].mean():.1f}")  # fmt: skip
+
+
+def decode_fps(seq: Path, end_s: float | None = None) -> float:
+    """frames/s of reading and decoding the frames alone: the floor of the front end's time."""
+    import time
+
+    cam = open_sequence(seq).camera
+    assert cam is not None
+    idx = cam.select(end_s=end_s)
+    t0 = time.perf_counter()
+    for k in idx:
+        cam.image(int(k))
+    return idx.size / (time.perf_counter() - t0)
+
+
+SPEED_VARIANTS = {  # what issue 20's item 4 changed, one step at a time
+    "in line, reference matching": dict(prefetch=0, matching="reference"),
+    "reader thread": dict(prefetch=4, matching="reference"),
+    "reader thread, compiled matching (default)": dict(prefetch=4, matching="compiled"),
+}
+
+
+def speed_steps(seq: Path, out: Path, label: str, end_s: float | None = None, repeats: int = 2) -> None:
+    """End-to-end frames/s (everything on: rotation prior, back end) of each variant, best of
+    ``repeats`` alternated so that the machine's load changes all alike, against decoding alone."""
+    from mono_slam.frontend.sources import FrontendConfig, run_source
+
+    seq_ = open_sequence(seq)
+    best = dict.fromkeys(SPEED_VARIANTS, 0.0)
+    floor = 0.0
+    for k in range(repeats):
+        floor = max(floor, decode_fps(seq, end_s))
+        for name, v in SPEED_VARIANTS.items():
+            cfg = FrontendConfig(end_s=end_s, prefetch=v["prefetch"],
+                                 tracker=replace(TrackerConfig(), matching=v["matching"]))  # fmt: skip
+            r = run_source(seq_, out / f"steps-{k}", cfg)
+            best[name] = max(best[name], len(r.frames.rows) / r.runtime_s)
+    print(f"speed, {label} (best of {repeats}; decoding alone {floor:.0f} frames/s):")
+    for name, f in best.items():
+        print(f"  {name:<44} {f:>6.1f} frames/s end to end, {floor / f:>4.1f}x decoding's time")
+
+
+def ping_pong(clip: Path, out: Path, laps: int = 5) -> Path:
+    """A longer sequence of a short real clip: its frames forth and back ``laps`` times (a
+    camera that drives forward and reverses), at the clip's rate, in the EuRoC layout."""
+    import shutil
+
+    src = open_sequence(clip).camera
+    assert src is not None
+    order = [*range(src.frames), *range(src.frames - 2, 0, -1)] * laps
+    dt = int(np.median(np.diff(src.timestamps)))
+    cam0 = out / "mav0" / "cam0"
+    (cam0 / "data").mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(src.folder / "sensor.yaml", cam0 / "sensor.yaml")
+    rows = []
+    for n, k in enumerate(order):
+        t = int(src.timestamps[0]) + n * dt
+        shutil.copyfile(src.image_path(k), cam0 / "data" / f"{t}.png")
+        rows.append(f"{t},{t}.png")
+    (cam0 / "data.csv").write_text("#timestamp [ns],filename\n" + "\n".join(rows) + "\n")
+    return out
 
 
 def recording_cost(seq: Path, out: Path, repeats: int = 3) -> None:
@@ -184,6 +249,11 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
         speed(seq, out)
+        speed_steps(seq, out, "EuRoC-size frames (752x480), the built-in sequence's first 30 s", end_s=30.0)
+        kitti = args.data.parent / "realseq" / "KITTI_00_f100"
+        if kitti.is_dir():
+            speed_steps(ping_pong(kitti, out / "kitti-ping-pong"), out,
+                        "KITTI-size frames (1241x376), the real KITTI 00 clip forth and back 5 times")  # fmt: skip
         cost_vs_features(seq, out)
         if args.rerun:
             recording_cost(seq, out)

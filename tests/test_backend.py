@@ -195,3 +195,23 @@ def test_the_early_map_joins_the_refined_map_s_scale() -> None:
     _, _, alone = _early_map(parallax=0.0)
     scale_alone = np.linalg.norm(alone[:20] - alone[:20].mean(0)) / np.linalg.norm(truth[:20] - truth[:20].mean(0))
     assert scale_alone > 1.1
+
+
+def test_only_well_triangulated_points_join_the_early_map() -> None:
+    """Driving forward, a point near the epipole leaves a bundle adjustment at 1000 times its
+    depth (the real KITTI clip); held against the EKF's points it pulled the early map's
+    similarity to half its scale. Only points the window's keyframes saw from directions
+    ``early_map_min_angle_deg`` apart count."""
+    from mono_slam.frontend.backend import _Keyframe
+
+    be = KeyframeBackend(EUROC_CAM0, BackendConfig(kind="window", early_map_min_angle_deg=2.0))
+    centres = {k: np.array([0.5 * k, 0.0, 0.0]) for k in range(3)}
+    for k, c in centres.items():
+        T = np.eye(4)
+        T[:3, 3] = c
+        obs = {1: np.zeros(2), 2: np.zeros(2)} | ({3: np.zeros(2)} if k == 0 else {})
+        be.keyframes.append(_Keyframe(k, T, T, obs, 0))
+    solved = {1: np.array([0.5, 0.0, 3.0]),  # 3 m ahead, seen across a 1 m baseline: 19 degrees
+              2: np.array([0.5, 0.0, 3000.0]),  # the bundle adjustment sent it away: 0.02 degrees
+              3: np.array([0.0, 0.0, 3.0])}  # seen by one keyframe only  # fmt: skip
+    assert set(be._well_triangulated(solved, centres)) == {1}

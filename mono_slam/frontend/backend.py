@@ -79,6 +79,9 @@ class BackendConfig:
     early_map_parallax: float = bounded(0.3, 0.0)  # while the window still holds the chain's first solved keyframe
     early_map_min_points: int = bounded(8, 3)  # refined points a frame must see for its similarity
     early_map_smoothing_s: float = bounded(0.5, 0.0, low_open=True)  # the similarities' Gaussian smoothing in time
+    # only points the window's keyframes saw from directions this far apart count in the join: driving
+    # forward, points near the epipole leave a bundle adjustment at 1000 times their depth
+    early_map_min_angle_deg: float = bounded(2.0, 0.0, 180.0)
     redetect: RedetectConfig = field(default_factory=RedetectConfig)  # retired points found again
 
     def __post_init__(self) -> None:
@@ -200,11 +203,22 @@ class KeyframeBackend:
 
     def _parallax_deg(self, fid: int) -> float:
         """The widest angle between the rays of the current map's keyframes to point ``fid``."""
-        p = self.points[fid]
-        centres = np.array([self.keyframes[k].sTc[:3, 3] for k in self.seen_by.get(fid, [])])
+        centres = [self.keyframes[k].sTc[:3, 3] for k in self.seen_by.get(fid, [])]
+        return self._ray_angle_deg(self.points[fid], centres)
+
+    def _well_triangulated(self, solved: dict[int, np.ndarray],
+                           centres: dict[int, np.ndarray]) -> dict[int, np.ndarray]:  # fmt: skip
+        """The solved points that the keyframes at ``centres`` (index -> camera centre) saw from
+        directions at least ``early_map_min_angle_deg`` apart."""
+        return {fid: p for fid, p in solved.items() if self._ray_angle_deg(
+            p, [c for k, c in centres.items() if fid in self.keyframes[k].obs]) >= self.cfg.early_map_min_angle_deg}
+
+    @staticmethod
+    def _ray_angle_deg(p: np.ndarray, centres: list[np.ndarray]) -> float:
+        """The widest angle between the rays from ``centres`` to the point ``p`` (0 for fewer than two)."""
         if len(centres) < 2:
             return 0.0
-        rays = p - centres
+        rays = p - np.array(centres)
         rays /= np.linalg.norm(rays, axis=1, keepdims=True)
         return float(np.degrees(np.arccos(np.clip((rays @ rays.T).min(), -1.0, 1.0))))
 
@@ -358,7 +372,7 @@ class KeyframeBackend:
             if first_solved not in kfs:  # the window no longer reaches the early map: it cannot join
                 self._give_up_early_map()
             elif parallax >= self.cfg.early_map_parallax:
-                self._join_early_map(solved)
+                self._join_early_map(self._well_triangulated(solved, {k: refined[k][:3, 3] for k in kfs}))
 
     def _give_up_early_map(self) -> None:
         self.joined = True
