@@ -4,6 +4,10 @@ Run: ``.venv/bin/python benchmarks/bench_memory.py [SEQUENCE]``. Default: the MH
 (182 s, 3,638 frames) that ``bench_frontend.py --accuracy`` renders into the cache, else
 the 60 s default sequence. Target (issue 6): memory flat on a 180 s sequence; the figure
 printed is the growth from the first sample after 20 s to the last, in MB and per minute.
+
+``--bag``: the 60 s default sequence written as a ROS 1 bag (raw mono8 images: about 430 MB),
+then read frame by frame as the front end reads it; the resident set's growth over the read
+against the bag's size (issue 22: a bag is never loaded whole; frames stream).
 """
 
 from __future__ import annotations
@@ -25,7 +29,32 @@ def rss_mb() -> float:
     return float("nan")
 
 
+def bag_streaming() -> None:
+    import tempfile
+
+    from mono_slam.datasets.formats.rosbag import write_bag
+    from mono_slam.datasets.sequence import SequenceOptions, open_sequence
+
+    folder = ensure_default_sequence(log=print)
+    with tempfile.TemporaryDirectory() as tmp:
+        bag = write_bag(open_sequence(folder), Path(tmp) / "default.bag")
+        size = bag.stat().st_size / 2**20
+        seq = open_sequence(bag, SequenceOptions(calib=str(folder / "mav0" / "cam0" / "sensor.yaml")))
+        cam = seq.camera
+        assert cam is not None
+        start, peak = rss_mb(), 0.0
+        for k in range(cam.frames):
+            cam.image(k)
+            peak = max(peak, rss_mb())
+    print(f"bag: {cam.frames} frames, {size:.0f} MB; reading it frame by frame: resident set {start:.0f} MB at "
+          f"the start, {peak:.0f} MB at its peak ({peak - start:+.0f} MB, {100 * (peak - start) / size:.1f} % of the "
+          "bag)")  # fmt: skip
+
+
 def main() -> None:
+    if "--bag" in sys.argv:
+        bag_streaming()
+        return
     seq = Path(sys.argv[1]) if len(sys.argv) > 1 else cache_dir() / "replay-MH_01_easy"
     if not (seq / "mav0").is_dir():
         seq = ensure_default_sequence(log=print)
