@@ -134,9 +134,10 @@ def test_dataset_info_of_a_bag_names_its_topics_and_calibration(short_synth: Pat
     assert info["cam0"]["frames"] == open_sequence(short_synth).camera.frames  # type: ignore[union-attr]
 
 
-def _tf_bag(path: Path, moving: tuple[str, ...]) -> Path:
-    """A bag with /tf only: each child in ``moving`` walks 1 m along x (world > child), and a
-    mount (kinect > camera) that stays put."""
+def _tf_bag(path: Path, moving: tuple[str, ...], pose_topic: bool = False) -> Path:
+    """A bag with /tf (and /tf_static, empty): each child in ``moving`` walks 1 m along x
+    (world > child), and a mount (kinect > camera) stays put; with ``pose_topic``, also a
+    PoseStamped ground truth that walks 2 m."""
     from rosbags.rosbag1 import Writer
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
@@ -145,8 +146,18 @@ def _tf_bag(path: Path, moving: tuple[str, ...]) -> Path:
     T = store.types
     with Writer(path) as w:
         conn = w.add_connection("/tf", "tf2_msgs/msg/TFMessage", typestore=store)
+        w.add_connection("/tf_static", "tf2_msgs/msg/TFMessage", typestore=store)
+        poses = w.add_connection("/mocap/pose", "geometry_msgs/msg/PoseStamped", typestore=store) if pose_topic \
+            else None
         for k in range(11):
             stamp = T["builtin_interfaces/msg/Time"](sec=100 + k, nanosec=0)
+            if poses is not None:
+                pose = T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=0.2 * k, y=0.0, z=0.0),
+                                                   orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0,
+                                                                                                 w=1.0))  # fmt: skip
+                ps = T["geometry_msgs/msg/PoseStamped"](header=T["std_msgs/msg/Header"](seq=k, stamp=stamp,
+                                                                                        frame_id="world"), pose=pose)
+                w.write(poses, (100 + k) * 1_000_000_000, store.serialize_ros1(ps, ps.__msgtype__))
             tfs = []
             for parent, child, x in [*(("world", c, 0.1 * k) for c in moving), ("kinect", "camera", 0.05)]:
                 tr = T["geometry_msgs/msg/Transform"](translation=T["geometry_msgs/msg/Vector3"](x=x, y=0.0, z=0.0),
@@ -171,6 +182,9 @@ def test_tf_gives_the_ground_truth_of_the_one_frame_that_moves(tmp_path: Path) -
     assert chosen is not None and len(chosen) == 11
     with pytest.raises(DatasetError, match="no child frame base"):
         open_sequence(two, SequenceOptions(gt_topic="/tf:base"))
+    beside = open_sequence(_tf_bag(tmp_path / "pose.bag", ("kinect", "marker"), pose_topic=True))
+    assert beside.describe()["topics"]["gt"] == "/mocap/pose"  # a pose topic beside /tf is the ground truth
+    assert beside.groundtruth_cam0().positions[-1, 0] == pytest.approx(2.0)  # type: ignore[union-attr]
 
 
 def test_batch_finds_bags_as_sequences(short_synth: Path, tmp_path: Path) -> None:

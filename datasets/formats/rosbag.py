@@ -231,9 +231,11 @@ class RosBag(Sequence):
         image = pick_topic(bag, conns, "image", IMAGE_TYPES, options.image_topic, KNOWN_IMAGE_TOPICS)
         imu_conn = pick_topic(bag, conns, "imu", IMU_TYPES, options.imu_topic, KNOWN_IMU_TOPICS)
         gt_topic, _, tf_child = (options.gt_topic or "").partition(":")
-        gt_conn = pick_topic(bag, conns, "gt", POSE_TYPES + POINT_TYPES + TF_TYPES, gt_topic or None)
-        if gt_conn is None or (gt_conn.msgtype in TF_TYPES and not gt_topic):  # /tf only where nothing else is
-            gt_conn = pick_topic(bag, conns, "gt", POSE_TYPES + POINT_TYPES, None) or gt_conn
+        if gt_topic:
+            gt_conn = pick_topic(bag, conns, "gt", POSE_TYPES + POINT_TYPES + TF_TYPES, gt_topic)
+        else:  # poses first, then points, then /tf (which most bags carry beside their ground truth)
+            gt_conn = (pick_topic(bag, conns, "gt", POSE_TYPES, None) or pick_topic(bag, conns, "gt", POINT_TYPES, None)
+                       or pick_topic(bag, conns, "gt", TF_TYPES, None, ("/tf",)))  # fmt: skip
         topics = {k: c.topic for k, c in (("image", image), ("imu", imu_conn), ("gt", gt_conn)) if c is not None}
         imu = read_imu(bag, reader, imu_conn) if imu_conn is not None else None
         camera: CameraStream | DatasetError | None = None
