@@ -118,3 +118,16 @@ def test_a_video_of_a_real_clip_tracks_as_its_frames(realseq_root: Path, tmp_pat
     assert abs(v_tracked - f_tracked) <= VIDEO_TRACKED_SLACK, (f_tracked, v_tracked)
     assert v_ate <= VIDEO_ATE_FACTOR * f_ate + VIDEO_ATE_SLACK_M, (f_ate, v_ate)
     print(f"frames: {f_tracked:.2f} tracked, ATE {f_ate:.4f} m; video: {v_tracked:.2f}, {v_ate:.4f} m")
+
+
+def test_a_file_that_is_not_a_video_is_one_line(tmp_path: Path) -> None:
+    bad = tmp_path / "clip.mp4"
+    bad.write_bytes(b"\x00\x01 not a video at all" * 100)
+    camchain = tmp_path / "camchain.yaml"
+    camchain.write_text("cam0:\n  camera_model: pinhole\n  distortion_model: none\n  intrinsics: [300, 300, 160, 120]\n"
+                        "  resolution: [320, 240]\n")  # fmt: skip
+    r = runner.invoke(app, ["slam", str(bad), "--out", str(tmp_path / "o"), "--calib", str(camchain)])
+    assert r.exit_code != 0 and "clip.mp4" in r.output and "video" in r.output and "Traceback" not in r.output
+    assert len(r.output.strip().splitlines()) <= 2, r.output
+    r = runner.invoke(app, ["slam", str(bad), "--out", str(tmp_path / "o")])
+    assert r.exit_code != 0 and "--calib" in r.output
