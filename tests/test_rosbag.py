@@ -194,3 +194,22 @@ def test_batch_finds_bags_as_sequences(short_synth: Path, tmp_path: Path) -> Non
     bag, ros2 = _bag(short_synth, tmp_path / "bags", 1), _bag(short_synth, tmp_path / "bags", 2)
     assert find_sequences([bag]) == [bag.resolve()]
     assert set(find_sequences([tmp_path / "bags"])) == {bag.resolve(), ros2.resolve()}
+
+
+def test_a_bag_s_frames_export_as_files_for_colmap(short_synth: Path, tmp_path: Path) -> None:
+    """COLMAP reads files: a streamed camera writes the selected frames as PNGs that decode to
+    the frames it streams; a folder's camera hands over its own files."""
+    from mono_slam.datasets.sequence import load_grey_image
+
+    bag = _bag(short_synth, tmp_path, 1)
+    cam = open_sequence(bag, SequenceOptions(calib=str(short_synth / "mav0" / "cam0" / "sensor.yaml"))).camera
+    assert cam is not None
+    idx = np.array([0, 7, 30])
+    folder, names = cam.export_frames(idx, tmp_path / "frames")
+    assert [int(n.removesuffix(".png")) for n in names] == list(cam.timestamps[idx])
+    for k, name in zip(idx, names, strict=True):
+        np.testing.assert_array_equal(load_grey_image(folder / name), cam.image(int(k)))
+    own = open_sequence(short_synth).camera
+    assert own is not None and own.export_frames(idx, tmp_path / "unused") == (own.image_dir,
+                                                                                [own.filenames[k] for k in idx])
+    assert not (tmp_path / "unused").exists()
