@@ -40,6 +40,7 @@ from mono_slam.datasets.synthetic.default import cache_dir, ensure_default_seque
 from mono_slam.eval.frontend import frontend_accuracy  # noqa: E402
 from mono_slam.eval.scale_results import EvaluationConfig, reference_from_groundtruth  # noqa: E402
 from mono_slam.frontend.backend import BackendConfig  # noqa: E402
+from mono_slam.frontend.loop import LoopConfig  # noqa: E402
 from mono_slam.frontend.pointmap import RedetectConfig  # noqa: E402
 from mono_slam.frontend.slam import SlamResult, run_slam  # noqa: E402
 from mono_slam.frontend.tracker import STEPS, TrackerConfig  # noqa: E402
@@ -172,22 +173,34 @@ def cost_vs_features(seq: Path, out: Path) -> None:
         print(f"  {target:>6} {vis:>7.0f} {n:>5.0f} {fps(r):>8.1f}  {breakdown(r)}")
 
 
-BACKENDS = {  # the EKF alone, the bundle adjustment without re-detection, the default, and it without the join
+BACKENDS = {  # the EKF alone, the bundle adjustment alone, the default, it without loop closure or the join
     "none": BackendConfig(kind="none"),
-    "window-only": BackendConfig(redetect=RedetectConfig(enabled=False)),
+    "window-only": BackendConfig(redetect=RedetectConfig(enabled=False), loop=LoopConfig(enabled=False)),
     "window": BackendConfig(),
+    "no-loop": BackendConfig(loop=LoopConfig(enabled=False)),  # the default without loop closure
     "no-join": BackendConfig(early_map_parallax=0.0),  # the default without joining the early map
 }
+
+
+def loops(r: SlamResult) -> str:
+    """Loops closed / candidates rejected, from the back end's log line ("-" without one)."""
+    line = next((ln for ln in r.log if " loops closed, " in ln), None)
+    if line is None:
+        return "-"
+    closed = line.split(" loops closed, ")[0].rsplit(" ", 1)[-1]
+    rejected = line.split(" loops closed, ")[1].split(" ", 1)[0]
+    return f"{closed}/{rejected}"
 
 
 def accuracy(data: Path, out: Path, builtin: Path) -> None:
     from mono_slam.datasets.synthetic.generate import SynthConfig, generate_sequence
 
     print("accuracy on rendered replays of the real flights and the built-in sequence (Sim(3) ATE), the EKF "
-          "alone (--backend none), with the keyframe bundle adjustment without re-detection (window-only) and "
-          "with it (window, the default), and the default without joining the early map (no-join):")  # fmt: skip
+          "alone (--backend none), the keyframe bundle adjustment without re-detection or loop closure (window-only), "
+          "the default (window), the default without loop closure (no-loop) and without joining the early map "
+          "(no-join); loops: closed / candidates rejected:")  # fmt: skip
     print(f"  {'sequence':<16} {'back end':<11} {'poses':>6} {'tracked':>8} {'path (m)':>8} {'ATE (m)':>8} "
-          f"{'ATE %':>6} {'drift':>6} {'p5-p95':>6} {'first':>6} {'frames/s':>8}  "
+          f"{'ATE %':>6} {'drift':>6} {'p5-p95':>6} {'first':>6} {'loops':>6} {'frames/s':>8}  "
           "anchors ORB-SLAM3 / DSO (m)")  # fmt: skip
     for name, (orb, dso) in {**ANCHORS, "built-in": (None, None)}.items():
         seq = builtin if name == "built-in" else cache_dir() / f"replay-{name}"
@@ -209,7 +222,8 @@ def accuracy(data: Path, out: Path, builtin: Path) -> None:
             first = f"{100 * (w[0] / np.median(w) - 1):+.1f} %"
             anchors = f"{orb:.3f} / {dso:.3f}" if orb is not None else ""
             print(f"  {name:<16} {kind:<11} {a.frames:>6} {100 * a.tracked_fraction:>7.1f}% {a.path_m:>8.1f} "
-                  f"{a.ate_rmse_m:>8.3f} {a.ate_percent:>5.2f}% {drift:>6} {spread:>6} {first:>6} {fps(r):>8.1f}  "
+                  f"{a.ate_rmse_m:>8.3f} {a.ate_percent:>5.2f}% {drift:>6} {spread:>6} {first:>6} {loops(r):>6} "
+                  f"{fps(r):>8.1f}  "
                   f"{anchors}",
                   flush=True)  # fmt: skip
     print(

@@ -4,7 +4,8 @@ The figures the front-end benchmark, the real-sequence tests and ``mono-slam run
 report, in one place: ATE RMSE after Sim(3) (metres, and percent of the ground-truth
 path length through the matched frames), the fraction of frames tracked, and the scale
 drift of :class:`eval.scale_results.ScaleReference` (the windowed Sim(3) scale's largest
-over its smallest value, minus one), and the orientation drift.
+over its smallest value, minus one), the orientation drift, and the end pose's error after
+aligning the first seconds alone.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mono_slam.datasets.sim3 import apply, umeyama
 from mono_slam.datasets.trajectory import Trajectory, associate, path_length
 from mono_slam.eval.metrics import evaluate
 from mono_slam.eval.scale_results import EvaluationConfig, ScaleReference, reference_from_groundtruth
@@ -52,3 +54,15 @@ def orientation_drift_deg(est: Trajectory, ref: Trajectory) -> np.ndarray:
     orientation drift, which no alignment removes but the first pose's."""
     Re, Rg = est.rotations, ref.interpolate(est.timestamps_ns).rotations
     return np.degrees((Rg.inv() * ((Rg[0] * Re[0].inv()) * Re)).magnitude())
+
+
+def end_error_m(est: Trajectory, ref: Trajectory, align_s: tuple[float, float] = (2.0, 10.0)) -> float:
+    """The last pose's distance from the ground truth (``ref`` interpolated at ``est``'s times)
+    after a Sim(3) alignment on the seconds ``align_s`` after ``est``'s first pose only: the
+    drift accumulated since then, which an alignment of the whole trajectory would spread
+    over it (what a loop closure has to take out)."""
+    g = ref.interpolate(est.timestamps_ns)
+    t = (est.timestamps_ns - est.timestamps_ns[0]) * 1e-9
+    first = (t >= align_s[0]) & (t <= align_s[1])
+    R, tt, s = umeyama(est.positions[first], g.positions[first])
+    return float(np.linalg.norm(apply(R, tt, s, est.positions[-1:]) - g.positions[-1:]))

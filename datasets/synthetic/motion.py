@@ -24,6 +24,7 @@ from scipy.ndimage import gaussian_filter1d
 from scipy.spatial.transform import Rotation, RotationSpline
 
 from mono_slam.datasets.errors import InputError
+from mono_slam.datasets.formats.euroc import EUROC_bTc0
 from mono_slam.datasets.sequence import GRAVITY as STANDARD_GRAVITY
 
 GRAVITY = np.array([0.0, 0.0, -STANDARD_GRAVITY])  # world frame, m/s^2
@@ -204,3 +205,21 @@ def hand_turn(
     R = Rotation.from_euler("z", yaw[:, None]) * Rotation.from_euler("x", roll[:, None]) * level
     p = np.column_stack([0.05 * np.sin(2 * np.pi * 0.3 * t), 0.03 * np.sin(2 * np.pi * 0.5 * t), np.zeros_like(t)])
     return t, p * moving[:, None] + np.array([0.0, 0.0, 1.5]), R
+
+
+def circle_flight(
+    turns: float = 1.15, period_s: float = 25.0, radius_m: float = 1.5, rest_s: float = 2.0
+) -> tuple[np.ndarray, np.ndarray, Rotation]:
+    """A camera carried round a circle, looking out from its centre, sampled at 200 Hz: at
+    rest ``rest_s``, a 2 s ramp, then ``turns`` turns of ``period_s`` each (more than one comes
+    back to where it started: a loop), bobbing 10 cm up and down. Returns ``t`` (s), ``wpb``
+    and ``wRb`` of EuRoC's body (its camera looks level and outward)."""
+    t = np.arange(0.0, rest_s + turns * period_s + 1.0, 0.005)
+    ramp = np.clip((t - rest_s) / 2.0, 0.0, 1.0)
+    ramp = ramp * ramp * (3 - 2 * ramp)
+    theta = np.cumsum(2 * np.pi / period_s * ramp) * 0.005
+    R = Rotation.from_euler("z", theta[:, None]) * Rotation.from_euler("y", -90, degrees=True)
+    view = (R.as_matrix() @ EUROC_bTc0[:3, :3])[:, :, 2]  # the camera's optical axis in the world
+    p = radius_m * view + np.array([0.0, 0.0, 1.5])
+    p[:, 2] += 0.1 * np.sin(2 * np.pi * t / 7.0) * ramp
+    return t, p, R

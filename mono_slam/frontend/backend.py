@@ -48,6 +48,7 @@ from mono_slam.datasets.sim3 import DegenerateAlignmentError, apply, umeyama
 from mono_slam.datasets.trajectory import Trajectory
 from mono_slam.frontend.geometry import quat_to_matrix
 from mono_slam.frontend.health import FrontendHealth, Solve, assess, jumped
+from mono_slam.frontend.loop import LoopConfig, LoopDetector, Sim3, View, bend_chain, verify
 from mono_slam.frontend.pointmap import RedetectConfig, RetiredMap
 from mono_slam.frontend.tracker import Retired
 
@@ -83,6 +84,7 @@ class BackendConfig:
     # forward, points near the epipole leave a bundle adjustment at 1000 times their depth
     early_map_min_angle_deg: float = bounded(2.0, 0.0, 180.0)
     redetect: RedetectConfig = field(default_factory=RedetectConfig)  # retired points found again
+    loop: LoopConfig = field(default_factory=LoopConfig)  # places found again by appearance (loop closure)
 
     def __post_init__(self) -> None:
         if not 2 <= self.fixed < self.window:  # two apart hold a scale; a window of held ones never solves
@@ -176,6 +178,9 @@ class KeyframeBackend:
         self.joined = False  # the current chain's early map has joined the refined map
         self.early_kept = 0  # the current chain's frames whose EKF points are kept for the join
         self.early_joined = 0  # frames placed by joining the early map, over all chains
+        self.loops = LoopDetector(self.cfg.loop)
+        self.loop_s = 0.0  # describing keyframes, recognising places, verifying, bending the chain
+        self._rng = np.random.default_rng(self.cfg.loop.seed)
 
     def new_map(self) -> None:
         """The EKF started a new map: the next frame starts a new keyframe chain."""
@@ -184,6 +189,7 @@ class KeyframeBackend:
         self.refined.clear()
         self.retired.clear()
         self.seen_by.clear()
+        self.loops.clear()
         self.since_keyframe = 0
         self.joined = False
         self.early_kept = 0
@@ -195,7 +201,7 @@ class KeyframeBackend:
         refined, and whose keyframes saw them from directions ``min_parallax_deg`` apart (a
         point triangulated from a short baseline has an uncertain depth; held as an anchor it
         would hold that error) join the map of retired points."""
-        if not self.cfg.redetect.enabled:
+        if not (self.cfg.redetect.enabled or self.cfg.loop.enabled):  # the loop's guided search uses them too
             return
         for r in retired:
             if r.left_view and r.id in self.refined and self._parallax_deg(r.id) >= self.cfg.redetect.min_parallax_deg:
@@ -260,7 +266,7 @@ class KeyframeBackend:
                 refined, ratio = last.place(T), last.ratio
             t0 = time.perf_counter()
             found = (self.retired.search(image, refined, T, self.points, len(self.keyframes), set(observations))
-                     if image is not None else {})  # fmt: skip
+                     if image is not None and self.cfg.redetect.enabled else {})  # fmt: skip
             self.search_s += time.perf_counter() - t0
             pixels = {**observations, **found}
             if pixels:
@@ -273,6 +279,8 @@ class KeyframeBackend:
             for fid in obs:
                 self.seen_by.setdefault(fid, []).append(len(self.keyframes) - 1)
             self.since_keyframe = 0
+            if self.cfg.loop.enabled and image is not None:
+                self._close_loop(image, observations)
             self._solve()
         keep_points = not self.joined and self.cfg.early_map_parallax > 0 and self.early_kept < MAX_EARLY_FRAMES
         self.early_kept += keep_points
@@ -354,7 +362,8 @@ class KeyframeBackend:
         baseline = float(np.linalg.norm(centre - refined[kfs[0]][:3, 3]))
         parallax = baseline / depth if depth > 0 else 0.0
         last = next((s for s in reversed(self.history) if s.accepted and s.map_id == self.map_id), None)
-        accepted = last is None or not jumped(ratio, last.ratio, self.cfg.max_scale_jump)
+        # the newest keyframe carries the last accepted solve's ratio (as a loop closure bent it)
+        accepted = last is None or not jumped(ratio, newest.ratio, self.cfg.max_scale_jump)
         self.history.append(Solve(newest.t_ns, self.map_id, ratio, parallax, accepted))
         self.solves += 1
         self.solve_s += time.perf_counter() - t0
@@ -373,6 +382,75 @@ class KeyframeBackend:
                 self._give_up_early_map()
             elif parallax >= self.cfg.early_map_parallax:
                 self._join_early_map(self._well_triangulated(solved, {k: refined[k][:3, 3] for k in kfs}))
+
+    def _close_loop(self, image: np.ndarray, observations: dict[int, np.ndarray]) -> None:
+        """The newest keyframe's place recognised among the chain's old keyframes, verified,
+        and the chain from there bent to it (:mod:`mono_slam.frontend.loop`); the old points
+        join the keyframe's observations as points found again, for the bundle adjustment."""
+        t0 = time.perf_counter()
+        k = len(self.keyframes) - 1
+        kf = self.keyframes[k]
+        query = self.loops.describe(image, observations)
+        match = self.loops.candidate(query, self.seen_by, k)
+        self.loops.remember(query)
+        # a keyframe of the early map is where the EKF put it (its frames join the refined map, it does not)
+        c = match.keyframe if match is not None else None
+        if match is not None and c is not None and self.keyframes[c].map_id == self.map_id and self.keyframes[c].solved:
+            pairs = [(i, j) for i, j in match.pairs if i in kf.obs and i in self.points and j in self.points]
+            self._verify_and_bend(k, c, pairs, image)
+        self.loop_s += time.perf_counter() - t0
+
+    def _verify_and_bend(self, k: int, c: int, pairs: list[tuple[int, int]], image: np.ndarray) -> None:
+        kf, old = self.keyframes[k], self.keyframes[c]
+        x = np.array([self.points[i] for i, _ in pairs]).reshape(-1, 3)
+        y = np.array([self.points[j] for _, j in pairs]).reshape(-1, 3)
+        new_view = View(kf.sTc, np.array([kf.obs[i] for i, _ in pairs]).reshape(-1, 2))
+        old_view = View(old.sTc, np.array([old.obs[j] for _, j in pairs]).reshape(-1, 2))
+        verdict = verify(self.camera, x, y, new_view, old_view, self.cfg.loop, self._rng)
+        when = f"keyframe {k} ({kf.t_ns * 1e-9:.2f} s) to keyframe {c} ({old.t_ns * 1e-9:.2f} s)"
+        found: dict[int, np.ndarray] = {}
+        if verdict.S is not None:  # the guided search: the old visit's points where S puts the camera
+            recent = k - self.cfg.loop.min_gap_keyframes
+            at = (verdict.S @ Sim3.from_pose(kf.sTc)).pose()
+            seen = self.retired.search(image, at, kf.sTc_ekf, self.points, k, exclude=set(kf.obs))
+            found = {j: uv for j, uv in seen.items() if self.seen_by.get(j) and self.seen_by[j][-1] <= recent}
+        confirmed = int(verdict.inliers.sum()) + len(found)
+        if verdict.S is None or confirmed < self.cfg.loop.min_confirmed:
+            self.loops.rejected += 1
+            why = verdict.why or (f"{confirmed} points confirm it (its {int(verdict.inliers.sum())} inliers and "
+                                  f"{len(found)} found by projection; need {self.cfg.loop.min_confirmed})")  # fmt: skip
+            if len(self.loops.log) < 20:
+                self.loops.log.append(f"back end: loop candidate {when} rejected: {why}")
+            return
+        assert verdict.S is not None
+        chain = list(range(c, k + 1))
+        poses = [Sim3.from_pose(self.keyframes[n].sTc) for n in chain]
+        corrections = bend_chain(poses, verdict.S)
+        moved = float(np.linalg.norm(corrections[-1](kf.sTc[:3, 3]) - kf.sTc[:3, 3]))
+        for n, G, P in zip(chain, corrections, poses, strict=True):
+            bent = G @ P
+            self.keyframes[n].sTc = bent.pose()
+            self.keyframes[n].ratio *= bent.s
+        by_keyframe = dict(zip(chain, corrections, strict=True))
+        for fid, kfs in self.seen_by.items():  # each point with the last keyframe that saw it
+            if fid in self.points and kfs[-1] in by_keyframe and kfs[-1] != c:
+                self.points[fid] = by_keyframe[kfs[-1]](self.points[fid])
+        # the two visits' points, tied: the old ones join the new keyframe as points found again
+        tied = {j: kf.obs[i] for (i, j), ok in zip(pairs, verdict.inliers, strict=True) if ok}
+        if found:
+            ids = list(found)
+            uv = self._undistorted(np.array([found[j] for j in ids]))
+            tied.update({j: uv[n] for n, j in enumerate(ids)})
+        for j, uv_j in tied.items():
+            if j not in kf.obs:
+                kf.obs[j] = uv_j
+                kf.revisits.add(j)
+                self.seen_by[j].append(k)
+        self.loops.found += 1
+        if len(self.loops.log) < 20:
+            self.loops.log.append(f"back end: loop closed, {when}: {int(verdict.inliers.sum())} of {len(pairs)} "
+                                  f"matches verified and {len(found)} old points found by projection, scale "
+                                  f"{verdict.S.s:.3f}, the new keyframe moved {moved:.3f}")  # fmt: skip
 
     def _give_up_early_map(self) -> None:
         self.joined = True

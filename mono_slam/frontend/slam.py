@@ -210,7 +210,10 @@ class MonoSlam(PoseSource):
                               f"{backend.solve_s:.1f} s; {backend.revisits} observations of retired points found "
                               f"again ({len(backend.retired)} retired), {backend.search_s:.1f} s; {backend.rejected} "
                               f"rejected (scale jump beyond {backend.cfg.max_scale_jump:g}x); "
-                              f"{backend.early_joined} early frames joined to the refined map")  # fmt: skip
+                              f"{backend.early_joined} early frames joined to the refined map; "
+                              f"{backend.loops.found} loops closed, {backend.loops.rejected} candidates rejected, "
+                              f"{backend.loop_s:.1f} s")  # fmt: skip
+            result.log.extend(backend.loops.log)
             result.log.extend(backend.refusals(ts[0]))
             result.health = backend.health(ts[0]).summary()
         if tracker.cfg.rotation_prior:
