@@ -70,8 +70,10 @@ def main() -> None:
                 spent = line.rsplit(", ", 1)[-1]
                 print(f"  {flight:<10} {name:<22} {a.ate_rmse_m:>8.4f} {end_error_m(r.trajectory, gt):>8.4f} "
                       f"{closed:>6} {rejected:>8} {spent:>6}", flush=True)  # fmt: skip
-    print("  end: the last pose's error after a Sim(3) alignment of 2-10 s alone; loops: closed; rejected: "
-          "candidates that failed verification")
+    print(
+        "  end: the last pose's error after a Sim(3) alignment of 2-10 s alone; loops: closed; rejected: "
+        "candidates that failed verification"
+    )
 
 
 if __name__ == "__main__":

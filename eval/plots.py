@@ -18,8 +18,14 @@ from matplotlib.figure import Figure
 
 from mono_slam.datasets.atomic import follow_umask
 
-COLORS = {"ekf": "tab:blue", "svsf": "tab:orange", "svsf-ekf": "tab:green", "asvsf": "tab:red",
-          "fixed-lag": "tab:purple", "truth": "black"}
+COLORS = {
+    "ekf": "tab:blue",
+    "svsf": "tab:orange",
+    "svsf-ekf": "tab:green",
+    "asvsf": "tab:red",
+    "fixed-lag": "tab:purple",
+    "truth": "black",
+}
 
 
 def scale_vs_time(

@@ -204,8 +204,13 @@ def scale_guess(sTc: Trajectory, imu: ImuData, bTc: np.ndarray, from_ns: int, wi
 
 
 def estimate_scale(
-    sTc: Trajectory, imu: ImuData, bTc: np.ndarray, filters: list[str], cfg: ScaleConfig | None = None,
-    segments: np.ndarray | None = None, position_sigma: np.ndarray | None = None,
+    sTc: Trajectory,
+    imu: ImuData,
+    bTc: np.ndarray,
+    filters: list[str],
+    cfg: ScaleConfig | None = None,
+    segments: np.ndarray | None = None,
+    position_sigma: np.ndarray | None = None,
 ) -> ScaleRun:
     """Each estimator's scale history over the poses ``sTc`` (camera in an up-to-scale SLAM
     frame) and the IMU. ``segments`` (one id per pose, non-decreasing) marks the maps of a
@@ -268,8 +273,12 @@ def estimate_scale(
         gyro_corrected = ImuData(imu.timestamps_ns, imu.gyro - alignment.gyro_bias, imu.accel)
         first_map = sTc if segments is None else sTc.subset(segments == segments[0])
         fit = check_motion(first_map, gyro_corrected, bTc, fused_from, cfg.checks, report)
-        good_fit = fit is not None and fit.scale > 0 and fit.explained > 0.9 and \
-            fit.relative_sigma < cfg.checks.observable_sigma
+        good_fit = (
+            fit is not None
+            and fit.scale > 0
+            and fit.explained > 0.9
+            and fit.relative_sigma < cfg.checks.observable_sigma
+        )
         if good_fit:
             assert fit is not None
             up_rest = alignment.R_ns.T @ np.array([0.0, 0.0, 1.0])
@@ -280,8 +289,11 @@ def estimate_scale(
             # turned against the later map (3 deg on the MH_05 replay), or there was no rest
             if turned > cfg.checks.max_rest_motion_deg or not alignment.rest_is_static:
                 alignment = dataclasses.replace(alignment, R_ns=rotation_between(fit.up_s, np.array([0.0, 0.0, 1.0])))
-                why = "the IMU does not rest at the start" if not alignment.rest_is_static else \
-                    f"it is {turned:.1f} deg from the first pose's"
+                why = (
+                    "the IMU does not rest at the start"
+                    if not alignment.rest_is_static
+                    else f"it is {turned:.1f} deg from the first pose's"
+                )
                 report.notes.append(f"gravity's direction in the poses' frame is taken from their first "
                                     f"{(fit.t1_ns - fit.t0_ns) * 1e-9:.0f} s of motion ({why})")  # fmt: skip
         elif not alignment.rest_is_static:
@@ -319,7 +331,7 @@ def estimate_scale(
         except EstimatorFailedError as e:  # the others stand; the run says which one did not
             report.notes.append(f"{name} did not run: {e}")
     if not run.histories:
-        raise UnobservableScaleError("no estimator could run: " + "; ".join(report.notes[-len(filters):]))
+        raise UnobservableScaleError("no estimator could run: " + "; ".join(report.notes[-len(filters) :]))
     for h in run.histories.values():
         consistency.apply(h, cfg.consistency)
     return run

@@ -470,14 +470,28 @@ def run_kernel(inp: KernelInputs, p: KernelParams) -> KernelOutput:
             continue
         if code == 0:
             if kd == 0:
-                Yn, Pn, e_post, s, nis, ok = _correct(p.kind, Y, P, inp.vision_z[i], rows_v, R_v, True, e_v,
-                                                      p.gamma, p.pi, p.psi_sig, p.psi_max_sig, p.pi_weighted)
+                Yn, Pn, e_post, s, nis, ok = _correct(
+                    p.kind,
+                    Y,
+                    P,
+                    inp.vision_z[i],
+                    rows_v,
+                    R_v,
+                    True,
+                    e_v,
+                    p.gamma,
+                    p.pi,
+                    p.psi_sig,
+                    p.psi_max_sig,
+                    p.pi_weighted,
+                )
                 if ok and p.kind != EKF:
                     e_v = e_post
             else:
                 z = _imu_z(Y[PHI0 : PHI0 + 3], inp.imu_accel[i], inp.imu_gyro[i])
-                Yn, Pn, e_post, s, nis, ok = _correct(p.kind, Y, P, z, rows_i, p.R_i, False, e_i, p.gamma, p.pi,
-                                                      p.psi_sig, p.psi_max_sig, p.pi_weighted)
+                Yn, Pn, e_post, s, nis, ok = _correct(
+                    p.kind, Y, P, z, rows_i, p.R_i, False, e_i, p.gamma, p.pi, p.psi_sig, p.psi_max_sig, p.pi_weighted
+                )
                 if ok and p.kind != EKF:
                     e_i = e_post
             if ok:

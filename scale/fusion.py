@@ -155,8 +155,6 @@ def initial_state(z: np.ndarray, lam0: float, velocity: np.ndarray | None = None
     return Y
 
 
-
-
 def new_segment(Y: np.ndarray, P: np.ndarray, z: np.ndarray, P0: np.ndarray, lam: float, sigma: float
                 ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """The first pose of a new map: position and attitude re-anchored on it (:func:`reanchor`),

@@ -197,7 +197,8 @@ def test_one_number_format_per_kind_of_figure() -> None:
     in every table built from the rows (the run's table mixed 110,294 with 95962.6206)."""
     from mono_slam.eval.scale_results import column_titles, table
 
-    rows = [{"steps_per_s": 95962.6206, "realtime_factor": 46, "converged_s": 12.6499, "ate_se3": 0.026512,
-             "scale": 1.7}]
+    rows = [
+        {"steps_per_s": 95962.6206, "realtime_factor": 46, "converged_s": 12.6499, "ate_se3": 0.026512, "scale": 1.7}
+    ]
     _, body = table(rows, ("steps_per_s", "realtime_factor", "converged_s", "ate_se3", "scale"), column_titles())
     assert body == [["95,963", "46", "12.65", "0.027", 1.7]]  # a scale stays a number for eval.tables.fmt

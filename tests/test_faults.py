@@ -120,7 +120,7 @@ def _edit_imu(seq: Path, fn) -> Path:  # type: ignore[no-untyped-def]
         (lambda ls: [*ls[:40], ls[40].rsplit(",", 1)[0] + ",inf\n", *ls[41:]], ":41:"),
         (lambda ls: [*ls[:40], ls[39], *ls[41:]], ":41:"),  # duplicate timestamp
         (lambda ls: [*ls[:39], ls[40], ls[39], *ls[41:]], ":41:"),  # backwards
-        (lambda ls: [*ls[:-1], ls[-1][:len(ls[-1]) // 2]], "truncated"),
+        (lambda ls: [*ls[:-1], ls[-1][: len(ls[-1]) // 2]], "truncated"),
     ],
     ids=["short-row", "garbled", "nan", "inf", "duplicate", "backwards", "truncated-last-row"],
 )

@@ -237,8 +237,10 @@ def test_sigterm_stops_a_synth_like_ctrl_c(tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     "args",
     [
-        ["dataset", "synth", "OUT", "--duration", "0"], ["dataset", "synth", "OUT", "--duration", "inf"],
-        ["dataset", "synth", "OUT", "--duration", "1e9"], ["dataset", "synth", "OUT", "--rate", "0"],
+        ["dataset", "synth", "OUT", "--duration", "0"],
+        ["dataset", "synth", "OUT", "--duration", "inf"],
+        ["dataset", "synth", "OUT", "--duration", "1e9"],
+        ["dataset", "synth", "OUT", "--rate", "0"],
         ["scale", "--poses", "P", "--imu", "P", "--out", "OUT", "--scale0", "0"],
         ["scale", "--poses", "P", "--imu", "P", "--out", "OUT", "--scale0", "-1"],
         ["evaluate", "--est", "P", "--gt", "P", "--max-diff", "-1"],
@@ -332,7 +334,7 @@ def test_numerical_failures_name_their_file_and_cause(seq: Path, tmp_path: Path)
     r = runner.invoke(app, ["scale", "--poses", str(poses), "--imu", str(seq), "--out", str(tmp_path / "o")])
     line = one_error_line(r.stderr)
     assert r.exit_code == 1 and str(seq) in line and "accelerometer reads 0.00 m/s^2" in line
-    imu.write_text("\n".join([rows[0], "99999999999999999999" + rows[1][rows[1].index(","):], *rows[2:]]) + "\n")
+    imu.write_text("\n".join([rows[0], "99999999999999999999" + rows[1][rows[1].index(",") :], *rows[2:]]) + "\n")
     r = runner.invoke(app, ["dataset", "info", str(seq)])
     assert r.exit_code == 1 and f"{imu}:2:" in one_error_line(r.stderr) and "does not fit int64" in r.stderr
 
@@ -346,8 +348,19 @@ def test_an_output_that_is_an_input_or_another_output_is_refused_before_the_work
         (["slam", str(seq), "--out", str(out), "--rerun", str(out / "trajectory.tum")], "a file this command writes"),
         (["slam", str(seq), "--out", str(out), "--rerun", str(gt_file)], "is an input of this command"),
         (["slam", str(seq), "--out", str(seq / "mav0")], "is an input of this command"),
-        (["slam", str(seq), "--out", str(out), "--video", str(tmp_path / "v.mp4"), "--rerun", str(tmp_path / "v.mp4")],
-         "is given for two outputs"),
+        (
+            [
+                "slam",
+                str(seq),
+                "--out",
+                str(out),
+                "--video",
+                str(tmp_path / "v.mp4"),
+                "--rerun",
+                str(tmp_path / "v.mp4"),
+            ],
+            "is given for two outputs",
+        ),
     ]
     for args, words in cases:
         r = runner.invoke(app, args)

@@ -46,8 +46,17 @@ def _project_errors() -> list[type[BaseException]]:
 def test_every_error_of_the_project_has_the_one_root_and_none_is_a_value_error() -> None:
     errors = _project_errors()
     names = {e.__name__ for e in errors}
-    assert {"DatasetError", "TrajectoryError", "AlignmentError", "ImuError", "InconsistentInputsError",
-            "UnobservableScaleError", "EstimatorFailedError", "DegenerateAlignmentError", "InputError"} <= names
+    assert {
+        "DatasetError",
+        "TrajectoryError",
+        "AlignmentError",
+        "ImuError",
+        "InconsistentInputsError",
+        "UnobservableScaleError",
+        "EstimatorFailedError",
+        "DegenerateAlignmentError",
+        "InputError",
+    } <= names
     strays = [e.__name__ for e in errors if not issubclass(e, MonoSlamError)]
     assert not strays, f"errors outside the root: {strays}"
     values = [e.__name__ for e in errors if issubclass(e, ValueError)]

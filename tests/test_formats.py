@@ -252,8 +252,12 @@ def test_slam_and_scale_write_the_formats_asked_for_and_refuse_others(short_synt
     s = runner.invoke(app, ["scale", "--poses", str(out / "trajectory.tum"), "--imu", str(short_synth), "--out",
                             str(tmp_path / "scale"), "--filters", "ekf", "--format", "euroc,kitti"])  # fmt: skip
     assert s.exit_code == 0, s.output
-    assert {p.name for p in (tmp_path / "scale" / "ekf").iterdir()} >= {"trajectory.tum", "trajectory.csv",
-                                                                        "trajectory.kitti", "trajectory.kitti.times"}
+    assert {p.name for p in (tmp_path / "scale" / "ekf").iterdir()} >= {
+        "trajectory.tum",
+        "trajectory.csv",
+        "trajectory.kitti",
+        "trajectory.kitti.times",
+    }
 
 
 # ----------------------------------------------------------------------------- Kalibr calibrations
@@ -269,7 +273,7 @@ def _kalibr_from_sensor_yaml(seq: Path, out: Path, shift_s: float = 0.0, model: 
   T_cam_imu:
 {rows}
   camera_model: pinhole
-  distortion_coeffs: [{', '.join(repr(float(v)) for v in m.distortion[:4])}]
+  distortion_coeffs: [{", ".join(repr(float(v)) for v in m.distortion[:4])}]
   distortion_model: {model}
   intrinsics: [{m.fx!r}, {m.fy!r}, {m.cx!r}, {m.cy!r}]
   resolution: [{m.width}, {m.height}]

@@ -113,8 +113,9 @@ def test_a_video_of_a_real_clip_tracks_as_its_frames(realseq_root: Path, tmp_pat
                                 *extra])  # fmt: skip
         assert r.exit_code == 0, r.output
         assert "ATE" in r.output, r.output  # evaluated against --gt on the frames' clock
-    (f_tracked, f_ate), (v_tracked, v_ate) = (_accuracy(tmp_path / n, gt, len(images)) for n in ("frames-run",
-                                                                                                 "video-run"))
+    (f_tracked, f_ate), (v_tracked, v_ate) = (
+        _accuracy(tmp_path / n, gt, len(images)) for n in ("frames-run", "video-run")
+    )
     assert abs(v_tracked - f_tracked) <= VIDEO_TRACKED_SLACK, (f_tracked, v_tracked)
     assert v_ate <= VIDEO_ATE_FACTOR * f_ate + VIDEO_ATE_SLACK_M, (f_ate, v_ate)
     print(f"frames: {f_tracked:.2f} tracked, ATE {f_ate:.4f} m; video: {v_tracked:.2f}, {v_ate:.4f} m")

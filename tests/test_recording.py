@@ -106,7 +106,6 @@ def test_serving_finds_free_ports_when_rerun_s_are_taken(tmp_path: Path) -> None
     assert ":9876" not in grpc
 
 
-
 QUARTER = 0.25  # a recording with JPEG frames against the same with the PNG files' bytes (issue 22: at most)
 MIN_PSNR_DB = 33.0  # a decoded frame against its PNG (JPEG at quality 75: 36-37 dB on renders, 39 on EuRoC's)
 

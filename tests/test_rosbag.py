@@ -147,16 +147,18 @@ def _tf_bag(path: Path, moving: tuple[str, ...], pose_topic: bool = False) -> Pa
     with Writer(path) as w:
         conn = w.add_connection("/tf", "tf2_msgs/msg/TFMessage", typestore=store)
         w.add_connection("/tf_static", "tf2_msgs/msg/TFMessage", typestore=store)
-        poses = w.add_connection("/mocap/pose", "geometry_msgs/msg/PoseStamped", typestore=store) if pose_topic \
-            else None
+        poses = (
+            w.add_connection("/mocap/pose", "geometry_msgs/msg/PoseStamped", typestore=store) if pose_topic else None
+        )
         for k in range(11):
             stamp = T["builtin_interfaces/msg/Time"](sec=100 + k, nanosec=0)
             if poses is not None:
                 pose = T["geometry_msgs/msg/Pose"](position=T["geometry_msgs/msg/Point"](x=0.2 * k, y=0.0, z=0.0),
                                                    orientation=T["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0,
                                                                                                  w=1.0))  # fmt: skip
-                ps = T["geometry_msgs/msg/PoseStamped"](header=T["std_msgs/msg/Header"](seq=k, stamp=stamp,
-                                                                                        frame_id="world"), pose=pose)
+                ps = T["geometry_msgs/msg/PoseStamped"](
+                    header=T["std_msgs/msg/Header"](seq=k, stamp=stamp, frame_id="world"), pose=pose
+                )
                 w.write(poses, (100 + k) * 1_000_000_000, store.serialize_ros1(ps, ps.__msgtype__))
             tfs = []
             for parent, child, x in [*(("world", c, 0.1 * k) for c in moving), ("kinect", "camera", 0.05)]:
@@ -210,6 +212,8 @@ def test_a_bag_s_frames_export_as_files_for_colmap(short_synth: Path, tmp_path: 
     for k, name in zip(idx, names, strict=True):
         np.testing.assert_array_equal(load_grey_image(folder / name), cam.image(int(k)))
     own = open_sequence(short_synth).camera
-    assert own is not None and own.export_frames(idx, tmp_path / "unused") == (own.image_dir,
-                                                                                [own.filenames[k] for k in idx])
+    assert own is not None and own.export_frames(idx, tmp_path / "unused") == (
+        own.image_dir,
+        [own.filenames[k] for k in idx],
+    )
     assert not (tmp_path / "unused").exists()

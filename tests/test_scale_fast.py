@@ -57,9 +57,7 @@ def test_compiled_loop_resets_like_the_reference() -> None:
     cfg.safeguards.scale_max = 1.5
     fast, ref = both(sim, cfg)
     for name in FILTERS:
-        assert [(r.t_ns, r.code) for r in fast[name].resets] == [
-            (r.t_ns, r.code) for r in ref[name].resets
-        ]
+        assert [(r.t_ns, r.code) for r in fast[name].resets] == [(r.t_ns, r.code) for r in ref[name].resets]
         assert fast[name].resets, name
         np.testing.assert_allclose(fast[name].scale, ref[name].scale, atol=AGREE, rtol=0)
 

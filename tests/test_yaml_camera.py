@@ -128,8 +128,12 @@ def test_fisheye_undistortion_matches_opencv_and_inverts_projection_over_the_ima
     uv = np.c_[uu.ravel(), vv.ravel()]
     uv = uv[np.hypot(*(uv - [FISHEYE.cx, FISHEYE.cy]).T) < 1.35 * FISHEYE.fx]  # inside 77 degrees off axis
     ours = FISHEYE.undistort(FISHEYE.pixels_to_normalized(uv))
-    ref = cv2.fisheye.undistortPoints(uv[:, None], FISHEYE.K, np.array(FISHEYE.distortion),
-                                      criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-14))
+    ref = cv2.fisheye.undistortPoints(
+        uv[:, None],
+        FISHEYE.K,
+        np.array(FISHEYE.distortion),
+        criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-14),
+    )
     np.testing.assert_allclose(ours, ref[:, 0], rtol=1e-7, atol=1e-9)
     np.testing.assert_allclose(FISHEYE.project(FISHEYE.unproject(uv) * 2.3), uv, atol=1e-8)
 

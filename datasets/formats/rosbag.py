@@ -172,8 +172,11 @@ class BagCameraStream(StreamedCameraStream):
                 except ValueError as e:
                     yield ImageError(self.folder, f"topic {self.topic}: message {k}: {e}")
                     continue
-                yield img if img is not None else ImageError(
-                    self.folder, f"topic {self.topic}: message {k} does not decode as an 8-bit image")
+                yield (
+                    img
+                    if img is not None
+                    else ImageError(self.folder, f"topic {self.topic}: message {k} does not decode as an 8-bit image")
+                )
         finally:
             reader.close()
 
@@ -252,8 +255,16 @@ class RosBag(Sequence):
             else:
                 stamps = stamps + round(sensor.time_shift_s * 1e9)
                 names = [f"{k:06d}" for k in range(stamps.size)]
-                camera = BagCameraStream(bag, bag / image.topic.strip("/"), sensor, stamps, names,
-                                         np.ones(stamps.size, bool), topic=image.topic, msgtype=image.msgtype)
+                camera = BagCameraStream(
+                    bag,
+                    bag / image.topic.strip("/"),
+                    sensor,
+                    stamps,
+                    names,
+                    np.ones(stamps.size, bool),
+                    topic=image.topic,
+                    msgtype=image.msgtype,
+                )
         gt, positions = None, None
         if gt_conn is not None and gt_conn.msgtype in TF_TYPES:
             gt = read_tf(bag, reader, gt_conn, tf_child or None)
@@ -462,13 +473,15 @@ def read_tf(bag: Path, reader: Any, connection: Any, child: str | None) -> Traje
         for tf in m.transforms:
             tr, rot = tf.transform.translation, tf.transform.rotation
             series.setdefault((str(tf.header.frame_id), str(tf.child_frame_id)), []).append(
-                (stamp_ns(tf), (tr.x, tr.y, tr.z, rot.x, rot.y, rot.z, rot.w)))
+                (stamp_ns(tf), (tr.x, tr.y, tr.z, rot.x, rot.y, rot.z, rot.w))
+            )
     if child is not None:
         keys = [k for k in series if k[1].strip("/") == child.strip("/")]
         if not keys:
             raise DatasetError(bag, f"{connection.topic} has no child frame {child} (it has "
                                f"{', '.join(sorted(k[1] for k in series))})")  # fmt: skip
     else:
+
         def path(rows: list[tuple[int, tuple[float, ...]]]) -> float:
             p = np.asarray([r[1][:3] for r in rows])
             return float(np.linalg.norm(np.diff(p, axis=0), axis=1).sum()) if len(p) > 1 else 0.0

@@ -144,8 +144,10 @@ End = Annotated[float | None, typer.Option(help="Front end: end, seconds after t
 Every = Annotated[int, typer.Option(min=1, help="Front end: every N-th frame.")]
 ConfigFile = Annotated[Path | None, typer.Option(help="YAML config over the defaults (see `config dump`).")]
 Calib = Annotated[
-    Path | None, typer.Option(help="A camera calibration over the folder's own: a Kalibr camchain(-imucam).yaml or a "
-                                 "EuRoC sensor.yaml.")
+    Path | None,
+    typer.Option(
+        help="A camera calibration over the folder's own: a Kalibr camchain(-imucam).yaml or a EuRoC sensor.yaml."
+    ),
 ]
 GroundTruth = Annotated[
     Path | None, typer.Option("--gt", help="A ground-truth file where the folder has none in its place (TUM, KITTI).")
@@ -300,8 +302,10 @@ def _write_json(data: Any) -> None:
 @dataset_app.command("info")
 @handle_errors
 def dataset_info(
-    path: Annotated[Path, typer.Argument(
-        help="A sequence: a folder (EuRoC: the root, its mav0/, or a path inside it) or a ROS bag.")],
+    path: Annotated[
+        Path,
+        typer.Argument(help="A sequence: a folder (EuRoC: the root, its mav0/, or a path inside it) or a ROS bag."),
+    ],
     json_out: Annotated[bool, typer.Option("--json", help="Print machine-readable JSON instead of a table.")] = False,
     calib: Calib = None,
     gt: GroundTruth = None,
@@ -338,23 +342,31 @@ def dataset_synth(
     ] = "synthetic",
     seed: Annotated[int, typer.Option(help="Seed of the world, the flight, and every noise.")] = 0,
     duration: Annotated[
-        float | None, typer.Option(help="Seconds to generate (default 60 for generated flights, all for replay).",
-                                   callback=within(high=24 * 3600.0))
+        float | None,
+        typer.Option(
+            help="Seconds to generate (default 60 for generated flights, all for replay).",
+            callback=within(high=24 * 3600.0),
+        ),
     ] = None,
     start: Annotated[
-        float, typer.Option(help="Replay: window start, seconds after the ground truth starts.",
-                            callback=within(low_open=False))
+        float,
+        typer.Option(
+            help="Replay: window start, seconds after the ground truth starts.", callback=within(low_open=False)
+        ),
     ] = 0.0,
     end: Annotated[
         float | None, typer.Option(help="Replay: window end, seconds after the ground truth starts.", callback=within())
     ] = None,
     rate: Annotated[
-        float, typer.Option(help="Camera rate (Hz) when the source has no cam0 timestamps.",
-                            callback=within(high=1000.0))
+        float,
+        typer.Option(help="Camera rate (Hz) when the source has no cam0 timestamps.", callback=within(high=1000.0)),
     ] = 20.0,
     speed: Annotated[
-        float, typer.Option(help="Replay: fly the path this many times faster (0.5: half speed; synthetic IMU).",
-                            callback=within(high=10.0))
+        float,
+        typer.Option(
+            help="Replay: fly the path this many times faster (0.5: half speed; synthetic IMU).",
+            callback=within(high=10.0),
+        ),
     ] = 1.0,
     exposure_changes: Annotated[bool, typer.Option(help="Vary the exposure slowly, like auto-exposure.")] = False,
     noise: Annotated[bool, typer.Option(help="Image and IMU noise (--no-noise for ideal data).")] = True,
@@ -402,8 +414,10 @@ def scale_cmd(
     ] = None,
     scale0: Annotated[
         float | None,
-        typer.Option(help="Initial scale lambda_0 (metres per SLAM unit); default: fitted to the first motion.",
-                     callback=within()),
+        typer.Option(
+            help="Initial scale lambda_0 (metres per SLAM unit); default: fitted to the first motion.",
+            callback=within(),
+        ),
     ] = None,
     config: ConfigFile = None,
     imu_calib: ImuCalib = None,
@@ -575,8 +589,9 @@ def colmap_cmd(
 @handle_errors
 def evaluate_cmd(
     est: Annotated[Path, typer.Option(help="Estimated trajectory: TUM file or EuRoC CSV.")],
-    gt: Annotated[Path, typer.Option(
-        help="Reference: TUM file, EuRoC CSV, or a sequence folder or ROS bag (its ground truth).")],
+    gt: Annotated[
+        Path, typer.Option(help="Reference: TUM file, EuRoC CSV, or a sequence folder or ROS bag (its ground truth).")
+    ],
     align: Annotated[AlignMode, typer.Option(help="Alignment before the errors.")] = "sim3",
     n: Annotated[int, typer.Option(help="Align on the first N matched poses (-1: all).")] = -1,
     max_diff: Annotated[
@@ -814,8 +829,10 @@ def batch(
     paths: Annotated[list[Path], typer.Argument(help="Sequence folders, or folders holding several.")],
     out: Annotated[Path, typer.Option(help="Batch folder: tasks/<id>/, summary.md/.csv/.tex, batch.json.")],
     mode: Annotated[
-        str, typer.Option(help="pipeline (the whole run, needs images) or imu (real IMU, SLAM box).",
-                          callback=one_of(_batch_modes))
+        str,
+        typer.Option(
+            help="pipeline (the whole run, needs images) or imu (real IMU, SLAM box).", callback=one_of(_batch_modes)
+        ),
     ] = "pipeline",
     seeds: Annotated[int, typer.Option(min=1, help="Seeds per sequence (RANSAC seed / SLAM-box noise).")] = 1,
     config: ConfigFile = None,

@@ -216,8 +216,12 @@ class KeyframeBackend:
                            centres: dict[int, np.ndarray]) -> dict[int, np.ndarray]:  # fmt: skip
         """The solved points that the keyframes at ``centres`` (index -> camera centre) saw from
         directions at least ``early_map_min_angle_deg`` apart."""
-        return {fid: p for fid, p in solved.items() if self._ray_angle_deg(
-            p, [c for k, c in centres.items() if fid in self.keyframes[k].obs]) >= self.cfg.early_map_min_angle_deg}
+        return {
+            fid: p
+            for fid, p in solved.items()
+            if self._ray_angle_deg(p, [c for k, c in centres.items() if fid in self.keyframes[k].obs])
+            >= self.cfg.early_map_min_angle_deg
+        }
 
     @staticmethod
     def _ray_angle_deg(p: np.ndarray, centres: list[np.ndarray]) -> float:
@@ -477,8 +481,13 @@ class KeyframeBackend:
         A frame that saw fewer than ``early_map_min_points`` of the window's points weighs
         nothing; when none saw enough (the window no longer sees the early map), nothing joins.
         """
-        early_at = [n for n, f in enumerate(self.frames) if f.ekf_points is not None
-                    and not self.keyframes[f.keyframe].solved and self.keyframes[f.keyframe].map_id == self.map_id]
+        early_at = [
+            n
+            for n, f in enumerate(self.frames)
+            if f.ekf_points is not None
+            and not self.keyframes[f.keyframe].solved
+            and self.keyframes[f.keyframe].map_id == self.map_id
+        ]
         early = [self.frames[n] for n in early_at]
         fit_t, fits = [], []
         for f in early:

@@ -109,9 +109,7 @@ class MonoSlamState:
         self.x[3:7] /= np.linalg.norm(self.x[3:7])
 
     # ------------------------------------------------------------------------- features
-    def add_feature(
-        self, uv: np.ndarray, cam: Pinhole, sigma_pixel: float, rho0: float, sigma_rho: float
-    ) -> int:
+    def add_feature(self, uv: np.ndarray, cam: Pinhole, sigma_pixel: float, rho0: float, sigma_rho: float) -> int:
         """A feature at pixel ``uv`` with the inverse-depth prior ``rho0 +- sigma_rho`` (the
         values are ``TrackerConfig``'s); returns its id."""
         y, J_pose, J_pix = init_from_pixel(uv, self.r, self.q, cam, rho0)

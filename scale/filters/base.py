@@ -182,7 +182,6 @@ class Estimator(ScaleEstimator, ABC):
         super().__init__(params)
         self._e_post: dict[str, np.ndarray] = {}
 
-
     def reset(self) -> None:
         self._e_post.clear()
 
