@@ -221,6 +221,7 @@ def test_a_flight_that_returns_to_its_start_closes_the_loop(circle: Path, tmp_pa
     after = _circle_run(circle, tmp_path / "closed", loop=True)
     closed = [ln for ln in after.log if "loop closed" in ln]
     assert closed, after.log
+    assert after.health is not None and after.health["loops_closed"] == len(closed)  # metrics.json says it too
     e_before, e_after = end_error_m(before.trajectory, gt), end_error_m(after.trajectory, gt)
     assert e_after < LOOP_END_TOL_M and e_after < LOOP_GAIN * e_before, (e_before, e_after)
     a = frontend_accuracy(before.trajectory, gt, before.tracked_fraction)
@@ -235,5 +236,6 @@ def test_a_flight_that_never_comes_back_accepts_no_loop(circle: Path, tmp_path: 
     run = _circle_run(circle, tmp_path / "arc", loop=True, end_s=22.0)
     line = next(ln for ln in run.log if "loops closed" in ln)
     assert " 0 loops closed" in line, line
+    assert run.health is not None and run.health["loops_closed"] == 0
     keyframes = int(line.split("back end: ")[1].split(" keyframes")[0])
     assert keyframes > LoopConfig().min_gap_keyframes + 10  # candidates were looked for

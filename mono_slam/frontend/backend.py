@@ -35,7 +35,7 @@ from __future__ import annotations
 
 import itertools
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -523,8 +523,9 @@ class KeyframeBackend:
 
     def health(self, origin_ns: int = 0) -> FrontendHealth:
         """The verdict on the scale this back end hands on (:func:`~mono_slam.frontend.health.assess`)."""
-        return assess(self.history, self.cfg.max_disagreement, self.cfg.disagreement_window_s, self.cfg.low_parallax,
-                      origin_ns)  # fmt: skip
+        verdict = assess(self.history, self.cfg.max_disagreement, self.cfg.disagreement_window_s,
+                         self.cfg.low_parallax, origin_ns)  # fmt: skip
+        return replace(verdict, loops_closed=self.loops.found, loop_candidates_rejected=self.loops.rejected)
 
     def refusals(self, origin_ns: int = 0, at_most: int = 20) -> list[str]:
         """A log line for each rejected solve (the first ``at_most``): when, and its jump."""

@@ -59,6 +59,8 @@ class FrontendHealth:
     ratio_span: float | None  # largest over smallest accepted ratio, within one map
     ratio_change: float | None  # the same within any window_s of one map: what rule 2 judges
     low_parallax_fraction: float | None
+    loops_closed: int = 0  # loop closures the back end accepted (mono_slam.frontend.loop), not a verdict
+    loop_candidates_rejected: int = 0  # places recognised that failed verification
 
     def summary(self) -> dict[str, Any]:
         return asdict(self)
