@@ -37,10 +37,8 @@ from scipy.spatial.transform import Rotation  # noqa: E402
 
 from mono_slam.datasets.sequence import open_sequence  # noqa: E402
 from mono_slam.datasets.synthetic.default import cache_dir  # noqa: E402
-from mono_slam.datasets.synthetic.generate import SynthConfig, generate_sequence  # noqa: E402
+from mono_slam.datasets.synthetic.generate import render_motion  # noqa: E402
 from mono_slam.datasets.synthetic.motion import hand_turn  # noqa: E402
-from mono_slam.datasets.trajectory import Trajectory  # noqa: E402
-from mono_slam.datasets.trajio import write_tum  # noqa: E402
 from mono_slam.eval.frontend import orientation_drift_deg  # noqa: E402
 from mono_slam.frontend.backend import BackendConfig  # noqa: E402
 from mono_slam.frontend.sources import FrontendConfig, run_source  # noqa: E402
@@ -49,17 +47,9 @@ from mono_slam.frontend.tracker import Tracker, TrackerConfig, Visible  # noqa: 
 RATE_HZ = 20.0
 
 
-def turning(deg_per_frame: float, jerk_rad: float = 0.0, duration_s: float = 12.0) -> Trajectory:
-    """Body poses of :func:`datasets.synthetic.motion.hand_turn` at this benchmark's rate."""
-    t, p, R = hand_turn(deg_per_frame, RATE_HZ, jerk_rad, duration_s)
-    return Trajectory(1_000_000_000 + (t * 1e9).astype(np.int64), p, R.as_quat())
-
-
-def render(traj: Trajectory, folder: Path, rate_hz: float) -> Path:
-    src = folder.parent / f"{folder.name}.tum"
-    write_tum(src, traj)
-    generate_sequence(folder, SynthConfig(trajectory=str(src), duration_s=None, camera_rate_hz=rate_hz, workers=2))
-    return folder
+def render(folder: Path, rate_hz: float, deg_per_frame: float, jerk_rad: float = 0.0, duration_s: float = 12.0) -> Path:
+    """A render of :func:`datasets.synthetic.motion.hand_turn` (its turn per frame at this benchmark's rate)."""
+    return render_motion(folder, *hand_turn(deg_per_frame, RATE_HZ, jerk_rad, duration_s), camera_rate_hz=rate_hz)
 
 
 def degrade(fast: Path, out: Path, exposure: int, readout: int) -> Path:
@@ -161,13 +151,13 @@ def main() -> None:
         root = Path(tmp)
         cases: list[tuple[str, Path]] = []
         for deg in (2.4, 5.0, 8.0):
-            cases.append((f"turn {deg} deg/frame", render(turning(deg), root / f"turn{deg}", RATE_HZ)))
-        fast = render(turning(2.4), root / "turn2.4_100hz", 5 * RATE_HZ)
+            cases.append((f"turn {deg} deg/frame", render(root / f"turn{deg}", RATE_HZ, deg)))
+        fast = render(root / "turn2.4_100hz", 5 * RATE_HZ, 2.4)
         cases.append(("turn 2.4, 30 ms blur", degrade(fast, root / "blur", 3, 1)))
         cases.append(("turn 2.4, 30 ms rolling shutter", degrade(fast, root / "rs", 1, 3)))
         cases.append(("turn 2.4, blur and rolling shutter", degrade(fast, root / "blur_rs", 3, 3)))
         for a in (0.1, 0.2):
-            cases.append((f"turn 2.4 with a jerk of {a} rad", render(turning(2.4, a), root / f"jerk{a}", RATE_HZ)))
+            cases.append((f"turn 2.4 with a jerk of {a} rad", render(root / f"jerk{a}", RATE_HZ, 2.4, a)))
         print("fast rotation (the EKF alone): tracked, orientation drift at the end, frame-to-frame error")
         print(f"  {'':<36} " + " | ".join(SETTINGS))
         cases += [(f"real: {n}", args.data.parent / "realseq" / n) for n in ("TUM_fr2_desk", "KITTI_00_f100")]

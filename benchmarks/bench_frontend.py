@@ -183,13 +183,9 @@ BACKENDS = {  # the EKF alone, the bundle adjustment alone, the default, it with
 
 
 def loops(r: SlamResult) -> str:
-    """Loops closed / candidates rejected, from the back end's log line ("-" without one)."""
-    line = next((ln for ln in r.log if " loops closed, " in ln), None)
-    if line is None:
-        return "-"
-    closed = line.split(" loops closed, ")[0].rsplit(" ", 1)[-1]
-    rejected = line.split(" loops closed, ")[1].split(" ", 1)[0]
-    return f"{closed}/{rejected}"
+    """Loops closed / candidates rejected, from the front end's health ("-" without a back end)."""
+    h = r.health
+    return "-" if h is None else f"{h['loops_closed']}/{h['loop_candidates_rejected']}"
 
 
 def accuracy(data: Path, out: Path, builtin: Path) -> None:

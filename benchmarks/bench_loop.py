@@ -16,14 +16,10 @@ from __future__ import annotations
 import tempfile
 from pathlib import Path
 
-import numpy as np
-
 from mono_slam.datasets.sequence import open_sequence
 from mono_slam.datasets.synthetic.default import cache_dir
-from mono_slam.datasets.synthetic.generate import SynthConfig, generate_sequence
+from mono_slam.datasets.synthetic.generate import render_motion
 from mono_slam.datasets.synthetic.motion import circle_flight
-from mono_slam.datasets.trajectory import Trajectory
-from mono_slam.datasets.trajio import write_tum
 from mono_slam.eval.frontend import end_error_m, frontend_accuracy
 from mono_slam.frontend.backend import BackendConfig
 from mono_slam.frontend.loop import LoopConfig
@@ -42,11 +38,8 @@ def circle() -> Path:
     seq = cache_dir() / "circle-v1"
     if not (seq / "synthetic.yaml").is_file():
         print(f"rendering {seq} (first use)", flush=True)
-        t, p, R = circle_flight()
         seq.parent.mkdir(parents=True, exist_ok=True)
-        src = seq.parent / "circle-v1.tum"
-        write_tum(src, Trajectory(1_000_000_000 + (t * 1e9).astype(np.int64), p, R.as_quat()))
-        generate_sequence(seq, SynthConfig(trajectory=str(src), duration_s=None, workers=2), overwrite=True)
+        render_motion(seq, *circle_flight(), overwrite=True)
     return seq
 
 
@@ -64,10 +57,9 @@ def main() -> None:
                 backend = BackendConfig(redetect=RedetectConfig(enabled=redetect), loop=LoopConfig(enabled=loop))
                 r = run_source(seq, Path(tmp) / f"{flight}-{name}", FrontendConfig(end_s=end_s, backend=backend))
                 a = frontend_accuracy(r.trajectory, gt, r.tracked_fraction)
-                line = next(ln for ln in r.log if " loops closed, " in ln)
-                closed = line.split(" loops closed, ")[0].rsplit(" ", 1)[-1]
-                rejected = line.split(" loops closed, ")[1].split(" ", 1)[0]
-                spent = line.rsplit(", ", 1)[-1]
+                assert r.health is not None
+                closed, rejected = r.health["loops_closed"], r.health["loop_candidates_rejected"]
+                spent = next(ln for ln in r.log if " loops closed, " in ln).rsplit(", ", 1)[-1]  # its time
                 print(f"  {flight:<10} {name:<22} {a.ate_rmse_m:>8.4f} {end_error_m(r.trajectory, gt):>8.4f} "
                       f"{closed:>6} {rejected:>8} {spent:>6}", flush=True)  # fmt: skip
     print(

@@ -13,7 +13,6 @@ from scipy.spatial.transform import Rotation
 
 from mono_slam.datasets.camera import PinholeRadtan
 from mono_slam.datasets.sequence import open_sequence
-from mono_slam.datasets.trajectory import Trajectory
 from mono_slam.frontend.loop import LoopConfig, LoopDetector, Sim3, View, bend_chain, verify
 
 SIM3_TOL = 1e-9  # algebra: exact but for rounding
@@ -187,16 +186,10 @@ LOOP_GAIN = 0.7  # and at most this fraction of the end error without it
 def circle(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A render of :func:`~mono_slam.datasets.synthetic.motion.circle_flight`: 1.15 turns of a
     1.5 m circle, looking out, in 27 s (the last 4 s come back to the first seconds' view)."""
-    from mono_slam.datasets.synthetic.generate import SynthConfig, generate_sequence
+    from mono_slam.datasets.synthetic.generate import render_motion
     from mono_slam.datasets.synthetic.motion import circle_flight
-    from mono_slam.datasets.trajio import write_tum
 
-    folder = tmp_path_factory.mktemp("circle")
-    t, p, R = circle_flight()
-    src = folder / "circle.tum"
-    write_tum(src, Trajectory(1_000_000_000 + (t * 1e9).astype(np.int64), p, R.as_quat()))
-    generate_sequence(folder / "seq", SynthConfig(trajectory=str(src), duration_s=None, workers=2))
-    return folder / "seq"
+    return render_motion(tmp_path_factory.mktemp("circle") / "seq", *circle_flight())
 
 
 def _circle_run(seq: Path, out: Path, loop: bool, end_s: float | None = None):  # type: ignore[no-untyped-def]

@@ -107,15 +107,10 @@ def test_an_orientation_that_disagrees_corrects_the_pose_and_the_angular_velocit
 
 
 def _hand_turn(folder: Path, jerk_rad: float) -> Path:
-    from mono_slam.datasets.synthetic.generate import SynthConfig, generate_sequence
+    from mono_slam.datasets.synthetic.generate import render_motion
     from mono_slam.datasets.synthetic.motion import hand_turn
-    from mono_slam.datasets.trajio import write_tum
 
-    t, p, R = hand_turn(2.4, 20.0, jerk_rad, duration_s=7.0)
-    src = folder.parent / f"{folder.name}.tum"
-    write_tum(src, Trajectory(1_000_000_000 + (t * 1e9).astype(np.int64), p, R.as_quat()))
-    generate_sequence(folder, SynthConfig(trajectory=str(src), duration_s=None, camera_rate_hz=20.0, workers=1))
-    return folder
+    return render_motion(folder, *hand_turn(2.4, 20.0, jerk_rad, duration_s=7.0), camera_rate_hz=20.0, workers=1)
 
 
 def _orientation_drift_deg(seq_path: Path, traj: Trajectory) -> float:

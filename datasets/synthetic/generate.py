@@ -22,7 +22,7 @@ import multiprocessing as mp
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -49,6 +49,9 @@ from mono_slam.datasets.synthetic.writer import (
     write_imu_csv,
 )
 from mono_slam.datasets.yamlio import dump_yaml_text
+
+if TYPE_CHECKING:
+    from scipy.spatial.transform import Rotation
 
 Progress = Callable[[int, int], None]
 
@@ -362,3 +365,19 @@ def table_lines(path: Path, timestamps: np.ndarray, lo: int, hi: int) -> np.ndar
         raise ParseError(path, "row count changed while reading")
     keep = (timestamps >= lo) & (timestamps <= hi)
     return data.line_numbers[keep]
+
+
+def render_motion(folder: str | Path, t: np.ndarray, wpb: np.ndarray, wRb: Rotation, camera_rate_hz: float = 20.0,
+                  workers: int = 2, overwrite: bool = False) -> Path:  # fmt: skip
+    """A sequence rendered along a body motion of :mod:`~mono_slam.datasets.synthetic.motion`
+    (``t`` in seconds from 1 s, ``wpb``, ``wRb``): the poses are written beside ``folder`` as
+    ``<name>.tum`` and replayed with a synthetic IMU. Returns ``folder``."""
+    from mono_slam.datasets.trajectory import Trajectory
+    from mono_slam.datasets.trajio import write_tum
+
+    folder = Path(folder)
+    src = folder.parent / f"{folder.name}.tum"
+    write_tum(src, Trajectory(1_000_000_000 + (np.asarray(t) * 1e9).astype(np.int64), wpb, wRb.as_quat()))
+    cfg = SynthConfig(trajectory=str(src), duration_s=None, camera_rate_hz=camera_rate_hz, workers=workers)
+    generate_sequence(folder, cfg, overwrite=overwrite)
+    return folder
