@@ -216,6 +216,15 @@ class CameraSensor:
     # the camera's clock against the IMU's (Kalibr's timeshift_cam_imu): t_imu = t_cam + time_shift_s
     time_shift_s: float = 0.0
 
+    def on_imu_clock(self, stamps_ns: np.ndarray) -> np.ndarray:
+        """Frame times of the camera's clock moved onto the IMU's (``time_shift_s``)."""
+        return stamps_ns + round(self.time_shift_s * 1e9)
+
+
+def frame_rate_hz(stamps_ns: np.ndarray, single: float) -> float:
+    """The rate of frames at ``stamps_ns`` (their median spacing); ``single`` for one frame."""
+    return 1e9 / float(np.median(np.diff(stamps_ns))) if stamps_ns.size > 1 else single
+
 
 def check_intrinsics(path: Path, what: str, fx: float, fy: float, cx: float, cy: float, width: int, height: int,
                      low: float = 0.05) -> None:  # fmt: skip

@@ -306,8 +306,7 @@ def open_euroc(path: str | Path, calib: str | Path | None = None) -> EurocSequen
     cam0 = read_camera(mav0 / "cam0") if (mav0 / "cam0").is_dir() else None
     if cam0 is not None and calib is not None:
         sensor = read_calibration(calib, cam0.sensor.rate_hz)
-        shifted = cam0.timestamps + round(sensor.time_shift_s * 1e9)
-        cam0 = dataclasses.replace(cam0, sensor=sensor, timestamps=shifted)
+        cam0 = dataclasses.replace(cam0, sensor=sensor, timestamps=sensor.on_imu_clock(cam0.timestamps))
     imu0 = read_imu(mav0 / "imu0") if (mav0 / "imu0").is_dir() else None
     gts = {k: read_groundtruth(mav0 / k) for k in GROUNDTRUTH_FOLDERS if (mav0 / k).is_dir()}
     primary = next((gts[k] for k in GROUNDTRUTH_FOLDERS if k in gts and gts[k].has_orientation), None)

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from mono_slam.datasets.camera import read_calibration
+from mono_slam.datasets.camera import frame_rate_hz, read_calibration
 from mono_slam.datasets.errors import DatasetError, MissingPathError
 from mono_slam.datasets.sequence import CameraSequence, CameraStream, SequenceOptions
 from mono_slam.datasets.trajectory import Trajectory
@@ -85,9 +85,8 @@ class ImageFolder(CameraSequence):
             raise MissingPathError(root, "a plain folder of images needs a calibration: give --calib camchain.yaml "
                                    "(Kalibr) or a EuRoC sensor.yaml")  # fmt: skip
         names, stamps, how = frame_times(root, image_files(root), options.rate_hz)
-        rate = options.rate_hz or (1e9 / float(np.median(np.diff(stamps))) if stamps.size > 1 else 1.0)
-        sensor = read_calibration(options.calib, rate)
-        stamps = stamps + round(sensor.time_shift_s * 1e9)
+        sensor = read_calibration(options.calib, options.rate_hz or frame_rate_hz(stamps, 1.0))
+        stamps = sensor.on_imu_clock(stamps)
         camera = CameraStream(root, root, sensor, stamps, names, np.ones(len(names), bool))
         seq = cls(root, camera, camera_groundtruth(options))
         seq.times_from = how

@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mono_slam.datasets.camera import CameraSensor, PinholeRadtan, check_intrinsics, read_calibration
+from mono_slam.datasets.camera import CameraSensor, PinholeRadtan, check_intrinsics, frame_rate_hz, read_calibration
 from mono_slam.datasets.errors import MissingPathError, ParseError
 from mono_slam.datasets.sequence import CameraSequence, CameraStream, SequenceOptions
 from mono_slam.datasets.trajio import read_kitti_poses, read_kitti_times
@@ -79,7 +79,7 @@ class KittiOdometry(CameraSequence):
         P = read_projections(root / "calib.txt")
         if key not in P:
             raise ParseError(root / "calib.txt", f"no {key}: line for the camera of {folder.name}/")
-        rate = 1e9 / float(np.median(np.diff(stamps))) if stamps.size > 1 else 10.0
+        rate = frame_rate_hz(stamps, 10.0)
         if options.calib:
             sensor = read_calibration(options.calib, rate)
         else:

@@ -36,6 +36,7 @@ from mono_slam.datasets.camera import (
     PinholeEquidistant,
     PinholeRadtan,
     check_intrinsics,
+    frame_rate_hz,
     read_calibration,
 )
 from mono_slam.datasets.errors import DatasetError, ImageError, InputError, MissingPathError
@@ -253,7 +254,7 @@ class RosBag(Sequence):
             except DatasetError as e:  # raised when the camera is asked for: a ground truth alone needs none
                 camera = e
             else:
-                stamps = stamps + round(sensor.time_shift_s * 1e9)
+                stamps = sensor.on_imu_clock(stamps)
                 names = [f"{k:06d}" for k in range(stamps.size)]
                 camera = BagCameraStream(
                     bag,
@@ -321,7 +322,7 @@ class RosBag(Sequence):
 def calibration(bag: Path, reader: Any, conns: list[Any], topic: str, stamps: np.ndarray, options: SequenceOptions,
                 has_imu: bool) -> tuple[CameraSensor, str]:  # fmt: skip
     """The camera's calibration and where it came from (module docstring)."""
-    rate = 1e9 / float(np.median(np.diff(stamps))) if stamps.size > 1 else EUROC_RATE_HZ
+    rate = frame_rate_hz(stamps, EUROC_RATE_HZ)
     if options.calib:
         return read_calibration(options.calib, rate), str(options.calib)
     names = {c.topic for c in conns}

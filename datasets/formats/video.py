@@ -17,7 +17,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mono_slam.datasets.camera import read_calibration
+from mono_slam.datasets.camera import frame_rate_hz, read_calibration
 from mono_slam.datasets.errors import DatasetError, ImageError, MissingPathError
 from mono_slam.datasets.formats.images import camera_groundtruth
 from mono_slam.datasets.sequence import CameraSequence, SequenceOptions, StreamedCameraStream
@@ -90,9 +90,8 @@ class VideoFile(CameraSequence):
         stamps = presentation_times(root)
         if options.rate_hz is not None:
             stamps = np.round(np.arange(stamps.size) * 1e9 / options.rate_hz).astype(np.int64)
-        rate = options.rate_hz or (1e9 / float(np.median(np.diff(stamps))) if stamps.size > 1 else 1.0)
-        sensor = read_calibration(options.calib, rate)
-        stamps = stamps + round(sensor.time_shift_s * 1e9)
+        sensor = read_calibration(options.calib, options.rate_hz or frame_rate_hz(stamps, 1.0))
+        stamps = sensor.on_imu_clock(stamps)
         names = [f"{k:06d}" for k in range(stamps.size)]
         camera = VideoCameraStream(root, root, sensor, stamps, names, np.ones(stamps.size, bool))
         return cls(root, camera, camera_groundtruth(options))
