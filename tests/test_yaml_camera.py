@@ -10,7 +10,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from mono_slam.datasets.camera import PinholeEquidistant, PinholeRadtan, read_camera_yaml
+from mono_slam.datasets.camera import Pinhole, PinholeEquidistant, PinholeRadtan, read_camera_yaml
 from mono_slam.datasets.errors import ConfigError, DatasetError, ParseError
 from mono_slam.datasets.formats.euroc import EUROC_CAM0, EUROC_bTc0
 from mono_slam.datasets.synthetic.writer import camera_yaml
@@ -96,16 +96,21 @@ def test_unproject_inverts_project_over_the_whole_image(cam: PinholeRadtan) -> N
     np.testing.assert_allclose(cam.project(rays * 3.7), uv, atol=1e-8)
 
 
-def test_distortion_jacobian_against_finite_differences() -> None:
-    rng = np.random.default_rng(1)
-    xy = rng.uniform(-0.7, 0.7, (50, 2))
-    J = TUM.distort_jacobian(xy)
+def _check_distortion_jacobian(cam: Pinhole, xy: np.ndarray) -> np.ndarray:
+    """``cam``'s distortion Jacobian at ``xy`` against central differences (1e-7); returns it."""
+    J = cam.distort_jacobian(xy)
     h = 1e-6
     for k in range(2):
         d = np.zeros(2)
         d[k] = h
-        num = (TUM.distort(xy + d) - TUM.distort(xy - d)) / (2 * h)
+        num = (cam.distort(xy + d) - cam.distort(xy - d)) / (2 * h)
         np.testing.assert_allclose(J[:, :, k], num, atol=1e-7)
+    return J
+
+
+def test_distortion_jacobian_against_finite_differences() -> None:
+    rng = np.random.default_rng(1)
+    _check_distortion_jacobian(TUM, rng.uniform(-0.7, 0.7, (50, 2)))
 
 
 # ------------------------------------------------------------------ the equidistant (fisheye) lens
@@ -141,11 +146,5 @@ def test_fisheye_undistortion_matches_opencv_and_inverts_projection_over_the_ima
 def test_fisheye_jacobian_against_finite_differences_and_at_the_centre() -> None:
     rng = np.random.default_rng(3)
     xy = np.r_[rng.uniform(-1.5, 1.5, (50, 2)), [[0.0, 0.0], [1e-14, 0.0]]]
-    J = FISHEYE.distort_jacobian(xy)
-    h = 1e-6
-    for k in range(2):
-        d = np.zeros(2)
-        d[k] = h
-        num = (FISHEYE.distort(xy + d) - FISHEYE.distort(xy - d)) / (2 * h)
-        np.testing.assert_allclose(J[:, :, k], num, atol=1e-7)
+    J = _check_distortion_jacobian(FISHEYE, xy)
     np.testing.assert_allclose(J[-2], np.eye(2), atol=1e-12)

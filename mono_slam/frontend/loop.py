@@ -122,8 +122,7 @@ def _reprojection_px(camera: Pinhole, sTc: np.ndarray, p: np.ndarray, uv: np.nda
     z = p_c[:, 2]
     err = np.full(len(p), np.inf)
     ok = z > 1e-6
-    proj = np.column_stack([camera.fx * p_c[ok, 0] / z[ok] + camera.cx, camera.fy * p_c[ok, 1] / z[ok] + camera.cy])
-    err[ok] = np.linalg.norm(proj - uv[ok], axis=1)
+    err[ok] = np.linalg.norm(camera.normalized_to_pixels(p_c[ok, :2] / z[ok, None]) - uv[ok], axis=1)
     return err
 
 
