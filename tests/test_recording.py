@@ -86,15 +86,21 @@ def test_serving_finds_free_ports_when_rerun_s_are_taken(tmp_path: Path) -> None
     import sys
     import textwrap
 
+    # the child holds both ports itself: one another process holds may be let go of before the
+    # recorder looks (two runs of this test at once on one machine failed so), so it waits for them
     script = textwrap.dedent("""
-        import socket
+        import socket, time
         held = []
         for port in (9876, 9090):
             s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-            try:
-                s.bind(("127.0.0.1", port)); s.listen(1); held.append(s)
-            except OSError:
-                pass  # taken already: all the better
+            for _ in range(600):
+                try:
+                    s.bind(("127.0.0.1", port)); s.listen(1); held.append(s)
+                    break
+                except OSError:
+                    time.sleep(0.1)
+            else:
+                raise SystemExit(f"port {port} stayed taken for 60 s")
         from mono_slam.eval.recording import RerunRecorder
         rec = RerunRecorder(None, serve=True)
         print(rec.viewer_url, rec.url)
