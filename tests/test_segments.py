@@ -110,3 +110,32 @@ def test_a_reinitialised_front_end_marks_its_new_map(euroc_root: Path, tmp_path:
     # the file source reads the maps back
     back = TrajectoryFile(FrontendConfig(source="file", poses=str(out / "trajectory.csv"))).run(None)  # type: ignore[arg-type]
     np.testing.assert_array_equal(back.segments, traj_seg)
+
+
+def test_frames_that_keep_one_inlier_but_are_not_tracked_re_initialise_the_map(
+    short_synth: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A 1-point RANSAC keeps its own hypothesis as an inlier whenever anything matches, so a
+    lost track shows one inlier a frame, not none: 5 untracked frames in a row with features in
+    view re-initialise the map (the rule was "no inlier", which such frames never met)."""
+    from dataclasses import replace
+
+    from mono_slam.datasets.sequence import open_sequence
+    from mono_slam.frontend.sources import FrontendConfig, run_source
+    from mono_slam.frontend.tracker import FrameStats, Tracker
+
+    process = Tracker.process
+    calls = {"n": 0}
+
+    def lost_from_frame_30(self: Tracker, t_ns: int, image: np.ndarray) -> FrameStats:
+        st = process(self, t_ns, image)
+        k, calls["n"] = calls["n"], calls["n"] + 1
+        if 30 <= k < 40:  # what a lost track looks like: its own hypothesis, nothing else
+            return replace(st, inliers=1, rescued=0, tracked=False)
+        return st
+
+    monkeypatch.setattr(Tracker, "process", lost_from_frame_30)
+    res = run_source(open_sequence(short_synth), tmp_path / "out", FrontendConfig())
+    assert len(res.reinitialised) == 1
+    t = open_sequence(short_synth).camera.timestamps  # type: ignore[union-attr]
+    assert res.reinitialised[0] == int(t[30 + 5 - 1])  # the fifth such frame

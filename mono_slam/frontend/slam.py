@@ -154,7 +154,7 @@ class MonoSlam(PoseSource):
                 if new_map:
                     result.map_starts.append(st.t_ns)
                     new_map = False
-                lost = lost + 1 if st.visible >= tracker.cfg.min_tracked_inliers and st.inliers + st.rescued == 0 else 0
+                lost = lost + 1 if st.visible >= tracker.cfg.min_tracked_inliers and not st.tracked else 0
                 if lost >= self.cfg.lost_frames:
                     tracker.new_map()
                     result.reinitialised.append(st.t_ns)

@@ -65,7 +65,7 @@ class FrontendConfig:
     start_s: float | None = bounded(None, 0.0)  # seconds after the first frame
     end_s: float | None = bounded(None, 0.0)
     every: int = 1  # every N-th frame
-    lost_frames: int = 5  # mono: frames without inliers before the map is re-initialised
+    lost_frames: int = 5  # mono: untracked frames in a row (features in view) before the map is re-initialised
     # mono: the map's scale is lost (a new segment) after this many tracked frames on fewer than
     # anchor_min_known inliers of known depth (mono_slam.frontend.slam.ScaleAnchor); 0: never
     anchor_lost_frames: int = bounded(10, 0.0)
