@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
 
 from mono_slam.datasets.camera import PinholeRadtan
+from mono_slam.frontend.geometry import matrix_to_quat, quat_to_matrix
 from mono_slam.frontend.patches import Patch
 from mono_slam.frontend.state import MonoSlamState
-from mono_slam.frontend.tracker import FeatureInfo, Tracker, TrackerConfig
+from mono_slam.frontend.tracker import FeatureInfo, Tracker, TrackerConfig, Visible
 
 NOISE = TrackerConfig()  # the noise and the inverse-depth prior the tracker gives the state
 
@@ -54,9 +59,11 @@ def test_warped_patch_matches_a_rolled_view_and_the_raw_patch_does_not() -> None
 OUTLIER_PX = 12.0
 
 
-def test_one_point_ransac_rejects_injected_outliers_and_recovers_the_pose() -> None:
-    rng = np.random.default_rng(1)
-    tracker = Tracker(CAM, TrackerConfig(seed=0))
+def known_map(seed: int, pnp: bool = True) -> tuple[Tracker, list[np.ndarray], np.random.Generator]:
+    """A tracker whose map holds 30 features of well-estimated depth (2-5 m) seen from the
+    origin, and their points."""
+    rng = np.random.default_rng(seed)
+    tracker = Tracker(CAM, TrackerConfig(seed=0, pnp_hypothesis=pnp))
     state = MonoSlamState.at_rest()
     tracker.state = state
     img = texture(2)
@@ -75,19 +82,93 @@ def test_one_point_ransac_rejects_injected_outliers_and_recovers_the_pose() -> N
         patch = Patch.cut(img, 320, 240, 5, CAM, state.r, state.q)
         assert patch is not None
         tracker.info[fid] = FeatureInfo(patch)
-    # a known map, the camera then displaced: its position is uncertain by 2 cm (the
-    # features' anchors were fixed before, so they do not move with it)
-    state.P[0:3, 0:3] = np.eye(3) * 0.02**2
-    true_r = np.array([0.02, -0.015, 0.01])
+    return tracker, points, rng
+
+
+def matches_from(tracker: Tracker, points: list[np.ndarray], rng: np.random.Generator, wRc: np.ndarray,
+                 r: np.ndarray) -> tuple[Visible, dict[int, np.ndarray], list[int]]:  # fmt: skip
+    """The visible features' pixels seen from pose (``wRc``, ``r``) with 0.3 px of noise, every
+    sixth moved OUTLIER_PX away; and those outliers."""
     visible = tracker.predict_visible()
     matches = {}
     for fid, p in zip(visible.ids, points, strict=True):
-        matches[fid] = CAM.project((p - true_r)[None])[0] + rng.normal(0.0, 0.3, 2)
+        matches[fid] = CAM.project(((p - r) @ wRc)[None])[0] + rng.normal(0.0, 0.3, 2)
     outliers = visible.ids[::6]
     for fid in outliers:
         matches[fid] = matches[fid] + OUTLIER_PX * np.array([np.cos(fid), np.sin(fid)])
+    return visible, matches, outliers
+
+
+def test_one_point_ransac_rejects_injected_outliers_and_recovers_the_pose() -> None:
+    tracker, points, rng = known_map(1)
+    # a known map, the camera then displaced: its position is uncertain by 2 cm (the
+    # features' anchors were fixed before, so they do not move with it)
+    tracker.state.P[0:3, 0:3] = np.eye(3) * 0.02**2
+    true_r = np.array([0.02, -0.015, 0.01])
+    visible, matches, outliers = matches_from(tracker, points, rng, np.eye(3), true_r)
     n_in, n_resc = tracker.one_point_ransac(matches, visible)
     accepted = tracker._inliers | tracker._rescued
     assert not accepted & set(outliers)
     assert n_in + n_resc >= len(matches) - len(outliers) - 2
     np.testing.assert_allclose(tracker.state.r, true_r, atol=0.01)
+    assert tracker.pnp_used == 0  # the 1-point hypotheses explain the matches: no P3P
+
+
+# after a gap of frames the prediction is off by 12 deg and 15 cm (its covariance says so):
+# a 1-point hypothesis corrects two of the six degrees of freedom
+GAP_DEG, GAP_M = 12.0, 0.15
+GAP_POSE_TOL_M, GAP_POSE_TOL_DEG = 0.01, 0.2
+
+
+@pytest.mark.parametrize("pnp", [True, False])
+def test_after_a_gap_the_p3p_hypothesis_keeps_the_map_s_inliers_and_finds_the_pose(pnp: bool) -> None:
+    tracker, points, rng = known_map(1, pnp)
+    tracker.state.P[0:3, 0:3] = np.eye(3) * 0.1**2
+    tracker.state.P[3:7, 3:7] = np.eye(4) * 0.03**2
+    axis = np.array([0.3, 1.0, 0.2]) / np.linalg.norm([0.3, 1.0, 0.2])
+    wRc = Rotation.from_rotvec(np.radians(GAP_DEG) * axis).as_matrix()
+    true_r = GAP_M * np.array([0.6, -0.4, 0.3]) / np.linalg.norm([0.6, -0.4, 0.3])
+    visible, matches, outliers = matches_from(tracker, points, rng, wRc, true_r)
+    n_in, n_resc = tracker.one_point_ransac(matches, visible)
+    accepted = tracker._inliers | tracker._rescued
+    position_error = np.linalg.norm(tracker.state.r - true_r)
+    angle_error = np.degrees(Rotation.from_matrix(quat_to_matrix(tracker.state.q).T @ wRc).magnitude())
+    if not pnp:  # what it mends: the 1-point hypotheses alone keep few, and a wrong pose
+        assert n_in < 0.5 * len(matches)
+        assert position_error > 5 * GAP_POSE_TOL_M
+        return
+    assert tracker.pnp_used == 1
+    assert not accepted & set(outliers)
+    assert n_in + n_resc == len(matches) - len(outliers)
+    assert position_error < GAP_POSE_TOL_M
+    assert angle_error < GAP_POSE_TOL_DEG
+
+
+def test_the_iterated_update_is_the_plain_one_in_one_step_and_forgets_where_it_started() -> None:
+    """One step from the prediction is the plain update (the same linearisation); with more
+    steps, Gauss-Newton from the prediction and from the true pose reach the same state."""
+    tracker, points, rng = known_map(3)
+    tracker.state.P[0:3, 0:3] = np.eye(3) * 0.05**2
+    tracker.state.P[3:7, 3:7] = np.eye(4) * 0.02**2
+    wRc = Rotation.from_rotvec(np.radians([1.0, -2.0, 1.5])).as_matrix()
+    true_r = np.array([0.03, 0.0, -0.04])
+    visible, matches, _ = matches_from(tracker, points, rng, wRc, true_r)
+    rows = visible.rows[1:13]  # none of the outliers (every sixth from the first)
+    z = np.array([matches[fid] for fid in visible.ids[1:13]])
+    R = np.eye(2 * rows.size)
+
+    def copy() -> MonoSlamState:
+        return replace(tracker.state, x=tracker.state.x.copy(), P=tracker.state.P.copy())
+
+    plain, one = copy(), copy()
+    plain.update_features((z - visible.proj.uv[rows]).ravel(), visible.proj, rows, R)
+    one.update_features_iterated(z, CAM, rows, R, one.x.copy(), iterations=1)
+    np.testing.assert_allclose(one.x, plain.x, atol=1e-12)
+    np.testing.assert_allclose(one.P, plain.P, atol=1e-12)
+    from_prediction, from_truth = copy(), copy()
+    start = from_truth.x.copy()
+    start[0:3], start[3:7] = true_r, matrix_to_quat(wRc)
+    from_prediction.update_features_iterated(z, CAM, rows, R, from_prediction.x.copy(), iterations=20)
+    from_truth.update_features_iterated(z, CAM, rows, R, start, iterations=20)
+    np.testing.assert_allclose(from_prediction.x, from_truth.x, atol=1e-8)
+    assert np.linalg.norm(from_prediction.x - plain.x) > 1e-4  # and the iterations did move it

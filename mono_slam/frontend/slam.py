@@ -218,6 +218,8 @@ class MonoSlam(PoseSource):
             result.health = backend.health(ts[0]).summary()
         if tracker.cfg.rotation_prior:
             result.log.append(f"rotation prior: corrected the prediction of {tracker.prior_fired} frames")
+        if tracker.cfg.pnp_hypothesis:
+            result.log.append(f"P3P hypothesis: gave the inliers of {tracker.pnp_used} frames")
         state = tracker.state
         result.map_points = np.array([state.x[f.offset : f.offset + 3] for f in state.features if f.kind == "xyz"])
         result.map_points = result.map_points.reshape(-1, 3)

@@ -15,6 +15,8 @@ Operations (each a plain method, each tested in ``tests/test_front_end_state.py`
 - :meth:`project_batch`: the same for many features at once, with the Jacobian kept sparse
   (a feature's row touches only the camera pose and its own block);
 - :meth:`update`: an EKF update with any set of feature measurements;
+- :meth:`update_features_iterated`: the same re-linearised from a start of the caller's (the
+  iterated EKF), for a prediction far from the truth;
 - :meth:`update_orientation`: one with a measurement of the camera's orientation (the
   rotation prior of :mod:`mono_slam.frontend.rotation_prior`).
 
@@ -254,11 +256,37 @@ class MonoSlamState:
     def update_features(self, residual: np.ndarray, proj: BatchProjection, sel: np.ndarray, R: np.ndarray) -> float:
         """:meth:`update` for feature measurements, with ``P H^T`` and ``S`` built from the
         sparse rows of ``proj`` (13 non-zero columns per feature) instead of a dense ``H``."""
+        PHt, S = self._gain_terms(proj, sel, R)
+        return self._correct(residual, PHt, S, R)
+
+    def update_features_iterated(self, z: np.ndarray, cam: Pinhole, sel: np.ndarray, R: np.ndarray,
+                                 x_start: np.ndarray, iterations: int = 3) -> float:  # fmt: skip
+        """:meth:`update_features` with the matches ``z`` (k, 2) of the features at rows ``sel``,
+        re-linearised: the iterated EKF (Bell & Cathey 1993), Gauss-Newton on the update's MAP
+        cost from ``x_start`` instead of from the prediction. Each step linearises at ``x_i``,
+        ``x_{i+1} = x + K_i (z - h(x_i) - H_i (x - x_i))``; the last ``H_i`` gives the covariance.
+        For a prediction far from the truth (after a gap of frames) whose better pose is known
+        (``x_start``: the P3P hypothesis): one linearisation at the prediction lands short.
+        Returns the NIS of the last step."""
+        x_i = x_start
+        for step in range(iterations):
+            proj = self.project_batch(cam, x_i)
+            J, cols = proj.rows(sel)
+            residual = (z - proj.uv[sel] - np.einsum("kjc,kc->kj", J, (self.x - x_i)[cols])).ravel()
+            if step == iterations - 1:
+                break
+            PHt, S = self._gain_terms(proj, sel, R)
+            x_i = self.x + PHt @ np.linalg.solve(S, residual)
+            x_i[3:7] /= np.linalg.norm(x_i[3:7])
+        return self._correct(residual, *self._gain_terms(proj, sel, R), R)
+
+    def _gain_terms(self, proj: BatchProjection, sel: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``P H^T`` (n, 2k) and ``S = H P H^T + R`` (2k, 2k) of the selected features."""
         J, cols = proj.rows(sel)
         k = J.shape[0]
         PHt = np.einsum("nkc,kjc->nkj", self.P[:, cols], J).reshape(self.x.size, 2 * k)
         S = np.einsum("kic,kcm->kim", J, PHt[cols, :]).reshape(2 * k, 2 * k) + R
-        return self._correct(residual, PHt, 0.5 * (S + S.T), R)
+        return PHt, 0.5 * (S + S.T)
 
     def _correct(self, residual: np.ndarray, PHt: np.ndarray, S: np.ndarray, R: np.ndarray) -> float:
         """x += K r and the covariance in the Joseph form, expanded,

@@ -12,7 +12,9 @@ Per frame, as a recipe:
 3. ``one_point_ransac``: hypotheses from single matches (a state update with that match
    alone); the one whose predictions fit the matches best wins (MSAC: most matches
    within ``inlier_px``, and among those the smallest errors); its inliers make the
-   "low-innovation" update;
+   "low-innovation" update; when they explain fewer than half of the matches (after a gap
+   of frames), a pose from the matches of known depth (P3P) is one more hypothesis, its
+   update re-linearised from its pose (``MonoSlamState.update_features_iterated``);
 4. ``rescue``: the other matches are predicted again from the updated state and kept if
    their Mahalanobis distance passes chi2(2, 0.99); they make a second update;
 5. ``manage``: features that fail too often or fall behind the camera are deleted,
@@ -86,6 +88,12 @@ class TrackerConfig:
     max_failure_ratio: float = bounded(0.5, 0.0, 1.0, low_open=True)
     min_attempts: int = 10
     linearity_threshold: float = 0.1
+    # when the best 1-point hypothesis explains fewer than pnp_below of the matches, a camera
+    # pose from the matches of known depth (P3P RANSAC, at least pnp_min_points) is one more;
+    # it wins if it explains more of them and at least pnp_below (docs/frontend.md, "Gaps")
+    pnp_hypothesis: bool = True
+    pnp_below: float = bounded(0.5, 0.0, 1.0)
+    pnp_min_points: int = bounded(6, 4)
     max_features: int = 80  # bounds the state: 13 + 6 * 80 entries at most
     max_unseen_frames: int = 20  # a feature out of view this long leaves the map
     min_corner_distance: int = 25  # px between a new corner and any predicted feature
@@ -190,6 +198,7 @@ class Tracker:
         # the last frame's half-resolution image and its inliers' pixels, for the rotation prior
         self.last_frame: tuple[np.ndarray, dict[int, np.ndarray]] | None = None
         self.prior_fired = 0  # frames whose prediction the rotation prior corrected
+        self.pnp_used = 0  # frames whose inliers came from the P3P hypothesis
         self.retired: list[Retired] = []  # the features the last frame removed from the map
 
     @contextmanager
@@ -342,21 +351,33 @@ class Tracker:
         # then every match predicted from every x_h
         hyp = self.rng.choice(len(ids), n_hyp, replace=False)
         x_h = self.state.x + np.einsum("hnj,hj->hn", PHt[hyp], np.linalg.solve(S[hyp], d[hyp][..., None])[..., 0])
-        cols = visible.proj.cols[rows]
-        _, _, inv = self.state.layout()
-        m = len(ids)
-        y_h = x_h[:, np.minimum(cols, x_h.shape[1] - 1)].reshape(n_hyp * m, 6)
-        uv_h, _, _, _ = project_many(y_h, np.tile(inv[rows], n_hyp), np.repeat(x_h[:, 0:3], m, axis=0),
-                                     np.repeat(x_h[:, 3:7], m, axis=0), self.cam, jacobians=False)  # fmt: skip
-        err2 = np.sum((uv_h.reshape(n_hyp, m, 2) - z) ** 2, axis=2)
+        err2 = self._errors(x_h, visible.proj, rows, z)
         t2 = self.cfg.inlier_px**2
         # MSAC score (Torr & Zisserman 2000): inliers count by their squared error, outliers
         # by the threshold; among hypotheses with as many inliers it prefers the better fit,
         # where a plain count would take whichever came first
         score = np.minimum(err2, t2).sum(axis=1)
         best = err2[int(np.argmin(score))] < t2
+        x_p = None
+        if self.cfg.pnp_hypothesis and best.sum() < self.cfg.pnp_below * len(ids):
+            # a 1-point hypothesis corrects two of the pose's six degrees of freedom: after a
+            # gap of frames or a jerk the other four leave most matches beyond inlier_px, and
+            # the few inliers it keeps would re-decide the map's scale. A pose from the
+            # matches of known depth (P3P) is then tried as one more hypothesis.
+            x_p = self._pnp_hypothesis(ids, z)
+            if x_p is not None:
+                err_p = self._errors(x_p[None], visible.proj, rows, z)[0]
+                if (err_p < t2).sum() >= max(best.sum() + 1, self.cfg.pnp_below * len(ids)):
+                    best = err_p < t2
+                else:
+                    x_p = None
         R2 = np.eye(2) * self.cfg.sigma_pixel**2
-        if best.any():
+        if x_p is not None:  # its inliers, linearised from its pose: the prediction is far off
+            self.pnp_used += 1
+            with self._timed("update"):
+                self.state.update_features_iterated(z[best], self.cam, rows[best], np.kron(np.eye(int(best.sum())), R2),
+                                                    x_p)  # fmt: skip
+        elif best.any():
             self._update(visible.proj, rows[best], z[best], R2)
         # rescue the high-innovation inliers: predicted again from the updated state
         rescued = np.zeros(len(ids), bool)
@@ -374,6 +395,37 @@ class Tracker:
         self._inliers = {ids[j] for j in np.flatnonzero(best)}
         self._rescued = {ids[j] for j in np.flatnonzero(rescued)}
         return int(best.sum()), int(rescued.sum())
+
+    def _errors(self, x_h: np.ndarray, proj: BatchProjection, rows: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Squared pixel errors (h, m) of the matches ``z`` (m, 2) of features at ``rows``
+        predicted from each of the states ``x_h`` (h, n)."""
+        n_hyp, m = x_h.shape[0], rows.size
+        cols = proj.cols[rows]
+        _, _, inv = self.state.layout()
+        y_h = x_h[:, np.minimum(cols, x_h.shape[1] - 1)].reshape(n_hyp * m, 6)
+        uv_h, _, _, _ = project_many(y_h, np.tile(inv[rows], n_hyp), np.repeat(x_h[:, 0:3], m, axis=0),
+                                     np.repeat(x_h[:, 3:7], m, axis=0), self.cam, jacobians=False)  # fmt: skip
+        return np.sum((uv_h.reshape(n_hyp, m, 2) - z) ** 2, axis=2)
+
+    def _pnp_hypothesis(self, ids: list[int], z: np.ndarray) -> np.ndarray | None:
+        """The state with the camera's pose from the matches of features of known depth
+        (P3P inside OpenCV's RANSAC, on undistorted normalised rays), or None with too few."""
+        known = [j for j, fid in enumerate(ids) if self.depth_known(self.state.feature(fid))]
+        if len(known) < self.cfg.pnp_min_points:
+            return None
+        X = np.array([self.point(ids[j]) for j in known])
+        rays = self.cam.unproject(z[known])
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(X, rays[:, :2] / rays[:, 2:3], np.eye(3), None, iterationsCount=100,
+                                                 reprojectionError=self.cfg.inlier_px / self.cam.fx,
+                                                 flags=cv2.SOLVEPNP_AP3P)  # fmt: skip
+        if not ok or inl is None or len(inl) < self.cfg.pnp_min_points:
+            return None
+        cRw = cv2.Rodrigues(rvec)[0]
+        x = self.state.x.copy()
+        x[0:3] = -cRw.T @ tvec.ravel()
+        q = matrix_to_quat(cRw.T)
+        x[3:7] = q if q @ self.state.q >= 0 else -q  # the prediction's sign: they are subtracted
+        return x
 
     def _update(self, proj: BatchProjection, rows: np.ndarray, z: np.ndarray, R2: np.ndarray) -> None:
         with self._timed("update"):
