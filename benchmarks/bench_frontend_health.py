@@ -9,8 +9,13 @@ end's scale against the EKF's over the run and within 10 s (the verdict's rule),
 change between two frames, the solves rejected,
 the times the map lost its scale, and the verdict.
 
-Run: ``.venv/bin/python benchmarks/bench_frontend_health.py`` (about 15 minutes here; renders
-are cached in ``~/.cache/mono-slam``). ``MONO_SLAM_DATA`` points at the EuRoC excerpts.
+The whole run's drift mixes maps once the front end re-initialises (each map has a scale of
+its own): the first map's span and its own drift are printed beside it.
+
+Run: ``.venv/bin/python benchmarks/bench_frontend_health.py [--no-p3p] [--ekf] [NAME ...]``
+(about 15 minutes here; renders are cached in ``~/.cache/mono-slam``; names pick flights by a
+part of their name, ``--no-p3p`` turns the tracker's P3P hypothesis off, ``--ekf`` the back
+end). ``MONO_SLAM_DATA`` points at the EuRoC excerpts.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ import random
 import shutil
 import sys
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -68,11 +74,19 @@ def with_drops(src: Path, dst: Path, seed: int = 1) -> Path:
     return dst
 
 
-def measure(name: str, path: Path, work: Path) -> None:
+def measure(name: str, path: Path, work: Path, cfg: FrontendConfig) -> None:
     seq = open_sequence(path)
     gt = seq.groundtruth_cam0()
-    res = run_source(seq, work / name, FrontendConfig())
+    res = run_source(seq, work / name, cfg)
     acc = frontend_accuracy(res.trajectory, gt, res.tracked_fraction)
+    # the first map alone, up to the first re-initialisation or lost scale: a later map has a
+    # scale of its own, so the whole run's drift mixes maps once there is more than one
+    traj = res.trajectory
+    end = min(res.map_starts) if res.map_starts else int(traj.timestamps_ns[-1]) + 1
+    first = traj.between(int(traj.timestamps_ns[0]), end - 1)
+    first_acc = frontend_accuracy(first, gt, res.tracked_fraction)
+    first_s = (int(first.timestamps_ns[-1]) - int(first.timestamps_ns[0])) * 1e-9
+    first_drift = f"{100 * first_acc.scale_drift:.0f} %" if first_acc.scale_drift is not None else "-"
     ratio = np.array([row[res.frames.columns.index("backend_scale")] for row in res.frames.rows], float)
     ratio = ratio[np.isfinite(ratio)]
     jump = float(np.exp(np.abs(np.diff(np.log(ratio))).max())) if ratio.size > 1 else float("nan")
@@ -80,15 +94,21 @@ def measure(name: str, path: Path, work: Path) -> None:
     lost = res.summary().get("scale_lost_s", [])
     verdict = {True: "trusted", False: "NOT TO BE TRUSTED", None: "unchecked"}[h.get("trusted")]
     drift = f"{100 * acc.scale_drift:.0f} %" if acc.scale_drift is not None else "-"
-    print(f"{name:<26} {acc.ate_rmse_m:>8.3f} {drift:>8} {h.get('ratio_span') or float('nan'):>6.2f} "
-          f"{h.get('ratio_change') or float('nan'):>6.2f} {jump:>7.2f} "
-          f"{h.get('rejected', 0):>4}/{h.get('solves', 0):<4} {','.join(f'{t:.1f}' for t in lost) or '-':<16} "
-          f"{verdict}", flush=True)  # fmt: skip
+    print(f"{name:<26} {acc.ate_rmse_m:>8.3f} {drift:>8} {first_s:>7.1f} {first_drift:>7} "
+          f"{h.get('ratio_span') or float('nan'):>6.2f} {h.get('ratio_change') or float('nan'):>6.2f} {jump:>7.2f} "
+          f"{h.get('rejected', 0):>4}/{h.get('solves', 0):<4} {len(res.reinitialised):>6} "
+          f"{','.join(f'{t:.1f}' for t in lost) or '-':<16} {verdict}", flush=True)  # fmt: skip
 
 
 def main() -> None:
     if not V1_01_GT.is_file():
         sys.exit(f"{V1_01_GT}: not found (set MONO_SLAM_DATA)")
+    cfg = FrontendConfig()
+    if "--no-p3p" in sys.argv:  # the tracker without its P3P hypothesis, for the comparison
+        cfg = replace(cfg, tracker=replace(cfg.tracker, pnp_hypothesis=False))
+    if "--ekf" in sys.argv:  # the EKF alone
+        cfg = replace(cfg, backend=replace(cfg.backend, kind="none"))
+    only = [a for a in sys.argv[1:] if not a.startswith("--")]
     flights = {
         "V1_01 at 0.5x (45 s)": rendered("V1_01-x0.5", 0.5, 90.0),
         "V1_01 at 2x": rendered("V1_01-x2", 2.0, None),
@@ -100,10 +120,11 @@ def main() -> None:
         for mh in ("MH_01_easy", "MH_03_medium", "MH_05_difficult"):
             if (cache_dir() / f"replay-{mh}" / "synthetic.yaml").is_file():
                 flights[f"{mh} replay"] = cache_dir() / f"replay-{mh}"
-        print(f"{'flight':<26} {'ATE (m)':>8} {'drift':>8} {'span':>6} {'10 s':>6} {'jump':>7} {'rejected':>9} "
-              f"{'scale lost (s)':<16} verdict")  # fmt: skip
+        print(f"{'flight':<26} {'ATE (m)':>8} {'drift':>8} {'map 1 s':>7} {'drift':>7} {'span':>6} {'10 s':>6} "
+              f"{'jump':>7} {'rejected':>9} {'reinit':>6} {'scale lost (s)':<16} verdict")  # fmt: skip
         for name, path in flights.items():
-            measure(name, path, work)
+            if not only or any(o in name for o in only):
+                measure(name, path, work, cfg)
 
 
 if __name__ == "__main__":
