@@ -268,6 +268,8 @@ class MonoSlamState:
         For a prediction far from the truth (after a gap of frames) whose better pose is known
         (``x_start``: the P3P hypothesis): one linearisation at the prediction lands short.
         Returns the NIS of the last step."""
+        if iterations < 1:
+            raise ValueError(f"iterations must be at least 1, got {iterations}")
         x_i = x_start
         for step in range(iterations):
             proj = self.project_batch(cam, x_i)
