@@ -372,13 +372,10 @@ class Tracker:
                 else:
                     x_p = None
         R2 = np.eye(2) * self.cfg.sigma_pixel**2
-        if x_p is not None:  # its inliers, linearised from its pose: the prediction is far off
+        if x_p is not None:
             self.pnp_used += 1
-            with self._timed("update"):
-                self.state.update_features_iterated(z[best], self.cam, rows[best], np.kron(np.eye(int(best.sum())), R2),
-                                                    x_p)  # fmt: skip
-        elif best.any():
-            self._update(visible.proj, rows[best], z[best], R2)
+        if best.any():
+            self._update(visible.proj, rows[best], z[best], R2, start=x_p)
         # rescue the high-innovation inliers: predicted again from the updated state
         rescued = np.zeros(len(ids), bool)
         rest = np.flatnonzero(~best)
@@ -414,8 +411,8 @@ class Tracker:
         if len(known) < self.cfg.pnp_min_points:
             return None
         X = np.array([self.point(ids[j]) for j in known])
-        rays = self.cam.unproject(z[known])
-        ok, rvec, tvec, inl = cv2.solvePnPRansac(X, rays[:, :2] / rays[:, 2:3], np.eye(3), None, iterationsCount=100,
+        xy = self.cam.unproject(z[known])[:, :2]  # undistorted normalised coordinates (z = 1)
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(X, xy, np.eye(3), None, iterationsCount=100,
                                                  reprojectionError=self.cfg.inlier_px / self.cam.fx,
                                                  flags=cv2.SOLVEPNP_AP3P)  # fmt: skip
         if not ok or inl is None or len(inl) < self.cfg.pnp_min_points:
@@ -427,10 +424,16 @@ class Tracker:
         x[3:7] = q if q @ self.state.q >= 0 else -q  # the prediction's sign: they are subtracted
         return x
 
-    def _update(self, proj: BatchProjection, rows: np.ndarray, z: np.ndarray, R2: np.ndarray) -> None:
+    def _update(self, proj: BatchProjection, rows: np.ndarray, z: np.ndarray, R2: np.ndarray,
+                start: np.ndarray | None = None) -> None:  # fmt: skip
+        """The EKF update with the matches ``z`` of the features at ``rows``; re-linearised from
+        the state ``start`` when one is given (the P3P hypothesis: the prediction is far off)."""
         with self._timed("update"):
             R = np.kron(np.eye(rows.size), R2)
-            self.state.update_features((z - proj.uv[rows]).ravel(), proj, rows, R)
+            if start is None:
+                self.state.update_features((z - proj.uv[rows]).ravel(), proj, rows, R)
+            else:
+                self.state.update_features_iterated(z, self.cam, rows, R, start)
 
     def manage(self, image: np.ndarray, visible: Visible) -> int:
         self._new = []
