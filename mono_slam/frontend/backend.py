@@ -398,10 +398,11 @@ class KeyframeBackend:
         match = self.loops.candidate(query, self.seen_by, k)
         self.loops.remember(query)
         # a keyframe of the early map is where the EKF put it (its frames join the refined map, it does not)
-        old = self.keyframes[match.keyframe] if match is not None else None
-        if match is not None and old is not None and old.map_id == self.map_id and old.solved:
-            pairs = [(i, j) for i, j in match.pairs if i in kf.obs and i in self.points and j in self.points]
-            self._verify_and_bend(k, match.keyframe, pairs, image)
+        if match is not None:
+            old = self.keyframes[match.keyframe]
+            if old.map_id == self.map_id and old.solved:
+                pairs = [(i, j) for i, j in match.pairs if i in kf.obs and i in self.points and j in self.points]
+                self._verify_and_bend(k, match.keyframe, pairs, image)
         self.loop_s += time.perf_counter() - t0
 
     def _verify_and_bend(self, k: int, c: int, pairs: list[tuple[int, int]], image: np.ndarray) -> None:
