@@ -6,7 +6,8 @@ Run: ``.venv/bin/python benchmarks/bench_frontend.py [--accuracy] [--data ../sha
 - Speed: the built-in 60 s default sequence (752x480, generated on first use), all 1,201
   frames, one thread for BLAS and OpenCV. Targets (issue 4): >= 20 frames/s, aim 60.
 - Speed, step by step (issue 20): end to end with everything on, frames read in line or on a
-  thread of their own, the reference or the compiled matching, against decoding the frames
+  thread of their own, the reference or the compiled matching, the back end in the tracker's
+  thread or in a process of its own, against decoding the frames
   alone (the floor), on EuRoC-size frames and on KITTI-size ones (the real KITTI clip forth
   and back). Targets: 60 frames/s on EuRoC-size frames (aim: within 2x of decoding), 30 on KITTI-size.
 - Cost vs features: the first 20 s with 25, 50 and 100 visible features wanted.
@@ -65,7 +66,7 @@ def breakdown(r: SlamResult) -> str:
 def speed(seq: Path, out: Path) -> None:
     r = run_slam(seq, out / "speed")
     f = fps(r)
-    print(f"speed: {len(r.stats)} frames at 752x480, {f:.1f} frames/s on one core "
+    print(f"speed: {len(r.stats)} frames at 752x480, {f:.1f} frames/s end to end "
           f"(target {TARGET_FPS:.0f}: {f / TARGET_FPS:.2f}x, aim {AIM_FPS:.0f}: {f / AIM_FPS:.2f}x)")  # fmt: skip
     vis = np.array([s.visible for s in r.stats])
     inl = np.array([s.inliers + s.rescued for s in r.stats])
@@ -95,9 +96,10 @@ def decode_fps(seq: Path, end_s: float | None = None) -> float:
 
 
 SPEED_VARIANTS = {  # what issue 20's item 4 changed, one step at a time
-    "in line, reference matching": dict(prefetch=0, matching="reference"),
-    "reader thread": dict(prefetch=4, matching="reference"),
-    "reader thread, compiled matching (default)": dict(prefetch=4, matching="compiled"),
+    "in line, reference matching": dict(prefetch=0, matching="reference", process=False),
+    "reader thread": dict(prefetch=4, matching="reference", process=False),
+    "reader thread, compiled matching": dict(prefetch=4, matching="compiled", process=False),
+    "+ back end in its own process (default)": dict(prefetch=4, matching="compiled", process=True),
 }
 
 
@@ -113,7 +115,8 @@ def speed_steps(seq: Path, out: Path, label: str, end_s: float | None = None, re
         floor = max(floor, decode_fps(seq, end_s))
         for name, v in SPEED_VARIANTS.items():
             cfg = FrontendConfig(end_s=end_s, prefetch=v["prefetch"],
-                                 tracker=replace(TrackerConfig(), matching=v["matching"]))  # fmt: skip
+                                 tracker=replace(TrackerConfig(), matching=v["matching"]),
+                                 backend=BackendConfig(process=v["process"]))  # fmt: skip
             r = run_source(seq_, out / f"steps-{k}", cfg)
             best[name] = max(best[name], len(r.frames.rows) / r.runtime_s)
     print(f"speed, {label} (best of {repeats}; decoding alone {floor:.0f} frames/s):")
@@ -259,7 +262,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
         speed(seq, out)
-        speed_steps(seq, out, "EuRoC-size frames (752x480), the built-in sequence's first 30 s", end_s=30.0)
+        speed_steps(seq, out, "EuRoC-size frames (752x480), the built-in 60 s sequence")
         kitti = args.data.parent / "realseq" / "KITTI_00_f100"
         if kitti.is_dir():
             speed_steps(ping_pong(kitti, out / "kitti-ping-pong"), out,

@@ -1,4 +1,4 @@
-"""Memory over a long run: resident set size of the front end every 200 frames.
+"""Memory over a long run: resident set size of the front end (and of the back end's process) every 200 frames.
 
 Run: ``.venv/bin/python benchmarks/bench_memory.py [SEQUENCE]``. Default: the MH_01 replay
 (182 s, 3,638 frames) that ``bench_frontend.py --accuracy`` renders into the cache, else
@@ -22,11 +22,20 @@ from mono_slam.datasets.synthetic.default import cache_dir, ensure_default_seque
 from mono_slam.frontend.slam import run_slam
 
 
-def rss_mb() -> float:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024
+def _rss_mb(pid: str) -> float:
+    try:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:  # a child that ended between the listing and the read
+        return 0.0
     return float("nan")
+
+
+def rss_mb() -> float:
+    """This process's resident set and its children's (the back end runs in one of them)."""
+    children = [pid for task in Path("/proc/self/task").iterdir() for pid in (task / "children").read_text().split()]
+    return _rss_mb("self") + sum(_rss_mb(pid) for pid in children)
 
 
 def bag_streaming() -> None:

@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 
 from mono_slam.datasets.formats.euroc import EUROC_CAM0
+from mono_slam.frontend import slam
 from mono_slam.frontend.backend import BackendConfig, KeyframeBackend
+from mono_slam.frontend.backend_worker import InlineBackend
 from mono_slam.frontend.health import FrontendHealth, Solve, assess, jumped
 from mono_slam.frontend.slam import ScaleAnchor
 from mono_slam.frontend.tracker import FrameStats
@@ -160,6 +162,7 @@ def test_slam_writes_the_check_per_frame_and_warns_in_one_line(short_synth: Path
     header = (out / "frames.csv").read_text().splitlines()[0]
     assert "backend_scale" in header and "window_parallax" in header
     monkeypatch.setattr(KeyframeBackend, "health", _untrusted)
+    monkeypatch.setattr(slam, "start_backend", InlineBackend)  # where the patch above is seen
     r = CliRunner().invoke(app, ["slam", str(short_synth), "--out", str(tmp_path / "bad")])
     warned = [ln for ln in r.stderr.splitlines() if "not to be trusted" in ln]
     assert r.exit_code == 0 and len(warned) == 1 and "(pretend)" in warned[0], r.stderr

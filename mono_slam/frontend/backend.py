@@ -28,7 +28,9 @@ features (by feature id) and the EKF's estimate of those features. It
 The refined keyframes are not fed back into the EKF (its features and camera keep their own
 estimates); they replace the EKF's keyframe poses in the output, and every frame between two
 keyframes is placed by the EKF's motion relative to the last keyframe before it. A new map
-(a re-initialised EKF: :meth:`new_map`) starts a new chain: its scale is its own.
+(a re-initialised EKF: :meth:`new_map`) starts a new chain: its scale is its own. Since
+nothing is read back before the run ends, the back end runs in a process of its own
+(:mod:`mono_slam.frontend.backend_worker`).
 """
 
 from __future__ import annotations
@@ -85,6 +87,9 @@ class BackendConfig:
     early_map_min_angle_deg: float = bounded(2.0, 0.0, 180.0)
     redetect: RedetectConfig = field(default_factory=RedetectConfig)  # retired points found again
     loop: LoopConfig = field(default_factory=LoopConfig)  # places found again by appearance (loop closure)
+    # in a process of its own, on the second core (mono_slam.frontend.backend_worker); false: in
+    # the tracker's thread. The result is the same to the bit either way
+    process: bool = True
 
     def __post_init__(self) -> None:
         if not 2 <= self.fixed < self.window:  # two apart hold a scale; a window of held ones never solves
@@ -527,6 +532,15 @@ class KeyframeBackend:
         verdict = assess(self.history, self.cfg.max_disagreement, self.cfg.disagreement_window_s,
                          self.cfg.low_parallax, origin_ns)  # fmt: skip
         return replace(verdict, loops_closed=self.loops.found, loop_candidates_rejected=self.loops.rejected)
+
+    def log_lines(self, origin_ns: int = 0) -> list[str]:
+        """The run's log: what was kept, solved, found and refused, and in how long."""
+        head = (f"back end: {len(self.keyframes)} keyframes, {self.solves} bundle adjustments, {self.solve_s:.1f} s; "
+                f"{self.revisits} observations of retired points found again ({len(self.retired)} retired), "
+                f"{self.search_s:.1f} s; {self.rejected} rejected (scale jump beyond {self.cfg.max_scale_jump:g}x); "
+                f"{self.early_joined} early frames joined to the refined map; {self.loops.found} loops closed, "
+                f"{self.loops.rejected} candidates rejected, {self.loop_s:.1f} s")  # fmt: skip
+        return [head, *self.loops.log, *self.refusals(origin_ns)]
 
     def refusals(self, origin_ns: int = 0, at_most: int = 20) -> list[str]:
         """A log line for each rejected solve (the first ``at_most``): when, and its jump."""

@@ -28,7 +28,8 @@ from mono_slam.datasets.poses import FrameEvent, FrameObserver, FrameTable, Pose
 from mono_slam.datasets.prefetch import Prefetcher
 from mono_slam.datasets.sequence import Sequence
 from mono_slam.datasets.trajectory import Trajectory
-from mono_slam.frontend.backend import BackendConfig, KeyframeBackend
+from mono_slam.frontend.backend import BackendConfig
+from mono_slam.frontend.backend_worker import start_backend
 from mono_slam.frontend.overlay import ImageSequenceWriter, VideoWriter, draw
 from mono_slam.frontend.sources import FrontendConfig, PoseSource, Progress, run_source
 from mono_slam.frontend.tracker import STEPS, FrameStats, Tracker, TrackerConfig
@@ -100,7 +101,8 @@ class ScaleAnchor:
 
 def frame_row(s: FrameStats, health: tuple[float, float] = (np.nan, np.nan)) -> tuple[Any, ...]:
     """A row of ``frames.csv``; ``health``: the back end's scale against the EKF's and its
-    window's parallax after this frame (:meth:`KeyframeBackend.latest`; NaN without one)."""
+    window's parallax after this frame (:meth:`~mono_slam.frontend.backend.KeyframeBackend.latest`,
+    filled in when the back end reports at the end of the run; NaN without one)."""
     return (s.t_ns, s.tracked, s.visible, s.matched, s.inliers, s.rescued, s.features, s.state_size, s.new,
             *(1e3 * s.times.get(k, 0.0) for k in STEPS), s.sigma_position, s.known_inliers, *health)  # fmt: skip
 
@@ -134,88 +136,90 @@ class MonoSlam(PoseSource):
             writers.append(VideoWriter(self.video, cam.sensor.rate_hz / max(1, self.cfg.every), size))
         if self.overlay_dir is not None:
             writers.append(ImageSequenceWriter(self.overlay_dir))
-        backend = KeyframeBackend(cam.sensor.model, self.cfg.backend) if self.cfg.backend.kind != "none" else None
+        backend = start_backend(cam.sensor.model, self.cfg.backend) if self.cfg.backend.kind != "none" else None
         t0 = time.perf_counter()
         # The filter's matrices (a few hundred rows) are too small for BLAS threads to pay off:
         # OpenBLAS's default pool made the front end 2.4x slower on this 2-core machine.
         limits = threadpool_limits(limits=1, user_api="blas")
         frames = Prefetcher(cam, idx, self.cfg.prefetch)  # read and decoded ahead, on the second core
+        report = None
         try:
-            for n, frame in enumerate(frames.start(), start=1):
-                k = frame.index
+            try:
+                for n, frame in enumerate(frames.start(), start=1):
+                    k = frame.index
+                    result.read_s = frames.wait_s
+                    result.decode_s += frame.read_s
+                    if frame.image is None:
+                        assert frame.error is not None
+                        result.skipped.append(str(frame.error))
+                        continue
+                    image = frame.image
+                    st = tracker.process(int(cam.timestamps[k]), image)
+                    if new_map:
+                        result.map_starts.append(st.t_ns)
+                        new_map = False
+                    lost = lost + 1 if st.visible >= tracker.cfg.min_tracked_inliers and not st.tracked else 0
+                    if lost >= self.cfg.lost_frames:
+                        tracker.new_map()
+                        result.reinitialised.append(st.t_ns)
+                        new_map = True
+                        if backend is not None:
+                            backend.new_map()
+                        lost = 0
+                        anchor.reset()
+                    elif (since := anchor.update(st)) is not None:  # the map goes on, its scale did not
+                        result.scale_lost.append(since)
+                        result.map_starts.append(since)
+                        if backend is not None:
+                            backend.new_map()
+                    if self.observers and tracker.view is not None:
+                        r, q = tracker.pose()
+                        event = FrameEvent(st.t_ns, cam.image_path(int(k)), st.tracked, r, q[[1, 2, 3, 0]],
+                                           tracker.view, tracker.state.points(), cam.sensor.model, image)  # fmt: skip
+                        for o in self.observers:
+                            o.on_frame(event)
+                    result.stats.append(st)
+                    if st.tracked:  # the trajectory holds tracked frames only; the frame table says which
+                        r, q = tracker.pose()
+                        ts.append(st.t_ns)
+                        ps.append(r)
+                        qs.append(q[[1, 2, 3, 0]])
+                        if backend is not None and tracker.view is not None:
+                            backend.add_frame(st.t_ns, r, q, *_observations(tracker), image=image)
+                    result.frames.rows.append(frame_row(st))
+                    if backend is not None:
+                        backend.mark()  # its health columns of this row, as they stand now
+                        backend.retire(tracker.retired)
+                    if writers and tracker.view is not None:
+                        frame = draw(image, tracker.view, f"{st.inliers}+{st.rescued} inliers of {st.visible} visible")
+                        for w in writers:
+                            w.write(st.t_ns, frame)
+                    if progress:
+                        progress(n, idx.size, f"{st.visible} visible, {st.inliers + st.rescued} inliers")
+                    cancel.check()  # a safe point: between frames
+            except KeyboardInterrupt:
+                result.interrupted = True
+            finally:
+                frames.close()
                 result.read_s = frames.wait_s
-                result.decode_s += frame.read_s
-                if frame.image is None:
-                    assert frame.error is not None
-                    result.skipped.append(str(frame.error))
-                    continue
-                image = frame.image
-                st = tracker.process(int(cam.timestamps[k]), image)
-                if new_map:
-                    result.map_starts.append(st.t_ns)
-                    new_map = False
-                lost = lost + 1 if st.visible >= tracker.cfg.min_tracked_inliers and not st.tracked else 0
-                if lost >= self.cfg.lost_frames:
-                    tracker.new_map()
-                    result.reinitialised.append(st.t_ns)
-                    new_map = True
-                    if backend is not None:
-                        backend.new_map()
-                    lost = 0
-                    anchor.reset()
-                elif (since := anchor.update(st)) is not None:  # the map goes on, its scale did not
-                    result.scale_lost.append(since)
-                    result.map_starts.append(since)
-                    if backend is not None:
-                        backend.new_map()
-                if self.observers and tracker.view is not None:
-                    r, q = tracker.pose()
-                    event = FrameEvent(st.t_ns, cam.image_path(int(k)), st.tracked, r, q[[1, 2, 3, 0]], tracker.view,
-                                       tracker.state.points(), cam.sensor.model, image)  # fmt: skip
-                    for o in self.observers:
-                        o.on_frame(event)
-                result.stats.append(st)
-                if st.tracked:  # the trajectory holds tracked frames only; the frame table says which
-                    r, q = tracker.pose()
-                    ts.append(st.t_ns)
-                    ps.append(r)
-                    qs.append(q[[1, 2, 3, 0]])
-                    if backend is not None and tracker.view is not None:
-                        backend.add_frame(st.t_ns, r, q, *_observations(tracker), image=image)
-                result.frames.rows.append(frame_row(st, backend.latest() if backend is not None else (np.nan, np.nan)))
-                if backend is not None:
-                    backend.retire(tracker.retired)
-                if writers and tracker.view is not None:
-                    frame = draw(image, tracker.view, f"{st.inliers}+{st.rescued} inliers of {st.visible} visible")
-                    for w in writers:
-                        w.write(st.t_ns, frame)
-                if progress:
-                    progress(n, idx.size, f"{st.visible} visible, {st.inliers + st.rescued} inliers")
-                cancel.check()  # a safe point: between frames
-        except KeyboardInterrupt:
-            result.interrupted = True
+                limits.restore_original_limits()
+                for w in writers:
+                    w.close()
+            if backend is not None:  # it may still be solving: wait for the frames it was given
+                report = backend.finish(ts[0] if ts else 0)
+                for n, mark in enumerate(report.marks):
+                    result.frames.rows[n] = (*result.frames.rows[n][:-2], *mark)
         finally:
-            frames.close()
-            result.read_s = frames.wait_s
-            limits.restore_original_limits()
-            for w in writers:
-                w.close()
+            if backend is not None:
+                backend.close()
         result.runtime_s = time.perf_counter() - t0
         if ts:
             result.trajectory = Trajectory(np.array(ts, np.int64), np.array(ps), np.array(qs), "slam", "cam0")
-        if backend is not None and ts:
+        if report is not None and ts:
             result.trajectory_ekf = result.trajectory
-            result.trajectory = backend.trajectory()
-            result.log.append(f"back end: {len(backend.keyframes)} keyframes, {backend.solves} bundle adjustments, "
-                              f"{backend.solve_s:.1f} s; {backend.revisits} observations of retired points found "
-                              f"again ({len(backend.retired)} retired), {backend.search_s:.1f} s; {backend.rejected} "
-                              f"rejected (scale jump beyond {backend.cfg.max_scale_jump:g}x); "
-                              f"{backend.early_joined} early frames joined to the refined map; "
-                              f"{backend.loops.found} loops closed, {backend.loops.rejected} candidates rejected, "
-                              f"{backend.loop_s:.1f} s")  # fmt: skip
-            result.log.extend(backend.loops.log)
-            result.log.extend(backend.refusals(ts[0]))
-            result.health = backend.health(ts[0]).summary()
+            result.trajectory = report.trajectory
+            result.log.extend(report.notes + report.log)
+            result.health = report.health
         if tracker.cfg.rotation_prior:
             result.log.append(f"rotation prior: corrected the prediction of {tracker.prior_fired} frames")
         if tracker.cfg.pnp_hypothesis:

@@ -1,0 +1,87 @@
+"""The back end in a process of its own (mono_slam.frontend.backend_worker): the same result
+to the bit as in the tracker's thread, a failure said in one line, no child left behind."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mono_slam.datasets.formats.euroc import EUROC_CAM0
+from mono_slam.frontend import backend_worker
+from mono_slam.frontend.backend import BackendConfig
+from mono_slam.frontend.backend_worker import BackendProcessError, InlineBackend, ProcessBackend, start_backend
+from mono_slam.frontend.sources import FrontendConfig, run_source
+
+
+def _track(seq: Path, out: Path, process: bool):  # type: ignore[no-untyped-def]
+    fe = replace(FrontendConfig(), backend=BackendConfig(process=process))
+    return run_source(seq, out, fe)
+
+
+def test_a_back_end_in_its_own_process_gives_the_tracker_s_thread_s_result_to_the_bit(
+    flight8: Path, tmp_path: Path
+) -> None:
+    apart = _track(flight8, tmp_path / "process", process=True)
+    inline = _track(flight8, tmp_path / "inline", process=False)
+    said = next(ln for ln in inline.log if ln.startswith("back end:"))  # the case solves and finds retired points
+    assert re.search(r" [1-9]\d* bundle adjustments", said) and re.search(r" [1-9]\d* observations of retired", said)
+    a, b = apart.trajectory, inline.trajectory
+    assert np.array_equal(a.timestamps_ns, b.timestamps_ns)
+    assert np.array_equal(a.positions, b.positions) and np.array_equal(a.quaternions, b.quaternions)
+    health = [tuple(row[-2:]) for row in apart.frames.rows]
+    assert np.array_equal(np.array(health, float), np.array([tuple(row[-2:]) for row in inline.frames.rows], float),
+                          equal_nan=True)  # fmt: skip
+    assert np.isfinite(np.array(health, float)).any()  # the child's marks reached frames.csv
+    assert apart.health == inline.health
+    assert (out := tmp_path / "process" / "trajectory.tum").exists() and out.read_text() == (
+        tmp_path / "inline" / "trajectory.tum"
+    ).read_text()
+
+
+def test_a_failure_in_the_back_end_s_process_is_one_line_with_the_child_s_traceback_kept() -> None:
+    be = ProcessBackend(EUROC_CAM0, BackendConfig())
+    try:
+        be._call("no_such_call")  # what a bug in the back end looks like from here
+        with pytest.raises(BackendProcessError) as err:
+            be.finish(0)
+    finally:
+        be.close()
+    assert "\n" not in str(err.value) and "no_such_call" in str(err.value), str(err.value)
+    assert "Traceback" in err.value.detail
+    assert be._proc.poll() is not None
+
+
+def test_a_back_end_process_that_dies_is_said_and_its_exit_code_named() -> None:
+    be = ProcessBackend(EUROC_CAM0, BackendConfig())
+    try:
+        be._proc.kill()
+        be._proc.wait()
+        with pytest.raises(BackendProcessError, match="ended without its result"):
+            be.finish(0)
+    finally:
+        be.close()
+
+
+def test_closing_before_the_end_leaves_no_child_behind() -> None:
+    be = ProcessBackend(EUROC_CAM0, BackendConfig())
+    be.new_map()
+    be.close()  # what an interrupted or failed run does
+    assert be._proc.poll() is not None
+
+
+def test_where_no_process_starts_the_back_end_runs_in_the_tracker_s_thread_and_says_so(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    def refused(*args: object, **kwargs: object) -> None:
+        raise OSError("Resource temporarily unavailable")
+
+    monkeypatch.setattr(backend_worker.subprocess, "Popen", refused)
+    runner = start_backend(EUROC_CAM0, BackendConfig())
+    assert isinstance(runner, InlineBackend)
+    report = runner.finish(0)
+    assert len(report.notes) == 1 and "did not start" in report.notes[0], report.notes
+    assert isinstance(start_backend(EUROC_CAM0, BackendConfig(process=False)), InlineBackend)
