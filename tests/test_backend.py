@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -215,3 +216,78 @@ def test_only_well_triangulated_points_join_the_early_map() -> None:
               2: np.array([0.5, 0.0, 3000.0]),  # the bundle adjustment sent it away: 0.02 degrees
               3: np.array([0.0, 0.0, 3.0])}  # seen by one keyframe only  # fmt: skip
     assert set(be._well_triangulated(solved, centres)) == {1}
+
+
+# ----------------------------------------------------------------------------- the chain re-solved
+CHAIN_POSITION_TOL_M = 0.01  # an early keyframe re-solved against the held window (placed 1.2x off: up to 16 cm)
+CHAIN_RATIO_TOL = 0.01  # its ratio (refined path over the EKF's) against the truth's 1 / 1.2
+
+
+def _chain(shared: bool = True) -> tuple[KeyframeBackend, list[np.ndarray]]:
+    """20 keyframes sliding sideways 10 cm apart past points about 2 m ahead. The first 8 are
+    placed 1.2 times too far apart (about the 9th: as windows without parallax carried the
+    EKF's take-off scale on), and so are the points only they see; the last 12 (a window with
+    the parallax) and their points are right. ``shared``: the early keyframes see the window's
+    points (else points of their own alone)."""
+    from mono_slam.frontend.backend import _Keyframe
+
+    rng = np.random.default_rng(5)
+    pts = np.column_stack([rng.uniform(-1.0, 3.0, 300), rng.uniform(-1.0, 1.0, 300), rng.uniform(1.5, 3.0, 300)])
+    be = KeyframeBackend(EUROC_CAM0, BackendConfig(kind="window", chain_resolve_max=80))
+    centre = np.array([0.8, 0.0, 0.0])
+    stretch = lambda p: centre + 1.2 * (p - centre)  # noqa: E731
+    truth = []
+    for k in range(20):
+        T = np.eye(4)
+        T[:3, 3] = [0.1 * k, 0.0, 0.0]
+        truth.append(T)
+        early = k < 8
+        seen = _observe(T, pts, rng, 0.3)
+        ids = [i + (1000 if early and not shared else 0) for i in seen]
+        uv = be._undistorted(np.array(list(seen.values())))
+        placed = T.copy()
+        if early:
+            placed[:3, 3] = stretch(T[:3, 3])
+        be.keyframes.append(_Keyframe(k * 100_000_000, placed.copy(), placed, dict(zip(ids, uv, strict=True)), 0,
+                                      solved=k >= 3))  # fmt: skip
+        for i, j in zip(seen, ids, strict=True):
+            be.points.setdefault(j, stretch(pts[i]) if early else pts[i])
+            be.seen_by.setdefault(j, []).append(k)
+    return be, truth
+
+
+def test_a_later_window_with_parallax_re_solves_the_chain_s_early_keyframes() -> None:
+    be, truth = _chain()
+    be._resolve_chain(list(range(8, 20)))
+    assert be.resolved_chains == 1 and be.resolved_keyframes == 8
+    for kf, T in zip(be.keyframes, truth, strict=True):
+        assert np.linalg.norm(kf.sTc[:3, 3] - T[:3, 3]) < CHAIN_POSITION_TOL_M
+    for kf in be.keyframes[1:7]:
+        assert abs(kf.ratio - 1 / 1.2) < CHAIN_RATIO_TOL and kf.solved
+
+
+def test_early_keyframes_that_share_no_points_with_the_window_stay_where_they_were() -> None:
+    be, _ = _chain(shared=False)
+    before = [kf.sTc.copy() for kf in be.keyframes[:8]]
+    be._resolve_chain(list(range(8, 20)))
+    assert be.resolved_keyframes == 0
+    for kf, T in zip(be.keyframes[:8], before, strict=True):
+        np.testing.assert_array_equal(kf.sTc, T)
+
+
+@pytest.mark.parametrize("missed, limit, resolved", [(True, 80, True), (False, 80, False), (True, 0, False),
+                                                     (True, 15, False)])  # fmt: skip
+def test_the_chain_is_re_solved_once_by_the_first_window_with_parallax_after_the_early_map_was_missed(
+    missed: bool, limit: int, resolved: bool
+) -> None:
+    """Only when the window left the early map before it could join it; not with the re-solve
+    off (0) nor when the chain has more keyframes than the re-solve may hold (20 > 15)."""
+    be, _ = _chain()
+    be.cfg = replace(be.cfg, chain_resolve_max=limit)
+    be.joined, be.missed_early = True, missed
+    be._solve()  # the window: the last 12 keyframes, 1.1 m across points about 2 m away
+    assert be.history[-1].parallax >= be.cfg.early_map_parallax
+    assert (be.resolved_chains == 1) is resolved
+    assert be.missed_early is (missed and limit == 0)  # tried once, whatever came of it
+    be._solve()
+    assert be.resolved_chains <= 1

@@ -85,6 +85,10 @@ class BackendConfig:
     # only points the window's keyframes saw from directions this far apart count in the join: driving
     # forward, points near the epipole leave a bundle adjustment at 1000 times their depth
     early_map_min_angle_deg: float = bounded(2.0, 0.0, 180.0)
+    # when the window has left the early map before it had the parallax to join it, the first
+    # window that has it re-solves the chain from its start, the window held (0: never)
+    chain_resolve_max: int = bounded(80, 0)  # at most this many keyframes in that bundle adjustment
+    chain_resolve_min_shared: int = bounded(8, 3)  # points a keyframe shares with the solved part to join it
     redetect: RedetectConfig = field(default_factory=RedetectConfig)  # retired points found again
     loop: LoopConfig = field(default_factory=LoopConfig)  # places found again by appearance (loop closure)
     # in a process of its own, on the second core (mono_slam.frontend.backend_worker); false: in
@@ -155,6 +159,20 @@ def _robust_similarity(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.nda
     return (R, t, s) if np.isfinite(s) and s > 0 else None
 
 
+def _pose_key(k: int) -> int:
+    """GTSAM's key of keyframe ``k``'s pose."""
+    import gtsam
+
+    return int(gtsam.symbol("x", k))
+
+
+def _point_key(fid: int) -> int:
+    """GTSAM's key of feature ``fid``'s point."""
+    import gtsam
+
+    return int(gtsam.symbol("l", fid))
+
+
 def _pose_matrix(r: np.ndarray, q_wxyz: np.ndarray) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] = quat_to_matrix(q_wxyz)
@@ -181,6 +199,9 @@ class KeyframeBackend:
         self.seen_by: dict[int, list[int]] = {}  # feature id -> the current map's keyframes observing it
         self.history: list[Solve] = []  # every bundle adjustment: its scale against the EKF's, its parallax
         self.joined = False  # the current chain's early map has joined the refined map
+        self.missed_early = False  # the window left the early map before it could join it
+        self.resolved_chains = 0  # chains whose start a later window re-solved
+        self.resolved_keyframes = 0
         self.early_kept = 0  # the current chain's frames whose EKF points are kept for the join
         self.early_joined = 0  # frames placed by joining the early map, over all chains
         self.loops = LoopDetector(self.cfg.loop)
@@ -197,6 +218,7 @@ class KeyframeBackend:
         self.loops.clear()
         self.since_keyframe = 0
         self.joined = False
+        self.missed_early = False
         self.early_kept = 0
         for f in self.frames:  # the last map's early frames can no longer join theirs
             f.ekf_points = None
@@ -321,14 +343,8 @@ class KeyframeBackend:
         pts = [fid for fid, c in count.items() if (c >= 2 or fid in anchors) and fid in self.points]
         if len(pts) - len(anchors) < 10:
             return
-        X = lambda k: gtsam.symbol("x", k)  # noqa: E731
-        L = lambda f: gtsam.symbol("l", f)  # noqa: E731
-        K = gtsam.Cal3_S2(self.camera.fx, self.camera.fy, 0.0, self.camera.cx, self.camera.cy)
-        pixel = gtsam.noiseModel.Robust.Create(
-            gtsam.noiseModel.mEstimator.Huber.Create(self.cfg.huber),
-            gtsam.noiseModel.Isotropic.Sigma(2, self.cfg.pixel_sigma),
-        )
-        hold = gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
+        X, L = _pose_key, _point_key
+        K, pixel, hold = self._noise_models()
         graph = gtsam.NonlinearFactorGraph()
         values = gtsam.Values()
         keep = set(pts)
@@ -389,8 +405,24 @@ class KeyframeBackend:
             first_solved = next(k for k in chain if self.keyframes[k].solved)
             if first_solved not in kfs:  # the window no longer reaches the early map: it cannot join
                 self._give_up_early_map()
+                self.missed_early = True
             elif parallax >= self.cfg.early_map_parallax:
                 self._join_early_map(self._well_triangulated(solved, {k: refined[k][:3, 3] for k in kfs}))
+        elif self.missed_early and self.cfg.chain_resolve_max > 0 and parallax >= self.cfg.early_map_parallax:
+            self.missed_early = False
+            self._resolve_chain(kfs)
+
+    def _noise_models(self):  # type: ignore[no-untyped-def]
+        """The bundle adjustments' camera (undistorted pixels), their pixel noise with its Huber
+        loss, and the prior that holds a keyframe."""
+        import gtsam
+
+        K = gtsam.Cal3_S2(self.camera.fx, self.camera.fy, 0.0, self.camera.cx, self.camera.cy)
+        pixel = gtsam.noiseModel.Robust.Create(
+            gtsam.noiseModel.mEstimator.Huber.Create(self.cfg.huber),
+            gtsam.noiseModel.Isotropic.Sigma(2, self.cfg.pixel_sigma),
+        )
+        return K, pixel, gtsam.noiseModel.Isotropic.Sigma(6, 1e-6)
 
     def _close_loop(self, image: np.ndarray, observations: dict[int, np.ndarray]) -> None:
         """The newest keyframe's place recognised among the chain's old keyframes, verified,
@@ -461,6 +493,75 @@ class KeyframeBackend:
             self.loops.log.append(f"back end: loop closed, {when}: {int(verdict.inliers.sum())} of {len(pairs)} "
                                   f"matches verified and {len(found)} old points found by projection, scale "
                                   f"{verdict.S.s:.3f}, the new keyframe moved {moved:.3f}")  # fmt: skip
+
+    def _resolve_chain(self, window: list[int]) -> None:
+        """The chain's keyframes before ``window`` re-solved with the window held.
+
+        A window whose parallax is enough holds a scale the early keyframes did not have: they
+        were solved from windows of little parallax, which carried the EKF's take-off scale on.
+        Every keyframe of the chain from its start that shares ``chain_resolve_min_shared``
+        points with the window or with a keyframe already joined (walking back in time) joins
+        one bundle adjustment with the window's keyframes held at their refined poses; each is
+        then placed where it solved, and its ratio (the chain's scale over the EKF's) is the
+        refined path over the EKF's path around it.
+        """
+        import gtsam
+
+        chain = [k for k in range(len(self.keyframes)) if self.keyframes[k].map_id == self.map_id]
+        early = [k for k in chain if k < window[0]]
+        if not early or len(chain[chain.index(early[0]) :]) > self.cfg.chain_resolve_max:
+            return
+        joined = list(window)
+        seen = set().union(*(self.keyframes[k].obs.keys() for k in window))
+        for k in reversed(early):  # walking back: connected to what is already joined
+            obs = self.keyframes[k].obs.keys() & self.points.keys()
+            if len(obs & seen) < self.cfg.chain_resolve_min_shared:
+                break
+            joined.insert(0, k)
+            seen |= obs
+        free = [k for k in joined if k not in window]
+        if not free:
+            return
+        count: dict[int, int] = {}
+        for k in joined:
+            for fid in self.keyframes[k].obs:
+                count[fid] = count.get(fid, 0) + 1
+        pts = [fid for fid, c in count.items() if c >= 2 and fid in self.points]
+        X, L = _pose_key, _point_key
+        K, pixel, hold = self._noise_models()
+        graph, values, keep = gtsam.NonlinearFactorGraph(), gtsam.Values(), set(pts)
+        for k in joined:
+            kf = self.keyframes[k]
+            values.insert(X(k), gtsam.Pose3(kf.sTc))
+            if k in window:
+                graph.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(kf.sTc), hold))
+            for fid, uv in kf.obs.items():
+                if fid in keep:
+                    graph.add(gtsam.GenericProjectionFactorCal3_S2(uv, pixel, X(k), L(fid), K))
+        for fid in pts:
+            values.insert(L(fid), self.points[fid])
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(4 * self.cfg.iterations)
+        t0 = time.perf_counter()
+        try:
+            result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+        except RuntimeError:
+            return
+        finally:
+            self.solve_s += time.perf_counter() - t0
+        refined = {k: result.atPose3(X(k)).matrix() for k in joined}
+        for n, k in enumerate(free):
+            near = joined[max(0, n - 2) : n + 3]
+            ref = sum(np.linalg.norm(refined[b][:3, 3] - refined[a][:3, 3]) for a, b in itertools.pairwise(near))
+            ekf = sum(np.linalg.norm(self.keyframes[b].sTc_ekf[:3, 3] - self.keyframes[a].sTc_ekf[:3, 3])
+                      for a, b in itertools.pairwise(near))  # fmt: skip
+            kf = self.keyframes[k]
+            kf.sTc, kf.solved = refined[k], True
+            if ekf > 0:
+                kf.ratio = float(ref / ekf)
+        self.points.update({fid: result.atPoint3(L(fid)) for fid in pts})
+        self.resolved_chains += 1
+        self.resolved_keyframes += len(free)
 
     def _give_up_early_map(self) -> None:
         self.joined = True
@@ -538,7 +639,9 @@ class KeyframeBackend:
         head = (f"back end: {len(self.keyframes)} keyframes, {self.solves} bundle adjustments, {self.solve_s:.1f} s; "
                 f"{self.revisits} observations of retired points found again ({len(self.retired)} retired), "
                 f"{self.search_s:.1f} s; {self.rejected} rejected (scale jump beyond {self.cfg.max_scale_jump:g}x); "
-                f"{self.early_joined} early frames joined to the refined map; {self.loops.found} loops closed, "
+                f"{self.early_joined} early frames joined to the refined map; "
+                f"{self.resolved_keyframes} early keyframes "
+                f"re-solved with a later window; {self.loops.found} loops closed, "
                 f"{self.loops.rejected} candidates rejected, {self.loop_s:.1f} s")  # fmt: skip
         return [head, *self.loops.log, *self.refusals(origin_ns)]
 
