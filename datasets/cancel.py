@@ -35,6 +35,18 @@ def install() -> None:
         signal.signal(signal.SIGTERM, _handler)
 
 
+def settle() -> None:
+    """The work is over: SIGINT and SIGTERM are ignored from here to the process's end.
+
+    At its very end the interpreter puts SIG_DFL back for every signal that has a Python
+    handler (but leaves an ignored one ignored), so a signal landing in those last moments
+    killed a run that had finished and said so (exit -2 or -15 instead of 0: one of the
+    interrupt tests caught it on a loaded machine). Nothing is left to stop by then."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
 def requested() -> bool:
     return _requested.is_set()
 

@@ -9,6 +9,9 @@ def main() -> None:
     from mono_slam.datasets import cancel
 
     cancel.install()
-    from mono_slam.app.cli import main as command_line
+    try:
+        from mono_slam.app.cli import main as command_line
 
-    command_line()
+        command_line()
+    finally:
+        cancel.settle()  # a signal after the work cannot change its outcome, nor kill the exit

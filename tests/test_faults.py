@@ -273,3 +273,18 @@ def test_an_interrupt_at_any_moment_is_one_line_and_exit_130(seq: Path, tmp_path
             assert "pending" not in status, status
             if "interrupted" in status:
                 assert set(status[status.index("interrupted") + 1 :]) <= {"not run"}, status
+
+
+def test_a_signal_after_the_work_is_over_cannot_kill_the_exit() -> None:
+    """The interpreter puts SIG_DFL back at its very end for signals with a Python handler, so
+    Ctrl-C in those last moments turned a finished run's exit 0 into -2 (test above, on a
+    loaded machine). Once the command has ended, both signals are ignored: the finalisation
+    leaves an ignored signal ignored."""
+    probe = ("import atexit, signal\n"
+             "atexit.register(lambda: print('ignored' if signal.getsignal(signal.SIGINT) is signal.SIG_IGN and "
+             "signal.getsignal(signal.SIGTERM) is signal.SIG_IGN else 'handled'))\n"
+             "from mono_slam.cli_entry import main\n"
+             "main()\n")  # fmt: skip
+    done = subprocess.run([sys.executable, "-c", probe, "--help"], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip().splitlines()[-1] == "ignored", done.stdout[-500:]
