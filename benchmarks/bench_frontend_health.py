@@ -12,10 +12,11 @@ the times the map lost its scale, and the verdict.
 The whole run's drift mixes maps once the front end re-initialises (each map has a scale of
 its own): the first map's span and its own drift are printed beside it.
 
-Run: ``.venv/bin/python benchmarks/bench_frontend_health.py [--no-p3p] [--ekf] [NAME ...]``
+Run: ``.venv/bin/python benchmarks/bench_frontend_health.py [--no-p3p] [--no-gyro] [--ekf] [NAME ...]``
 (about 15 minutes here; renders are cached in ``~/.cache/mono-slam``; names pick flights by a
-part of their name, ``--no-p3p`` turns the tracker's P3P hypothesis off, ``--ekf`` the back
-end). ``MONO_SLAM_DATA`` points at the EuRoC excerpts.
+part of their name, ``--no-p3p`` turns the tracker's P3P hypothesis off, ``--no-gyro`` the
+gyroscope's bridge over gaps of frames, ``--ekf`` the back end). ``MONO_SLAM_DATA`` points at
+the EuRoC excerpts.
 """
 
 from __future__ import annotations
@@ -94,10 +95,13 @@ def measure(name: str, path: Path, work: Path, cfg: FrontendConfig) -> None:
     lost = res.summary().get("scale_lost_s", [])
     verdict = {True: "trusted", False: "NOT TO BE TRUSTED", None: "unchecked"}[h.get("trusted")]
     drift = f"{100 * acc.scale_drift:.0f} %" if acc.scale_drift is not None else "-"
-    print(f"{name:<26} {acc.ate_rmse_m:>8.3f} {drift:>8} {first_s:>7.1f} {first_drift:>7} "
+    print(f"{name:<30} {acc.ate_rmse_m:>8.3f} {drift:>8} {first_s:>7.1f} {first_drift:>7} "
           f"{h.get('ratio_span') or float('nan'):>6.2f} {h.get('ratio_change') or float('nan'):>6.2f} {jump:>7.2f} "
           f"{h.get('rejected', 0):>4}/{h.get('solves', 0):<4} {len(res.reinitialised):>6} "
           f"{','.join(f'{t:.1f}' for t in lost) or '-':<16} {verdict}", flush=True)  # fmt: skip
+    for line in res.log:  # how many gaps the gyroscope bridged, and its bias
+        if line.startswith("gyroscope:"):
+            print(f"{'':<30} {line}", flush=True)
 
 
 def main() -> None:
@@ -106,6 +110,8 @@ def main() -> None:
     cfg = FrontendConfig()
     if "--no-p3p" in sys.argv:  # the tracker without its P3P hypothesis, for the comparison
         cfg = replace(cfg, tracker=replace(cfg.tracker, pnp_hypothesis=False))
+    if "--no-gyro" in sys.argv:  # gaps of frames predicted by constant velocity alone
+        cfg = replace(cfg, gyro_gaps=False)
     if "--ekf" in sys.argv:  # the EKF alone
         cfg = replace(cfg, backend=replace(cfg.backend, kind="none"))
     only = [a for a in sys.argv[1:] if not a.startswith("--")]
@@ -116,11 +122,12 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
         flights["V1_01 at 2x, dropped"] = with_drops(flights["V1_01 at 2x"], work / "dropped")
+        flights["V1_01 at 2x, dropped (seed 2)"] = with_drops(flights["V1_01 at 2x"], work / "dropped2", seed=2)
         flights["built-in sequence"] = ensure_default_sequence(log=print)
         for mh in ("MH_01_easy", "MH_03_medium", "MH_05_difficult"):
             if (cache_dir() / f"replay-{mh}" / "synthetic.yaml").is_file():
                 flights[f"{mh} replay"] = cache_dir() / f"replay-{mh}"
-        print(f"{'flight':<26} {'ATE (m)':>8} {'drift':>8} {'map 1 s':>7} {'drift':>7} {'span':>6} {'10 s':>6} "
+        print(f"{'flight':<30} {'ATE (m)':>8} {'drift':>8} {'map 1 s':>7} {'drift':>7} {'span':>6} {'10 s':>6} "
               f"{'jump':>7} {'rejected':>9} {'reinit':>6} {'scale lost (s)':<16} verdict")  # fmt: skip
         for name, path in flights.items():
             if not only or any(o in name for o in only):

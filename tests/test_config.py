@@ -57,6 +57,8 @@ def test_a_partial_file_overrides_only_what_it_names(tmp_path: Path) -> None:
         # issue 21: a list's length is the schema's, a patch has a size a template can have
         ("frontend:\n  tracker:\n    grid: [8, 6, 4]\n", "'frontend.tracker.grid': expected 2 values, got 3"),
         ("frontend:\n  tracker:\n    patch: 1000001\n", "an odd number of pixels from 3 to 63"),
+        # a gap of frames is a spacing beyond gap_factor times the median: at most 1 would be every frame
+        ("frontend:\n  gap_factor: 1.0\n", "'frontend.gap_factor': must be in (1, inf]"),
     ],
 )
 def test_bad_values_name_the_file_and_the_key(tmp_path: Path, text: str, words: str) -> None:

@@ -30,6 +30,8 @@ from mono_slam.datasets.sequence import Sequence
 from mono_slam.datasets.trajectory import Trajectory
 from mono_slam.frontend.backend import BackendConfig
 from mono_slam.frontend.backend_worker import start_backend
+from mono_slam.frontend.geometry import quat_to_matrix
+from mono_slam.frontend.gyro import GyroBridge
 from mono_slam.frontend.overlay import ImageSequenceWriter, VideoWriter, draw
 from mono_slam.frontend.sources import FrontendConfig, PoseSource, Progress, run_source
 from mono_slam.frontend.tracker import STEPS, FrameStats, Tracker, TrackerConfig
@@ -137,6 +139,10 @@ class MonoSlam(PoseSource):
         if self.overlay_dir is not None:
             writers.append(ImageSequenceWriter(self.overlay_dir))
         backend = start_backend(cam.sensor.model, self.cfg.backend) if self.cfg.backend.kind != "none" else None
+        bridge = gyro_bridge(seq) if self.cfg.gyro_gaps else None
+        stamps = cam.timestamps[idx]
+        gap_ns = self.cfg.gap_factor * float(np.median(np.diff(stamps))) if stamps.size > 1 else np.inf
+        last: tuple[int, np.ndarray] | None = None  # the last tracked frame's time and wRc, with no gap since
         t0 = time.perf_counter()
         # The filter's matrices (a few hundred rows) are too small for BLAS threads to pay off:
         # OpenBLAS's default pool made the front end 2.4x slower on this 2-core machine.
@@ -154,7 +160,12 @@ class MonoSlam(PoseSource):
                         result.skipped.append(str(frame.error))
                         continue
                     image = frame.image
-                    st = tracker.process(int(cam.timestamps[k]), image)
+                    t_ns, t_last = int(cam.timestamps[k]), tracker.t_last
+                    gap = t_last is not None and t_ns - t_last > gap_ns
+                    turn = None
+                    if gap and bridge is not None and t_last is not None and bridge.covers(t_last, t_ns):
+                        turn = bridge.camera_rotation(t_last, t_ns)
+                    st = tracker.process(t_ns, image, turn)
                     if new_map:
                         result.map_starts.append(st.t_ns)
                         new_map = False
@@ -181,6 +192,11 @@ class MonoSlam(PoseSource):
                     result.stats.append(st)
                     if st.tracked:  # the trajectory holds tracked frames only; the frame table says which
                         r, q = tracker.pose()
+                        if bridge is not None:  # a pair of frames without a gap: the gyroscope's bias
+                            wRc = quat_to_matrix(q)
+                            if last is not None and last[0] == t_last and not gap:
+                                bridge.observe(last[0], t_ns, last[1].T @ wRc)
+                            last = (t_ns, wRc)
                         ts.append(st.t_ns)
                         ps.append(r)
                         qs.append(q[[1, 2, 3, 0]])
@@ -222,6 +238,9 @@ class MonoSlam(PoseSource):
             result.health = report.health
         if tracker.cfg.rotation_prior:
             result.log.append(f"rotation prior: corrected the prediction of {tracker.prior_fired} frames")
+        if bridge is not None:
+            b = ", ".join(f"{v:+.4f}" for v in bridge.bias)
+            result.log.append(f"gyroscope: bridged {tracker.gyro_bridged} gaps of frames (its bias [{b}] rad/s)")
         if tracker.cfg.pnp_hypothesis:
             result.log.append(f"P3P hypothesis: gave the inliers of {tracker.pnp_used} frames")
         state = tracker.state
@@ -229,6 +248,16 @@ class MonoSlam(PoseSource):
         result.map_points = result.map_points.reshape(-1, 3)
         result.ms_per_frame = result.time_breakdown()
         return result
+
+
+def gyro_bridge(seq: Sequence) -> GyroBridge | None:
+    """The sequence's gyroscope on the camera's clock, turned by the camera's extrinsics; None
+    without an IMU."""
+    imu, cam = seq.imu, seq.camera
+    if imu is None or cam is None or imu.timestamps_ns.size < 2:
+        return None
+    t_cam = imu.timestamps_ns - round(cam.sensor.time_shift_s * 1e9)  # t_imu = t_cam + shift
+    return GyroBridge(t_cam, imu.gyro, seq.bTc[:3, :3])
 
 
 def _observations(tracker: Tracker) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:

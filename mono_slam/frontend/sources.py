@@ -73,6 +73,10 @@ class FrontendConfig:
     poses: str | None = None  # file: the trajectory file
     # mono: frames read and decoded this many ahead on a thread of their own (0: in line, one by one)
     prefetch: int = bounded(4, 0.0)
+    # mono: a gap of frames (a spacing beyond gap_factor times the median) is bridged by the
+    # gyroscope's rotation when the sequence has an IMU (mono_slam.frontend.gyro)
+    gyro_gaps: bool = True
+    gap_factor: float = bounded(1.5, 1.0, low_open=True)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)  # mono: a keyframe bundle adjustment behind it
     colmap: ColmapConfig = field(default_factory=ColmapConfig)

@@ -82,6 +82,11 @@ class TrackerConfig:
     rotation_prior: bool = True
     prior_gate: float = bounded(0.9, 0.0, 0.9999, low_open=True)
     prior_sigma_deg: float = bounded(0.2, 0.0, low_open=True)
+    # a gap of frames bridged by the gyroscope (mono_slam.frontend.gyro): its rotation over the
+    # gap is a measurement of the orientation, with this sigma per axis per second of the gap
+    # (a residual bias of 0.026 rad/s allowed for; the estimate came within 0.001 rad/s of a
+    # render's bias in bench_frontend_health.py)
+    gyro_sigma_deg_s: float = bounded(1.5, 0.0, low_open=True)
     min_ncc: float = bounded(0.8, 0.0, 1.0, low_open=True)
     inlier_px: float = 3.0  # px: a low-innovation inlier of a 1-point hypothesis (MSAC threshold)
     hypotheses: int = 30
@@ -199,6 +204,7 @@ class Tracker:
         self.last_frame: tuple[np.ndarray, dict[int, np.ndarray]] | None = None
         self.prior_fired = 0  # frames whose prediction the rotation prior corrected
         self.pnp_used = 0  # frames whose inliers came from the P3P hypothesis
+        self.gyro_bridged = 0  # frames whose orientation the gyroscope's rotation over a gap corrected
         self.retired: list[Retired] = []  # the features the last frame removed from the map
 
     @contextmanager
@@ -210,12 +216,18 @@ class Tracker:
             self._times[step] = self._times.get(step, 0.0) + time.perf_counter() - t0
 
     # ------------------------------------------------------------------------- the recipe
-    def process(self, t_ns: int, image: np.ndarray) -> FrameStats:
+    def process(self, t_ns: int, image: np.ndarray, turn: np.ndarray | None = None) -> FrameStats:
+        """Track one frame. ``turn``: the camera's rotation since the last frame (``c0Rc1``)
+        measured by other means (the gyroscope, over a gap of frames: :mod:`~mono_slam.frontend.gyro`)."""
         self._times = {}
         first = self.t_last is None or not self.state.features  # a new map: its pose is the origin
         with self._timed("predict"):
             if self.t_last is not None:
-                self.state.predict((t_ns - self.t_last) * 1e-9, self.cfg.sigma_accel, self.cfg.sigma_alpha)
+                dt = (t_ns - self.t_last) * 1e-9
+                q_last = self.state.q.copy()
+                self.state.predict(dt, self.cfg.sigma_accel, self.cfg.sigma_alpha)
+                if turn is not None and not first:
+                    self.bridge(q_last, turn, dt)
             self.t_last = t_ns
         with self._timed("project"):
             visible = self.predict_visible()
@@ -271,6 +283,15 @@ class Tracker:
         R = np.eye(2) * self.cfg.sigma_pixel**2
         S = self.state.innovation_covariances(proj, rows, R) if rows.size else np.zeros((0, 2, 2))
         return Visible(proj, rows, S)
+
+    def bridge(self, q_last: np.ndarray, turn: np.ndarray, dt: float) -> None:
+        """The predicted orientation corrected by ``turn`` (``c0Rc1``) from the last frame's
+        (``q_last``, wRc): an EKF update of ``q`` (:meth:`MonoSlamState.update_orientation`)
+        with ``gyro_sigma_deg_s * dt`` per axis; the filter's correlations carry it into the
+        angular velocity, and the features' search regions shrink with it."""
+        q = matrix_to_quat(quat_to_matrix(q_last) @ turn)
+        self.state.update_orientation(q, np.radians(self.cfg.gyro_sigma_deg_s * dt))
+        self.gyro_bridged += 1
 
     def rotation_prior(self, small: np.ndarray, visible: Visible) -> bool:
         """Correct the prediction's orientation if the one measured from the last frame's

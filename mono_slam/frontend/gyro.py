@@ -1,0 +1,103 @@
+"""The camera's rotation across a gap of frames, from the gyroscope.
+
+The 2008 model predicts the camera across a gap of frames with constant velocity. Over a
+few dropped frames of a fast flight the camera turns by degrees the model does not know, the
+features' search regions miss their patches or hold wrong matches, the features of known
+depth are lost, and the map goes on on prior depths with a scale of its own
+(docs/frontend.md, "Gaps of frames"). A gyroscope measured the rotation the frames did not:
+over the gap, its rates integrated on SO(3) (``b0Rb1 = prod Exp(w_k dt_k)``, the midpoint
+of consecutive samples, interpolated at the gap's ends) and turned into the camera's frame
+by the extrinsic rotation (``c0Rc1 = cRb b0Rb1 bRc``). The tracker takes it as a measurement
+of its orientation (:meth:`~mono_slam.frontend.tracker.Tracker.process`); only the rotation,
+since the accelerometer's translation needs the metric scale the front end does not have.
+
+The gyroscope's bias is estimated from the frames without a gap, where the EKF's own
+rotation between two tracked frames is good (``b ~ Log(c0Rc1_vis^T c0Rc1_gyro) / dt``,
+first order in the bias, in the body frame): the median of the last ``window`` frame pairs.
+It is not the smoother's bias (scale/), only what the front end needs to bridge a gap of a
+fraction of a second: a residual bias ``db`` turns a gap of ``T`` seconds by ``db T``.
+
+Pure numpy, no I/O: the pose source (:mod:`mono_slam.frontend.slam`) feeds it.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+def so3_exp(w: np.ndarray) -> np.ndarray:
+    """Exp of a rotation vector (Rodrigues' formula); exact at 0 to second order."""
+    a = float(np.linalg.norm(w))
+    K = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if a < 1e-8:
+        return np.eye(3) + K + 0.5 * K @ K
+    return np.eye(3) + np.sin(a) / a * K + (1.0 - np.cos(a)) / a**2 * K @ K
+
+
+def so3_log(R: np.ndarray) -> np.ndarray:
+    """The rotation vector of ``R`` (angles below pi)."""
+    c = float(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))
+    a = float(np.arccos(c))
+    v = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if a < 1e-6:
+        return 0.5 * v
+    return a / (2.0 * np.sin(a)) * v
+
+
+@dataclass
+class GyroBridge:
+    """The gyroscope's samples (``t_ns`` on the camera's clock, ``gyro`` rad/s in the body
+    frame) and the camera's orientation in the body (``bRc``)."""
+
+    t_ns: np.ndarray
+    gyro: np.ndarray
+    bRc: np.ndarray
+    window: int = 200  # frame pairs the bias is the median of (10 s at 20 Hz)
+    min_pairs: int = 20  # fewer pairs than this: the bias is taken as zero
+    _pairs: deque[np.ndarray] = field(init=False, repr=False)
+    bridged: int = field(default=0, init=False)  # gaps whose rotation was handed out
+
+    def __post_init__(self) -> None:
+        self._pairs = deque(maxlen=self.window)
+
+    def covers(self, t0_ns: int, t1_ns: int) -> bool:
+        """Whether the samples span ``[t0, t1]``."""
+        return self.t_ns.size >= 2 and int(self.t_ns[0]) <= t0_ns and t1_ns <= int(self.t_ns[-1])
+
+    @property
+    def bias(self) -> np.ndarray:
+        """The gyroscope's bias (rad/s, body frame) from the frame pairs seen so far."""
+        if len(self._pairs) < self.min_pairs:
+            return np.zeros(3)
+        return np.median(np.array(self._pairs), axis=0)
+
+    def body_rotation(self, t0_ns: int, t1_ns: int, bias: np.ndarray | None = None) -> np.ndarray:
+        """``b0Rb1``: the rates minus ``bias`` integrated from ``t0`` to ``t1`` (inside the span)."""
+        lo, hi = np.searchsorted(self.t_ns, [t0_ns, t1_ns], side="right")
+        ts = np.concatenate([[t0_ns], self.t_ns[lo:hi], [t1_ns]]).astype(np.int64)
+        ts = ts[np.concatenate([[True], np.diff(ts) > 0])]  # a sample at t0 or t1 is the end itself
+        a, b = max(lo - 1, 0), min(hi + 1, self.t_ns.size)  # the samples around the interval
+        t, ts_near = (ts - ts[0]) * 1e-9, (self.t_ns[a:b] - ts[0]) * 1e-9
+        w = np.stack([np.interp(t, ts_near, self.gyro[a:b, i]) for i in range(3)], axis=1)
+        if bias is not None:
+            w = w - bias
+        R = np.eye(3)
+        for k in range(len(t) - 1):
+            R = R @ so3_exp(0.5 * (w[k] + w[k + 1]) * (t[k + 1] - t[k]))
+        return R
+
+    def camera_rotation(self, t0_ns: int, t1_ns: int) -> np.ndarray:
+        """``c0Rc1``, the camera's rotation from ``t0`` to ``t1``, bias removed."""
+        return self.bRc.T @ self.body_rotation(t0_ns, t1_ns, self.bias) @ self.bRc
+
+    def observe(self, t0_ns: int, t1_ns: int, c0Rc1: np.ndarray) -> None:
+        """A frame pair whose rotation the camera measured (``c0Rc1``, no gap between them):
+        one more sample of the bias."""
+        dt = (t1_ns - t0_ns) * 1e-9
+        if dt <= 0 or not self.covers(t0_ns, t1_ns):
+            return
+        b0Rb1_vis = self.bRc @ c0Rc1 @ self.bRc.T
+        self._pairs.append(so3_log(b0Rb1_vis.T @ self.body_rotation(t0_ns, t1_ns)) / dt)
