@@ -8,11 +8,14 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 from test_front_end_patches_ransac import CAM, known_map
 
+from mono_slam.datasets.errors import ParseError
+from mono_slam.datasets.sequence import open_sequence
 from mono_slam.frontend.geometry import matrix_to_quat, quat_to_matrix
 from mono_slam.frontend.gyro import GyroBridge, so3_exp, so3_log
 from mono_slam.frontend.sources import FrontendConfig, run_source
@@ -142,3 +145,21 @@ def test_the_pose_source_bridges_gaps_and_leaves_frames_without_one_as_they_were
     n = int(np.searchsorted(res.trajectory.timestamps_ns, first_gap, side="right"))
     np.testing.assert_array_equal(res.trajectory.positions[:n], plain.trajectory.positions[:n])
     assert not np.array_equal(res.trajectory.positions, plain.trajectory.positions)
+
+
+def test_an_imu_that_does_not_read_leaves_the_front_end_running_and_says_so(
+    flight8: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # a format that reads its IMU when asked (a bag streams it): a bad row is found then
+    seq = open_sequence(flight8)
+    bad = ParseError(flight8 / "mav0" / "imu0" / "data.csv", "w_RS_S_x: 'nan' is not a number", row=51)
+
+    def unreadable(self: object) -> None:
+        raise bad
+
+    monkeypatch.setattr(type(seq), "imu", property(unreadable))
+    cfg = replace(FrontendConfig(), end_s=2.0, backend=replace(FrontendConfig().backend, kind="none"))
+    res = run_source(seq, tmp_path / "out", cfg)
+    assert len(res.trajectory.timestamps_ns) > 0
+    note = [line for line in res.log if line.startswith("gyroscope: not used")]
+    assert len(note) == 1 and "data.csv:51" in note[0]

@@ -24,6 +24,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from mono_slam.datasets import cancel
+from mono_slam.datasets.errors import MonoSlamError
 from mono_slam.datasets.poses import FrameEvent, FrameObserver, FrameTable, PoseSourceResult
 from mono_slam.datasets.prefetch import Prefetcher
 from mono_slam.datasets.sequence import Sequence
@@ -139,7 +140,7 @@ class MonoSlam(PoseSource):
         if self.overlay_dir is not None:
             writers.append(ImageSequenceWriter(self.overlay_dir))
         backend = start_backend(cam.sensor.model, self.cfg.backend) if self.cfg.backend.kind != "none" else None
-        bridge = gyro_bridge(seq) if self.cfg.gyro_gaps else None
+        bridge = gyro_bridge(seq, result.log) if self.cfg.gyro_gaps else None
         stamps = cam.timestamps[idx]
         gap_ns = self.cfg.gap_factor * float(np.median(np.diff(stamps))) if stamps.size > 1 else np.inf
         last: tuple[int, np.ndarray] | None = None  # the last tracked frame's time and wRc, with no gap since
@@ -250,10 +251,15 @@ class MonoSlam(PoseSource):
         return result
 
 
-def gyro_bridge(seq: Sequence) -> GyroBridge | None:
+def gyro_bridge(seq: Sequence, log: list[str]) -> GyroBridge | None:
     """The sequence's gyroscope on the camera's clock, turned by the camera's extrinsics; None
-    without an IMU."""
-    imu, cam = seq.imu, seq.camera
+    without an IMU, or with one that does not read (said in ``log``: the front end needs no
+    IMU, and the scale step reports what is wrong with it)."""
+    try:
+        imu, cam = seq.imu, seq.camera
+    except MonoSlamError as e:
+        log.append(f"gyroscope: not used across gaps of frames ({e})")
+        return None
     if imu is None or cam is None or imu.timestamps_ns.size < 2:
         return None
     t_cam = imu.timestamps_ns - round(cam.sensor.time_shift_s * 1e9)  # t_imu = t_cam + shift
