@@ -1,8 +1,8 @@
 """The front end's own check of its scale (docs/frontend.md) on flights that keep it and one that loses it.
 
-Renders of V1_01's real path (its whole-flight ground truth in ``../shared``) at half and
-twice its speed, and the twice-speed one with bursts of dropped frames (4 % of the frames
-start a burst of 2-6, seeded); the built-in sequence and the MH replays of ``bench_frontend.py`` where they are cached.
+Renders of V1_01's real path (its whole-flight ground truth in ``../shared``) at half, twice
+and four times its speed, and the twice-speed one with bursts of dropped frames (4 % of the
+frames start a burst of 2-6, two seeds); the built-in sequence and the MH replays of ``bench_frontend.py`` where they are cached.
 For each: ``mono-slam slam``'s trajectory, its ATE after Sim(3) and windowed scale drift
 against the ground truth, and what the front end says without one: the span of the back
 end's scale against the EKF's over the run and within 10 s (the verdict's rule), its largest
@@ -118,6 +118,9 @@ def main() -> None:
     flights = {
         "V1_01 at 0.5x (45 s)": rendered("V1_01-x0.5", 0.5, 90.0),
         "V1_01 at 2x": rendered("V1_01-x2", 2.0, None),
+        # the fast class of issue 20 (a render of a fast, aggressive flight lost its scale): at
+        # 4x the EKF alone drifts 91 % and the back end does not hold it
+        "V1_01 at 4x": rendered("V1_01-x4", 4.0, None),
     }
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)
