@@ -127,8 +127,8 @@ def test_frames_that_keep_one_inlier_but_are_not_tracked_re_initialise_the_map(
     process = Tracker.process
     calls = {"n": 0}
 
-    def lost_from_frame_30(self: Tracker, t_ns: int, image: np.ndarray) -> FrameStats:
-        st = process(self, t_ns, image)
+    def lost_from_frame_30(self: Tracker, t_ns: int, image: np.ndarray, turn: np.ndarray | None = None) -> FrameStats:
+        st = process(self, t_ns, image, turn)
         k, calls["n"] = calls["n"], calls["n"] + 1
         if 30 <= k < 40:  # what a lost track looks like: its own hypothesis, nothing else
             return replace(st, inliers=1, rescued=0, tracked=False)
