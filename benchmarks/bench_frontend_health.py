@@ -2,7 +2,8 @@
 
 Renders of V1_01's real path (its whole-flight ground truth in ``../shared``) at half, twice
 and four times its speed, and the twice-speed one with bursts of dropped frames (4 % of the
-frames start a burst of 2-6, two seeds); the built-in sequence and the MH replays of ``bench_frontend.py`` where they are cached.
+frames start a burst of 2-6, two seeds); the built-in sequence and the MH replays of
+``bench_frontend.py`` where they are cached.
 For each: ``mono-slam slam``'s trajectory, its ATE after Sim(3) and windowed scale drift
 against the ground truth, and what the front end says without one: the span of the back
 end's scale against the EKF's over the run and within 10 s (the verdict's rule), its largest
@@ -99,8 +100,8 @@ def measure(name: str, path: Path, work: Path, cfg: FrontendConfig) -> None:
           f"{h.get('ratio_span') or float('nan'):>6.2f} {h.get('ratio_change') or float('nan'):>6.2f} {jump:>7.2f} "
           f"{h.get('rejected', 0):>4}/{h.get('solves', 0):<4} {len(res.reinitialised):>6} "
           f"{','.join(f'{t:.1f}' for t in lost) or '-':<16} {verdict}", flush=True)  # fmt: skip
-    for line in res.log:  # how many gaps the gyroscope bridged, and its bias
-        if line.startswith("gyroscope:"):
+    for line in res.log:  # how many gaps the gyroscope bridged (and its bias), how many frames were tracked again
+        if line.startswith(("gyroscope:", "wider prediction:")):
             print(f"{'':<30} {line}", flush=True)
 
 

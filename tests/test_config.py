@@ -59,6 +59,9 @@ def test_a_partial_file_overrides_only_what_it_names(tmp_path: Path) -> None:
         ("frontend:\n  tracker:\n    patch: 1000001\n", "an odd number of pixels from 3 to 63"),
         # a gap of frames is a spacing beyond gap_factor times the median: at most 1 would be every frame
         ("frontend:\n  gap_factor: 1.0\n", "'frontend.gap_factor': must be in (1, inf]"),
+        # a wider prediction is wider: a factor of 1 would track the frame again as it was
+        ("frontend:\n  tracker:\n    widen: 1.0\n", "'frontend.tracker.widen': must be in (1, inf]"),
+        ("frontend:\n  tracker:\n    widen_below: 1.5\n", "'frontend.tracker.widen_below': must be in [0, 1]"),
     ],
 )
 def test_bad_values_name_the_file_and_the_key(tmp_path: Path, text: str, words: str) -> None:

@@ -124,7 +124,10 @@ def test_a_hands_jerk_is_held_with_the_prior_and_lost_without_it(tmp_path: Path)
     seq = _hand_turn(tmp_path / "jerk", 0.2)
     out = {}
     for prior in (False, True):
-        cfg = FrontendConfig(tracker=replace(TrackerConfig(), rotation_prior=prior), backend=BackendConfig(kind="none"))
+        # without the prior, the 2008 tracker: the wider prediction of a missed frame holds this
+        # jerk too (tracked 1.0, 0.6 deg; measured), so it is off in both runs here
+        tracker = replace(TrackerConfig(), rotation_prior=prior, widen_below=0.0)
+        cfg = FrontendConfig(tracker=tracker, backend=BackendConfig(kind="none"))
         out[prior] = run_source(seq, tmp_path / f"out_{prior}", cfg)
     without, with_ = out[False], out[True]
     assert with_.tracked_fraction >= JERK_TRACKED
@@ -139,7 +142,10 @@ def test_a_smooth_flight_is_tracked_as_without_the_prior(flight8: Path, tmp_path
     is the one the 2008 front end gives (its RANSAC draws from a stream of its own)."""
     runs = []
     for prior in (False, True):
-        cfg = FrontendConfig(tracker=replace(TrackerConfig(), rotation_prior=prior), backend=BackendConfig(kind="none"))
+        # without the prior, the 2008 tracker: the wider prediction of a missed frame holds this
+        # jerk too (tracked 1.0, 0.6 deg; measured), so it is off in both runs here
+        tracker = replace(TrackerConfig(), rotation_prior=prior, widen_below=0.0)
+        cfg = FrontendConfig(tracker=tracker, backend=BackendConfig(kind="none"))
         runs.append(run_source(flight8, tmp_path / f"out_{prior}", cfg))
     a, b = runs[0].trajectory, runs[1].trajectory
     assert "rotation prior: corrected the prediction of 0 frames" in runs[1].log

@@ -242,6 +242,9 @@ class MonoSlam(PoseSource):
         if bridge is not None:
             b = ", ".join(f"{v:+.4f}" for v in bridge.bias)
             result.log.append(f"gyroscope: bridged {tracker.gyro_bridged} gaps of frames (its bias [{b}] rad/s)")
+        if tracker.cfg.widen_below > 0:
+            result.log.append(f"wider prediction: {tracker.widened} frames tracked again, the wider try kept on "
+                              f"{tracker.widened_kept}")  # fmt: skip
         if tracker.cfg.pnp_hypothesis:
             result.log.append(f"P3P hypothesis: gave the inliers of {tracker.pnp_used} frames")
         state = tracker.state

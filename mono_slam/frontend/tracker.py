@@ -5,7 +5,8 @@ Per frame, as a recipe:
 1. ``predict``: constant-velocity camera motion (``MonoSlamState.predict``); where the
    orientation measured from the last frame's inliers, followed into this one, disagrees
    with it (a hand's jerk), the prediction is corrected by it (``prior``:
-   :mod:`mono_slam.frontend.rotation_prior`);
+   :mod:`mono_slam.frontend.rotation_prior`); across a gap of frames, by the gyroscope's
+   rotation when the pose source has one (:meth:`Tracker.bridge`);
 2. ``search``: every feature predicted to be in view is looked for by NCC inside its
    95 % innovation ellipse (``mono_slam.frontend.matching.search``), with its first-view patch
    warped to the predicted view (``mono_slam.frontend.patches``);
@@ -17,6 +18,9 @@ Per frame, as a recipe:
    update re-linearised from its pose (``MonoSlamState.update_features_iterated``);
 4. ``rescue``: the other matches are predicted again from the updated state and kept if
    their Mahalanobis distance passes chi2(2, 0.99); they make a second update;
+   If the inliers are fewer than ``widen_below`` of the visible features, steps 1-4 run again
+   from the last frame's state with the motion noise times ``widen`` (a fast flight's
+   accelerations leave the default prediction's search regions), and the better try stands;
 5. ``manage``: features that fail too often or fall behind the camera are deleted,
    well-estimated ones are converted to XYZ (linearity index < 0.1), and new corners are
    detected (Shi-Tomasi) in image regions without features until ``target`` are visible.
@@ -29,10 +33,10 @@ m matches; ``FrameStats.times`` says where each frame's time went.
 from __future__ import annotations
 
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal
 
 import cv2
 import numpy as np
@@ -82,6 +86,12 @@ class TrackerConfig:
     rotation_prior: bool = True
     prior_gate: float = bounded(0.9, 0.0, 0.9999, low_open=True)
     prior_sigma_deg: float = bounded(0.2, 0.0, low_open=True)
+    # a frame whose inliers (low-innovation + rescued) are fewer than widen_below of the visible
+    # features is tracked again from the last frame's state with the motion noise (sigma_accel,
+    # sigma_alpha) times widen; the try with more inliers stands (0: never). A fast flight's
+    # accelerations leave the default prediction's search regions (docs/frontend.md, "Fast")
+    widen_below: float = bounded(0.5, 0.0, 1.0)
+    widen: float = bounded(2.0, 1.0, low_open=True)
     # a gap of frames bridged by the gyroscope (mono_slam.frontend.gyro): its rotation over the
     # gap is a measurement of the orientation, with this sigma per axis per second of the gap
     # (a residual bias of 0.026 rad/s allowed for; the estimate came within 0.001 rad/s of a
@@ -123,6 +133,17 @@ class FeatureInfo:
     attempts: int = 0
     matches: int = 0
     unseen: int = 0  # consecutive frames out of view
+
+
+@dataclass(frozen=True)
+class Kept:
+    """What :meth:`Tracker._keep` keeps of the tracker before a try at a frame."""
+
+    x: np.ndarray
+    P: np.ndarray
+    counts: dict[int, tuple[int, int]]  # feature id: (attempts, matches)
+    counters: tuple[int, int, int]  # prior_fired, pnp_used, gyro_bridged
+    streams: tuple[Mapping[str, Any], Mapping[str, Any]]  # the states of rng and prior_rng
 
 
 @dataclass
@@ -205,6 +226,8 @@ class Tracker:
         self.prior_fired = 0  # frames whose prediction the rotation prior corrected
         self.pnp_used = 0  # frames whose inliers came from the P3P hypothesis
         self.gyro_bridged = 0  # frames whose orientation the gyroscope's rotation over a gap corrected
+        self.widened = 0  # frames tracked again with a wider prediction (widen_below)
+        self.widened_kept = 0  # of which the wider try had more inliers and stands
         self.retired: list[Retired] = []  # the features the last frame removed from the map
 
     @contextmanager
@@ -221,26 +244,26 @@ class Tracker:
         measured by other means (the gyroscope, over a gap of frames: :mod:`~mono_slam.frontend.gyro`)."""
         self._times = {}
         first = self.t_last is None or not self.state.features  # a new map: its pose is the origin
-        with self._timed("predict"):
-            if self.t_last is not None:
-                dt = (t_ns - self.t_last) * 1e-9
-                q_last = self.state.q.copy()
-                self.state.predict(dt, self.cfg.sigma_accel, self.cfg.sigma_alpha)
-                if turn is not None and not first:
-                    self.bridge(q_last, turn, dt)
-            self.t_last = t_ns
-        with self._timed("project"):
-            visible = self.predict_visible()
+        dt = (t_ns - self.t_last) * 1e-9 if self.t_last is not None else None
+        last = self._keep() if dt is not None and not first and self.cfg.widen_below > 0 else None
         small = np.empty(0)
         if self.cfg.rotation_prior:
             with self._timed("prior"):
                 small = shrink(image)
-                if self.last_frame is not None and len(visible) and self.rotation_prior(small, visible):
-                    visible = self.predict_visible()
-        with self._timed("match"):
-            matches = self.search_all(image, visible)
-        with self._timed("ransac"):
-            inliers, rescued = self.one_point_ransac(matches, visible)
+        visible, matches, inliers, rescued = self._track(image, small, dt, turn, first, 1.0)
+        if last is not None and inliers + rescued < self.cfg.widen_below * len(visible):
+            # the prediction missed: the same frame again from the last state, predicted wider
+            self.widened += 1
+            tried = self._keep(), (visible, matches, inliers, rescued, self._inliers, self._rescued)
+            self._restore(last)
+            wide = self._track(image, small, dt, turn, first, self.cfg.widen)
+            if wide[2] + wide[3] > inliers + rescued:
+                visible, matches, inliers, rescued = wide
+                self.widened_kept += 1
+            else:  # no better: the first try stands
+                self._restore(tried[0])
+                visible, matches, inliers, rescued, self._inliers, self._rescued = tried[1]
+        self.t_last = t_ns
         with self._timed("manage"):
             new = self.manage(image, visible)
         self.view = FrameView(visible.proj.uv[visible.rows], visible.S, visible.ids, matches,
@@ -260,6 +283,46 @@ class Tracker:
         known = sum(self.depth_known(f) for f in self.state.features if f.id in used)
         return FrameStats(t_ns, len(visible), len(matches), inliers, rescued, len(self.state.features),
                           self.state.x.size, new, dict(self._times), tracked, sigma, known)  # fmt: skip
+
+    def _track(self, image: np.ndarray, small: np.ndarray, dt: float | None, turn: np.ndarray | None, first: bool,
+               widen: float) -> tuple[Visible, dict[int, np.ndarray], int, int]:  # fmt: skip
+        """Predict (the motion noise times ``widen``), correct the prediction (the gyroscope's
+        ``turn``, the rotation prior), search and update: the frame up to its feature management."""
+        with self._timed("predict"):
+            if dt is not None:
+                q_last = self.state.q.copy()
+                self.state.predict(dt, widen * self.cfg.sigma_accel, widen * self.cfg.sigma_alpha)
+                if turn is not None and not first:
+                    self.bridge(q_last, turn, dt)
+        with self._timed("project"):
+            visible = self.predict_visible()
+        if self.cfg.rotation_prior:
+            with self._timed("prior"):
+                if self.last_frame is not None and len(visible) and self.rotation_prior(small, visible):
+                    visible = self.predict_visible()
+        with self._timed("match"):
+            matches = self.search_all(image, visible)
+        with self._timed("ransac"):
+            inliers, rescued = self.one_point_ransac(matches, visible)
+        return visible, matches, inliers, rescued
+
+    def _keep(self) -> Kept:
+        """What tracking a frame changes before its feature management: the state's mean and
+        covariance, the features' counts of attempts and matches, the tracker's counters and
+        its random streams (a try that does not stand leaves the next frames' draws alone)."""
+        counts = {fid: (i.attempts, i.matches) for fid, i in self.info.items()}
+        return Kept(self.state.x.copy(), self.state.P.copy(), counts,
+                    (self.prior_fired, self.pnp_used, self.gyro_bridged),
+                    (self.rng.bit_generator.state, self.prior_rng.bit_generator.state))  # fmt: skip
+
+    def _restore(self, kept: Kept) -> None:
+        """Back to what :meth:`_keep` kept."""
+        self.state.x, self.state.P = kept.x.copy(), kept.P.copy()
+        self.prior_fired, self.pnp_used, self.gyro_bridged = kept.counters
+        self.rng.bit_generator.state, self.prior_rng.bit_generator.state = kept.streams
+        for fid, (attempts, matches) in kept.counts.items():
+            info = self.info[fid]
+            info.attempts, info.matches = attempts, matches
 
     def depth_known(self, f: Feature) -> bool:
         """Whether the EKF knows feature ``f``'s depth: an xyz feature, or an inverse depth whose
