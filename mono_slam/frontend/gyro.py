@@ -58,7 +58,6 @@ class GyroBridge:
     window: int = 200  # frame pairs the bias is the median of (10 s at 20 Hz)
     min_pairs: int = 20  # fewer pairs than this: the bias is taken as zero
     _pairs: deque[np.ndarray] = field(init=False, repr=False)
-    bridged: int = field(default=0, init=False)  # gaps whose rotation was handed out
 
     def __post_init__(self) -> None:
         self._pairs = deque(maxlen=self.window)
