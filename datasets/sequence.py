@@ -348,8 +348,17 @@ class CameraSequence(Sequence):
         return f"identity: the ground truth of a {self.label} sequence is the camera's"
 
 
-def stream_timing(timestamps: np.ndarray, gap_factor: float = 1.5) -> dict[str, Any]:
-    """Start, end, duration, measured rate and gaps (intervals > gap_factor x median)."""
+GAP_FACTOR = 1.5  # a gap in a stream: an interval beyond this many times the median one
+
+
+def gap_threshold_ns(timestamps: np.ndarray, gap_factor: float = GAP_FACTOR) -> float:
+    """The interval (ns) beyond which two consecutive ``timestamps`` have a gap between them:
+    ``gap_factor`` times the median interval; infinite for fewer than two."""
+    return gap_factor * float(np.median(np.diff(timestamps))) if timestamps.size > 1 else float("inf")
+
+
+def stream_timing(timestamps: np.ndarray, gap_factor: float = GAP_FACTOR) -> dict[str, Any]:
+    """Start, end, duration, measured rate and gaps (:func:`gap_threshold_ns`)."""
     n = int(timestamps.size)
     out: dict[str, Any] = {"start_ns": int(timestamps[0]) if n else None, "end_ns": int(timestamps[-1]) if n else None}
     if n < 2:
@@ -357,7 +366,7 @@ def stream_timing(timestamps: np.ndarray, gap_factor: float = 1.5) -> dict[str, 
         return out
     d = np.diff(timestamps)
     median = float(np.median(d))
-    gaps = np.flatnonzero(d > gap_factor * median)
+    gaps = np.flatnonzero(d > gap_threshold_ns(timestamps, gap_factor))
     out.update(
         duration_s=round(float(timestamps[-1] - timestamps[0]) * 1e-9, 6),
         rate_hz=round(1e9 / median, 3),

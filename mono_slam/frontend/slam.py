@@ -27,7 +27,7 @@ from mono_slam.datasets import cancel
 from mono_slam.datasets.errors import MonoSlamError
 from mono_slam.datasets.poses import FrameEvent, FrameObserver, FrameTable, PoseSourceResult
 from mono_slam.datasets.prefetch import Prefetcher
-from mono_slam.datasets.sequence import Sequence
+from mono_slam.datasets.sequence import Sequence, gap_threshold_ns
 from mono_slam.datasets.trajectory import Trajectory
 from mono_slam.frontend.backend import BackendConfig
 from mono_slam.frontend.backend_worker import start_backend
@@ -141,8 +141,7 @@ class MonoSlam(PoseSource):
             writers.append(ImageSequenceWriter(self.overlay_dir))
         backend = start_backend(cam.sensor.model, self.cfg.backend) if self.cfg.backend.kind != "none" else None
         bridge = gyro_bridge(seq, result.log) if self.cfg.gyro_gaps else None
-        stamps = cam.timestamps[idx]
-        gap_ns = self.cfg.gap_factor * float(np.median(np.diff(stamps))) if stamps.size > 1 else np.inf
+        gap_ns = gap_threshold_ns(cam.timestamps[idx], self.cfg.gap_factor)
         last: tuple[int, np.ndarray] | None = None  # the last tracked frame's time and wRc, with no gap since
         t0 = time.perf_counter()
         # The filter's matrices (a few hundred rows) are too small for BLAS threads to pay off:

@@ -37,7 +37,7 @@ from mono_slam.datasets.atomic import atomic_write_text
 from mono_slam.datasets.errors import DatasetError, InputError
 from mono_slam.datasets.poses import FrameObserver, FrameTable, PoseSourceResult
 from mono_slam.datasets.ranges import bounded
-from mono_slam.datasets.sequence import Sequence, SequenceOptions, open_sequence
+from mono_slam.datasets.sequence import GAP_FACTOR, Sequence, SequenceOptions, open_sequence
 from mono_slam.datasets.trajio import read_poses, write_euroc_csv, write_tum
 from mono_slam.frontend.backend import BackendConfig
 from mono_slam.frontend.tracker import TrackerConfig
@@ -73,10 +73,11 @@ class FrontendConfig:
     poses: str | None = None  # file: the trajectory file
     # mono: frames read and decoded this many ahead on a thread of their own (0: in line, one by one)
     prefetch: int = bounded(4, 0.0)
-    # mono: a gap of frames (a spacing beyond gap_factor times the median) is bridged by the
-    # gyroscope's rotation when the sequence has an IMU (mono_slam.frontend.gyro)
+    # mono: a gap of frames (a spacing beyond gap_factor times the median, the rule of
+    # `dataset info`'s gaps) is bridged by the gyroscope's rotation when the sequence has an IMU
+    # (mono_slam.frontend.gyro)
     gyro_gaps: bool = True
-    gap_factor: float = bounded(1.5, 1.0, low_open=True)
+    gap_factor: float = bounded(GAP_FACTOR, 1.0, low_open=True)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)  # mono: a keyframe bundle adjustment behind it
     colmap: ColmapConfig = field(default_factory=ColmapConfig)
