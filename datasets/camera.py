@@ -29,6 +29,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -139,15 +140,50 @@ class PinholeRadtan(Pinhole):
         calibrated field of view (EuRoC's corners converge in < 8 steps).
         """
         xyd = np.asarray(xyd, dtype=np.float64)
-        xy = xyd.copy()
+        if xyd.size == 2:  # one point (a new feature): the same arithmetic on Python floats
+            xd, yd = xyd.ravel().tolist()
+            x, y = xd, yd
+            for _ in range(iterations):
+                sx, sy = self._newton_step(x, y, xd, yd)
+                x, y = x - sx, y - sy
+                if max(abs(sx), abs(sy)) < tol:
+                    break
+            return np.array([x, y]).reshape(xyd.shape)
+        xa, ya = xyd[..., 0].copy(), xyd[..., 1].copy()
         for _ in range(iterations):
-            r = self.distort(xy) - xyd
-            J = self.distort_jacobian(xy)
-            step = np.linalg.solve(J, r[..., None])[..., 0]
-            xy -= step
-            if np.max(np.abs(step), initial=0.0) < tol:
+            sxa, sya = self._newton_step(xa, ya, xyd[..., 0], xyd[..., 1])
+            xa -= sxa
+            ya -= sya
+            if max(np.max(np.abs(sxa), initial=0.0), np.max(np.abs(sya), initial=0.0)) < tol:
                 break
-        return xy
+        return np.stack([xa, ya], axis=-1)
+
+    def _newton_step(self, x: Any, y: Any, xd: Any, yd: Any) -> tuple[Any, Any]:
+        """One Newton step of :meth:`undistort` at (x, y) towards the distorted (xd, yd),
+        floats or arrays alike: :meth:`distort` and :meth:`distort_jacobian` written out, and
+        the 2x2 system solved as LAPACK's LU does it (partial pivoting, the multiplier by the
+        pivot's reciprocal), which gives what ``np.linalg.solve`` gave here, to the bit, at a
+        fraction of its cost on the few points a frame undistorts."""
+        k1, k2, p1, p2, k3 = self.distortion
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        dradial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
+        ex = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) - xd
+        ey = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y - yd
+        j00 = radial + 2.0 * x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x
+        j01 = 2.0 * x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y  # the Jacobian is symmetric
+        j11 = radial + 2.0 * y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x
+        swap = abs(j01) > abs(j00)  # the pivot row: in the field of view, never (j00 is near 1)
+        if not (swap.any() if isinstance(swap, np.ndarray) else swap):
+            a00, a01, a10, a11, b0, b1 = j00, j01, j01, j11, ex, ey
+        elif not isinstance(swap, np.ndarray):
+            a00, a01, a10, a11, b0, b1 = j01, j11, j00, j01, ey, ex
+        else:
+            a00, a01, a11 = np.where(swap, j01, j00), np.where(swap, j11, j01), np.where(swap, j01, j11)
+            a10, b0, b1 = np.where(swap, j00, j01), np.where(swap, ey, ex), np.where(swap, ex, ey)
+        low = a10 * (1.0 / a00)
+        sy = (b1 - low * b0) / (a11 - low * a01)
+        return (b0 - a01 * sy) / a00, sy
 
 
 @dataclass(frozen=True)

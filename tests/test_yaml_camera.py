@@ -96,6 +96,44 @@ def test_unproject_inverts_project_over_the_whole_image(cam: PinholeRadtan) -> N
     np.testing.assert_allclose(cam.project(rays * 3.7), uv, atol=1e-8)
 
 
+def _reference_undistort(cam: PinholeRadtan, xyd: np.ndarray, iterations: int = 20, tol: float = 1e-12) -> np.ndarray:
+    """Newton's method written plainly: distort, its Jacobian, numpy's (LAPACK's) solve."""
+    xy = xyd.copy()
+    for _ in range(iterations):
+        step = np.linalg.solve(cam.distort_jacobian(xy), (cam.distort(xy) - xyd)[..., None])[..., 0]
+        xy -= step
+        if np.max(np.abs(step), initial=0.0) < tol:
+            break
+    return xy
+
+
+@pytest.mark.parametrize("cam", [EUROC_CAM0, TUM], ids=["euroc", "tum-5-coeffs"])
+def test_undistortion_equals_the_plain_newton_method_one_point_or_many(cam: PinholeRadtan) -> None:
+    """The written-out Newton step (its 2x2 solve in closed form, a float path for one point)
+    against the plain one: the same points to 1e-15 (to the bit with this machine's LAPACK,
+    whose pivoting and reciprocal the closed form repeats), and one point alone as in a batch."""
+    rng = np.random.default_rng(3)
+    uv = np.c_[rng.uniform(0, cam.width - 1, 500), rng.uniform(0, cam.height - 1, 500)]
+    xyd = cam.pixels_to_normalized(uv)
+    many = cam.undistort(xyd)
+    np.testing.assert_allclose(many, _reference_undistort(cam, xyd), atol=1e-15, rtol=0)
+    alone = np.array([cam.undistort(p) for p in xyd])
+    np.testing.assert_allclose(alone, [_reference_undistort(cam, p[None])[0] for p in xyd], atol=1e-15, rtol=0)
+    assert cam.undistort(xyd[0]).shape == (2,) and cam.undistort(xyd[:1]).shape == (1, 2)
+
+
+def test_undistortion_pivots_where_the_jacobian_needs_it() -> None:
+    """Far out on a strong lens the distortion's Jacobian has its larger entry off the diagonal
+    (its rows swap in the LU); the closed form there, one point or many, still solves it."""
+    lens = PinholeRadtan(400.0, 400.0, 320.0, 240.0, 640, 480, (-0.2, 0.0, 0.3, 0.3, 0.0))
+    xy = np.array([[-0.3, -0.2], [-0.4, 0.0], [0.1, 0.05]])
+    J = lens.distort_jacobian(xy)
+    assert np.any(np.abs(J[:, 0, 1]) > np.abs(J[:, 0, 0]))  # the case is there
+    xyd = lens.distort(xy)
+    np.testing.assert_allclose(lens.undistort(xyd), _reference_undistort(lens, xyd), atol=1e-12, rtol=0)
+    np.testing.assert_allclose(lens.undistort(xyd[0]), _reference_undistort(lens, xyd[:1])[0], atol=1e-12, rtol=0)
+
+
 def _check_distortion_jacobian(cam: Pinhole, xy: np.ndarray) -> np.ndarray:
     """``cam``'s distortion Jacobian at ``xy`` against central differences (1e-7); returns it."""
     J = cam.distort_jacobian(xy)

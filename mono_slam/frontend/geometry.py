@@ -24,15 +24,30 @@ from mono_slam.datasets.camera import Pinhole
 
 # ----------------------------------------------------------------------------- quaternions
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
-    """R(q) for q = (w, x, y, z), not assumed unit (the filter normalises it); q may be (..., 4)."""
+    """R(q) for q = (w, x, y, z), not assumed unit (the filter normalises it); q may be (..., 4).
+
+    Each entry is written into its place: the tracker calls this several times a frame, and
+    stacking nine small arrays cost more than the arithmetic."""
     q = np.asarray(q, float)
+    if q.ndim == 1:  # one quaternion: the same products in Python floats, without array overhead
+        w, x, y, z = (q / np.linalg.norm(q)).tolist()
+        return np.array([
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ])  # fmt: skip
     w, x, y, z = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
-    rows = [
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ]
-    return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+    R = np.empty((*q.shape[:-1], 3, 3))
+    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    R[..., 0, 1] = 2 * (x * y - w * z)
+    R[..., 0, 2] = 2 * (x * z + w * y)
+    R[..., 1, 0] = 2 * (x * y + w * z)
+    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    R[..., 1, 2] = 2 * (y * z - w * x)
+    R[..., 2, 0] = 2 * (x * z - w * y)
+    R[..., 2, 1] = 2 * (y * z + w * x)
+    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return R
 
 
 def matrix_to_quat(R: np.ndarray) -> np.ndarray:

@@ -12,7 +12,7 @@ frame near the first view): then the template is the stored patch itself.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -39,6 +39,15 @@ class Patch:
     rays_c: np.ndarray
     r0: np.ndarray
     R0: np.ndarray
+    # what every warp of this patch reuses: the template's corners in the first image (the
+    # homography's source) and the map from the first image into the big patch
+    corners: np.ndarray = field(init=False, repr=False)
+    to_big: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.corners = (self.centre + self.half * CORNERS).astype(np.float32)
+        self.to_big = np.array([[1.0, 0.0, self.margin - self.centre[0]], [0.0, 1.0, self.margin - self.centre[1]],
+                                [0.0, 0.0, 1.0]])  # fmt: skip
 
     @classmethod
     def cut(
@@ -68,14 +77,11 @@ class Patch:
 
     def warp(self, dst: np.ndarray) -> np.ndarray:
         """The template re-sampled so that its corners and centre land on ``dst`` (5, 2)."""
-        src = np.vstack([self.centre + self.half * CORNERS, self.centre[None]]).astype(float)
-        H = cv2.getPerspectiveTransform(src[:4].astype(np.float32), dst[:4].astype(np.float32))
+        H = cv2.getPerspectiveTransform(self.corners, dst[:4].astype(np.float32))
         size = 2 * self.half + 1
         # template pixel t -> predicted image pixel dst_centre + t - half -> first image -> big patch
         to_pred = np.array([[1.0, 0.0, dst[4, 0] - self.half], [0.0, 1.0, dst[4, 1] - self.half], [0.0, 0.0, 1.0]])
-        to_big = np.array([[1.0, 0.0, self.margin - self.centre[0]], [0.0, 1.0, self.margin - self.centre[1]],
-                           [0.0, 0.0, 1.0]])  # fmt: skip
-        M = to_big @ np.linalg.inv(H) @ to_pred
+        M = self.to_big @ np.linalg.inv(H) @ to_pred
         return cv2.warpPerspective(
             self.big, M, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE
         )

@@ -162,15 +162,16 @@ class MonoSlamState:
         p, J6 = inverse_depth_to_xyz(self.x[o : o + 6])
         n = self.x.size
         # the linear map from the old state to the new: identity except the feature block
-        # T P T^T, done by blocks: only the feature's rows and columns change
-        keep = np.r_[np.arange(o), np.arange(o + 6, n)]
+        # T P T^T, done by blocks: only the feature's rows and columns change; what is
+        # before the feature (:o) and after it (o + 6: in P, o + 3: in P_new) is copied
         P = self.P
         rows = J6 @ P[o : o + 6, :]  # (3, n)
         P_new = np.empty((n - 3, n - 3))
-        idx = np.r_[np.arange(o), np.arange(o + 3, n - 3)]  # where the kept entries go
-        P_new[np.ix_(idx, idx)] = P[np.ix_(keep, keep)]
-        P_new[o : o + 3, idx] = rows[:, keep]
-        P_new[idx, o : o + 3] = rows[:, keep].T
+        a, b = slice(o + 6, n), slice(o + 3, n - 3)  # the entries after the feature, before and after
+        P_new[:o, :o], P_new[:o, b] = P[:o, :o], P[:o, a]
+        P_new[b, :o], P_new[b, b] = P[a, :o], P[a, a]
+        P_new[o : o + 3, :o], P_new[o : o + 3, b] = rows[:, :o], rows[:, a]
+        P_new[:o, o : o + 3], P_new[b, o : o + 3] = rows[:, :o].T, rows[:, a].T
         P_new[o : o + 3, o : o + 3] = rows[:, o : o + 6] @ J6.T
         self.P = P_new
         self.x = np.concatenate([self.x[:o], p, self.x[o + 6 :]])
