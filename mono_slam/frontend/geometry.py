@@ -96,15 +96,20 @@ def d_direction(theta: float, phi: float) -> np.ndarray:
     )
 
 
+def inverse_depth_point(y: np.ndarray) -> np.ndarray:
+    """p = c + m(theta, phi) / rho: an inverse-depth feature's point."""
+    return y[0:3] + direction(y[3], y[4]) / y[5]
+
+
 def inverse_depth_to_xyz(y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """p = c + m / rho and dp/dy (3x6): the conversion of a feature to Euclidean form."""
-    c, theta, phi, rho = y[0:3], y[3], y[4], y[5]
+    """:func:`inverse_depth_point` and dp/dy (3x6): the conversion of a feature to Euclidean form."""
+    theta, phi, rho = y[3], y[4], y[5]
     m = direction(theta, phi)
     J = np.zeros((3, 6))
     J[:, 0:3] = np.eye(3)
     J[:, 3:5] = d_direction(theta, phi) / rho
     J[:, 5] = -m / (rho * rho)
-    return c + m / rho, J
+    return inverse_depth_point(y), J
 
 
 def linearity_index(y: np.ndarray, P_y: np.ndarray, r_wc: np.ndarray) -> float:

@@ -48,6 +48,16 @@ def so3_log(R: np.ndarray) -> np.ndarray:
 
 
 @dataclass
+class _Pair:
+    """A frame pair the camera measured (``c0Rc1``) and, once worked out, the bias it gives."""
+
+    t0_ns: int
+    t1_ns: int
+    c0Rc1: np.ndarray
+    bias: np.ndarray | None = None
+
+
+@dataclass
 class GyroBridge:
     """The gyroscope's samples (``t_ns`` on the camera's clock, ``gyro`` rad/s in the body
     frame) and the camera's orientation in the body (``bRc``)."""
@@ -57,7 +67,9 @@ class GyroBridge:
     bRc: np.ndarray
     window: int = 200  # frame pairs the bias is the median of (10 s at 20 Hz)
     min_pairs: int = 20  # fewer pairs than this: the bias is taken as zero
-    _pairs: deque[np.ndarray] = field(init=False, repr=False)
+    # the last frame pairs, each one's bias worked out when the bias is asked for (at a gap),
+    # not at every frame: most flights have no gap
+    _pairs: deque[_Pair] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         self._pairs = deque(maxlen=self.window)
@@ -71,7 +83,10 @@ class GyroBridge:
         """The gyroscope's bias (rad/s, body frame) from the frame pairs seen so far."""
         if len(self._pairs) < self.min_pairs:
             return np.zeros(3)
-        return np.median(np.array(self._pairs), axis=0)
+        for pair in self._pairs:
+            if pair.bias is None:
+                pair.bias = self._pair_bias(pair.t0_ns, pair.t1_ns, pair.c0Rc1)
+        return np.median(np.array([pair.bias for pair in self._pairs]), axis=0)
 
     def body_rotation(self, t0_ns: int, t1_ns: int, bias: np.ndarray | None = None) -> np.ndarray:
         """``b0Rb1``: the rates minus ``bias`` integrated from ``t0`` to ``t1`` (inside the span)."""
@@ -95,8 +110,10 @@ class GyroBridge:
     def observe(self, t0_ns: int, t1_ns: int, c0Rc1: np.ndarray) -> None:
         """A frame pair whose rotation the camera measured (``c0Rc1``, no gap between them):
         one more sample of the bias."""
-        dt = (t1_ns - t0_ns) * 1e-9
-        if dt <= 0 or not self.covers(t0_ns, t1_ns):
-            return
+        if t1_ns > t0_ns and self.covers(t0_ns, t1_ns):
+            self._pairs.append(_Pair(t0_ns, t1_ns, c0Rc1))
+
+    def _pair_bias(self, t0_ns: int, t1_ns: int, c0Rc1: np.ndarray) -> np.ndarray:
+        """The bias one frame pair gives: the gyroscope's rotation against the camera's, per second."""
         b0Rb1_vis = self.bRc @ c0Rc1 @ self.bRc.T
-        self._pairs.append(so3_log(b0Rb1_vis.T @ self.body_rotation(t0_ns, t1_ns)) / dt)
+        return so3_log(b0Rb1_vis.T @ self.body_rotation(t0_ns, t1_ns)) / ((t1_ns - t0_ns) * 1e-9)

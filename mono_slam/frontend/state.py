@@ -36,6 +36,7 @@ from mono_slam.datasets.camera import Pinhole
 from mono_slam.frontend.geometry import (
     constant_velocity,
     init_from_pixel,
+    inverse_depth_point,
     inverse_depth_to_xyz,
     project_inverse_depth,
     project_many,
@@ -147,7 +148,7 @@ class MonoSlamState:
         if f.kind == "xyz":
             return y
         y[5] = max(float(y[5]), MIN_RHO)
-        return inverse_depth_to_xyz(y)[0]
+        return inverse_depth_point(y)
 
     def points(self) -> np.ndarray:
         """Every feature's :meth:`point` (N, 3)."""
