@@ -276,7 +276,7 @@ def _observations(tracker: Tracker) -> tuple[dict[int, np.ndarray], dict[int, np
     obs = {i: np.asarray(view.matches[i], float) for i in used if i in view.matches}
     # a feature's point joins the back end once the EKF knows its depth: before that its depth
     # is the initialisation prior, and a bundle adjustment started from priors inherits their scale
-    points = {f.id: tracker.point(f.id) for f in tracker.state.features
+    points = {f.id: tracker.state.point(f) for f in tracker.state.features
               if f.id in obs and tracker.depth_known(f)}  # fmt: skip
     return obs, points
 

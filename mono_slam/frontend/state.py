@@ -64,6 +64,10 @@ class MonoSlamState:
     P: np.ndarray
     features: list[Feature] = field(default_factory=list)
     next_id: int = 0
+    _by_id: dict[int, Feature] = field(default_factory=dict, init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        self._by_id = {f.id: f for f in self.features}
 
     @classmethod
     def at_rest(cls, sigma_v: float = 0.025, sigma_w: float = 0.025) -> MonoSlamState:
@@ -85,16 +89,21 @@ class MonoSlamState:
         return self.x[3:7]
 
     def feature(self, fid: int) -> Feature:
-        for f in self.features:
-            if f.id == fid:
-                return f
-        raise KeyError(fid)
+        f = self._by_id.get(fid)
+        if f is None or f.id != fid:  # a list changed behind the index's back: look it up
+            self._by_id = {g.id: g for g in self.features}
+            f = self._by_id.get(fid)
+            if f is None:
+                raise KeyError(fid)
+        return f
 
     def _reindex(self) -> None:
+        """Every feature's offset in ``x`` from the list's order, and the index by id."""
         off = CAMERA
         for f in self.features:
             f.offset = off
             off += f.size
+        self._by_id = {f.id: f for f in self.features}
 
     # ------------------------------------------------------------------------- predict
     def predict(self, dt: float, sigma_a: float, sigma_alpha: float) -> None:
@@ -130,6 +139,7 @@ class MonoSlamState:
         self.x = np.concatenate([self.x, y])
         f = Feature(self.next_id, "inverse_depth", n)
         self.features.append(f)
+        self._by_id[f.id] = f
         self.next_id += 1
         return f.id
 
