@@ -6,7 +6,8 @@ frames start a burst of 2-6, two seeds); the built-in sequence and the MH replay
 ``bench_frontend.py`` where they are cached.
 For each: ``mono-slam slam``'s trajectory, its ATE after Sim(3) and windowed scale drift
 against the ground truth, and what the front end says without one: the span of the back
-end's scale against the EKF's over the run and within 10 s (the verdict's rule), its largest
+end's scale against the EKF's over the run and within 24 consecutive bundle adjustments
+(the verdict's rule, ``frontend.backend.disagreement_solves``), its largest
 change between two frames, the solves rejected,
 the times the map lost its scale, and the verdict.
 
@@ -131,7 +132,7 @@ def main() -> None:
         for mh in ("MH_01_easy", "MH_03_medium", "MH_05_difficult"):
             if (cache_dir() / f"replay-{mh}" / "synthetic.yaml").is_file():
                 flights[f"{mh} replay"] = cache_dir() / f"replay-{mh}"
-        print(f"{'flight':<30} {'ATE (m)':>8} {'drift':>8} {'map 1 s':>7} {'drift':>7} {'span':>6} {'10 s':>6} "
+        print(f"{'flight':<30} {'ATE (m)':>8} {'drift':>8} {'map 1 s':>7} {'drift':>7} {'span':>6} {'24 BA':>6} "
               f"{'jump':>7} {'rejected':>9} {'reinit':>6} {'scale lost (s)':<16} verdict")  # fmt: skip
         for name, path in flights.items():
             if not only or any(o in name for o in only):

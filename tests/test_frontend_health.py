@@ -18,17 +18,17 @@ from mono_slam.frontend.health import FrontendHealth, Solve, assess, jumped
 from mono_slam.frontend.slam import ScaleAnchor
 from mono_slam.frontend.tracker import FrameStats
 
-DISAGREE = 1.5  # within WINDOW_S
-WINDOW_S = 10.0
+DISAGREE = 1.5  # within WINDOW solves
+WINDOW = 24
 LOW = 0.05
 
 
 def _solves(ratios: list[float], accepted: list[bool] | None = None, maps: list[int] | None = None,
-            parallax: float = 0.2) -> list[Solve]:  # fmt: skip
+            parallax: float = 0.2, per_s: float = 1.0) -> list[Solve]:  # fmt: skip
     n = len(ratios)
     acc = accepted or [True] * n
     ids = maps or [0] * n
-    return [Solve(k * 10**9, ids[k], r, parallax, acc[k]) for k, r in enumerate(ratios)]
+    return [Solve(round(k * 1e9 / per_s), ids[k], r, parallax, acc[k]) for k, r in enumerate(ratios)]
 
 
 def test_a_jump_is_a_factor_either_way() -> None:
@@ -38,40 +38,48 @@ def test_a_jump_is_a_factor_either_way() -> None:
 
 
 def test_no_solve_is_nothing_to_judge_by() -> None:
-    h = assess([], DISAGREE, WINDOW_S, LOW)
+    h = assess([], DISAGREE, WINDOW, LOW)
     assert h.trusted is None and "unchecked" in h.why
 
 
 def test_a_slow_drift_is_trusted_and_a_fast_one_is_not() -> None:
-    """One solve a second: 1 -> 0.5 over 60 s moves 1.12x per 10 s (an EKF drifting as on a
-    good flight, the back end holding); 1 -> 0.2 in 20 s moves 2.2x per 10 s."""
-    slow = assess(_solves(list(np.geomspace(1.0, 0.5, 61))), DISAGREE, WINDOW_S, LOW)
+    """1 -> 0.5 over 60 solves moves 2 ** (23 / 60) = 1.30x within 24 (an EKF drifting as on a
+    good flight, the back end holding); 1 -> 0.2 over 20 solves moves 5x within 24."""
+    slow = assess(_solves(list(np.geomspace(1.0, 0.5, 61))), DISAGREE, WINDOW, LOW)
     assert slow.trusted is True and slow.why == "" and slow.ratio_span == pytest.approx(2.0)
-    assert slow.ratio_change == pytest.approx(2.0 ** (10 / 60))
-    fast = assess(_solves([1.0] * 20 + list(np.geomspace(1.0, 0.2, 21)) + [0.2] * 20), DISAGREE, WINDOW_S, LOW)
-    assert fast.trusted is False and "moved apart by a factor 2.24 within 10 s (up to " in fast.why, fast.why
-    # every 10 s window inside the ramp moves by the same 5 ** 0.5: which of them is reported
-    # (the first, up to 30 s, or a later one by a rounding error) is not the point
-    up_to = float(re.search(r"up to ([0-9.]+) s", fast.why).group(1))  # type: ignore[union-attr]
-    assert 30.0 <= up_to <= 40.0, fast.why
+    assert slow.ratio_change == pytest.approx(2.0 ** ((WINDOW - 1) / 60))
+    fast = assess(_solves([1.0] * 20 + list(np.geomspace(1.0, 0.2, 21)) + [0.2] * 20), DISAGREE, WINDOW, LOW)
+    assert fast.trusted is False and "moved apart by a factor 5.00 within 24 bundle adjustments (" in fast.why, fast.why
+    # the first stretch of 24 solves that holds the whole ramp (19..42 s) is the one reported
+    t0, t1 = (float(v) for v in re.search(r"\(([0-9.]+)-([0-9.]+) s;", fast.why).groups())  # type: ignore[union-attr]
+    assert t1 - t0 == pytest.approx(WINDOW - 1) and t0 <= 20.0 and t1 >= 40.0, fast.why
+
+
+def test_the_stretch_is_of_solves_not_seconds() -> None:
+    """The same ratios judged alike whether the solves come once a second or four times (a
+    flight at four times the speed makes its keyframes, and drifts, four times as fast)."""
+    ramp = list(np.geomspace(1.0, 0.6, 40))
+    slow, fast = (assess(_solves(ramp, per_s=r), DISAGREE, WINDOW, LOW) for r in (1.0, 4.0))
+    assert slow.trusted is True and fast.trusted is True
+    assert slow.ratio_change == pytest.approx(fast.ratio_change)
 
 
 def test_a_rejected_solve_is_said_with_its_time() -> None:
     acc = [True] * 10 + [False] + [True] * 5
-    h = assess(_solves([1.0] * 16, acc), DISAGREE, WINDOW_S, LOW, origin_ns=2 * 10**9)
+    h = assess(_solves([1.0] * 16, acc), DISAGREE, WINDOW, LOW, origin_ns=2 * 10**9)
     assert h.trusted is False and h.rejected == 1 and "first at 8.00 s" in h.why
 
 
 def test_each_map_keeps_its_own_scale() -> None:
     """A re-initialised map's scale is its own: ratios of 1 and 3 in two maps agree within each."""
-    h = assess(_solves([1.0] * 10 + [3.0] * 10, maps=[0] * 10 + [1] * 10), DISAGREE, WINDOW_S, LOW)
+    h = assess(_solves([1.0] * 10 + [3.0] * 10, maps=[0] * 10 + [1] * 10), DISAGREE, WINDOW, LOW)
     assert h.trusted is True and h.ratio_span == pytest.approx(1.0)
 
 
 def test_low_parallax_is_a_reason_given_not_a_verdict() -> None:
-    hover = assess(_solves([1.0] * 10, parallax=0.01), DISAGREE, WINDOW_S, LOW)
+    hover = assess(_solves([1.0] * 10, parallax=0.01), DISAGREE, WINDOW, LOW)
     assert hover.trusted is True and hover.low_parallax_fraction == 1.0
-    bad = assess(_solves(list(np.geomspace(1.0, 0.2, 10)), parallax=0.01), DISAGREE, WINDOW_S, LOW)
+    bad = assess(_solves(list(np.geomspace(1.0, 0.2, 10)), parallax=0.01), DISAGREE, WINDOW, LOW)
     assert bad.trusted is False and "100 % of the windows had a parallax below 0.05" in bad.why
 
 

@@ -72,10 +72,11 @@ class BackendConfig:
     iterations: int = 8
     # the front end's health (mono_slam.frontend.health): a solve whose scale against the EKF's
     # moves by more than this factor from the last accepted one is rejected; the run's scale is
-    # not to be trusted when the two move apart by more than max_disagreement within window_s
+    # not to be trusted when the two move apart by more than max_disagreement within
+    # disagreement_solves consecutive solves (a stretch of path: two windows of keyframes)
     max_scale_jump: float = bounded(1.5, low=1.0, low_open=True)
     max_disagreement: float = bounded(1.5, low=1.0, low_open=True)
-    disagreement_window_s: float = 10.0
+    disagreement_solves: int = bounded(24, 2)
     low_parallax: float = 0.05  # a window's baseline over its points' depth below this is reported
     # the early map (frames placed from keyframes held at the EKF's poses since the chain began)
     # joins the refined map once a solve's window parallax reaches this (0: never)
@@ -630,7 +631,7 @@ class KeyframeBackend:
 
     def health(self, origin_ns: int = 0) -> FrontendHealth:
         """The verdict on the scale this back end hands on (:func:`~mono_slam.frontend.health.assess`)."""
-        verdict = assess(self.history, self.cfg.max_disagreement, self.cfg.disagreement_window_s,
+        verdict = assess(self.history, self.cfg.max_disagreement, self.cfg.disagreement_solves,
                          self.cfg.low_parallax, origin_ns)  # fmt: skip
         return replace(verdict, loops_closed=self.loops.found, loop_candidates_rejected=self.loops.rejected)
 

@@ -18,12 +18,17 @@ Two rules use them:
    to a point, or blown up by points at infinity, does exactly that. The window keeps the
    poses it had, the EKF's motion at the last accepted ratio;
 2. the scale handed on is *not to be trusted* when a solve was rejected, or when the two
-   estimates move apart by more than a factor ``max_disagreement`` within ``window_s``
-   seconds (the largest over the smallest accepted ``ratio`` in any such stretch of one map):
-   one of them is losing its scale, and without a ground truth nothing says which. A slow
-   drift of the EKF that the back end corrects moves them apart slowly (an EKF 75 % off
-   after 72 s on a good flight: a factor 1.08 per 10 s) and is not a verdict; the whole
-   run's span is reported (``ratio_span``) beside it.
+   estimates move apart by more than a factor ``max_disagreement`` within ``window``
+   consecutive solves (the largest over the smallest accepted ``ratio`` in any such stretch
+   of one map): one of them is losing its scale, and without a ground truth nothing says
+   which. A slow drift of the EKF that the back end corrects moves them apart slowly and is
+   not a verdict; the whole run's span is reported (``ratio_span``) beside it.
+
+   The stretch is counted in solves, not seconds: a solve follows each new keyframe, and a
+   keyframe follows motion (parallax), so a count of solves is a stretch of the flight's
+   path whatever its speed. The EKF drifts with the path it covers: a flight at four times
+   the speed drifts as much in 2.5 s as at its own speed in 10 (a clock-time window flagged
+   such a render, whose back end held its scale to 1 %, and trusted it at half the speed).
 
 A low parallax alone is not a verdict (a hovering camera has none, and its scale holds):
 it is reported, as the fraction of solves below ``low_parallax``, to say why.
@@ -57,7 +62,7 @@ class FrontendHealth:
     solves: int
     rejected: int
     ratio_span: float | None  # largest over smallest accepted ratio, within one map
-    ratio_change: float | None  # the same within any window_s of one map: what rule 2 judges
+    ratio_change: float | None  # the same within any ``window`` solves of one map: what rule 2 judges
     low_parallax_fraction: float | None
     loops_closed: int = 0  # loop closures the back end accepted (mono_slam.frontend.loop), not a verdict
     loop_candidates_rejected: int = 0  # places recognised that failed verification
@@ -73,36 +78,35 @@ def jumped(ratio: float, last_ratio: float, max_scale_jump: float) -> bool:
     return max(ratio / last_ratio, last_ratio / ratio) > max_scale_jump
 
 
-def _spans(t_ns: np.ndarray, ratio: np.ndarray, window_s: float) -> tuple[float, float, int]:
+def _spans(ratio: np.ndarray, window: int) -> tuple[float, float, int]:
     """The whole span of ``ratio`` (largest over smallest), the largest span within any
-    ``window_s``, and the time at which that one ends."""
+    ``window`` consecutive entries, and the index of the entry at which that one ends."""
     log_r = np.log(ratio)
-    worst, at = 1.0, int(t_ns[0])
-    start = np.searchsorted(t_ns, t_ns - round(window_s * 1e9))
+    worst, at = 1.0, 0
     for i in range(log_r.size):
-        stretch = log_r[start[i] : i + 1]
+        stretch = log_r[max(i - window + 1, 0) : i + 1]
         change = float(np.exp(stretch.max() - stretch.min()))
         if change > worst:
-            worst, at = change, int(t_ns[i])
+            worst, at = change, i
     return float(np.exp(log_r.max() - log_r.min())), worst, at
 
 
-def assess(solves: list[Solve], max_disagreement: float, window_s: float, low_parallax: float,
+def assess(solves: list[Solve], max_disagreement: float, window: int, low_parallax: float,
            origin_ns: int = 0) -> FrontendHealth:  # fmt: skip
     """Rule 2 over a run's solves (times said in seconds after ``origin_ns``)."""
     if not solves:
         return FrontendHealth(None, "no bundle adjustment ran: the EKF's scale is unchecked", 0, 0, None, None, None)
     rejected = [s for s in solves if not s.accepted]
     span = change = None
-    change_at = 0
+    stretch = (0, 0)  # the times of the first and the last solve of the stretch that moved most
     for m in sorted({s.map_id for s in solves}):
         kept = [s for s in solves if s.accepted and s.map_id == m]
         if not kept:
             continue
-        whole, worst, at = _spans(np.array([s.t_ns for s in kept]), np.array([s.ratio for s in kept]), window_s)
+        whole, worst, at = _spans(np.array([s.ratio for s in kept]), window)
         span = whole if span is None else max(span, whole)
         if change is None or worst > change:
-            change, change_at = worst, at
+            change, stretch = worst, (kept[max(at - window + 1, 0)].t_ns, kept[at].t_ns)
     low = float(np.mean([s.parallax < low_parallax for s in solves]))
     why = []
     if rejected:
@@ -110,8 +114,9 @@ def assess(solves: list[Solve], max_disagreement: float, window_s: float, low_pa
         why.append(f"{len(rejected)} of {len(solves)} bundle adjustments rejected (their scale jumped against the "
                    f"window before; first at {(first.t_ns - origin_ns) * 1e-9:.2f} s)")  # fmt: skip
     if change is not None and change > max_disagreement:
-        why.append(f"the back end's scale and the EKF's moved apart by a factor {change:.2f} within {window_s:g} s "
-                   f"(up to {(change_at - origin_ns) * 1e-9:.1f} s; more than {max_disagreement:g})")  # fmt: skip
+        t0, t1 = ((t - origin_ns) * 1e-9 for t in stretch)
+        why.append(f"the back end's scale and the EKF's moved apart by a factor {change:.2f} within {window} bundle "
+                   f"adjustments ({t0:.1f}-{t1:.1f} s; more than {max_disagreement:g})")  # fmt: skip
     if why and low > 0:
         why.append(f"{100 * low:.0f} % of the windows had a parallax below {low_parallax:g}")
     return FrontendHealth(not why, "; ".join(why), len(solves), len(rejected), span, change, low)
