@@ -676,26 +676,36 @@ class KeyframeBackend:
         placed by the EKF's motion from each (at the chain's scale) and blended by time, so that
         the output has no step where a keyframe's refinement starts (the filters downstream
         would take a step for motion)."""
-        from scipy.spatial.transform import Slerp
-
         if not self.frames:
             return Trajectory.empty()
-        positions = np.empty((len(self.frames), 3))
-        quats = np.empty((len(self.frames), 4))
+        n_frames = len(self.frames)
+        positions = np.empty((n_frames, 3))
+        R_a, R_b = np.empty((n_frames, 3, 3)), np.empty((n_frames, 3, 3))
+        w = np.zeros(n_frames)  # 0: placed from its keyframe alone
         for n, f in enumerate(self.frames):
             a = self.keyframes[f.keyframe]
             Pa = a.place(f.sTc_ekf)
+            R_a[n] = R_b[n] = Pa[:3, :3]
             b = self.keyframes[f.keyframe + 1] if f.keyframe + 1 < len(self.keyframes) else None
             if b is None or b.map_id != a.map_id or f.t_ns == a.t_ns:
-                positions[n], quats[n] = Pa[:3, 3], Rotation.from_matrix(Pa[:3, :3]).as_quat()
+                positions[n] = Pa[:3, 3]
                 continue
             Pb = b.place(f.sTc_ekf)
-            w = (f.t_ns - a.t_ns) / (b.t_ns - a.t_ns)
-            positions[n] = (1.0 - w) * Pa[:3, 3] + w * Pb[:3, 3]
-            quats[n] = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([Pa[:3, :3], Pb[:3, :3]])))(w).as_quat()
-        for n, f in enumerate(self.frames):
-            if (j := f.joined) is not None:  # its orientation as placed; its position from its anchor's
-                anchor = self.frames[j.anchor]
-                turn = Rotation.from_quat(quats[j.anchor]).as_matrix() @ anchor.sTc_ekf[:3, :3].T
+            w[n] = (f.t_ns - a.t_ns) / (b.t_ns - a.t_ns)
+            positions[n] = (1.0 - w[n]) * Pa[:3, 3] + w[n] * Pb[:3, 3]
+            R_b[n] = Pb[:3, :3]
+        # the orientations slerped from a to b by w, all at once (scipy's Slerp between two
+        # rotations, as a product of rotations: a Rotation per frame cost 0.5 ms)
+        rot_a = Rotation.from_matrix(R_a)
+        blend = np.flatnonzero(w > 0)
+        quats = rot_a.as_quat()
+        if blend.size:
+            ra, rb = rot_a[blend], Rotation.from_matrix(R_b[blend])
+            quats[blend] = (ra * Rotation.from_rotvec((ra.inv() * rb).as_rotvec() * w[blend, None])).as_quat()
+        joined = [(n, f.joined) for n, f in enumerate(self.frames) if f.joined is not None]
+        if joined:  # its orientation as placed; its position from its anchor's
+            placed = Rotation.from_quat(quats[[j.anchor for _, j in joined]]).as_matrix()
+            for (n, j), wRa in zip(joined, placed, strict=True):
+                turn = wRa @ self.frames[j.anchor].sTc_ekf[:3, :3].T
                 positions[n] = positions[j.anchor] + turn @ j.offset
         return Trajectory(np.array([f.t_ns for f in self.frames], np.int64), positions, quats, "slam", "cam0")
