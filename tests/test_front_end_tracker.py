@@ -56,6 +56,28 @@ def test_slam_command_writes_outputs_and_skips_bad_frames(euroc_root: Path, tmp_
     assert len(rows) == 1 + len(traj) and (out / "map.csv").is_file()
 
 
+def test_slam_reads_the_front_end_from_a_config_and_its_options_override_it(euroc_root: Path, tmp_path: Path) -> None:
+    """``slam --config``: the file's ``frontend`` section (here every second frame up to 1 s),
+    the command line's ``--end`` over it; an unknown key is one line naming the file."""
+    from typer.testing import CliRunner
+
+    from mono_slam.app.cli import app
+    from mono_slam.datasets.trajio import read_tum
+
+    seq = euroc_root / "V1_01_easy_micro"
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("frontend:\n  end_s: 1.0\n  every: 2\n")
+    r = CliRunner().invoke(app, ["slam", str(seq), "--out", str(tmp_path / "a"), "--config", str(cfg)])
+    assert r.exit_code == 0, r.output
+    assert len(read_tum(tmp_path / "a" / "trajectory.tum")) == 11  # every second frame of 20 Hz, 0-1 s
+    r = CliRunner().invoke(app, ["slam", str(seq), "--out", str(tmp_path / "b"), "--config", str(cfg), "--end", "2.0"])
+    assert r.exit_code == 0, r.output
+    assert len(read_tum(tmp_path / "b" / "trajectory.tum")) == 21
+    cfg.write_text("frontend:\n  tracker:\n    no_such_key: 1\n")
+    r = CliRunner().invoke(app, ["slam", str(seq), "--out", str(tmp_path / "c"), "--config", str(cfg)])
+    assert r.exit_code != 0 and "no_such_key" in r.output and str(cfg) in r.output and "Traceback" not in r.output
+
+
 # Named tolerances for the real moving sequences (issue 4 aims at every frame tracked and
 # ATE < 3 % of the path). Measured 2026-12-13 over RANSAC seeds 0-5: TUM median 3.0 %
 # (2.2-5.3 %, seed 0 the worst), KITTI median 1.1 % (0.6-1.5 %), every frame tracked.

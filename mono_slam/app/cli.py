@@ -486,9 +486,10 @@ def _print_frontend(path: Path, result: Any, summary: dict[str, Any], why_no_ate
 def slam_cmd(
     path: ImageSequence,
     out: Annotated[Path, typer.Option(help="Output folder: trajectory.tum/.csv, frames.csv, map.csv.")],
+    config: ConfigFile = None,
     start: Start = None,
     end: End = None,
-    every: Every = 1,
+    every: Annotated[int | None, typer.Option(min=1, help="Front end: every N-th frame (default 1).")] = None,
     backend: Backend = None,
     video: Annotated[Path | None, typer.Option(help="Write an MP4 of the tracked features.")] = None,
     overlay_dir: Annotated[Path | None, typer.Option(help="Write a PNG of the tracked features per frame.")] = None,
@@ -505,21 +506,27 @@ def slam_cmd(
 ) -> None:
     """Track the camera with the inverse-depth EKF MonoSLAM and 1-point RANSAC.
 
+    The front end's settings are the config's `frontend` section (`--config`, as `run` reads
+    it; `sequence` likewise); the options here override it.
+
     Example: mono-slam slam ~/euroc/MH_01_easy --out runs/slam --start 0 --end 60
     """
-    from mono_slam.datasets.sequence import SequenceOptions, open_sequence
+    from mono_slam.app.config import load_config, with_overrides
+    from mono_slam.datasets.sequence import open_sequence
     from mono_slam.datasets.trajio import format_names, write_formats
     from mono_slam.eval.io import source_summary
-    from mono_slam.frontend.backend import BackendConfig
-    from mono_slam.frontend.sources import OUTPUT_FILES, FrontendConfig, run_source
+    from mono_slam.frontend.sources import OUTPUT_FILES, run_source
 
-    cfg = FrontendConfig(source="mono", start_s=start, end_s=end, every=every)
-    if backend is not None:
-        cfg.backend = BackendConfig(kind=backend)  # type: ignore[arg-type]  # checked by one_of
-    options = SequenceOptions(_str(calib), _str(gt), image_topic, imu_topic, gt_topic, rate)
+    app_cfg = with_overrides(load_config(config), {
+        "frontend.source": "mono", "frontend.start_s": start, "frontend.end_s": end, "frontend.every": every,
+        "frontend.backend.kind": backend, "sequence.calib": _str(calib), "sequence.groundtruth": _str(gt),
+        "sequence.image_topic": image_topic, "sequence.imu_topic": imu_topic, "sequence.gt_topic": gt_topic,
+        "sequence.rate_hz": rate,
+    })  # fmt: skip
+    cfg, options = app_cfg.frontend, app_cfg.sequence
     extra = tuple(f for f in _formats(formats) if f != "euroc")  # trajectory.csv is EuRoC's already
     written = OUTPUT_FILES + format_names("trajectory", extra)
-    check_outputs((out, True), (video, False), (overlay_dir, True), (rerun, False), inputs=(path, calib, gt),
+    check_outputs((out, True), (video, False), (overlay_dir, True), (rerun, False), inputs=(path, config, calib, gt),
                   writes={out: written})  # fmt: skip
     seq = open_sequence(path, options)
     recorder = recorder_for(rerun, rerun_serve, rerun_raw)  # after the input is known to open: no recording of nothing
