@@ -229,6 +229,10 @@ class Tracker:
         self.widened = 0  # frames tracked again with a wider prediction (widen_below)
         self.widened_kept = 0  # of which the wider try had more inliers and stands
         self.retired: list[Retired] = []  # the features the last frame removed from the map
+        # where _keep copies the covariance: two buffers reused frame after frame (the first try
+        # and, while it is kept, the wider one). A fresh array each frame cost 1.3-2 ms here,
+        # writing memory the process had not touched yet; the copy itself takes 0.05
+        self._kept_buffers = [np.empty(0), np.empty(0)]
 
     @contextmanager
     def _timed(self, step: str) -> Iterator[None]:
@@ -245,7 +249,7 @@ class Tracker:
         self._times = {}
         first = self.t_last is None or not self.state.features  # a new map: its pose is the origin
         dt = (t_ns - self.t_last) * 1e-9 if self.t_last is not None else None
-        last = self._keep() if dt is not None and not first and self.cfg.widen_below > 0 else None
+        last = self._keep(0) if dt is not None and not first and self.cfg.widen_below > 0 else None
         small = np.empty(0)
         if self.cfg.rotation_prior:
             with self._timed("prior"):
@@ -254,7 +258,7 @@ class Tracker:
         if last is not None and inliers + rescued < self.cfg.widen_below * len(visible):
             # the prediction missed: the same frame again from the last state, predicted wider
             self.widened += 1
-            tried = self._keep(), (visible, matches, inliers, rescued, self._inliers, self._rescued)
+            tried = self._keep(1), (visible, matches, inliers, rescued, self._inliers, self._rescued)
             self._restore(last)
             wide = self._track(image, small, dt, turn, first, self.cfg.widen)
             if wide[2] + wide[3] > inliers + rescued:
@@ -306,12 +310,19 @@ class Tracker:
             inliers, rescued = self.one_point_ransac(matches, visible)
         return visible, matches, inliers, rescued
 
-    def _keep(self) -> Kept:
+    def _keep(self, slot: int) -> Kept:
         """What tracking a frame changes before its feature management: the state's mean and
-        covariance, the features' counts of attempts and matches, the tracker's counters and
-        its random streams (a try that does not stand leaves the next frames' draws alone)."""
+        covariance (into the ``slot``-th of the tracker's buffers: the Kept is good until the
+        next keep in that slot), the features' counts of attempts and matches, the tracker's
+        counters and its random streams (a try that does not stand leaves the next frames'
+        draws alone)."""
         counts = {fid: (i.attempts, i.matches) for fid, i in self.info.items()}
-        return Kept(self.state.x.copy(), self.state.P.copy(), counts,
+        P = self.state.P
+        if self._kept_buffers[slot].size < P.size:
+            self._kept_buffers[slot] = np.empty(2 * P.size)  # room for the state to grow
+        P_kept = self._kept_buffers[slot][: P.size].reshape(P.shape)
+        np.copyto(P_kept, P)
+        return Kept(self.state.x.copy(), P_kept, counts,
                     (self.prior_fired, self.pnp_used, self.gyro_bridged),
                     (self.rng.bit_generator.state, self.prior_rng.bit_generator.state))  # fmt: skip
 
