@@ -12,7 +12,8 @@ The calls go down a pipe as they come: a sender thread writes them (the write re
 Python's lock), behind a queue of ``QUEUE_FRAMES`` calls that lets the tracker run ahead
 while the child solves; a fuller queue holds the tracker back, so memory stays bounded. Each
 call is pickled when it is made (the tracker reuses its arrays); an image goes as its raw
-bytes (pickling a 752x480 array took 0.47 ms, its bytes 0.02 ms). The child ignores Ctrl-C
+bytes, written from the frame's own memory (pickling a 752x480 array took 0.47 ms; a copy of
+its bytes held in the queue 0.3 ms, most of it in writing memory not touched before). The child ignores Ctrl-C
 and runs in a session of its own, so an interrupt reaches the tracker's process only, which
 stops at its next safe point and asks the child for what it has; the child ends when its pipe
 closes, so a run that dies does not leave it behind.
@@ -145,7 +146,7 @@ class ProcessBackend:
                 os.close(fd)
         self._to = Connection(to_child_w, readable=False)
         self._from = Connection(from_child_r, writable=False)
-        self._queue: queue.Queue[tuple[bytes, bytes | None] | None] = queue.Queue(maxsize=QUEUE_FRAMES)
+        self._queue: queue.Queue[tuple[bytes, np.ndarray | None] | None] = queue.Queue(maxsize=QUEUE_FRAMES)
         self._broken = False  # the pipe closed under the sender: the child is gone
         self._sender = threading.Thread(target=self._send_all, name="backend-sender", daemon=True)
         self._sender.start()
@@ -159,13 +160,15 @@ class ProcessBackend:
             try:
                 self._to.send_bytes(payload)
                 if image is not None:
-                    self._to.send_bytes(image)
+                    self._to.send_bytes(image.data)  # the frame's own memory, as bytes
             except OSError:  # BrokenPipeError: finish() reports what the child said, or that it died
                 self._broken = True
 
     def _call(self, method: str, *args: Any, image: np.ndarray | None = None) -> None:
         shape = None if image is None else (image.shape, image.dtype.str)
-        data = None if image is None else np.ascontiguousarray(image).tobytes()
+        # the image itself, sent from its own memory by the sender (the tracker only reads its
+        # frames): a copy of its bytes per frame, held in the queue, cost 0.3 ms of fresh memory
+        data = None if image is None else np.ascontiguousarray(image).reshape(-1).view(np.uint8)
         self._queue.put((pickle.dumps((method, args, shape), protocol=pickle.HIGHEST_PROTOCOL), data))
 
     def new_map(self) -> None:
