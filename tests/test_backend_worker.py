@@ -1,9 +1,13 @@
 """The back end in a process of its own (mono_slam.frontend.backend_worker): the same result
-to the bit as in the tracker's thread, a failure said in one line, no child left behind."""
+to the bit as in the tracker's thread, a failure said in one line, no child left behind; the
+outbox that feeds it delivers every message in order and waits only above its bound."""
 
 from __future__ import annotations
 
+import os
 import re
+import threading
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -85,3 +89,78 @@ def test_where_no_process_starts_the_back_end_runs_in_the_tracker_s_thread_and_s
     report = runner.finish(0)
     assert len(report.notes) == 1 and "did not start" in report.notes[0], report.notes
     assert isinstance(start_backend(EUROC_CAM0, BackendConfig(process=False)), InlineBackend)
+
+
+# ------------------------------------------------------------------ the outbox and its pipe
+def _messages(seed: int) -> list[bytes]:
+    """Messages of every size around the pipe's 64 KiB: empty, small, and several pipes' worth."""
+    rng = np.random.default_rng(seed)
+    sizes = [0, 1, 7, 65536, 65537, 300_000, *rng.integers(0, 200_000, 20)]
+    return [rng.integers(0, 256, int(n), dtype=np.uint8).tobytes() for n in sizes]
+
+
+def test_the_outbox_delivers_every_message_whole_and_in_order_to_a_slow_reader() -> None:
+    r, w = os.pipe()  # the system's default size: every large message is written in pieces
+    box = backend_worker.Outbox(w, limit=1 << 20)
+    sent = _messages(0)
+    got: list[bytes] = []
+
+    def read() -> None:
+        for _ in sent:
+            time.sleep(0.002)  # slower than the writer: its messages wait in the outbox
+            got.append(bytes(backend_worker.receive(r)))
+
+    reader = threading.Thread(target=read)
+    reader.start()
+    for k in range(0, len(sent), 3):  # several messages in one call, as a frame's call and image
+        box.send(*sent[k : k + 3])
+        assert box.pending <= box.limit  # the bound holds whenever send returns
+    box.flush()
+    reader.join(timeout=30)
+    assert box.pending == 0 and not box.broken
+    assert got == sent
+    box.close()
+    with pytest.raises(EOFError):  # the writer closed: the reader sees the end
+        backend_worker.receive(r)
+    os.close(r)
+
+
+def test_the_outbox_never_waits_below_its_bound_and_waits_above_it() -> None:
+    r, w = os.pipe()
+    box = backend_worker.Outbox(w, limit=1 << 20)
+    below = threading.Thread(target=lambda: [box.send(m) for m in _messages(1)[:8]])  # ~0.5 MiB
+    below.start()
+    below.join(timeout=10)
+    assert not below.is_alive(), "send waited with less than its bound pending"
+    assert 0 < box.pending <= box.limit  # nobody reads: what the pipe did not take is kept
+    reading = threading.Event()
+    got: list[bytes] = []
+
+    def read() -> None:
+        reading.wait()
+        got.extend(bytes(backend_worker.receive(r)) for _ in range(9))
+
+    reader = threading.Thread(target=read)
+    reader.start()
+    timer = threading.Timer(0.3, reading.set)
+    timer.start()
+    big = b"x" * (4 << 20)  # far above the bound: send returns only once the reader has read
+    box.send(big)
+    assert reading.is_set()
+    assert box.pending <= box.limit
+    box.flush()
+    reader.join(timeout=30)
+    assert got == [*_messages(1)[:8], big]
+    box.close()
+    os.close(r)
+
+
+def test_an_outbox_whose_reader_has_gone_drops_what_is_pending_and_says_so() -> None:
+    r, w = os.pipe()
+    box = backend_worker.Outbox(w, limit=1 << 20)
+    box.send(b"y" * 200_000)  # more than the pipe holds: some of it pending
+    os.close(r)
+    box.send(b"z")  # the write meets the closed pipe: no exception, the outbox is broken
+    box.flush()
+    assert box.broken and box.pending == 0
+    box.close()

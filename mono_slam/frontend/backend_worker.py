@@ -8,15 +8,19 @@ optimiser holds Python's lock while it solves (a solve in a thread beside a Pyth
 that runs the same :class:`InlineBackend` on the same calls in the same order, which gives the
 same result to the bit (``tests/test_backend_worker.py``).
 
-The calls go down a pipe as they come: a sender thread writes them (the write releases
-Python's lock), behind a queue of ``QUEUE_FRAMES`` calls that lets the tracker run ahead
-while the child solves; a fuller queue holds the tracker back, so memory stays bounded. Each
-call is pickled when it is made (the tracker reuses its arrays); an image goes as its raw
-bytes, written from the frame's own memory (pickling a 752x480 array took 0.47 ms; a copy of
-its bytes held in the queue 0.3 ms, most of it in writing memory not touched before). The child ignores Ctrl-C
-and runs in a session of its own, so an interrupt reaches the tracker's process only, which
-stops at its next safe point and asks the child for what it has; the child ends when its pipe
-closes, so a run that dies does not leave it behind.
+The calls go down a pipe as they come, written by the tracker's own thread without ever
+waiting for the child (:class:`Outbox`): a call is pickled when it is made (the tracker reuses
+its arrays), an image goes as its raw bytes from the frame's own memory (pickling a 752x480
+array took 0.47 ms), and what the pipe cannot take yet waits in order, pushed on at the next
+call; only more than ``OUTBOX_BYTES`` waiting holds the tracker back, so memory stays bounded.
+A sender thread did this before; without it the default front end went from 55.6 to 61.1
+frames/s on average over six alternated pairs on this 2-core machine (5 of 6 faster). Not
+gone with it: with the child running, a fifth of the covariance copies in ``Tracker._keep``
+take about 4 ms of wall time for 0.06 ms of the thread's own (with the back end in the
+tracker's thread, never): cause not found. The child ignores Ctrl-C and runs in a session of
+its own, so an interrupt reaches the tracker's process only, which stops at its next safe
+point and asks the child for what it has; the child ends when its pipe closes, so a run that
+dies does not leave it behind.
 
 What the tracker used to ask the back end after each frame (its scale against the EKF's and
 its window's parallax, for ``frames.csv``) is recorded by the child at that moment
@@ -25,19 +29,26 @@ its window's parallax, for ``frames.csv``) is recorded by the child at that mome
 
 from __future__ import annotations
 
+import contextlib
 import os
 import pickle
-import queue
+import select
 import signal
+import struct
 import subprocess
 import sys
-import threading
 import traceback
+from collections import deque
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
 from typing import Any, Protocol
 
 import numpy as np
+
+try:
+    import fcntl  # the pipe's size (Linux)
+except ImportError:  # not POSIX: the back end runs in the tracker's thread there (start_backend)
+    fcntl = None  # type: ignore[assignment]
 
 from mono_slam.datasets.camera import Pinhole
 from mono_slam.datasets.errors import MonoSlamError
@@ -45,7 +56,9 @@ from mono_slam.datasets.trajectory import Trajectory
 from mono_slam.frontend.backend import BackendConfig, KeyframeBackend
 from mono_slam.frontend.tracker import Retired
 
-QUEUE_FRAMES = 64  # calls waiting for the child: about 23 MB of 752x480 frames at most
+OUTBOX_BYTES = 24 << 20  # calls waiting for the child: about 64 frames of 752x480
+PIPE_BYTES = 1 << 20  # the pipe's own buffer where the system lets it grow (Linux): ~3 such frames
+_HEADER = struct.Struct("!Q")  # each message on the pipe: its length, then its bytes
 
 
 class BackendProcessError(MonoSlamError):
@@ -119,6 +132,94 @@ def _unpack(ids: np.ndarray, values: np.ndarray) -> dict[int, np.ndarray]:
     return {int(i): v.copy() for i, v in zip(ids, values, strict=True)}
 
 
+class Outbox:
+    """Messages written to a pipe from the caller's thread, never waiting for the reader while
+    fewer than ``limit`` bytes are pending: each :meth:`send` writes what the pipe takes now
+    (the pipe is non-blocking) and keeps the rest, in order, for the next call. The parts are
+    held as views, not copies: the caller must not change them until they are written.
+
+    ``broken``: the reader has gone (the pipe closed under a write); what was pending is dropped."""
+
+    def __init__(self, fd: int, limit: int = OUTBOX_BYTES) -> None:
+        os.set_blocking(fd, False)
+        self.fd, self.limit = fd, limit
+        self.pending = 0  # bytes not written yet
+        self.broken = False
+        self.closed = False
+        self._parts: deque[memoryview] = deque()
+
+    def send(self, *messages: bytes | memoryview) -> None:
+        """Frame each message (its length, then its bytes) and write what the pipe takes."""
+        for message in messages:
+            view = memoryview(message).cast("B")
+            for part in (memoryview(_HEADER.pack(view.nbytes)), view):
+                self._parts.append(part)
+                self.pending += part.nbytes
+        self._push()
+        while self.pending > self.limit and not self.broken:
+            self._wait_and_push()
+
+    def flush(self) -> None:
+        """Write everything pending, waiting for the reader as long as it takes."""
+        while self._parts and not self.broken:
+            self._wait_and_push()
+
+    def close(self) -> None:
+        """Close the pipe (the reader sees its end); nothing more is written."""
+        if not self.closed:
+            self.closed = self.broken = True
+            os.close(self.fd)
+
+    def _wait_and_push(self) -> None:
+        select.select([], [self.fd], [])
+        self._push()
+
+    def _push(self) -> None:
+        while self._parts and not self.broken:
+            part = self._parts[0]
+            try:
+                n = os.write(self.fd, part)
+            except BlockingIOError:  # the pipe is full: the rest waits
+                return
+            except OSError:  # BrokenPipeError: finish() reports what the child said, or that it died
+                self.broken = True
+                self._parts.clear()
+                self.pending = 0
+                return
+            self.pending -= n
+            if n < part.nbytes:
+                self._parts[0] = part[n:]
+                return
+            self._parts.popleft()
+
+
+def _grow_pipe(fd: int) -> None:
+    """Let the pipe hold a few frames (Linux only; elsewhere it keeps its size, and the child
+    is fed in smaller pieces at the tracker's calls, which is slower but the same)."""
+    grow = getattr(fcntl, "F_SETPIPE_SZ", None) if fcntl is not None else None
+    if grow is not None:
+        with contextlib.suppress(OSError):  # above the system's limit for this user: it keeps its size
+            fcntl.fcntl(fd, grow, PIPE_BYTES)
+
+
+def _read_exact(fd: int, n: int) -> bytearray:
+    """``n`` bytes from ``fd``, or EOFError if the writer has gone first."""
+    buf = bytearray(n)
+    view, got = memoryview(buf), 0
+    while got < n:
+        k = os.readv(fd, [view[got:]])
+        if k == 0:
+            raise EOFError
+        got += k
+    return buf
+
+
+def receive(fd: int) -> bytearray:
+    """One message an :class:`Outbox` sent."""
+    (n,) = _HEADER.unpack(_read_exact(fd, _HEADER.size))
+    return _read_exact(fd, n)
+
+
 # the child's first line: the parent's import path, then the serving loop
 _BOOT = "from mono_slam.frontend.backend_worker import serve; import sys; serve(int(sys.argv[1]), int(sys.argv[2]))"
 
@@ -144,32 +245,19 @@ class ProcessBackend:
         finally:
             for fd in (to_child_r, from_child_w):
                 os.close(fd)
-        self._to = Connection(to_child_w, readable=False)
+        _grow_pipe(to_child_w)
+        self._to = Outbox(to_child_w)
         self._from = Connection(from_child_r, writable=False)
-        self._queue: queue.Queue[tuple[bytes, np.ndarray | None] | None] = queue.Queue(maxsize=QUEUE_FRAMES)
-        self._broken = False  # the pipe closed under the sender: the child is gone
-        self._sender = threading.Thread(target=self._send_all, name="backend-sender", daemon=True)
-        self._sender.start()
         self._call("start", camera, cfg)
 
-    def _send_all(self) -> None:
-        while (item := self._queue.get()) is not None:
-            if self._broken:
-                continue  # keep taking calls, so that the tracker is never held by a full queue
-            payload, image = item
-            try:
-                self._to.send_bytes(payload)
-                if image is not None:
-                    self._to.send_bytes(image.data)  # the frame's own memory, as bytes
-            except OSError:  # BrokenPipeError: finish() reports what the child said, or that it died
-                self._broken = True
-
     def _call(self, method: str, *args: Any, image: np.ndarray | None = None) -> None:
-        shape = None if image is None else (image.shape, image.dtype.str)
-        # the image itself, sent from its own memory by the sender (the tracker only reads its
-        # frames): a copy of its bytes per frame, held in the queue, cost 0.3 ms of fresh memory
-        data = None if image is None else np.ascontiguousarray(image).reshape(-1).view(np.uint8)
-        self._queue.put((pickle.dumps((method, args, shape), protocol=pickle.HIGHEST_PROTOCOL), data))
+        call = pickle.dumps((method, args, None if image is None else (image.shape, image.dtype.str)),
+                            protocol=pickle.HIGHEST_PROTOCOL)  # fmt: skip
+        if image is None:
+            self._to.send(call)
+        else:  # the image from its own memory (the tracker only reads its frames): a copy of
+            # its bytes per frame cost 0.3 ms, most of it in writing memory not touched before
+            self._to.send(call, np.ascontiguousarray(image).reshape(-1).view(np.uint8).data)
 
     def new_map(self) -> None:
         self._call("new_map")
@@ -188,8 +276,7 @@ class ProcessBackend:
 
     def finish(self, origin_ns: int) -> BackendReport:
         self._call("finish", int(origin_ns))
-        self._queue.put(None)
-        self._sender.join()
+        self._to.flush()
         try:
             kind, value = self._from.recv()
         except EOFError:
@@ -204,9 +291,6 @@ class ProcessBackend:
 
     def close(self) -> None:
         """Stop the child if it still runs (an interrupted or failed run) and close the pipes."""
-        if self._sender.is_alive():
-            self._broken = True
-            self._queue.put(None)
         if self._proc.poll() is None:
             self._to.close()  # the child ends at the closed pipe; a busy one is stopped
             try:
@@ -214,9 +298,9 @@ class ProcessBackend:
             except subprocess.TimeoutExpired:
                 self._proc.kill()
                 self._proc.wait()
-        for c in (self._to, self._from):
-            if not c.closed:
-                c.close()
+        self._to.close()
+        if not self._from.closed:
+            self._from.close()
 
 
 def start_backend(camera: Pinhole, cfg: BackendConfig) -> BackendRunner:
@@ -235,18 +319,18 @@ def start_backend(camera: Pinhole, cfg: BackendConfig) -> BackendRunner:
 def serve(fd_in: int, fd_out: int) -> None:
     """The child's loop: the parent's calls, one by one, on an :class:`InlineBackend`."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the tracker's process decides when to stop
-    inp, out = Connection(fd_in, writable=False), Connection(fd_out, readable=False)
+    out = Connection(fd_out, readable=False)
     runner: InlineBackend | None = None
     try:
         while True:
             try:
-                method, args, shape = pickle.loads(inp.recv_bytes())
+                method, args, shape = pickle.loads(receive(fd_in))
             except EOFError:
                 return  # the tracker's process has gone: nobody waits for a result
             image = None
             if shape is not None:
                 dims, dtype = shape
-                image = np.frombuffer(inp.recv_bytes(), np.dtype(dtype)).reshape(dims).copy()
+                image = np.frombuffer(receive(fd_in), np.dtype(dtype)).reshape(dims)  # its own, writable
             if method == "start":
                 runner = InlineBackend(*args)
                 continue
