@@ -7,12 +7,23 @@ on the second core while the tracker works on the frame before. The reader keeps
 order, a frame that does not decode as its :class:`~datasets.errors.ImageError` in its place
 (the consumer skips and counts it, as it does without the thread), and stops within a tenth
 of a second when the consumer stops, Ctrl-C included (:mod:`datasets.cancel`).
+
+The reader gives way to its consumer: on Linux it lowers its own thread's priority by
+``READER_NICENESS``. At the same priority, on a 2-core machine whose second core the back
+end's process kept busy, the reader woke on the tracker's core and took it for a PNG's
+decoding, about 4 ms, in a fifth of the frames (seen as the tracker's large numpy copies taking
+4 ms of wall time for 0.06 ms of its own; with the reader lowered, in 0-6 frames of 1,201
+instead of 148-278); the default front end on the built-in sequence, seven alternated pairs:
+63.3 -> 65.8 frames/s on average, 5 of 7 faster. A lowered reader still gets the idle time of any core, and
+all of a core whenever the consumer waits for a frame.
 """
 
 from __future__ import annotations
 
 import contextlib
+import os
 import queue
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -26,6 +37,17 @@ from mono_slam.datasets.errors import ImageError
 from mono_slam.datasets.sequence import CameraStream
 
 POLL_S = 0.1  # how often a blocked reader or consumer looks whether it should stop
+READER_NICENESS = 10  # how far the reader thread lowers its priority below its consumer's (Linux)
+
+
+def _give_way() -> None:
+    """Lower the calling thread's priority by READER_NICENESS (Linux, where a thread has a
+    niceness of its own; elsewhere, or where the system refuses, nothing changes)."""
+    if not sys.platform.startswith("linux"):
+        return
+    tid = threading.get_native_id()
+    with contextlib.suppress(OSError):
+        os.setpriority(os.PRIO_PROCESS, tid, min(19, os.getpriority(os.PRIO_PROCESS, tid) + READER_NICENESS))
 
 
 @dataclass(frozen=True)
@@ -80,6 +102,7 @@ class Prefetcher:
         return Frame(k, image, error, time.perf_counter() - t0)
 
     def _read_all(self) -> None:
+        _give_way()
         try:
             for k in self.indices:
                 if self._stop.is_set() or not self._put(self._read(k)):

@@ -1,10 +1,12 @@
 """The decoding thread (issue 20, item 4): every selected frame once and in order, a bad one
 as its error in its place, a bounded lead, a clean stop on Ctrl-C, and a bug in reading
-raised where the frames are used."""
+raised where the frames are used; on Linux the reader gives way to its consumer."""
 
 from __future__ import annotations
 
+import os
 import shutil
+import sys
 import threading
 import time
 from pathlib import Path
@@ -13,7 +15,7 @@ import numpy as np
 import pytest
 
 from mono_slam.datasets import cancel
-from mono_slam.datasets.prefetch import Prefetcher
+from mono_slam.datasets.prefetch import READER_NICENESS, Prefetcher
 from mono_slam.datasets.sequence import open_sequence
 
 
@@ -55,6 +57,23 @@ def test_the_reader_stays_at_most_depth_frames_ahead(camera) -> None:  # type: i
         next(it)
         time.sleep(0.5)  # ample time to read them all, were it unbounded
         assert len(seen) <= 1 + 3 + 1  # the one taken, the queue's three, one in the reader's hands
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="a thread's own priority is Linux's")
+def test_the_reader_thread_runs_below_its_consumer_s_priority_and_the_consumer_keeps_its_own(camera) -> None:  # type: ignore[no-untyped-def]
+    mine = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    seen: list[int] = []
+    original = camera.image
+
+    def noted(k: int) -> np.ndarray:
+        seen.append(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))  # in the reader
+        return original(k)
+
+    camera.image = noted
+    with Prefetcher(camera, np.arange(4), depth=2) as frames:
+        assert len(list(frames)) == 4
+    assert seen == [min(19, mine + READER_NICENESS)] * 4
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == mine
 
 
 def test_ctrl_c_stops_the_reader_cleanly(camera) -> None:  # type: ignore[no-untyped-def]
