@@ -14,13 +14,10 @@ its arrays), an image goes as its raw bytes from the frame's own memory (picklin
 array took 0.47 ms), and what the pipe cannot take yet waits in order, pushed on at the next
 call; only more than ``OUTBOX_BYTES`` waiting holds the tracker back, so memory stays bounded.
 A sender thread did this before; without it the default front end went from 55.6 to 61.1
-frames/s on average over six alternated pairs on this 2-core machine (5 of 6 faster). Not
-gone with it: with the child running, a fifth of the covariance copies in ``Tracker._keep``
-take about 4 ms of wall time for 0.06 ms of the thread's own (with the back end in the
-tracker's thread, never): cause not found. The child ignores Ctrl-C and runs in a session of
-its own, so an interrupt reaches the tracker's process only, which stops at its next safe
-point and asks the child for what it has; the child ends when its pipe closes, so a run that
-dies does not leave it behind.
+frames/s on average over six alternated pairs on this 2-core machine (5 of 6 faster). The
+child ignores Ctrl-C and runs in a session of its own, so an interrupt reaches the tracker's
+process only, which stops at its next safe point and asks the child for what it has; the
+child ends when its pipe closes, so a run that dies does not leave it behind.
 
 What the tracker used to ask the back end after each frame (its scale against the EKF's and
 its window's parallax, for ``frames.csv``) is recorded by the child at that moment
