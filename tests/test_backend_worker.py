@@ -163,4 +163,6 @@ def test_an_outbox_whose_reader_has_gone_drops_what_is_pending_and_says_so() -> 
     box.send(b"z")  # the write meets the closed pipe: no exception, the outbox is broken
     box.flush()
     assert box.broken and box.pending == 0
+    box.send(b"w" * 300_000)  # a later call: dropped, not kept (it would hold a frame's memory)
+    assert box.pending == 0 and not box._parts
     box.close()

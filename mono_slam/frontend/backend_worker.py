@@ -146,7 +146,10 @@ class Outbox:
         self._parts: deque[memoryview] = deque()
 
     def send(self, *messages: bytes | memoryview) -> None:
-        """Frame each message (its length, then its bytes) and write what the pipe takes."""
+        """Frame each message (its length, then its bytes) and write what the pipe takes; once
+        broken, drop it (nobody will read it, and keeping it would hold the frames' memory)."""
+        if self.broken:
+            return
         for message in messages:
             view = memoryview(message).cast("B")
             for part in (memoryview(_HEADER.pack(view.nbytes)), view):
@@ -193,7 +196,7 @@ class Outbox:
 def _grow_pipe(fd: int) -> None:
     """Let the pipe hold a few frames (Linux only; elsewhere it keeps its size, and the child
     is fed in smaller pieces at the tracker's calls, which is slower but the same)."""
-    grow = getattr(fcntl, "F_SETPIPE_SZ", None) if fcntl is not None else None
+    grow = getattr(fcntl, "F_SETPIPE_SZ", None)  # None where there is no fcntl or no such call
     if grow is not None:
         with contextlib.suppress(OSError):  # above the system's limit for this user: it keeps its size
             fcntl.fcntl(fd, grow, PIPE_BYTES)
