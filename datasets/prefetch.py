@@ -11,11 +11,11 @@ of a second when the consumer stops, Ctrl-C included (:mod:`datasets.cancel`).
 The reader gives way to its consumer: on Linux it lowers its own thread's priority by
 ``READER_NICENESS``. At the same priority, on a 2-core machine whose second core the back
 end's process kept busy, the reader woke on the tracker's core and took it for a PNG's
-decoding, about 4 ms, in a fifth of the frames (seen as the tracker's large numpy copies taking
-4 ms of wall time for 0.06 ms of its own; with the reader lowered, in 0-6 frames of 1,201
-instead of 148-278); the default front end on the built-in sequence, seven alternated pairs:
-63.3 -> 65.8 frames/s on average, 5 of 7 faster. A lowered reader still gets the idle time of any core, and
-all of a core whenever the consumer waits for a frame.
+decoding, about 4 ms, in a fifth of the frames (seen as the tracker's large numpy copies
+taking 4 ms of wall time for 0.06 ms of its own; with the reader lowered, in 0-6 frames of
+1,201 instead of 148-278); the default front end on the built-in sequence, seven alternated
+pairs: 63.3 -> 65.8 frames/s on average, 5 of 7 faster. A lowered reader still gets the idle
+time of any core, and all of a core whenever the consumer waits for a frame.
 """
 
 from __future__ import annotations

@@ -17,12 +17,23 @@ compare each Jacobian with central finite differences.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from mono_slam.datasets.camera import Pinhole
 
 
 # ----------------------------------------------------------------------------- quaternions
+def _rotation_entries(w: Any, x: Any, y: Any, z: Any) -> tuple[tuple[Any, Any, Any], ...]:
+    """R(q)'s rows for a unit q, floats or arrays alike."""
+    return (
+        (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+        (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+        (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
+    )
+
+
 def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     """R(q) for q = (w, x, y, z), not assumed unit (the filter normalises it); q may be (..., 4).
 
@@ -30,23 +41,12 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     stacking nine small arrays cost more than the arithmetic."""
     q = np.asarray(q, float)
     if q.ndim == 1:  # one quaternion: the same products in Python floats, without array overhead
-        w, x, y, z = (q / np.linalg.norm(q)).tolist()
-        return np.array([
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ])  # fmt: skip
-    w, x, y, z = np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0)
+        return np.array(_rotation_entries(*(q / np.linalg.norm(q)).tolist()))
+    rows = _rotation_entries(*np.moveaxis(q / np.linalg.norm(q, axis=-1, keepdims=True), -1, 0))
     R = np.empty((*q.shape[:-1], 3, 3))
-    R[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    R[..., 0, 1] = 2 * (x * y - w * z)
-    R[..., 0, 2] = 2 * (x * z + w * y)
-    R[..., 1, 0] = 2 * (x * y + w * z)
-    R[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    R[..., 1, 2] = 2 * (y * z - w * x)
-    R[..., 2, 0] = 2 * (x * z - w * y)
-    R[..., 2, 1] = 2 * (y * z + w * x)
-    R[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    for i, row in enumerate(rows):
+        for j, entry in enumerate(row):
+            R[..., i, j] = entry
     return R
 
 

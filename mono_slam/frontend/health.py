@@ -78,16 +78,17 @@ def jumped(ratio: float, last_ratio: float, max_scale_jump: float) -> bool:
     return max(ratio / last_ratio, last_ratio / ratio) > max_scale_jump
 
 
-def _spans(ratio: np.ndarray, window: int) -> tuple[float, float, int]:
+def _spans(ratio: np.ndarray, window: int) -> tuple[float, float, tuple[int, int]]:
     """The whole span of ``ratio`` (largest over smallest), the largest span within any
-    ``window`` consecutive entries, and the index of the entry at which that one ends."""
+    ``window`` consecutive entries, and that stretch's first and last index."""
     log_r = np.log(ratio)
-    worst, at = 1.0, 0
+    worst, at = 1.0, (0, 0)
     for i in range(log_r.size):
-        stretch = log_r[max(i - window + 1, 0) : i + 1]
+        lo = max(i - window + 1, 0)
+        stretch = log_r[lo : i + 1]
         change = float(np.exp(stretch.max() - stretch.min()))
         if change > worst:
-            worst, at = change, i
+            worst, at = change, (lo, i)
     return float(np.exp(log_r.max() - log_r.min())), worst, at
 
 
@@ -106,7 +107,7 @@ def assess(solves: list[Solve], max_disagreement: float, window: int, low_parall
         whole, worst, at = _spans(np.array([s.ratio for s in kept]), window)
         span = whole if span is None else max(span, whole)
         if change is None or worst > change:
-            change, stretch = worst, (kept[max(at - window + 1, 0)].t_ns, kept[at].t_ns)
+            change, stretch = worst, (kept[at[0]].t_ns, kept[at[1]].t_ns)
     low = float(np.mean([s.parallax < low_parallax for s in solves]))
     why = []
     if rejected:

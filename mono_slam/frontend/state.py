@@ -90,7 +90,7 @@ class MonoSlamState:
 
     def feature(self, fid: int) -> Feature:
         f = self._by_id.get(fid)
-        if f is None or f.id != fid:  # a list changed behind the index's back: look it up
+        if f is None:  # not indexed: the list may have changed behind the index's back
             self._by_id = {g.id: g for g in self.features}
             f = self._by_id.get(fid)
             if f is None:
