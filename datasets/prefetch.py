@@ -14,7 +14,8 @@ end's process kept busy, the reader woke on the tracker's core and took it for a
 decoding, about 4 ms, in a fifth of the frames (seen as the tracker's large numpy copies
 taking 4 ms of wall time for 0.06 ms of its own; with the reader lowered, in 0-6 frames of
 1,201 instead of 148-278); the default front end on the built-in sequence, seven alternated
-pairs: 63.3 -> 65.8 frames/s on average, 5 of 7 faster. A lowered reader still gets the idle
+pairs: 63.3 -> 65.8 frames/s on average, 5 of 7 faster, a gain within the machine's noise
+from one pair to the next (``benchmarks/bench_reader_priority.py`` measures both). A lowered reader still gets the idle
 time of any core, and all of a core whenever the consumer waits for a frame.
 """
 
