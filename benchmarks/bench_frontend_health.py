@@ -14,10 +14,11 @@ the times the map lost its scale, and the verdict.
 The whole run's drift mixes maps once the front end re-initialises (each map has a scale of
 its own): the first map's span and its own drift are printed beside it.
 
-Run: ``.venv/bin/python benchmarks/bench_frontend_health.py [--no-p3p] [--no-gyro] [--ekf] [NAME ...]``
+Run: ``.venv/bin/python benchmarks/bench_frontend_health.py [--no-p3p] [--no-gyro] [--no-widen] [--ekf] [NAME ...]``
 (about 15 minutes here; renders are cached in ``~/.cache/mono-slam``; names pick flights by a
 part of their name, ``--no-p3p`` turns the tracker's P3P hypothesis off, ``--no-gyro`` the
-gyroscope's bridge over gaps of frames, ``--ekf`` the back end). ``MONO_SLAM_DATA`` points at
+gyroscope's bridge over gaps of frames, ``--no-widen`` the wider try on a frame the prediction
+missed, ``--ekf`` the back end). ``MONO_SLAM_DATA`` points at
 the EuRoC excerpts.
 """
 
@@ -114,6 +115,8 @@ def main() -> None:
         cfg = replace(cfg, tracker=replace(cfg.tracker, pnp_hypothesis=False))
     if "--no-gyro" in sys.argv:  # gaps of frames predicted by constant velocity alone
         cfg = replace(cfg, gyro_gaps=False)
+    if "--no-widen" in sys.argv:  # a frame the prediction missed is not tracked again, wider
+        cfg = replace(cfg, tracker=replace(cfg.tracker, widen_below=0.0))
     if "--ekf" in sys.argv:  # the EKF alone
         cfg = replace(cfg, backend=replace(cfg.backend, kind="none"))
     only = [a for a in sys.argv[1:] if not a.startswith("--")]

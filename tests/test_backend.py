@@ -162,16 +162,17 @@ EARLY_SCALE_TOL = 0.01  # the joined early frames' scale against the refined map
 EARLY_POSITION_TOL_M = 0.0015  # each joined early frame from its anchor against the truth's (EKF's: up to 5 mm)
 
 
-def _early_map(parallax: float) -> tuple[KeyframeBackend, np.ndarray, np.ndarray]:
+def _early_map(parallax: float, points_off: float = 1.0) -> tuple[KeyframeBackend, np.ndarray, np.ndarray]:
     """A camera bobbing 3 cm up and down for 40 frames (no keyframe: far below the parallax),
     then sliding sideways 5 cm a frame. The EKF's map has a scale of its own early on (1.15
     of the truth's at the start, 1.0 from frame 40: its first depths converging), its camera
-    always right relative to it; its poses from frame 40 on are the truth's, so the chain's
+    always right relative to it (``points_off``: its early points that many times farther than
+    its camera's scale says); its poses from frame 40 on are the truth's, so the chain's
     keyframes, held at the EKF's poses, give the refined map the truth's scale and frame.
     Returns the back end, the true positions and the output's."""
     rng = np.random.default_rng(3)
     pts = np.column_stack([rng.uniform(-1.5, 2.5, 200), rng.uniform(-1.0, 1.0, 200), rng.uniform(1.5, 3.0, 200)])
-    be = KeyframeBackend(EUROC_CAM0, BackendConfig(kind="window", early_map_parallax=parallax))
+    be = KeyframeBackend(EUROC_CAM0, BackendConfig(kind="window", window=12, early_map_parallax=parallax))
     truth = []
     for k in range(70):
         r = np.array([0.0, 0.03 * np.sin(0.3 * k), 0.0]) if k < 40 else np.array([0.05 * (k - 40), 0.0, 0.0])
@@ -179,7 +180,8 @@ def _early_map(parallax: float) -> tuple[KeyframeBackend, np.ndarray, np.ndarray
         T[:3, 3] = r
         s_ekf = 1.15 - 0.15 * min(k, 40) / 40  # the EKF's scale: it scales the camera and its points alike
         obs = _observe(T, pts, rng, 0.3)
-        be.add_frame(k * 50_000_000, s_ekf * r, np.array([1.0, 0, 0, 0]), obs, {i: s_ekf * pts[i] for i in obs})
+        s_points = s_ekf * (points_off if k < 40 else 1.0)
+        be.add_frame(k * 50_000_000, s_ekf * r, np.array([1.0, 0, 0, 0]), obs, {i: s_points * pts[i] for i in obs})
         truth.append(r)
     return be, np.array(truth), be.trajectory().positions
 
@@ -196,6 +198,21 @@ def test_the_early_map_joins_the_refined_map_s_scale() -> None:
     _, _, alone = _early_map(parallax=0.0)
     scale_alone = np.linalg.norm(alone[:20] - alone[:20].mean(0)) / np.linalg.norm(truth[:20] - truth[:20].mean(0))
     assert scale_alone > 1.1
+
+
+def test_an_early_map_whose_points_disagree_with_its_camera_does_not_join() -> None:
+    """On the MH_05 replay with a window of 20 keyframes the take-off's points gave a join scale
+    of 0.55 where the chain's was 1.0: the early frames came out at half the map's scale (3 s
+    windowed Sim(3) scale 0.26 against 0.13). A join whose scales jump from those of the solved
+    keyframes after them beyond ``max_scale_jump`` is refused, logged, and left to the chain's
+    re-solve."""
+    be, _, out = _early_map(parallax=0.3, points_off=2.0)
+    assert be.early_joined == 0 and len(be.early_refused) == 1 and be.missed_early
+    _, at, chain = be.early_refused[0]
+    assert at < 0.6 and abs(chain - 1.0) < 0.05
+    assert any("did not join" in line for line in be.log_lines())
+    _, _, alone = _early_map(parallax=0.0)  # the early frames stay the EKF's
+    np.testing.assert_allclose(out[:40], alone[:40], atol=1e-9)
 
 
 def test_only_well_triangulated_points_join_the_early_map() -> None:
@@ -233,7 +250,7 @@ def _chain(shared: bool = True) -> tuple[KeyframeBackend, list[np.ndarray]]:
 
     rng = np.random.default_rng(5)
     pts = np.column_stack([rng.uniform(-1.0, 3.0, 300), rng.uniform(-1.0, 1.0, 300), rng.uniform(1.5, 3.0, 300)])
-    be = KeyframeBackend(EUROC_CAM0, BackendConfig(kind="window", chain_resolve_max=80))
+    be = KeyframeBackend(EUROC_CAM0, BackendConfig(kind="window", window=12, chain_resolve_max=80))
     centre = np.array([0.8, 0.0, 0.0])
     stretch = lambda p: centre + 1.2 * (p - centre)  # noqa: E731
     truth = []
@@ -291,3 +308,18 @@ def test_the_chain_is_re_solved_once_by_the_first_window_with_parallax_after_the
     assert be.missed_early is (missed and limit == 0)  # tried once, whatever came of it
     be._solve()
     assert be.resolved_chains <= 1
+
+
+def test_after_a_refused_join_the_chain_waits_for_a_window_that_has_left_the_early_map() -> None:
+    """A refused join leaves the window on the early map: re-solving then would hold the very
+    keyframes it should free, so it waits (a window of all 20 keyframes holds the first solved
+    one), and runs once a window has left them (the last 12)."""
+    be, _ = _chain()
+    be.cfg = replace(be.cfg, window=20)
+    be.joined, be.missed_early = True, True
+    be._solve()
+    assert be.history[-1].parallax >= be.cfg.early_map_parallax
+    assert be.resolved_chains == 0 and be.missed_early
+    be.cfg = replace(be.cfg, window=12)
+    be._solve()
+    assert be.resolved_chains == 1 and not be.missed_early

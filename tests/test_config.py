@@ -51,7 +51,7 @@ def test_a_partial_file_overrides_only_what_it_names(tmp_path: Path) -> None:
         ("frontend:\n  tracker:\n    grid: [8, 0]\n", "'frontend.tracker.grid': must be in (0, inf]"),
         ("frontend:\n  tracker:\n    patch: 10\n", "an odd number of pixels"),
         ("scale:\n  safeguards:\n    scale_max: 0.5\n", "scale_min < 1 < scale_max"),
-        ("frontend:\n  backend:\n    fixed: 12\n", "'frontend.backend': fixed must be at least 2 and below window"),
+        ("frontend:\n  backend:\n    fixed: 30\n", "'frontend.backend': fixed must be at least 2 and below window"),
         ("frontend:\n  backend:\n    kind: bogus\n", "'frontend.backend.kind': expected one of ['none', 'window']"),
         ("scale:\n  svsf:\n    combined: sideways\n", "'scale.svsf.combined': expected one of"),
         # issue 21: a list's length is the schema's, a patch has a size a template can have

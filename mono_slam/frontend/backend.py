@@ -62,7 +62,10 @@ class BackendConfig:
     """``kind``: ``none`` (the paper's front end alone) or ``window`` (this bundle adjustment)."""
 
     kind: BackendKind = "window"
-    window: int = 12  # keyframes in the bundle adjustment
+    # keyframes in the bundle adjustment: 30 rather than 12 holds the scale over a longer path
+    # (MH_05 replay: Sim(3) ATE 0.110 -> 0.046 m, windowed drift 8.1 -> 5.2 %; docs/frontend.md,
+    # "The window's length")
+    window: int = 30
     fixed: int = 3  # oldest keyframes held (gauge and scale)
     parallax: float = 0.1  # a new keyframe after moving this fraction of the median point depth
     min_shared: float = 0.6  # or half of it, when fewer of the last keyframe's features are still matched
@@ -70,10 +73,13 @@ class BackendConfig:
     pixel_sigma: float = 1.0  # px
     huber: float = 1.345  # the Huber loss's threshold, in sigmas
     iterations: int = 8
+    # Levenberg-Marquardt stops once an iteration lowers the error by less than this fraction:
+    # 2.9 iterations a solve instead of 4.7 on the built-in sequence, the error at most 0.7 % higher
+    relative_tol: float = bounded(1e-3, 0.0)
     # the front end's health (mono_slam.frontend.health): a solve whose scale against the EKF's
     # moves by more than this factor from the last accepted one is rejected; the run's scale is
     # not to be trusted when the two move apart by more than max_disagreement within
-    # disagreement_solves consecutive solves (a stretch of path: two windows of keyframes)
+    # disagreement_solves consecutive solves (a stretch of path: a solve follows each keyframe)
     max_scale_jump: float = bounded(1.5, low=1.0, low_open=True)
     max_disagreement: float = bounded(1.5, low=1.0, low_open=True)
     disagreement_solves: int = bounded(24, 2)
@@ -205,6 +211,7 @@ class KeyframeBackend:
         self.resolved_keyframes = 0
         self.early_kept = 0  # the current chain's frames whose EKF points are kept for the join
         self.early_joined = 0  # frames placed by joining the early map, over all chains
+        self.early_refused: list[tuple[int, float, float]] = []  # (t_ns, the join's scale, the chain's): joins refused
         self.loops = LoopDetector(self.cfg.loop)
         self.loop_s = 0.0  # describing keyframes, recognising places, verifying, bending the chain
         self._rng = np.random.default_rng(self.cfg.loop.seed)
@@ -321,8 +328,8 @@ class KeyframeBackend:
     def _solve(self) -> None:
         import gtsam
 
-        kfs = [k for k in range(len(self.keyframes)) if self.keyframes[k].map_id == self.map_id]
-        kfs = kfs[-self.cfg.window :]
+        chain = [k for k in range(len(self.keyframes)) if self.keyframes[k].map_id == self.map_id]
+        kfs = chain[-self.cfg.window :]
         if len(kfs) <= self.cfg.fixed:
             return
         t0 = time.perf_counter()
@@ -369,6 +376,7 @@ class KeyframeBackend:
             values.insert(L(fid), self.points[fid])
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(self.cfg.iterations)
+        params.setRelativeErrorTol(self.cfg.relative_tol)
         try:
             result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
         except RuntimeError:  # an indeterminate system (a point behind a camera, too few views)
@@ -401,15 +409,20 @@ class KeyframeBackend:
         self.points.update(solved)
         self.refined.update(pts)
         newest.ratio = ratio
+        # the window still reaches the early map while it holds the chain's first solved keyframe
+        reaches_early_map = next(k for k in chain if self.keyframes[k].solved) in kfs
         if not self.joined and self.cfg.early_map_parallax > 0:
-            chain = [k for k in range(len(self.keyframes)) if self.keyframes[k].map_id == self.map_id]
-            first_solved = next(k for k in chain if self.keyframes[k].solved)
-            if first_solved not in kfs:  # the window no longer reaches the early map: it cannot join
+            if not reaches_early_map:  # it cannot join
                 self._give_up_early_map()
                 self.missed_early = True
             elif parallax >= self.cfg.early_map_parallax:
                 self._join_early_map(self._well_triangulated(solved, {k: refined[k][:3, 3] for k in kfs}))
-        elif self.missed_early and self.cfg.chain_resolve_max > 0 and parallax >= self.cfg.early_map_parallax:
+        elif (
+            self.missed_early
+            and self.cfg.chain_resolve_max > 0
+            and parallax >= self.cfg.early_map_parallax
+            and not reaches_early_map
+        ):  # after a refused join the window may still reach it: later, then
             self.missed_early = False
             self._resolve_chain(kfs)
 
@@ -619,6 +632,16 @@ class KeyframeBackend:
             w = np.exp(logw - logw.max())
             return float(np.exp(w @ log_scales / w.sum()))
 
+        # the join's scales must stay within the bound a solve's own scale may jump of the scale
+        # of the solved keyframes that take over from them (else the early map's points and its
+        # camera disagree, and the join has no evidence to move the frames by)
+        chain_ratio = self.keyframes[self.frames[anchor].keyframe].ratio
+        t_worst, worst = max(((t, smoothed(t)) for t in fit_t), key=lambda ts: abs(np.log(ts[1] / chain_ratio)))
+        if jumped(worst, chain_ratio, self.cfg.max_scale_jump):
+            self.early_refused.append((t_worst, worst, chain_ratio))
+            self.missed_early = True  # a later window re-solves the chain from its start instead
+            return
+
         # the EKF's steps, scaled, summed back from the anchor: the first frame after them,
         # placed by solved keyframes (so the join has no step there)
         offset = np.zeros(3)
@@ -640,11 +663,16 @@ class KeyframeBackend:
         head = (f"back end: {len(self.keyframes)} keyframes, {self.solves} bundle adjustments, {self.solve_s:.1f} s; "
                 f"{self.revisits} observations of retired points found again ({len(self.retired)} retired), "
                 f"{self.search_s:.1f} s; {self.rejected} rejected (scale jump beyond {self.cfg.max_scale_jump:g}x); "
-                f"{self.early_joined} early frames joined to the refined map; "
+                f"{self.early_joined} early frames joined to the refined map"
+                f"{f' ({len(self.early_refused)} joins refused)' if self.early_refused else ''}; "
                 f"{self.resolved_keyframes} early keyframes "
                 f"re-solved with a later window; {self.loops.found} loops closed, "
                 f"{self.loops.rejected} candidates rejected, {self.loop_s:.1f} s")  # fmt: skip
-        return [head, *self.loops.log, *self.refusals(origin_ns)]
+        joins = [f"back end: the early map did not join: at {(t - origin_ns) * 1e-9:.2f} s its points' similarity gave "
+                 f"a scale of {at:.3f} against the {chain:.3f} of the solved keyframes after it (beyond "
+                 f"{self.cfg.max_scale_jump:g}x); the chain is re-solved from its start instead"
+                 for t, at, chain in self.early_refused]  # fmt: skip
+        return [head, *joins, *self.loops.log, *self.refusals(origin_ns)]
 
     def refusals(self, origin_ns: int = 0, at_most: int = 20) -> list[str]:
         """A log line for each rejected solve (the first ``at_most``): when, and its jump."""
