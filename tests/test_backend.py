@@ -62,6 +62,15 @@ def _run(outlier: bool = False, seed: int = 0) -> tuple[KeyframeBackend, list[np
     return be, poses, given
 
 
+def test_the_keys_are_gtsam_s_symbols() -> None:
+    import gtsam
+
+    from mono_slam.frontend.backend import _point_key, _pose_key
+
+    for i in (0, 1, 37, 123_456, 2**40 + 5):
+        assert _pose_key(i) == gtsam.symbol("x", i) and _point_key(i) == gtsam.symbol("l", i)
+
+
 def test_bundle_adjustment_recovers_perturbed_keyframes() -> None:
     be, truth, given = _run()
     assert len(be.keyframes) == len(truth) and be.solves > 0

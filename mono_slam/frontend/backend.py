@@ -167,17 +167,18 @@ def _robust_similarity(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.nda
 
 
 def _pose_key(k: int) -> int:
-    """GTSAM's key of keyframe ``k``'s pose."""
-    import gtsam
-
-    return int(gtsam.symbol("x", k))
+    """GTSAM's key of keyframe ``k``'s pose: ``gtsam.symbol("x", k)``, its character in the top
+    8 bits and its index below (written out: a bundle adjustment asks for half a million keys
+    over a flight, and GTSAM's call cost 0.8 us each)."""
+    return _X | k
 
 
 def _point_key(fid: int) -> int:
-    """GTSAM's key of feature ``fid``'s point."""
-    import gtsam
+    """GTSAM's key of feature ``fid``'s point: ``gtsam.symbol("l", fid)``."""
+    return _L | fid
 
-    return int(gtsam.symbol("l", fid))
+
+_X, _L = ord("x") << 56, ord("l") << 56
 
 
 def _pose_matrix(r: np.ndarray, q_wxyz: np.ndarray) -> np.ndarray:
@@ -392,7 +393,7 @@ class KeyframeBackend:
         newest = self.keyframes[kfs[-1]]
         ratio = refined_path / ekf_path if ekf_path > 0 else newest.ratio
         centre = refined[kfs[-1]][:3, 3]
-        depth = float(np.median([np.linalg.norm(p - centre) for p in solved.values()]))
+        depth = float(np.median(np.linalg.norm(np.array(list(solved.values())) - centre, axis=1)))
         baseline = float(np.linalg.norm(centre - refined[kfs[0]][:3, 3]))
         parallax = baseline / depth if depth > 0 else 0.0
         last = next((s for s in reversed(self.history) if s.accepted and s.map_id == self.map_id), None)
