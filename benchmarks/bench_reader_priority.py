@@ -69,12 +69,12 @@ def main() -> None:
                 got[name].append(one_run(seq, Path(tmp) / f"{k}-{niceness}", niceness))
                 print(f"pair {k + 1}: {name:<16} {got[name][-1][0]:6.1f} frames/s, "
                       f"{got[name][-1][1]:4d} slow keeps")  # fmt: skip
-    base, low = (np.array([f for f, _ in got[n]]) for n in arms)
+    fps = {name: np.array([f for f, _ in got[name]]) for name in arms}
     for name in arms:
-        fps = np.array([f for f, _ in got[name]])
         slow = [s for _, s in got[name]]
-        print(f"{name:<16} mean {fps.mean():.1f} frames/s (min {fps.min():.1f}, max {fps.max():.1f}); "
-              f"slow keeps {min(slow)}-{max(slow)} of each run's frames")  # fmt: skip
+        print(f"{name:<16} mean {fps[name].mean():.1f} frames/s (min {fps[name].min():.1f}, max "
+              f"{fps[name].max():.1f}); slow keeps {min(slow)}-{max(slow)} of each run's frames")  # fmt: skip
+    base, low = fps.values()
     print(f"lowered faster in {int(np.sum(low > base))} of {args.pairs} pairs")
 
 

@@ -166,6 +166,9 @@ def _robust_similarity(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.nda
     return (R, t, s) if np.isfinite(s) and s > 0 else None
 
 
+_X, _L = ord("x") << 56, ord("l") << 56  # GTSAM's Symbol characters "x" and "l" in a key's top 8 bits
+
+
 def _pose_key(k: int) -> int:
     """GTSAM's key of keyframe ``k``'s pose: ``gtsam.symbol("x", k)``, its character in the top
     8 bits and its index below (written out: a bundle adjustment asks for half a million keys
@@ -176,9 +179,6 @@ def _pose_key(k: int) -> int:
 def _point_key(fid: int) -> int:
     """GTSAM's key of feature ``fid``'s point: ``gtsam.symbol("l", fid)``."""
     return _L | fid
-
-
-_X, _L = ord("x") << 56, ord("l") << 56
 
 
 def _pose_matrix(r: np.ndarray, q_wxyz: np.ndarray) -> np.ndarray:
@@ -611,21 +611,21 @@ class KeyframeBackend:
             and self.keyframes[f.keyframe].map_id == self.map_id
         ]
         early = [self.frames[n] for n in early_at]
-        fit_t, fits = [], []
-        for f in early:
+        fit_at, fits = [], []  # (index into early, its similarity)
+        for n, f in enumerate(early):
             assert f.ekf_points is not None
             ids = [i for i in f.ekf_points if i in solved]
             if len(ids) >= self.cfg.early_map_min_points:
                 x, y = np.array([f.ekf_points[i] for i in ids]), np.array([solved[i] for i in ids])
                 S = _robust_similarity(x, y)
                 if S is not None:
-                    fit_t.append(f.t_ns)
+                    fit_at.append(n)
                     fits.append(S)
         self._give_up_early_map()  # done: the EKF's points are no longer needed
         anchor = early_at[-1] + 1 if early_at else len(self.frames)
         if not fits or anchor >= len(self.frames) or not self.keyframes[self.frames[anchor].keyframe].solved:
             return  # no frame placed by solved keyframes right after the early ones to join at
-        at = np.array(fit_t, np.float64) * 1e-9
+        at = np.array([early[n].t_ns for n in fit_at], np.float64) * 1e-9
         log_scales = np.log([s for _, _, s in fits])
 
         def smoothed(t_ns: int) -> float:  # a Gaussian-weighted mean of the fits' scales near t
@@ -633,22 +633,24 @@ class KeyframeBackend:
             w = np.exp(logw - logw.max())
             return float(np.exp(w @ log_scales / w.sum()))
 
+        scale = [smoothed(f.t_ns) for f in early]  # each early frame's, once
         # the join's scales must stay within the bound a solve's own scale may jump of the scale
         # of the solved keyframes that take over from them (else the early map's points and its
         # camera disagree, and the join has no evidence to move the frames by)
         chain_ratio = self.keyframes[self.frames[anchor].keyframe].ratio
-        t_worst, worst = max(((t, smoothed(t)) for t in fit_t), key=lambda ts: abs(np.log(ts[1] / chain_ratio)))
-        if jumped(worst, chain_ratio, self.cfg.max_scale_jump):
-            self.early_refused.append((t_worst, worst, chain_ratio))
-            self.missed_early = True  # a later window re-solves the chain from its start instead
+        worst = max(fit_at, key=lambda n: abs(np.log(scale[n] / chain_ratio)))
+        if jumped(scale[worst], chain_ratio, self.cfg.max_scale_jump):
+            self.early_refused.append((early[worst].t_ns, scale[worst], chain_ratio))
+            self.missed_early = True  # a later window may re-solve the chain from its start instead
             return
 
         # the EKF's steps, scaled, summed back from the anchor: the first frame after them,
         # placed by solved keyframes (so the join has no step there)
         offset = np.zeros(3)
         later = self.frames[anchor]
-        for f in reversed(early):
-            offset = offset - smoothed(f.t_ns) * (later.sTc_ekf[:3, 3] - f.sTc_ekf[:3, 3])
+        for n in reversed(range(len(early))):
+            f = early[n]
+            offset = offset - scale[n] * (later.sTc_ekf[:3, 3] - f.sTc_ekf[:3, 3])
             f.joined = _Joined(anchor, offset.copy())
             later = f
         self.early_joined += len(early)
@@ -671,7 +673,7 @@ class KeyframeBackend:
                 f"{self.loops.rejected} candidates rejected, {self.loop_s:.1f} s")  # fmt: skip
         joins = [f"back end: the early map did not join: at {(t - origin_ns) * 1e-9:.2f} s its points' similarity gave "
                  f"a scale of {at:.3f} against the {chain:.3f} of the solved keyframes after it (beyond "
-                 f"{self.cfg.max_scale_jump:g}x); the chain is re-solved from its start instead"
+                 f"{self.cfg.max_scale_jump:g}x): its frames stay the EKF's, and a later window may re-solve the chain"
                  for t, at, chain in self.early_refused]  # fmt: skip
         return [head, *joins, *self.loops.log, *self.refusals(origin_ns)]
 
