@@ -332,3 +332,38 @@ def test_after_a_refused_join_the_chain_waits_for_a_window_that_has_left_the_ear
     be.cfg = replace(be.cfg, window=12)
     be._solve()
     assert be.resolved_chains == 1 and not be.missed_early
+
+
+LOCAL_RATIO_TOL_M = 1e-9  # a frame between keyframes where the EKF's scale is steady (placed exactly)
+WINDOW_RATIO_ERROR_M = 5e-3  # the same frames at the window's ratio: 20 % of a 5 cm wiggle off
+
+
+def _ekf_scale_moves(local_ratio_keyframes: int) -> tuple[np.ndarray, np.ndarray]:
+    """16 keyframes 10 cm apart, placed right, 10 frames each on a path that wiggles 5 cm
+    sideways between them; the EKF's motion is the truth's at 0.8 of its scale for the first 8
+    keyframe steps and at 1.0 after (as the EKF's take-off scale settles), and every keyframe
+    has its window's ratio 1.0. Returns the frames' true and output positions."""
+    from mono_slam.frontend.backend import _Frame, _Keyframe
+
+    be = KeyframeBackend(EUROC_CAM0, BackendConfig(kind="window", local_ratio_keyframes=local_ratio_keyframes))
+    n_frames = 15 * 10 + 1
+    u = np.arange(n_frames) / 10.0  # in keyframe steps
+    truth = np.column_stack([0.1 * u, 0.05 * np.sin(np.pi * u), np.zeros(n_frames)])
+    ekf_scale = np.where(u[1:] <= 8, 0.8, 1.0)
+    ekf = np.vstack([truth[:1], truth[:1] + np.cumsum(ekf_scale[:, None] * np.diff(truth, axis=0), axis=0)])
+    for n in range(n_frames):
+        T_ekf, T = np.eye(4), np.eye(4)
+        T_ekf[:3, 3], T[:3, 3] = ekf[n], truth[n]
+        if n % 10 == 0:
+            be.keyframes.append(_Keyframe(n * 50_000_000, T_ekf, T, {}, 0, solved=True))
+        be.frames.append(_Frame(n * 50_000_000, T_ekf, len(be.keyframes) - 1))
+    return truth, be.trajectory().positions
+
+
+def test_frames_between_keyframes_take_the_ekf_s_scale_there_not_the_window_s() -> None:
+    truth, out = _ekf_scale_moves(2)
+    steady = np.r_[0:50, 110:151]  # frames whose 2 keyframe steps each side share one EKF scale
+    assert np.abs(out[steady] - truth[steady]).max() < LOCAL_RATIO_TOL_M
+    _, before = _ekf_scale_moves(0)  # the window's ratio, as before: the wiggle at 0.8 of its size
+    assert np.abs(before[steady[:50]] - truth[steady[:50]]).max() > WINDOW_RATIO_ERROR_M
+    assert np.abs(before[steady[50:]] - truth[steady[50:]]).max() < LOCAL_RATIO_TOL_M

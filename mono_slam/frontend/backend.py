@@ -96,6 +96,9 @@ class BackendConfig:
     # window that has it re-solves the chain from its start, the window held (0: never)
     chain_resolve_max: int = bounded(80, 0)  # at most this many keyframes in that bundle adjustment
     chain_resolve_min_shared: int = bounded(8, 3)  # points a keyframe shares with the solved part to join it
+    # the frames between two keyframes: the EKF's motion at the chain's scale over the EKF's
+    # across this many keyframe steps each side (0: the keyframe's window's, as before)
+    local_ratio_keyframes: int = bounded(2, 0)
     redetect: RedetectConfig = field(default_factory=RedetectConfig)  # retired points found again
     loop: LoopConfig = field(default_factory=LoopConfig)  # places found again by appearance (loop closure)
     # in a process of its own, on the second core (mono_slam.frontend.backend_worker); false: in
@@ -119,11 +122,12 @@ class _Keyframe:
     revisits: set[int] = field(default_factory=set)  # ids in ``obs`` that are retired points found again
     solved: bool = False  # a bundle adjustment has placed it (else it is where the EKF put it, held)
 
-    def place(self, sTc_ekf: np.ndarray) -> np.ndarray:
+    def place(self, sTc_ekf: np.ndarray, ratio: float | None = None) -> np.ndarray:
         """A pose the EKF gives, in the refined chain: this keyframe's refined pose composed
-        with the EKF's motion since it, the translation in the chain's scale."""
+        with the EKF's motion since it, the translation in the chain's scale (``ratio``; by
+        default the keyframe's own)."""
         D = np.linalg.inv(self.sTc_ekf) @ sTc_ekf
-        D[:3, 3] *= self.ratio
+        D[:3, 3] *= self.ratio if ratio is None else ratio
         return self.sTc @ D
 
     def place_point(self, p_ekf: np.ndarray) -> np.ndarray:
@@ -702,6 +706,32 @@ class KeyframeBackend:
         solve = next((s for s in reversed(self.history) if s.map_id == self.map_id), None)
         return self.keyframes[-1].ratio, solve.parallax if solve is not None else float("nan")
 
+    def _local_ratios(self) -> list[float]:
+        """For each keyframe, the chain's scale over the EKF's between it and the next: the
+        refined path over the EKF's across ``local_ratio_keyframes`` keyframe steps each side
+        within one map (0: the keyframe's own ratio, its window's). The EKF's scale moves
+        within a window (by 15 % in the MH_05 replay's take-off, docs/frontend.md), and the
+        frames between two keyframes are the EKF's motion at this scale."""
+        n = self.cfg.local_ratio_keyframes
+        ratios = [kf.ratio for kf in self.keyframes]
+        if n == 0:
+            return ratios
+        steps_ref = np.zeros(len(self.keyframes))  # step k: keyframe k to k + 1 (0 across maps)
+        steps_ekf = np.zeros(len(self.keyframes))
+        for k, (a, b) in enumerate(itertools.pairwise(self.keyframes)):
+            if a.map_id == b.map_id:
+                steps_ref[k] = np.linalg.norm(b.sTc[:3, 3] - a.sTc[:3, 3])
+                steps_ekf[k] = np.linalg.norm(b.sTc_ekf[:3, 3] - a.sTc_ekf[:3, 3])
+        for k, kf in enumerate(self.keyframes[:-1]):
+            if steps_ekf[k] == 0.0:
+                continue
+            near = [j for j in range(max(k - n, 0), min(k + n + 1, len(self.keyframes) - 1))
+                    if self.keyframes[j].map_id == kf.map_id and steps_ekf[j] > 0]  # fmt: skip
+            ekf = float(steps_ekf[near].sum())
+            if ekf > 0:
+                ratios[k] = float(steps_ref[near].sum()) / ekf
+        return ratios
+
     def trajectory(self) -> Trajectory:
         """Every frame it was given: keyframes refined; a frame between two keyframes of one map
         placed by the EKF's motion from each (at the chain's scale) and blended by time, so that
@@ -713,15 +743,17 @@ class KeyframeBackend:
         positions = np.empty((n_frames, 3))
         R_a, R_b = np.empty((n_frames, 3, 3)), np.empty((n_frames, 3, 3))
         w = np.zeros(n_frames)  # 0: placed from its keyframe alone
+        local = self._local_ratios()
         for n, f in enumerate(self.frames):
             a = self.keyframes[f.keyframe]
-            Pa = a.place(f.sTc_ekf)
-            R_a[n] = R_b[n] = Pa[:3, :3]
             b = self.keyframes[f.keyframe + 1] if f.keyframe + 1 < len(self.keyframes) else None
             if b is None or b.map_id != a.map_id or f.t_ns == a.t_ns:
+                Pa = a.place(f.sTc_ekf)
+                R_a[n] = R_b[n] = Pa[:3, :3]
                 positions[n] = Pa[:3, 3]
                 continue
-            Pb = b.place(f.sTc_ekf)
+            Pa, Pb = a.place(f.sTc_ekf, local[f.keyframe]), b.place(f.sTc_ekf, local[f.keyframe])
+            R_a[n] = Pa[:3, :3]
             w[n] = (f.t_ns - a.t_ns) / (b.t_ns - a.t_ns)
             positions[n] = (1.0 - w[n]) * Pa[:3, 3] + w[n] * Pb[:3, 3]
             R_b[n] = Pb[:3, :3]
