@@ -367,3 +367,53 @@ def test_frames_between_keyframes_take_the_ekf_s_scale_there_not_the_window_s() 
     _, before = _ekf_scale_moves(0)  # the window's ratio, as before: the wiggle at 0.8 of its size
     assert np.abs(before[steady[:50]] - truth[steady[:50]]).max() > WINDOW_RATIO_ERROR_M
     assert np.abs(before[steady[50:]] - truth[steady[50:]]).max() < LOCAL_RATIO_TOL_M
+
+
+FINAL_POSE_TOL_M = 0.005  # keyframes after the final bundle adjustment (their input 3 cm off, 0.3 px noise)
+
+
+def _solved_chain(offset_m: float, stretch: float = 1.0) -> tuple[KeyframeBackend, list[np.ndarray], list[np.ndarray]]:
+    """12 solved keyframes of ``_scene`` seeing its points (0.3 px of noise): the first 3 at
+    the truth, the others and the points ``offset_m`` off at random and ``stretch`` times
+    as far from the first keyframe (as windows of 30 would leave a long chain)."""
+    from mono_slam.frontend.backend import _Keyframe
+
+    rng, pts, poses = _scene(3)
+    be = KeyframeBackend(EUROC_CAM0, BackendConfig(kind="window"))
+    origin = poses[0][:3, 3]
+    given = []
+    for k, T in enumerate(poses):
+        seen = _observe(T, pts, rng, 0.3)
+        uv = be._undistorted(np.array(list(seen.values())))
+        placed = T.copy()
+        if k >= be.cfg.fixed:
+            placed[:3, 3] = origin + stretch * (T[:3, 3] - origin) + rng.normal(0, offset_m, 3)
+        given.append(placed[:3, 3].copy())
+        be.keyframes.append(_Keyframe(k * 100_000_000, placed.copy(), placed, dict(zip(seen, uv, strict=True)), 0,
+                                      solved=True))  # fmt: skip
+        for i in seen:
+            be.points.setdefault(i, origin + stretch * (pts[i] - origin) + rng.normal(0, offset_m, 3))
+            be.refined.add(i)
+    return be, poses, given
+
+
+def test_the_final_bundle_adjustment_brings_every_solved_keyframe_to_the_truth() -> None:
+    be, truth, given = _solved_chain(0.03)
+    assert max(np.linalg.norm(g - T[:3, 3]) for g, T in zip(given, truth, strict=True)) > 0.03
+    be.adjust_all()
+    for kf, T in zip(be.keyframes, truth, strict=True):
+        assert np.linalg.norm(kf.sTc[:3, 3] - T[:3, 3]) < FINAL_POSE_TOL_M
+    assert len(be.final_log) == 1 and "not taken" not in be.final_log[0]
+    off, _, given = _solved_chain(0.03)
+    off.cfg = replace(off.cfg, final_iterations=0)
+    off.adjust_all()
+    assert all(np.array_equal(kf.sTc[:3, 3], g) for kf, g in zip(off.keyframes, given, strict=True))
+
+
+def test_a_final_bundle_adjustment_that_re_decides_the_scale_is_not_taken() -> None:
+    """The chain placed twice as far as its held first keyframes say: the adjustment would
+    halve its path, beyond max_scale_jump (1.5x), so the windows' chain stands and the log says so."""
+    be, _, given = _solved_chain(0.0, stretch=2.0)
+    be.adjust_all()
+    assert all(np.array_equal(kf.sTc[:3, 3], g) for kf, g in zip(be.keyframes, given, strict=True))
+    assert "not taken" in be.final_log[0]

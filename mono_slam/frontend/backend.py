@@ -23,11 +23,14 @@ features (by feature id) and the EKF's estimate of those features. It
    see its points): each such point is triangulated anew from both visits, and a revisited
    place is tied to its first visit. Holding the points themselves instead was tried and
    measured worse (a point triangulated from a short baseline holds its depth error: the
-   windowed scale drift on the MH_01 replay rose from 2.7 % to 7.0 %).
+   windowed scale drift on the MH_01 replay rose from 2.7 % to 7.0 %);
+5. when the run ends, solves one bundle adjustment over every solved keyframe of each map
+   (:meth:`adjust_all`): what a revisit tied then also corrects the keyframes between the visits.
 
 The refined keyframes are not fed back into the EKF (its features and camera keep their own
 estimates); they replace the EKF's keyframe poses in the output, and every frame between two
-keyframes is placed by the EKF's motion relative to the last keyframe before it. A new map
+keyframes is placed by the EKF's motion from each, at the chain's scale over the EKF's around
+them (:meth:`_local_ratios`), blended by time. A new map
 (a re-initialised EKF: :meth:`new_map`) starts a new chain: its scale is its own. Since
 nothing is read back before the run ends, the back end runs in a process of its own
 (:mod:`mono_slam.frontend.backend_worker`).
@@ -99,6 +102,10 @@ class BackendConfig:
     # the frames between two keyframes: the EKF's motion at the chain's scale over the EKF's
     # across this many keyframe steps each side (0: the keyframe's window's, as before)
     local_ratio_keyframes: int = bounded(2, 0)
+    # when the run ends, one bundle adjustment over every solved keyframe of each map and the
+    # points they share (the first ``fixed`` held), at most this many iterations (0: none; 5
+    # took 1.3 s on the built-in sequence's 218 keyframes, 10 gave the same trajectory in 2.6 s)
+    final_iterations: int = bounded(5, 0)
     redetect: RedetectConfig = field(default_factory=RedetectConfig)  # retired points found again
     loop: LoopConfig = field(default_factory=LoopConfig)  # places found again by appearance (loop closure)
     # in a process of its own, on the second core (mono_slam.frontend.backend_worker); false: in
@@ -219,6 +226,7 @@ class KeyframeBackend:
         self.early_refused: list[tuple[int, float, float]] = []  # (t_ns, the join's scale, the chain's): joins refused
         self.loops = LoopDetector(self.cfg.loop)
         self.loop_s = 0.0  # describing keyframes, recognising places, verifying, bending the chain
+        self.final_log: list[str] = []  # what the final bundle adjustment did, a line per map
         self._rng = np.random.default_rng(self.cfg.loop.seed)
 
     def new_map(self) -> None:
@@ -659,6 +667,66 @@ class KeyframeBackend:
             later = f
         self.early_joined += len(early)
 
+    def adjust_all(self) -> None:
+        """The final bundle adjustment: for each map, every keyframe a window solved and every
+        refined point two of them saw, in one Levenberg-Marquardt of at most
+        ``final_iterations``, the map's first ``fixed`` solved keyframes held (the gauge and the
+        scale). The windows each saw 30 keyframes; this sees the whole map, so a revisit tied by
+        points found again (re-detection) also corrects the keyframes between the two visits,
+        as a bundle adjustment after ORB-SLAM's loop closure does. Rule 1 of the front end's
+        health applies: a result whose path over the map's keyframes moved by more than
+        ``max_scale_jump`` is not taken. Run once, when the run ends (``InlineBackend.finish``)."""
+        import gtsam
+
+        if self.cfg.final_iterations == 0:
+            return
+        X, L = _pose_key, _point_key
+        K, pixel, hold = self._noise_models()
+        for m in sorted({kf.map_id for kf in self.keyframes}):
+            t0 = time.perf_counter()
+            kfs = [k for k, kf in enumerate(self.keyframes) if kf.map_id == m and kf.solved]
+            if len(kfs) <= self.cfg.fixed + 1:
+                continue
+            count: dict[int, int] = {}
+            for k in kfs:
+                for fid in self.keyframes[k].obs:
+                    count[fid] = count.get(fid, 0) + 1
+            pts = {fid for fid, c in count.items() if c >= 2 and fid in self.refined and fid in self.points}
+            graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+            for j, k in enumerate(kfs):
+                pose = gtsam.Pose3(self.keyframes[k].sTc)
+                values.insert(X(k), pose)
+                if j < self.cfg.fixed:
+                    graph.add(gtsam.PriorFactorPose3(X(k), pose, hold))
+                for fid, uv in self.keyframes[k].obs.items():
+                    if fid in pts:
+                        graph.add(gtsam.GenericProjectionFactorCal3_S2(uv, pixel, X(k), L(fid), K))
+            for fid in pts:
+                values.insert(L(fid), self.points[fid])
+            params = gtsam.LevenbergMarquardtParams()
+            params.setMaxIterations(self.cfg.final_iterations)
+            params.setRelativeErrorTol(self.cfg.relative_tol)
+            try:
+                result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+            except RuntimeError:  # an indeterminate system: the windows' solution stands
+                self.final_log.append(f"back end: the final bundle adjustment of map {m} failed: the windows' stand")
+                continue
+            before = np.array([self.keyframes[k].sTc[:3, 3] for k in kfs])
+            after = np.array([result.atPose3(X(k)).translation() for k in kfs])
+            path = float(np.linalg.norm(np.diff(after, axis=0), axis=1).sum())
+            ratio = path / max(float(np.linalg.norm(np.diff(before, axis=0), axis=1).sum()), 1e-12)
+            moved = float(np.sqrt(np.mean(np.sum((after - before) ** 2, axis=1))))
+            line = (f"back end: final bundle adjustment of map {m}: {len(kfs)} keyframes, {len(pts)} points, "
+                    f"error {graph.error(values):.0f} -> {graph.error(result):.0f}, keyframes moved {moved:.4f} "
+                    f"RMS, path x{ratio:.3f}, {time.perf_counter() - t0:.1f} s")  # fmt: skip
+            if jumped(ratio, 1.0, self.cfg.max_scale_jump):
+                self.final_log.append(f"{line}: not taken (beyond {self.cfg.max_scale_jump:g}x)")
+                continue
+            for k in kfs:
+                self.keyframes[k].sTc = result.atPose3(X(k)).matrix()
+            self.points.update({fid: result.atPoint3(L(fid)) for fid in pts})
+            self.final_log.append(line)
+
     def health(self, origin_ns: int = 0) -> FrontendHealth:
         """The verdict on the scale this back end hands on (:func:`~mono_slam.frontend.health.assess`)."""
         verdict = assess(self.history, self.cfg.max_disagreement, self.cfg.disagreement_solves,
@@ -679,7 +747,7 @@ class KeyframeBackend:
                  f"a scale of {at:.3f} against the {chain:.3f} of the solved keyframes after it (beyond "
                  f"{self.cfg.max_scale_jump:g}x): its frames stay the EKF's, and a later window may re-solve the chain"
                  for t, at, chain in self.early_refused]  # fmt: skip
-        return [head, *joins, *self.loops.log, *self.refusals(origin_ns)]
+        return [head, *joins, *self.final_log, *self.loops.log, *self.refusals(origin_ns)]
 
     def refusals(self, origin_ns: int = 0, at_most: int = 20) -> list[str]:
         """A log line for each rejected solve (the first ``at_most``): when, and its jump."""

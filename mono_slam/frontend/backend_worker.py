@@ -112,6 +112,7 @@ class InlineBackend:
 
     def finish(self, origin_ns: int) -> BackendReport:
         be = self.backend
+        be.adjust_all()
         return BackendReport(be.trajectory(), self.marks, be.log_lines(origin_ns), be.health(origin_ns).summary(),
                              list(self.notes))  # fmt: skip
 
