@@ -103,9 +103,9 @@ class BackendConfig:
     # across this many keyframe steps each side (0: the keyframe's window's, as before)
     local_ratio_keyframes: int = bounded(2, 0)
     # when the run ends, one bundle adjustment over every solved keyframe of each map and the
-    # points they share (the first ``fixed`` held), at most this many iterations (0: none; 5
-    # took 1.3 s on the built-in sequence's 218 keyframes, 10 gave the same trajectory in 2.6 s)
-    final_iterations: int = bounded(5, 0)
+    # points they share (the first ``fixed`` held), at most this many iterations (0: none; 3
+    # took 0.7 s on the built-in sequence's 218 keyframes, 10 gave its ATE to 0.1 mm in 2.6 s)
+    final_iterations: int = bounded(3, 0)
     redetect: RedetectConfig = field(default_factory=RedetectConfig)  # retired points found again
     loop: LoopConfig = field(default_factory=LoopConfig)  # places found again by appearance (loop closure)
     # in a process of its own, on the second core (mono_slam.frontend.backend_worker); false: in
