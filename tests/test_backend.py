@@ -417,3 +417,18 @@ def test_a_final_bundle_adjustment_that_re_decides_the_scale_is_not_taken() -> N
     be.adjust_all()
     assert all(np.array_equal(kf.sTc[:3, 3], g) for kf, g in zip(be.keyframes, given, strict=True))
     assert "not taken" in be.final_log[0]
+
+
+def test_an_interrupted_run_ends_without_the_final_bundle_adjustment() -> None:
+    """After a Ctrl-C the run ends with what was done: ``finish(final=False)`` leaves the
+    windows' keyframes and says so in the log; ``finish()`` adjusts them."""
+    from mono_slam.frontend.backend_worker import InlineBackend
+
+    for final in (False, True):
+        be, _, given = _solved_chain(0.03)
+        runner = InlineBackend(EUROC_CAM0, be.cfg)
+        runner.backend = be
+        report = runner.finish(0, final=final)
+        unchanged = all(np.array_equal(kf.sTc[:3, 3], g) for kf, g in zip(be.keyframes, given, strict=True))
+        assert unchanged is not final
+        assert any("interrupted" in line for line in report.log) is not final

@@ -85,7 +85,7 @@ class BackendRunner(Protocol):
                   points: dict[int, np.ndarray], image: np.ndarray | None = None) -> None: ...  # fmt: skip
     def retire(self, retired: list[Retired]) -> None: ...
     def mark(self) -> None: ...
-    def finish(self, origin_ns: int) -> BackendReport: ...
+    def finish(self, origin_ns: int, final: bool = True) -> BackendReport: ...
     def close(self) -> None: ...
 
 
@@ -110,9 +110,14 @@ class InlineBackend:
     def mark(self) -> None:
         self.marks.append(self.backend.latest())
 
-    def finish(self, origin_ns: int) -> BackendReport:
+    def finish(self, origin_ns: int, final: bool = True) -> BackendReport:
+        """The report; ``final``: with the final bundle adjustment (not after a Ctrl-C: the
+        run ends with what was done)."""
         be = self.backend
-        be.adjust_all()
+        if final:
+            be.adjust_all()
+        elif be.cfg.final_iterations > 0:
+            be.final_log.append("back end: no final bundle adjustment (the run was interrupted)")
         return BackendReport(be.trajectory(), self.marks, be.log_lines(origin_ns), be.health(origin_ns).summary(),
                              list(self.notes))  # fmt: skip
 
@@ -275,8 +280,8 @@ class ProcessBackend:
     def mark(self) -> None:
         self._call("mark")
 
-    def finish(self, origin_ns: int) -> BackendReport:
-        self._call("finish", int(origin_ns))
+    def finish(self, origin_ns: int, final: bool = True) -> BackendReport:
+        self._call("finish", int(origin_ns), bool(final))
         self._to.flush()
         try:
             kind, value = self._from.recv()

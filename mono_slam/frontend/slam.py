@@ -222,7 +222,7 @@ class MonoSlam(PoseSource):
                 for w in writers:
                     w.close()
             if backend is not None:  # it may still be solving: wait for the frames it was given
-                report = backend.finish(ts[0] if ts else 0)
+                report = backend.finish(ts[0] if ts else 0, final=not result.interrupted)
                 for n, mark in enumerate(report.marks):
                     result.frames.rows[n] = (*result.frames.rows[n][:-2], *mark)
         finally:
