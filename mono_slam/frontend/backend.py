@@ -346,10 +346,7 @@ class KeyframeBackend:
         if len(kfs) <= self.cfg.fixed:
             return
         t0 = time.perf_counter()
-        count: dict[int, int] = {}
-        for k in kfs:
-            for fid in self.keyframes[k].obs:
-                count[fid] = count.get(fid, 0) + 1
+        count = self._views(kfs)
         # retired points found again, with the keyframes of the first visit that saw them, held
         # (at most ``old_keyframes``, those seeing most of them): the point is triangulated anew
         # from both visits, and the held first visit pulls the window to itself
@@ -365,26 +362,8 @@ class KeyframeBackend:
         if len(pts) - len(anchors) < 10:
             return
         X, L = _pose_key, _point_key
-        K, pixel, hold = self._noise_models()
-        graph = gtsam.NonlinearFactorGraph()
-        values = gtsam.Values()
-        keep = set(pts)
-        for j, k in enumerate(kfs):
-            kf = self.keyframes[k]
-            pose = gtsam.Pose3(kf.sTc)
-            values.insert(X(k), pose)
-            if j < self.cfg.fixed:
-                graph.add(gtsam.PriorFactorPose3(X(k), pose, hold))
-            for fid, uv in kf.obs.items():
-                if fid in keep:
-                    graph.add(gtsam.GenericProjectionFactorCal3_S2(uv, pixel, X(k), L(fid), K))
-        for k in old:  # the first visit: held, its views of the points found again only
-            kf = self.keyframes[k]
-            pose = gtsam.Pose3(kf.sTc)
-            values.insert(X(k), pose)
-            graph.add(gtsam.PriorFactorPose3(X(k), pose, hold))
-            for fid in anchors & kf.obs.keys():
-                graph.add(gtsam.GenericProjectionFactorCal3_S2(kf.obs[fid], pixel, X(k), L(fid), K))
+        graph, values = self._graph(kfs, set(kfs[: self.cfg.fixed]), set(pts))
+        self._graph(old, set(old), anchors, graph, values)  # the first visit: held, its views of the points found again
         for fid in pts:
             values.insert(L(fid), self.points[fid])
         params = gtsam.LevenbergMarquardtParams()
@@ -438,6 +417,36 @@ class KeyframeBackend:
         ):  # after a refused join the window may still reach it: later, then
             self.missed_early = False
             self._resolve_chain(kfs)
+
+    def _views(self, kfs: list[int]) -> dict[int, int]:
+        """How many of keyframes ``kfs`` observe each feature id."""
+        count: dict[int, int] = {}
+        for k in kfs:
+            for fid in self.keyframes[k].obs:
+                count[fid] = count.get(fid, 0) + 1
+        return count
+
+    def _graph(self, kfs: list[int], held: set[int], pts: set[int], graph=None, values=None):  # type: ignore[no-untyped-def]
+        """A bundle adjustment's keyframes: each of ``kfs`` at its refined pose (held by a prior
+        where in ``held``) with a projection factor for each of its observations of ``pts``,
+        added to ``graph`` and ``values`` (new ones by default); the points' values are the
+        caller's. Returns the graph and the values."""
+        import gtsam
+
+        graph = gtsam.NonlinearFactorGraph() if graph is None else graph
+        values = gtsam.Values() if values is None else values
+        X, L = _pose_key, _point_key
+        K, pixel, hold = self._noise_models()
+        for k in kfs:
+            kf = self.keyframes[k]
+            pose = gtsam.Pose3(kf.sTc)
+            values.insert(X(k), pose)
+            if k in held:
+                graph.add(gtsam.PriorFactorPose3(X(k), pose, hold))
+            for fid, uv in kf.obs.items():
+                if fid in pts:
+                    graph.add(gtsam.GenericProjectionFactorCal3_S2(uv, pixel, X(k), L(fid), K))
+        return graph, values
 
     def _noise_models(self):  # type: ignore[no-untyped-def]
         """The bundle adjustments' camera (undistorted pixels), their pixel noise with its Huber
@@ -549,22 +558,9 @@ class KeyframeBackend:
         free = [k for k in joined if k not in window]
         if not free:
             return
-        count: dict[int, int] = {}
-        for k in joined:
-            for fid in self.keyframes[k].obs:
-                count[fid] = count.get(fid, 0) + 1
-        pts = [fid for fid, c in count.items() if c >= 2 and fid in self.points]
+        pts = [fid for fid, c in self._views(joined).items() if c >= 2 and fid in self.points]
         X, L = _pose_key, _point_key
-        K, pixel, hold = self._noise_models()
-        graph, values, keep = gtsam.NonlinearFactorGraph(), gtsam.Values(), set(pts)
-        for k in joined:
-            kf = self.keyframes[k]
-            values.insert(X(k), gtsam.Pose3(kf.sTc))
-            if k in window:
-                graph.add(gtsam.PriorFactorPose3(X(k), gtsam.Pose3(kf.sTc), hold))
-            for fid, uv in kf.obs.items():
-                if fid in keep:
-                    graph.add(gtsam.GenericProjectionFactorCal3_S2(uv, pixel, X(k), L(fid), K))
+        graph, values = self._graph(joined, set(window), set(pts))
         for fid in pts:
             values.insert(L(fid), self.points[fid])
         params = gtsam.LevenbergMarquardtParams()
@@ -681,26 +677,13 @@ class KeyframeBackend:
         if self.cfg.final_iterations == 0:
             return
         X, L = _pose_key, _point_key
-        K, pixel, hold = self._noise_models()
         for m in sorted({kf.map_id for kf in self.keyframes}):
             t0 = time.perf_counter()
             kfs = [k for k, kf in enumerate(self.keyframes) if kf.map_id == m and kf.solved]
             if len(kfs) <= self.cfg.fixed + 1:
                 continue
-            count: dict[int, int] = {}
-            for k in kfs:
-                for fid in self.keyframes[k].obs:
-                    count[fid] = count.get(fid, 0) + 1
-            pts = {fid for fid, c in count.items() if c >= 2 and fid in self.refined and fid in self.points}
-            graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-            for j, k in enumerate(kfs):
-                pose = gtsam.Pose3(self.keyframes[k].sTc)
-                values.insert(X(k), pose)
-                if j < self.cfg.fixed:
-                    graph.add(gtsam.PriorFactorPose3(X(k), pose, hold))
-                for fid, uv in self.keyframes[k].obs.items():
-                    if fid in pts:
-                        graph.add(gtsam.GenericProjectionFactorCal3_S2(uv, pixel, X(k), L(fid), K))
+            pts = {fid for fid, c in self._views(kfs).items() if c >= 2 and fid in self.refined and fid in self.points}
+            graph, values = self._graph(kfs, set(kfs[: self.cfg.fixed]), pts)
             for fid in pts:
                 values.insert(L(fid), self.points[fid])
             params = gtsam.LevenbergMarquardtParams()
