@@ -171,17 +171,20 @@ EARLY_SCALE_TOL = 0.01  # the joined early frames' scale against the refined map
 EARLY_POSITION_TOL_M = 0.0015  # each joined early frame from its anchor against the truth's (EKF's: up to 5 mm)
 
 
-def _early_map(parallax: float, points_off: float = 1.0) -> tuple[KeyframeBackend, np.ndarray, np.ndarray]:
+def _early_map(parallax: float, points_off: float = 1.0, resection: float = 0.05
+               ) -> tuple[KeyframeBackend, np.ndarray, np.ndarray]:  # fmt: skip
     """A camera bobbing 3 cm up and down for 40 frames (no keyframe: far below the parallax),
     then sliding sideways 5 cm a frame. The EKF's map has a scale of its own early on (1.15
     of the truth's at the start, 1.0 from frame 40: its first depths converging), its camera
     always right relative to it (``points_off``: its early points that many times farther than
     its camera's scale says); its poses from frame 40 on are the truth's, so the chain's
     keyframes, held at the EKF's poses, give the refined map the truth's scale and frame.
-    Returns the back end, the true positions and the output's."""
+    ``resection``: the back end's ``early_map_resection`` (0: the EKF's points' similarities
+    alone). Returns the back end, the true positions and the output's."""
     rng = np.random.default_rng(3)
     pts = np.column_stack([rng.uniform(-1.5, 2.5, 200), rng.uniform(-1.0, 1.0, 200), rng.uniform(1.5, 3.0, 200)])
-    be = KeyframeBackend(EUROC_CAM0, BackendConfig(kind="window", window=12, early_map_parallax=parallax))
+    cfg = BackendConfig(kind="window", window=12, early_map_parallax=parallax, early_map_resection=resection)
+    be = KeyframeBackend(EUROC_CAM0, cfg)
     truth = []
     for k in range(70):
         r = np.array([0.0, 0.03 * np.sin(0.3 * k), 0.0]) if k < 40 else np.array([0.05 * (k - 40), 0.0, 0.0])
@@ -192,12 +195,14 @@ def _early_map(parallax: float, points_off: float = 1.0) -> tuple[KeyframeBacken
         s_points = s_ekf * (points_off if k < 40 else 1.0)
         be.add_frame(k * 50_000_000, s_ekf * r, np.array([1.0, 0, 0, 0]), obs, {i: s_points * pts[i] for i in obs})
         truth.append(r)
+    be.join_early_map()  # the chain's end
     return be, np.array(truth), be.trajectory().positions
 
 
-def test_the_early_map_joins_the_refined_map_s_scale() -> None:
-    be, truth, out = _early_map(parallax=0.3)
-    assert be.joined and be.early_joined >= 40
+@pytest.mark.parametrize("resection", [0.05, 0.0])  # the frames' resections; the EKF's points' similarities
+def test_the_early_map_joins_the_refined_map_s_scale(resection: float) -> None:
+    be, truth, out = _early_map(parallax=0.3, resection=resection)
+    assert be.early_complete and be.early_joined >= 40
     early = slice(0, 40)
     scale = np.linalg.norm(out[early] - out[early].mean(0)) / np.linalg.norm(truth[early] - truth[early].mean(0))
     assert abs(scale - 1.0) < EARLY_SCALE_TOL
@@ -209,19 +214,29 @@ def test_the_early_map_joins_the_refined_map_s_scale() -> None:
     assert scale_alone > 1.1
 
 
-def test_an_early_map_whose_points_disagree_with_its_camera_does_not_join() -> None:
+def test_an_early_map_whose_points_disagree_with_its_camera_does_not_join_by_their_similarity() -> None:
     """On the MH_05 replay with a window of 20 keyframes the take-off's points gave a join scale
     of 0.55 where the chain's was 1.0: the early frames came out at half the map's scale (3 s
     windowed Sim(3) scale 0.26 against 0.13). A join whose scales jump from those of the solved
-    keyframes after them beyond ``max_scale_jump`` is refused, logged, and left to the chain's
-    re-solve."""
-    be, _, out = _early_map(parallax=0.3, points_off=2.0)
+    keyframes after them beyond ``max_scale_jump`` is refused and logged."""
+    be, _, out = _early_map(parallax=0.3, points_off=2.0, resection=0.0)
     assert be.early_joined == 0 and len(be.early_refused) == 1 and be.missed_early
     _, at, chain = be.early_refused[0]
     assert at < 0.6 and abs(chain - 1.0) < 0.05
     assert any("did not join" in line for line in be.log_lines())
     _, _, alone = _early_map(parallax=0.0)  # the early frames stay the EKF's
     np.testing.assert_allclose(out[:40], alone[:40], atol=1e-9)
+
+
+def test_the_early_frames_resected_against_the_refined_points_join_whatever_the_ekf_s_points_say() -> None:
+    """The same early map, its frames placed against the refined points by their own pixels:
+    the EKF's points twice off do not matter, the frames join at the refined map's scale."""
+    be, truth, out = _early_map(parallax=0.3, points_off=2.0)
+    assert be.early_joined >= 40 and not be.early_refused
+    early = slice(0, 40)
+    scale = np.linalg.norm(out[early] - out[early].mean(0)) / np.linalg.norm(truth[early] - truth[early].mean(0))
+    assert abs(scale - 1.0) < EARLY_SCALE_TOL
+    assert np.abs((out[early] - out[40]) - (truth[early] - truth[40])).max() < EARLY_POSITION_TOL_M
 
 
 def test_only_well_triangulated_points_join_the_early_map() -> None:
@@ -310,7 +325,7 @@ def test_the_chain_is_re_solved_once_by_the_first_window_with_parallax_after_the
     off (0) nor when the chain has more keyframes than the re-solve may hold (20 > 15)."""
     be, _ = _chain()
     be.cfg = replace(be.cfg, chain_resolve_max=limit)
-    be.joined, be.missed_early = True, missed
+    be.early_complete, be.missed_early = True, missed
     be._solve()  # the window: the last 12 keyframes, 1.1 m across points about 2 m away
     assert be.history[-1].parallax >= be.cfg.early_map_parallax
     assert (be.resolved_chains == 1) is resolved
@@ -325,7 +340,7 @@ def test_after_a_refused_join_the_chain_waits_for_a_window_that_has_left_the_ear
     one), and runs once a window has left them (the last 12)."""
     be, _ = _chain()
     be.cfg = replace(be.cfg, window=20)
-    be.joined, be.missed_early = True, True
+    be.early_complete, be.missed_early = True, True
     be._solve()
     assert be.history[-1].parallax >= be.cfg.early_map_parallax
     assert be.resolved_chains == 0 and be.missed_early
@@ -373,20 +388,23 @@ FINAL_POSE_TOL_M = 0.005  # keyframes after the final bundle adjustment (their i
 
 
 def _solved_chain(offset_m: float, stretch: float = 1.0) -> tuple[KeyframeBackend, list[np.ndarray], list[np.ndarray]]:
-    """12 solved keyframes of ``_scene`` seeing its points (0.3 px of noise): the first 3 at
-    the truth, the others and the points ``offset_m`` off at random and ``stretch`` times
-    as far from the first keyframe (as windows of 30 would leave a long chain)."""
+    """12 solved keyframes of ``_scene`` seeing its points (0.3 px of noise): the 3 in the
+    middle (those the final bundle adjustment holds) at the truth, the others and the points
+    ``offset_m`` off at random and ``stretch`` times as far from the middle (as windows of 30
+    would leave a long chain)."""
     from mono_slam.frontend.backend import _Keyframe
 
     rng, pts, poses = _scene(3)
     be = KeyframeBackend(EUROC_CAM0, BackendConfig(kind="window"))
-    origin = poses[0][:3, 3]
+    mid = (len(poses) - be.cfg.fixed) // 2
+    held = range(mid, mid + be.cfg.fixed)
+    origin = poses[mid][:3, 3]
     given = []
     for k, T in enumerate(poses):
         seen = _observe(T, pts, rng, 0.3)
         uv = be._undistorted(np.array(list(seen.values())))
         placed = T.copy()
-        if k >= be.cfg.fixed:
+        if k not in held:
             placed[:3, 3] = origin + stretch * (T[:3, 3] - origin) + rng.normal(0, offset_m, 3)
         given.append(placed[:3, 3].copy())
         be.keyframes.append(_Keyframe(k * 100_000_000, placed.copy(), placed, dict(zip(seen, uv, strict=True)), 0,
@@ -410,8 +428,24 @@ def test_the_final_bundle_adjustment_brings_every_solved_keyframe_to_the_truth()
     assert all(np.array_equal(kf.sTc[:3, 3], g) for kf, g in zip(off.keyframes, given, strict=True))
 
 
+def test_the_final_bundle_adjustment_moves_the_keyframes_held_at_the_ekf_s_take_off() -> None:
+    """The chain's first keyframes, held where the EKF put them while its first depths
+    converged (here 15 % nearer the middle than the truth, never solved by a window), join the
+    final bundle adjustment: it brings them to the truth with the others."""
+    be, truth, _ = _solved_chain(0.0)
+    centre = truth[(len(truth) - be.cfg.fixed) // 2][:3, 3]
+    for kf in be.keyframes[:3]:
+        kf.sTc = kf.sTc.copy()
+        kf.sTc[:3, 3] = centre + 0.85 * (kf.sTc[:3, 3] - centre)
+        kf.solved = False
+    assert max(np.linalg.norm(kf.sTc[:3, 3] - T[:3, 3]) for kf, T in zip(be.keyframes, truth, strict=True)) > 0.03
+    be.adjust_all()
+    for kf, T in zip(be.keyframes, truth, strict=True):
+        assert np.linalg.norm(kf.sTc[:3, 3] - T[:3, 3]) < FINAL_POSE_TOL_M
+
+
 def test_a_final_bundle_adjustment_that_re_decides_the_scale_is_not_taken() -> None:
-    """The chain placed twice as far as its held first keyframes say: the adjustment would
+    """The chain placed twice as far as its held keyframes say: the adjustment would
     halve its path, beyond max_scale_jump (1.5x), so the windows' chain stands and the log says so."""
     be, _, given = _solved_chain(0.0, stretch=2.0)
     be.adjust_all()

@@ -25,7 +25,11 @@ features (by feature id) and the EKF's estimate of those features. It
    measured worse (a point triangulated from a short baseline holds its depth error: the
    windowed scale drift on the MH_01 replay rose from 2.7 % to 7.0 %);
 5. when the run ends, solves one bundle adjustment over every solved keyframe of each map
-   (:meth:`adjust_all`): what a revisit tied then also corrects the keyframes between the visits.
+   and the ones held at the EKF's take-off poses (:meth:`adjust_all`, the gauge in the middle
+   of the map): what a revisit tied then also corrects the keyframes between the visits;
+6. when a chain ends (a new map, the run's end, after 5), places its early frames (those
+   before its first solved keyframe) at the refined map's scale, each from its resection
+   against the refined points it saw (:meth:`join_early_map`).
 
 The refined keyframes are not fed back into the EKF (its features and camera keep their own
 estimates); they replace the EKF's keyframe poses in the output, and every frame between two
@@ -95,6 +99,10 @@ class BackendConfig:
     # only points the window's keyframes saw from directions this far apart count in the join: driving
     # forward, points near the epipole leave a bundle adjustment at 1000 times their depth
     early_map_min_angle_deg: float = bounded(2.0, 0.0, 180.0)
+    # each early frame's scale from its resection against those points (PnP) where that scale,
+    # fitted to the EKF's motion around the frame, is determined to this relative sigma; else
+    # (or with 0) from the similarity of the EKF's points it saw
+    early_map_resection: float = bounded(0.05, 0.0)
     # when the window has left the early map before it had the parallax to join it, the first
     # window that has it re-solves the chain from its start, the window held (0: never)
     chain_resolve_max: int = bounded(80, 0)  # at most this many keyframes in that bundle adjustment
@@ -157,6 +165,7 @@ class _Frame:
     sTc_ekf: np.ndarray
     keyframe: int  # index of the last keyframe at or before it
     ekf_points: dict[int, np.ndarray] | None = None  # the EKF's points it saw, kept until the early map joins
+    pixels: dict[int, np.ndarray] | None = None  # and their undistorted pixels, for its resection at the join
     joined: _Joined | None = None  # placed by the early map's join (else by its keyframes)
 
 
@@ -217,7 +226,7 @@ class KeyframeBackend:
         self.retired = RetiredMap(self.camera, self.cfg.redetect)
         self.seen_by: dict[int, list[int]] = {}  # feature id -> the current map's keyframes observing it
         self.history: list[Solve] = []  # every bundle adjustment: its scale against the EKF's, its parallax
-        self.joined = False  # the current chain's early map has joined the refined map
+        self.early_complete = False  # the current chain's early map is complete (joins at the chain's end), or given up
         self.missed_early = False  # the window left the early map before it could join it
         self.resolved_chains = 0  # chains whose start a later window re-solved
         self.resolved_keyframes = 0
@@ -230,7 +239,9 @@ class KeyframeBackend:
         self._rng = np.random.default_rng(self.cfg.loop.seed)
 
     def new_map(self) -> None:
-        """The EKF started a new map: the next frame starts a new keyframe chain."""
+        """The EKF started a new map: the next frame starts a new keyframe chain (the last
+        one's early map joins it first)."""
+        self.join_early_map()
         self.map_id += 1
         self.points.clear()
         self.refined.clear()
@@ -238,11 +249,11 @@ class KeyframeBackend:
         self.seen_by.clear()
         self.loops.clear()
         self.since_keyframe = 0
-        self.joined = False
+        self.early_complete = False
         self.missed_early = False
         self.early_kept = 0
         for f in self.frames:  # the last map's early frames can no longer join theirs
-            f.ekf_points = None
+            f.ekf_points = f.pixels = None
 
     def retire(self, retired: list[Retired]) -> None:
         """Features the EKF removed: those that left the view, that a bundle adjustment has
@@ -334,9 +345,14 @@ class KeyframeBackend:
             if self.cfg.loop.enabled and image is not None:
                 self._close_loop(image, observations)
             self._solve()
-        keep_points = not self.joined and self.cfg.early_map_parallax > 0 and self.early_kept < MAX_EARLY_FRAMES
+        keep_points = not self.early_complete and self.cfg.early_map_parallax > 0 and self.early_kept < MAX_EARLY_FRAMES
         self.early_kept += keep_points
-        self.frames.append(_Frame(t_ns, T, len(self.keyframes) - 1, dict(points) if keep_points else None))
+        early_uv = None
+        if keep_points and self.cfg.early_map_resection > 0 and observations:
+            ids = list(observations)
+            uv = self._undistorted(np.array([observations[i] for i in ids]))
+            early_uv = {i: uv[k] for k, i in enumerate(ids)}
+        self.frames.append(_Frame(t_ns, T, len(self.keyframes) - 1, dict(points) if keep_points else None, early_uv))
 
     def _solve(self) -> None:
         import gtsam
@@ -403,12 +419,12 @@ class KeyframeBackend:
         newest.ratio = ratio
         # the window still reaches the early map while it holds the chain's first solved keyframe
         reaches_early_map = next(k for k in chain if self.keyframes[k].solved) in kfs
-        if not self.joined and self.cfg.early_map_parallax > 0:
+        if not self.early_complete and self.cfg.early_map_parallax > 0:
             if not reaches_early_map:  # it cannot join
                 self._give_up_early_map()
                 self.missed_early = True
             elif parallax >= self.cfg.early_map_parallax:
-                self._join_early_map(self._well_triangulated(solved, {k: refined[k][:3, 3] for k in kfs}))
+                self.early_complete = True  # it joins the refined map when the chain ends (join_early_map)
         elif (
             self.missed_early
             and self.cfg.chain_resolve_max > 0
@@ -587,29 +603,31 @@ class KeyframeBackend:
         self.resolved_keyframes += len(free)
 
     def _give_up_early_map(self) -> None:
-        self.joined = True
+        self.early_complete = True
         for f in self.frames:
-            f.ekf_points = None
+            f.ekf_points = f.pixels = None
 
     def _join_early_map(self, solved: dict[int, np.ndarray]) -> None:
-        """The early map joins the refined one.
+        """The early map joins the refined one (``solved``: the refined points to join against).
 
         A chain's first keyframes are held where the EKF put them, and every frame placed from
         them (until the first keyframe a bundle adjustment placed) moves with the EKF's motion
         at the EKF's scale of its time. That scale moves while the map's first depths converge:
         on the MH_03 replay the take-off's frames were 11 % larger than the map after it
         (docs/frontend.md, "The early map"). Once a window that still holds the chain's first
-        solved keyframe has ``early_map_parallax`` (a later window no longer sees the early map,
-        and the early map then stays the EKF's: ``_give_up_early_map``), each such
-        frame is placed by the similarity that maps the EKF's points it saw onto their refined
-        estimates in that window (``solved``): the EKF's camera is right relative to its own map
-        of the same instant (only that map's scale and frame move), so joining the map carries
-        the camera with it. The similarities' scales are smoothed in time
-        (``early_map_smoothing_s``), and only they are used: each early frame's position is the
-        EKF's steps, scaled, summed back from the first frame that solved keyframes place (no
-        step there); its orientation is the EKF's as its keyframe places it (unchanged).
-        A frame that saw fewer than ``early_map_min_points`` of the window's points weighs
-        nothing; when none saw enough (the window no longer sees the early map), nothing joins.
+        solved keyframe has ``early_map_parallax`` the early map is complete (a later window no
+        longer sees it, and it then stays the EKF's: ``_give_up_early_map``), and it joins when
+        the chain ends (:meth:`join_early_map`). Each such frame takes a scale: from its
+        resection against the points it saw (:meth:`_resection_scales`), or, where no frame's
+        resection determines one, from the similarity that maps the EKF's points it saw onto
+        their refined estimates, smoothed in time (``early_map_smoothing_s``): the EKF's camera
+        is right relative to its own map of the same instant where that map has converged. Only
+        the scales are used: each early frame's position is the EKF's steps, scaled, summed
+        back from the first frame that solved keyframes place (no step there); its orientation
+        is the EKF's as its keyframe places it (unchanged). A frame that saw fewer than
+        ``early_map_min_points`` of the points weighs nothing; when none saw enough, nothing
+        joins; a join whose scales jump from the solved keyframes' after it beyond
+        ``max_scale_jump`` is refused (logged).
         """
         early_at = [
             n
@@ -629,10 +647,17 @@ class KeyframeBackend:
                 if S is not None:
                     fit_at.append(n)
                     fits.append(S)
-        self._give_up_early_map()  # done: the EKF's points are no longer needed
         anchor = early_at[-1] + 1 if early_at else len(self.frames)
-        if not fits or anchor >= len(self.frames) or not self.keyframes[self.frames[anchor].keyframe].solved:
+        if anchor >= len(self.frames) or not self.keyframes[self.frames[anchor].keyframe].solved:
+            self._give_up_early_map()
             return  # no frame placed by solved keyframes right after the early ones to join at
+        later = self.frames[anchor]
+        placed = self.keyframes[later.keyframe].place(later.sTc_ekf)
+        turn = placed[:3, :3] @ later.sTc_ekf[:3, :3].T  # the EKF's frame into the chain's, at the anchor
+        resected = self._resection_scales(early, solved, turn) if self.cfg.early_map_resection > 0 else None
+        self._give_up_early_map()  # done: the EKF's points are no longer needed
+        if not fits and (resected is None or not np.isfinite(resected).any()):
+            return
         at = np.array([early[n].t_ns for n in fit_at], np.float64) * 1e-9
         log_scales = np.log([s for _, _, s in fits])
 
@@ -641,12 +666,20 @@ class KeyframeBackend:
             w = np.exp(logw - logw.max())
             return float(np.exp(w @ log_scales / w.sum()))
 
-        scale = [smoothed(f.t_ns) for f in early]  # each early frame's, once
+        # each early frame's scale, once: from the resections where any determines one (a frame
+        # they leave undetermined, in a hover, takes the nearest one's: it barely moves), else
+        # from the points' similarities
+        if resected is not None and np.isfinite(resected).any():
+            have = np.flatnonzero(np.isfinite(resected))
+            scale = [float(resected[have[np.argmin(np.abs(have - n))]]) for n in range(len(early))]
+        else:
+            have = np.array(fit_at)
+            scale = [smoothed(f.t_ns) for f in early]
         # the join's scales must stay within the bound a solve's own scale may jump of the scale
         # of the solved keyframes that take over from them (else the early map's points and its
         # camera disagree, and the join has no evidence to move the frames by)
-        chain_ratio = self.keyframes[self.frames[anchor].keyframe].ratio
-        worst = max(fit_at, key=lambda n: abs(np.log(scale[n] / chain_ratio)))
+        chain_ratio = self.keyframes[later.keyframe].ratio
+        worst = int(max(have, key=lambda n: abs(np.log(scale[n] / chain_ratio))))
         if jumped(scale[worst], chain_ratio, self.cfg.max_scale_jump):
             self.early_refused.append((early[worst].t_ns, scale[worst], chain_ratio))
             self.missed_early = True  # a later window may re-solve the chain from its start instead
@@ -655,13 +688,83 @@ class KeyframeBackend:
         # the EKF's steps, scaled, summed back from the anchor: the first frame after them,
         # placed by solved keyframes (so the join has no step there)
         offset = np.zeros(3)
-        later = self.frames[anchor]
         for n in reversed(range(len(early))):
             f = early[n]
             offset = offset - scale[n] * (later.sTc_ekf[:3, 3] - f.sTc_ekf[:3, 3])
             f.joined = _Joined(anchor, offset.copy())
             later = f
         self.early_joined += len(early)
+
+    def _resection_scales(self, early: list[_Frame], solved: dict[int, np.ndarray], turn: np.ndarray) -> np.ndarray:
+        """Each early frame's scale from resections: every early frame that saw
+        ``early_map_min_points`` of the ``solved`` points is placed against them (PnP with
+        RANSAC, then Levenberg-Marquardt on the inliers, from the pose the EKF gives it); the
+        EKF's positions around a frame (turned into the chain's frame by ``turn``) are fitted to
+        those camera centres by a scale and a shift, Gaussian-weighted in time
+        (``early_map_smoothing_s``). A resected centre is noisy but in the refined map's scale;
+        the EKF's steps are smooth but in a scale that moves while its first depths converge
+        (1.32 of the refined map's over the MH_01 replay's first second). NaN where no fit
+        determines the scale to ``early_map_resection`` (a hover: no motion to fit)."""
+        import cv2
+
+        cam = self.camera
+        K = np.array([[cam.fx, 0.0, cam.cx], [0.0, cam.fy, cam.cy], [0.0, 0.0, 1.0]])
+        t, x, y = [], [], []
+        for f in early:
+            ids = [i for i in (f.pixels or {}) if i in solved]
+            if len(ids) < self.cfg.early_map_min_points:
+                continue
+            assert f.pixels is not None
+            obj = np.array([solved[i] for i in ids], np.float64)
+            img = np.array([f.pixels[i] for i in ids], np.float64)
+            wTc = self.keyframes[f.keyframe].place(f.sTc_ekf)
+            rvec = cv2.Rodrigues(wTc[:3, :3].T)[0]
+            tvec = -wTc[:3, :3].T @ wTc[:3, 3]
+            ok, rvec, tvec, inliers = cv2.solvePnPRansac(obj, img, K, None, rvec, tvec.reshape(3, 1), True, 50,
+                                                         3.0 * self.cfg.pixel_sigma, 0.99, None,
+                                                         cv2.SOLVEPNP_ITERATIVE)  # fmt: skip
+            if not ok or inliers is None or len(inliers) < self.cfg.early_map_min_points:
+                continue
+            inl = np.asarray(inliers[:, 0], np.intp)
+            rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
+            R = cv2.Rodrigues(rvec)[0]
+            t.append(f.t_ns * 1e-9)
+            x.append(turn @ f.sTc_ekf[:3, 3])
+            y.append(-R.T @ tvec[:, 0])
+        out = np.full(len(early), np.nan)
+        if len(t) < 4:
+            return out
+        ta, xa, ya = np.array(t), np.array(x), np.array(y)
+        ta -= ta[0]
+        # the scale may move within the smoothing window (the EKF's does, fast, as its first
+        # depths converge): fitted as s(t) = a + b t, the EKF's steps scaled by it sum to
+        # a x + b U with U the steps weighted by their times
+        steps = np.diff(xa, axis=0)
+        Ua = np.vstack([np.zeros(3), np.cumsum(0.5 * (ta[1:] + ta[:-1])[:, None] * steps, axis=0)])
+        sigma_t = self.cfg.early_map_smoothing_s
+        for n, f in enumerate(early):
+            tn = f.t_ns * 1e-9 - t[0]
+            lo, hi = np.searchsorted(ta, tn - 3 * sigma_t), np.searchsorted(ta, tn + 3 * sigma_t)
+            if hi - lo < 4:
+                continue
+            w = np.exp(-0.5 * ((ta[lo:hi] - tn) / sigma_t) ** 2)
+            centred = [v[lo:hi] - w @ v[lo:hi] / w.sum() for v in (xa, Ua, ya)]
+            dx, du, dy = centred
+            M = np.array([[w @ np.sum(dx * dx, 1), w @ np.sum(dx * du, 1)], [0.0, w @ np.sum(du * du, 1)]])
+            M[1, 0] = M[0, 1]
+            rhs = np.array([w @ np.sum(dx * dy, 1), w @ np.sum(du * dy, 1)])
+            try:
+                Minv = np.linalg.inv(M)
+            except np.linalg.LinAlgError:
+                continue
+            a, b = Minv @ rhs
+            r = dy - a * dx - b * du
+            var = float(w @ np.sum(r * r, axis=1)) / (3.0 * max(w.sum() - 3.0, 1.0))  # per coordinate
+            g = np.array([1.0, tn])
+            scale = a + b * tn
+            if scale > 0 and np.sqrt(max(var * g @ Minv @ g, 0.0)) < self.cfg.early_map_resection * scale:
+                out[n] = scale
+        return out
 
     def adjust_all(self) -> None:
         """The final bundle adjustment: for each map, every keyframe a window solved and every
@@ -683,7 +786,15 @@ class KeyframeBackend:
             if len(kfs) <= self.cfg.fixed + 1:
                 continue
             pts = {fid for fid, c in self._views(kfs).items() if c >= 2 and fid in self.refined and fid in self.points}
-            graph, values = self._graph(kfs, set(kfs[: self.cfg.fixed]), pts)
+            # the keyframes the windows held at the EKF's poses join (their take-off scale is the
+            # EKF's, still converging); the gauge is held in the middle of the map instead
+            enough = self.cfg.early_map_min_points
+            held_at_ekf = [k for k, kf in enumerate(self.keyframes)
+                           if kf.map_id == m and not kf.solved and len(kf.obs.keys() & pts) >= enough]  # fmt: skip
+            kfs = sorted(kfs + held_at_ekf)
+            mid = (len(kfs) - self.cfg.fixed) // 2
+            held = set(kfs[mid : mid + self.cfg.fixed])
+            graph, values = self._graph(kfs, held, pts)
             for fid in pts:
                 values.insert(L(fid), self.points[fid])
             params = gtsam.LevenbergMarquardtParams()
@@ -710,6 +821,18 @@ class KeyframeBackend:
             self.points.update({fid: result.atPoint3(L(fid)) for fid in pts})
             self.final_log.append(line)
 
+    def join_early_map(self) -> None:
+        """The current chain's early map joins its refined map (``_join_early_map``), against the
+        points the chain's solved keyframes saw from directions ``early_map_min_angle_deg``
+        apart. Called when the chain ends: at a new map, and when the run ends, after the final
+        bundle adjustment (``InlineBackend.finish``), so that the join sees the map at its best."""
+        if not self.early_complete:  # never had the parallax while the window held the early map
+            return
+        seen = set().union(*(f.pixels or f.ekf_points or {} for f in self.frames if f.ekf_points is not None))
+        solved = {fid: self.points[fid] for fid in seen if fid in self.refined and fid in self.points}
+        centres = {k: kf.sTc[:3, 3] for k, kf in enumerate(self.keyframes) if kf.map_id == self.map_id and kf.solved}
+        self._join_early_map(self._well_triangulated(solved, centres))
+
     def health(self, origin_ns: int = 0) -> FrontendHealth:
         """The verdict on the scale this back end hands on (:func:`~mono_slam.frontend.health.assess`)."""
         verdict = assess(self.history, self.cfg.max_disagreement, self.cfg.disagreement_solves,
@@ -726,9 +849,9 @@ class KeyframeBackend:
                 f"{self.resolved_keyframes} early keyframes "
                 f"re-solved with a later window; {self.loops.found} loops closed, "
                 f"{self.loops.rejected} candidates rejected, {self.loop_s:.1f} s")  # fmt: skip
-        joins = [f"back end: the early map did not join: at {(t - origin_ns) * 1e-9:.2f} s its points' similarity gave "
-                 f"a scale of {at:.3f} against the {chain:.3f} of the solved keyframes after it (beyond "
-                 f"{self.cfg.max_scale_jump:g}x): its frames stay the EKF's, and a later window may re-solve the chain"
+        joins = [f"back end: the early map did not join: at {(t - origin_ns) * 1e-9:.2f} s the join gave a scale of "
+                 f"{at:.3f} against the {chain:.3f} of the solved keyframes after it (beyond "
+                 f"{self.cfg.max_scale_jump:g}x): its frames stay the EKF's"
                  for t, at, chain in self.early_refused]  # fmt: skip
         return [head, *joins, *self.final_log, *self.loops.log, *self.refusals(origin_ns)]
 

@@ -118,6 +118,7 @@ class InlineBackend:
             be.adjust_all()
         elif be.cfg.final_iterations > 0:
             be.final_log.append("back end: no final bundle adjustment (the run was interrupted)")
+        be.join_early_map()
         return BackendReport(be.trajectory(), self.marks, be.log_lines(origin_ns), be.health(origin_ns).summary(),
                              list(self.notes))  # fmt: skip
 
