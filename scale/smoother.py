@@ -140,15 +140,21 @@ class ScaleGraph:
     their keyframes arrive. ``imu`` is the low-passed IMU on the poses' clock."""
 
     def __init__(self, sTc: Trajectory, imu: ImuData, bTc: np.ndarray, alignment: FrameAlignment,
-                 settings: SmootherSettings, s0: float, keyframes: np.ndarray) -> None:  # fmt: skip
+                 settings: SmootherSettings, s0: float, keyframes: np.ndarray,
+                 raw_noise: tuple[float, float] | None = None) -> None:  # fmt: skip
         self.sTc, self.imu, self.alignment, self.settings, self.s0 = sTc, imu, alignment, settings, s0
         self.keyframes = keyframes
         self.t_kf = sTc.timestamps_ns[keyframes]
         self.bTc = gtsam.Pose3(bTc)
         self.cTb = self.bTc.inverse()
         self.sR = [gtsam.Rot3(m) for m in sTc.rotations.as_matrix()]
-        # the IMU's white noise is at least what is measured above ~4 Hz (rotor vibration)
-        sa, sg = measured_imu_noise(imu)
+        # the IMU's white noise is at least what is measured above ~4 Hz on the IMU before the
+        # low-pass (``raw_noise``, :func:`scale.noise.measured_imu_noise`; default: on ``imu``).
+        # The low-pass removes the vibration from the signal, not the error of its slow part,
+        # which the preintegration sums: against the ground truth the MH flights' accelerometer
+        # error is 0.012-0.069 m/s^2/sqrt(Hz) at 0.05-1 Hz, as the raw IMU's 0.053-0.058 above
+        # 4 Hz, not the low-passed one's 0.009-0.011 (docs/scale.md, "What bounds the fixed-lag smoother")
+        sa, sg = raw_noise if raw_noise is not None else measured_imu_noise(imu)
         rate = 1e9 / float(np.median(np.diff(imu.timestamps_ns)))
         p = gtsam.PreintegrationCombinedParams.MakeSharedU(GRAVITY)
         d = settings.imu
@@ -238,11 +244,12 @@ def smooth_scale(
     gives the navigation frame, the gyro bias and the first velocity's frame."""
     settings = SmootherSettings(keyframe_every, sigma_position_m, sigma_rotation, imu_noise or ImuDensities(),
                                 imu_lowpass_hz)  # fmt: skip
+    raw_noise = measured_imu_noise(imu)
     imu = lowpass_imu(imu, imu_lowpass_hz) if imu_lowpass_hz else imu
     alignment = alignment or align_frames(sTc, imu.timestamps_ns, imu.gyro, imu.accel, bTc)
     s0, v0 = first_guess(sTc, imu, bTc, alignment) or (1.0, np.zeros(3))
     s0 = initial_scale or s0
-    g = ScaleGraph(sTc, imu, bTc, alignment, settings, s0, np.arange(0, len(sTc), keyframe_every))
+    g = ScaleGraph(sTc, imu, bTc, alignment, settings, s0, np.arange(0, len(sTc), keyframe_every), raw_noise)
 
     graph = gtsam.NonlinearFactorGraph()
     values = gtsam.Values()

@@ -65,14 +65,27 @@ def test_smoother_is_not_pulled_low_by_pose_noise_at_a_high_keyframe_rate(euroc_
     assert r.scale == pytest.approx(2.0, rel=REAL_TOL)
 
 
+REAL_SEEDS = 6  # simulated SLAM boxes per flight: the mean of their errors is the smoother's bias
+
+
 @pytest.mark.parametrize("name", ["MH_01_easy", "MH_03_medium", "MH_05_difficult"])
 def test_smoother_on_the_real_imu_is_within_half_a_percent(euroc_root, name: str) -> None:  # type: ignore[no-untyped-def]
-    """The real imu0 (rotor vibration and all) against the real flight, at 2 and 5 Hz keyframes."""
-    seq, _, sTc = _mh_box(euroc_root, name)
-    for keyframe_every in (10, 4):
-        r = smooth_scale(sTc, seq.imu, seq.bTc, keyframe_every=keyframe_every)
-        assert r.scale == pytest.approx(2.0, rel=REAL_TOL), keyframe_every
-        assert abs(r.scale - 2.0) < 3 * r.sigma
+    """The real imu0 (rotor vibration and all) against the real flight, at 2 Hz keyframes over
+    ``REAL_SEEDS`` SLAM boxes of 1 cm noise, and at 5 Hz on the first: each within 3 sigma, and
+    their mean within half a percent. The IMU's noise is measured before the low-pass (its error
+    in the band the preintegration sums is that large): each box's error is then 0.4-0.5 % (std
+    over seeds; 0.25 % with the noise measured after the low-pass, which claimed half the sigma)."""
+    import numpy as np
+
+    errors = []
+    for seed in range(REAL_SEEDS):
+        seq, _, sTc = _mh_box(euroc_root, name, seed)
+        for keyframe_every in (10, 4) if seed == 0 else (10,):
+            r = smooth_scale(sTc, seq.imu, seq.bTc, keyframe_every=keyframe_every)
+            assert abs(r.scale - 2.0) < 3 * r.sigma, (seed, keyframe_every)
+            if keyframe_every == 10:
+                errors.append(r.scale / 2.0 - 1.0)
+    assert abs(float(np.mean(errors))) < REAL_TOL, errors
 
 
 def test_imu_lowpass_keeps_the_motion_and_removes_the_vibration() -> None:

@@ -65,12 +65,14 @@ class FixedLagSmoother(ScaleEstimator):
 
     def run(self, problem: Any) -> ScaleHistory:  # a scale.estimate.ScaleRun
         from mono_slam.scale.history import ScaleHistory
+        from mono_slam.scale.noise import measured_imu_noise
         from mono_slam.scale.smoother import lowpass_delay_s, lowpass_imu
 
         assert problem.poses is not None and problem.imu is not None and problem.bTc is not None
         cfg = problem.cfg.fixed_lag
         start = time.perf_counter()
         poses = problem.poses
+        raw_noise = measured_imu_noise(problem.imu)  # before the low-pass (scale.smoother.ScaleGraph)
         imu = lowpass_imu(problem.imu, cfg.imu_lowpass_hz) if cfg.imu_lowpass_hz > 0 else problem.imu
         delay_ns = int(lowpass_delay_s(problem.imu) * 1e9) if cfg.imu_lowpass_hz > 0 else 0
         seg = problem.segments if problem.segments is not None else np.zeros(len(poses), np.int64)
@@ -82,7 +84,7 @@ class FixedLagSmoother(ScaleEstimator):
             hint: float | None = None  # a new map has a scale of its own
             while idx.size >= 2 * cfg.keyframe_every:
                 n_emitted = len(out.scale)
-                done = _smooth(poses.subset(idx), imu, problem, hint, delay_ns, out)
+                done = _smooth(poses.subset(idx), imu, problem, hint, delay_ns, raw_noise, out)
                 if done >= idx.size:
                     break
                 hint = out.scale[-1] if out.scale and n_emitted < len(out.scale) else None  # failed: again from there
@@ -114,9 +116,11 @@ class FixedLagSmoother(ScaleEstimator):
         )  # fmt: skip
 
 
-def _smooth(poses: Trajectory, imu: Any, problem: Any, hint: float | None, delay_ns: int, out: _Output) -> int:
-    """The smoother over ``poses`` (one map); appends what it emits to ``out`` and returns
-    how many of the poses it got through (all of them, or the keyframe where iSAM2 failed)."""
+def _smooth(poses: Trajectory, imu: Any, problem: Any, hint: float | None, delay_ns: int,
+            raw_noise: tuple[float, float], out: _Output) -> int:  # fmt: skip
+    """The smoother over ``poses`` (one map; ``imu`` low-passed, ``raw_noise`` measured before);
+    appends what it emits to ``out`` and returns how many of the poses it got through (all of
+    them, or the keyframe where iSAM2 failed)."""
     import gtsam
 
     from mono_slam.scale.smoother import S_KEY, T_KEY, B, ScaleGraph, SmootherSettings, V, X, first_guess
@@ -140,7 +144,7 @@ def _smooth(poses: Trajectory, imu: Any, problem: Any, hint: float | None, delay
     s0, v0 = guess if guess is not None else (hint or 1.0, np.zeros(3))
     if hint is not None and hint > 0:
         s0 = hint
-    g = ScaleGraph(poses, imu, bTc, alignment, settings, s0, kf)
+    g = ScaleGraph(poses, imu, bTc, alignment, settings, s0, kf, raw_noise)
     walking = cfg.scale_walk > 0 or cfg.frame_walk > 0
 
     def s_key(k: int) -> int:
