@@ -53,8 +53,8 @@ from scipy.spatial.transform import Rotation
 from mono_slam.datasets.camera import Pinhole
 from mono_slam.datasets.errors import InputError
 from mono_slam.datasets.ranges import bounded
-from mono_slam.datasets.sim3 import DegenerateAlignmentError, apply, umeyama
 from mono_slam.datasets.trajectory import Trajectory
+from mono_slam.frontend.early_map import moving_scale, resected_centre, robust_similarity
 from mono_slam.frontend.geometry import quat_to_matrix
 from mono_slam.frontend.health import FrontendHealth, Solve, assess, jumped
 from mono_slam.frontend.loop import LoopConfig, LoopDetector, Sim3, View, bend_chain, verify
@@ -170,20 +170,6 @@ class _Frame:
 
 
 MAX_EARLY_FRAMES = 5000  # frames whose EKF points are kept while the early map waits to join (a bound on memory)
-
-
-def _robust_similarity(x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, float] | None:
-    """(R, t, s) with y ~ s R x + t (Umeyama), refitted without the points beyond 3 times the
-    median residual (a point the EKF has wrong); None when not determined."""
-    try:
-        R, t, s = umeyama(x, y)
-        r = np.linalg.norm(apply(R, t, s, x) - y, axis=1)
-        keep = r <= 3.0 * np.median(r)
-        if 3 <= keep.sum() < len(r):
-            R, t, s = umeyama(x[keep], y[keep])
-    except DegenerateAlignmentError:
-        return None
-    return (R, t, s) if np.isfinite(s) and s > 0 else None
 
 
 _X, _L = ord("x") << 56, ord("l") << 56  # GTSAM's Symbol characters "x" and "l" in a key's top 8 bits
@@ -643,7 +629,7 @@ class KeyframeBackend:
             ids = [i for i in f.ekf_points if i in solved]
             if len(ids) >= self.cfg.early_map_min_points:
                 x, y = np.array([f.ekf_points[i] for i in ids]), np.array([solved[i] for i in ids])
-                S = _robust_similarity(x, y)
+                S = robust_similarity(x, y)
                 if S is not None:
                     fit_at.append(n)
                     fits.append(S)
@@ -697,16 +683,11 @@ class KeyframeBackend:
 
     def _resection_scales(self, early: list[_Frame], solved: dict[int, np.ndarray], turn: np.ndarray) -> np.ndarray:
         """Each early frame's scale from resections: every early frame that saw
-        ``early_map_min_points`` of the ``solved`` points is placed against them (PnP with
-        RANSAC, then Levenberg-Marquardt on the inliers, from the pose the EKF gives it); the
-        EKF's positions around a frame (turned into the chain's frame by ``turn``) are fitted to
-        those camera centres by a scale and a shift, Gaussian-weighted in time
-        (``early_map_smoothing_s``). A resected centre is noisy but in the refined map's scale;
-        the EKF's steps are smooth but in a scale that moves while its first depths converge
-        (1.32 of the refined map's over the MH_01 replay's first second). NaN where no fit
-        determines the scale to ``early_map_resection`` (a hover: no motion to fit)."""
-        import cv2
-
+        ``early_map_min_points`` of the ``solved`` points is placed against them
+        (:func:`early_map.resected_centre`, from the pose the EKF gives it), and the EKF's
+        positions around each frame (turned into the chain's frame by ``turn``) are fitted to
+        those camera centres (:func:`early_map.moving_scale`, over ``early_map_smoothing_s``).
+        NaN where no fit determines the scale to ``early_map_resection`` (a hover)."""
         cam = self.camera
         K = np.array([[cam.fx, 0.0, cam.cx], [0.0, cam.fy, cam.cy], [0.0, 0.0, 1.0]])
         t, x, y = [], [], []
@@ -715,56 +696,17 @@ class KeyframeBackend:
             if len(ids) < self.cfg.early_map_min_points:
                 continue
             assert f.pixels is not None
-            obj = np.array([solved[i] for i in ids], np.float64)
-            img = np.array([f.pixels[i] for i in ids], np.float64)
-            wTc = self.keyframes[f.keyframe].place(f.sTc_ekf)
-            rvec = cv2.Rodrigues(wTc[:3, :3].T)[0]
-            tvec = -wTc[:3, :3].T @ wTc[:3, 3]
-            ok, rvec, tvec, inliers = cv2.solvePnPRansac(obj, img, K, None, rvec, tvec.reshape(3, 1), True, 50,
-                                                         3.0 * self.cfg.pixel_sigma, 0.99, None,
-                                                         cv2.SOLVEPNP_ITERATIVE)  # fmt: skip
-            if not ok or inliers is None or len(inliers) < self.cfg.early_map_min_points:
-                continue
-            inl = np.asarray(inliers[:, 0], np.intp)
-            rvec, tvec = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec, tvec)
-            R = cv2.Rodrigues(rvec)[0]
-            t.append(f.t_ns * 1e-9)
-            x.append(turn @ f.sTc_ekf[:3, 3])
-            y.append(-R.T @ tvec[:, 0])
-        out = np.full(len(early), np.nan)
-        if len(t) < 4:
-            return out
-        ta, xa, ya = np.array(t), np.array(x), np.array(y)
-        ta -= ta[0]
-        # the scale may move within the smoothing window (the EKF's does, fast, as its first
-        # depths converge): fitted as s(t) = a + b t, the EKF's steps scaled by it sum to
-        # a x + b U with U the steps weighted by their times
-        steps = np.diff(xa, axis=0)
-        Ua = np.vstack([np.zeros(3), np.cumsum(0.5 * (ta[1:] + ta[:-1])[:, None] * steps, axis=0)])
-        sigma_t = self.cfg.early_map_smoothing_s
-        for n, f in enumerate(early):
-            tn = f.t_ns * 1e-9 - t[0]
-            lo, hi = np.searchsorted(ta, tn - 3 * sigma_t), np.searchsorted(ta, tn + 3 * sigma_t)
-            if hi - lo < 4:
-                continue
-            w = np.exp(-0.5 * ((ta[lo:hi] - tn) / sigma_t) ** 2)
-            centred = [v[lo:hi] - w @ v[lo:hi] / w.sum() for v in (xa, Ua, ya)]
-            dx, du, dy = centred
-            M = np.array([[w @ np.sum(dx * dx, 1), w @ np.sum(dx * du, 1)], [0.0, w @ np.sum(du * du, 1)]])
-            M[1, 0] = M[0, 1]
-            rhs = np.array([w @ np.sum(dx * dy, 1), w @ np.sum(du * dy, 1)])
-            try:
-                Minv = np.linalg.inv(M)
-            except np.linalg.LinAlgError:
-                continue
-            a, b = Minv @ rhs
-            r = dy - a * dx - b * du
-            var = float(w @ np.sum(r * r, axis=1)) / (3.0 * max(w.sum() - 3.0, 1.0))  # per coordinate
-            g = np.array([1.0, tn])
-            scale = a + b * tn
-            if scale > 0 and np.sqrt(max(var * g @ Minv @ g, 0.0)) < self.cfg.early_map_resection * scale:
-                out[n] = scale
-        return out
+            centre = resected_centre(np.array([solved[i] for i in ids], np.float64),
+                                     np.array([f.pixels[i] for i in ids], np.float64), K,
+                                     self.keyframes[f.keyframe].place(f.sTc_ekf), self.cfg.early_map_min_points,
+                                     3.0 * self.cfg.pixel_sigma)  # fmt: skip
+            if centre is not None:
+                t.append(f.t_ns * 1e-9)
+                x.append(turn @ f.sTc_ekf[:3, 3])
+                y.append(centre)
+        queries = np.array([f.t_ns * 1e-9 for f in early])
+        return moving_scale(np.array(t), np.array(x), np.array(y), queries, self.cfg.early_map_smoothing_s,
+                            self.cfg.early_map_resection)  # fmt: skip
 
     def adjust_all(self) -> None:
         """The final bundle adjustment: for each map, every keyframe a window solved and every
