@@ -475,6 +475,8 @@ def _print_frontend(path: Path, result: Any, summary: dict[str, Any], why_no_ate
         times = summary["ms_per_frame"]
         console.print(rows_table("where the time goes (ms per frame)", [*times, "total"],
                                  [[*times.values(), sum(times.values())]], 1))  # fmt: skip
+    for line in result.log:  # the back end's and the tracker's own lines (run writes them to run.log)
+        console.print(f"[dim]{escape(line)}[/]")
     if why_no_ate:
         err_console.print(f"[yellow]no ATE:[/] {escape(why_no_ate)}")
     for line in result.skipped[:5]:
