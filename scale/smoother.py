@@ -141,7 +141,7 @@ class ScaleGraph:
 
     def __init__(self, sTc: Trajectory, imu: ImuData, bTc: np.ndarray, alignment: FrameAlignment,
                  settings: SmootherSettings, s0: float, keyframes: np.ndarray,
-                 raw_noise: tuple[float, float] | None = None) -> None:  # fmt: skip
+                 raw_noise: tuple[float, float]) -> None:  # fmt: skip
         self.sTc, self.imu, self.alignment, self.settings, self.s0 = sTc, imu, alignment, settings, s0
         self.keyframes = keyframes
         self.t_kf = sTc.timestamps_ns[keyframes]
@@ -149,12 +149,12 @@ class ScaleGraph:
         self.cTb = self.bTc.inverse()
         self.sR = [gtsam.Rot3(m) for m in sTc.rotations.as_matrix()]
         # the IMU's white noise is at least what is measured above ~4 Hz on the IMU before the
-        # low-pass (``raw_noise``, :func:`scale.noise.measured_imu_noise`; default: on ``imu``).
+        # low-pass (``raw_noise``, :func:`scale.noise.measured_imu_noise` of the caller's IMU).
         # The low-pass removes the vibration from the signal, not the error of its slow part,
         # which the preintegration sums: against the ground truth the MH flights' accelerometer
         # error is 0.012-0.069 m/s^2/sqrt(Hz) at 0.05-1 Hz, as the raw IMU's 0.053-0.058 above
         # 4 Hz, not the low-passed one's 0.009-0.011 (docs/scale.md, "What bounds the fixed-lag smoother")
-        sa, sg = raw_noise if raw_noise is not None else measured_imu_noise(imu)
+        sa, sg = raw_noise
         rate = 1e9 / float(np.median(np.diff(imu.timestamps_ns)))
         p = gtsam.PreintegrationCombinedParams.MakeSharedU(GRAVITY)
         d = settings.imu

@@ -623,16 +623,6 @@ class KeyframeBackend:
             and self.keyframes[f.keyframe].map_id == self.map_id
         ]
         early = [self.frames[n] for n in early_at]
-        fit_at, fits = [], []  # (index into early, its similarity)
-        for n, f in enumerate(early):
-            assert f.ekf_points is not None
-            ids = [i for i in f.ekf_points if i in solved]
-            if len(ids) >= self.cfg.early_map_min_points:
-                x, y = np.array([f.ekf_points[i] for i in ids]), np.array([solved[i] for i in ids])
-                S = robust_similarity(x, y)
-                if S is not None:
-                    fit_at.append(n)
-                    fits.append(S)
         anchor = early_at[-1] + 1 if early_at else len(self.frames)
         if anchor >= len(self.frames) or not self.keyframes[self.frames[anchor].keyframe].solved:
             self._give_up_early_map()
@@ -641,17 +631,6 @@ class KeyframeBackend:
         placed = self.keyframes[later.keyframe].place(later.sTc_ekf)
         turn = placed[:3, :3] @ later.sTc_ekf[:3, :3].T  # the EKF's frame into the chain's, at the anchor
         resected = self._resection_scales(early, solved, turn) if self.cfg.early_map_resection > 0 else None
-        self._give_up_early_map()  # done: the EKF's points are no longer needed
-        if not fits and (resected is None or not np.isfinite(resected).any()):
-            return
-        at = np.array([early[n].t_ns for n in fit_at], np.float64) * 1e-9
-        log_scales = np.log([s for _, _, s in fits])
-
-        def smoothed(t_ns: int) -> float:  # a Gaussian-weighted mean of the fits' scales near t
-            logw = -0.5 * ((t_ns * 1e-9 - at) / self.cfg.early_map_smoothing_s) ** 2
-            w = np.exp(logw - logw.max())
-            return float(np.exp(w @ log_scales / w.sum()))
-
         # each early frame's scale, once: from the resections where any determines one (a frame
         # they leave undetermined, in a hover, takes the nearest one's: it barely moves), else
         # from the points' similarities
@@ -659,8 +638,12 @@ class KeyframeBackend:
             have = np.flatnonzero(np.isfinite(resected))
             scale = [float(resected[have[np.argmin(np.abs(have - n))]]) for n in range(len(early))]
         else:
-            have = np.array(fit_at)
-            scale = [smoothed(f.t_ns) for f in early]
+            fitted = self._similarity_scales(early, solved)
+            if fitted is None:
+                self._give_up_early_map()
+                return
+            have, scale = fitted
+        self._give_up_early_map()  # done: the EKF's points are no longer needed
         # the join's scales must stay within the bound a solve's own scale may jump of the scale
         # of the solved keyframes that take over from them (else the early map's points and its
         # camera disagree, and the join has no evidence to move the frames by)
@@ -668,7 +651,7 @@ class KeyframeBackend:
         worst = int(max(have, key=lambda n: abs(np.log(scale[n] / chain_ratio))))
         if jumped(scale[worst], chain_ratio, self.cfg.max_scale_jump):
             self.early_refused.append((early[worst].t_ns, scale[worst], chain_ratio))
-            self.missed_early = True  # a later window may re-solve the chain from its start instead
+            self.missed_early = True  # (the chain has ended: no later window re-solves it)
             return
 
         # the EKF's steps, scaled, summed back from the anchor: the first frame after them,
@@ -680,6 +663,32 @@ class KeyframeBackend:
             f.joined = _Joined(anchor, offset.copy())
             later = f
         self.early_joined += len(early)
+
+    def _similarity_scales(self, early: list[_Frame], solved: dict[int, np.ndarray]
+                           ) -> tuple[np.ndarray, list[float]] | None:  # fmt: skip
+        """Each early frame's scale from the similarities that map the EKF's points it saw onto
+        the ``solved`` ones (:func:`early_map.robust_similarity`, for the frames that saw
+        ``early_map_min_points`` of them), Gaussian-smoothed in time (``early_map_smoothing_s``);
+        with the indices of the frames that had a fit. None when none had one."""
+        fit_at, log_scales = [], []
+        for n, f in enumerate(early):
+            assert f.ekf_points is not None
+            ids = [i for i in f.ekf_points if i in solved]
+            if len(ids) >= self.cfg.early_map_min_points:
+                x, y = np.array([f.ekf_points[i] for i in ids]), np.array([solved[i] for i in ids])
+                S = robust_similarity(x, y)
+                if S is not None:
+                    fit_at.append(n)
+                    log_scales.append(np.log(S[2]))
+        if not fit_at:
+            return None
+        at = np.array([early[n].t_ns for n in fit_at], np.float64) * 1e-9
+        scale = []
+        for f in early:
+            logw = -0.5 * ((f.t_ns * 1e-9 - at) / self.cfg.early_map_smoothing_s) ** 2
+            w = np.exp(logw - logw.max())
+            scale.append(float(np.exp(w @ np.array(log_scales) / w.sum())))
+        return np.array(fit_at), scale
 
     def _resection_scales(self, early: list[_Frame], solved: dict[int, np.ndarray], turn: np.ndarray) -> np.ndarray:
         """Each early frame's scale from resections: every early frame that saw
