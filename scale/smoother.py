@@ -153,7 +153,8 @@ class ScaleGraph:
         # The low-pass removes the vibration from the signal, not the error of its slow part,
         # which the preintegration sums: against the ground truth the MH flights' accelerometer
         # error is 0.012-0.069 m/s^2/sqrt(Hz) at 0.05-1 Hz, as the raw IMU's 0.053-0.058 above
-        # 4 Hz, not the low-passed one's 0.009-0.011 (docs/scale.md, "What bounds the fixed-lag smoother")
+        # 4 Hz, not the low-passed one's 0.009-0.011 (benchmarks/bench_imu_noise.py; docs/scale.md,
+        # "What bounds the fixed-lag smoother")
         sa, sg = raw_noise
         rate = 1e9 / float(np.median(np.diff(imu.timestamps_ns)))
         p = gtsam.PreintegrationCombinedParams.MakeSharedU(GRAVITY)
