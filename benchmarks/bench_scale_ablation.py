@@ -16,9 +16,19 @@ step on it with one thing changed at a time (docs/scale.md, "Why the filters wer
   biases (estimated on the same poses);
 - ``IMU low-passed``: the IMU through the smoother's 10 Hz zero-phase low-pass;
 - ``front end's sigma``: the vision position sigma of every pose from the EKF's own
-  covariance (``frames.csv``'s ``sigma_position``) instead of one constant.
+  covariance (``frames.csv``'s ``sigma_position``) instead of one constant;
+- ``paper-like Q``: the filters' process noise as it was (velocity 1e-4, acceleration 4, for
+  all four, nothing raised from the data; docs/scale.md, "The process noise");
+- ``no jerk from data``: today's process noise without the acceleration's raise to the
+  jerk measured in the IMU.
 
-Printed per replay and estimator: the scale RMSE against the global Sim(3) scale and
+Then the same on renders of V1_01's real path (``bench_frontend_health.py``'s, cached there)
+at half, twice and four times its speed: a Vicon-room flight the defaults were not tuned on;
+at half speed the accelerations are a quarter of the flight's and the IMU's accelerometer bias
+(0.05-0.11 m/s^2, outside the paper's model) is as large as the manoeuvres (docs/scale.md, "The
+accelerometer bias on a slow flight").
+
+Printed per flight and estimator: the scale RMSE against the global Sim(3) scale and
 against the 10 s windowed one (``global / local``), t >= 10 s, and the vision NIS median.
 Then the targets of issue 19 on the replays and the built-in sequence (``today``): per
 estimator the scale RMSE, the time from which it stays within 1 % of the reference, the
@@ -26,8 +36,8 @@ metric ATE SE(3) against the bound ``1.5 x the front end's Sim(3) ATE + 1 cm``, 
 times faster than the flight it ran, and whether it is trusted; and which the product hands out.
 
 Run: ``.venv/bin/python benchmarks/bench_scale_ablation.py [--data ../shared/data/euroc]``
-(about 8 minutes, most of it the front end on the three replays; 4 more to render them the
-first time).
+(about 11 minutes, most of it the front end on the three replays and the three renders; 4 more
+to render the replays the first time, and as many for the renders).
 """
 
 from __future__ import annotations
@@ -49,10 +59,13 @@ from mono_slam.eval.align import umeyama
 from mono_slam.eval.frontend import frontend_accuracy
 from mono_slam.eval.scale_results import EvaluationConfig, estimator_rows, reference_from_groundtruth
 from mono_slam.frontend.slam import run_slam
+from mono_slam.scale.config import ProcessNoise
 from mono_slam.scale.estimate import estimate_scale
 from mono_slam.scale.smoother import lowpass_imu, smooth_scale
 
 FLIGHTS = ("MH_01_easy", "MH_03_medium", "MH_05_difficult")
+RENDERS = {"V1_01 at 0.5x": ("V1_01-x0.5", 0.5, 90.0), "V1_01 at 2x": ("V1_01-x2", 2.0, None),
+           "V1_01 at 4x": ("V1_01-x4", 4.0, None)}  # fmt: skip
 ORB_SLAM3_VI = {"MH_01_easy": 0.032, "MH_03_medium": 0.033, "MH_05_difficult": 0.071}  # mono-inertial, real images
 ESTIMATORS = ["ekf", "svsf", "svsf-ekf", "asvsf", "fixed-lag"]
 
@@ -111,9 +124,12 @@ def main() -> None:
     args = ap.parse_args()
     print("scale RMSE global / local in %, t >= 10 s (vision NIS median), per estimator: " + " | ".join(ESTIMATORS))
     with tempfile.TemporaryDirectory() as tmp:
-        for name in FLIGHTS:
-            seq_path = replay(args.data, name)
-            fe = run_slam(seq_path, Path(tmp) / name)
+        from bench_frontend_health import rendered
+
+        flights = {name: replay(args.data, name) for name in FLIGHTS}
+        flights.update({name: rendered(*how) for name, how in RENDERS.items()})
+        for name, seq_path in flights.items():
+            fe = run_slam(seq_path, Path(tmp) / name.replace(" ", "_"))
             seq = open_sequence(seq_path)
             gt, imu, bTc = seq.groundtruth_cam0(), seq.imu, seq.bTc
             assert gt is not None and imu is not None
@@ -129,6 +145,11 @@ def main() -> None:
             unbiased = ImuData(imu.timestamps_ns, imu.gyro - bg, imu.accel - ba)
             before = application_scale()
             before.checks = dataclasses.replace(before.checks, enabled=False)
+            paper_q = application_scale()
+            paper_q.process = ProcessNoise(acceleration_from_data=False)
+            paper_q.svsf_process = ProcessNoise(acceleration_from_data=False)
+            no_jerk = application_scale()
+            no_jerk.process.acceleration_from_data = no_jerk.svsf_process.acceleration_from_data = False
             t = poses.timestamps_ns
             rows = {
                 "today": cells(poses, imu, bTc, seg, ref),
@@ -139,6 +160,8 @@ def main() -> None:
                 "smoother's biases": cells(poses, unbiased, bTc, seg, ref),
                 "IMU low-passed 10 Hz": cells(poses, lowpass_imu(imu, 10.0), bTc, seg, ref),
                 "front end's sigma": cells(poses, imu, bTc, seg, ref, position_sigma=own_sigma),
+                "paper-like Q": cells(poses, imu, bTc, seg, ref, cfg=paper_q),
+                "no jerk from data": cells(poses, imu, bTc, seg, ref, cfg=no_jerk),
             }
             print(f"{name} (front end: Sim(3) scale {ref.scale:.4f}, windowed drift {100 * (ref.drift or 0):.1f} %; "
                   f"offline smoother {100 * (sm.scale / ref.scale - 1):+.2f} %)", flush=True)  # fmt: skip

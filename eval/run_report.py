@@ -25,7 +25,8 @@ from mono_slam.scale.filters import labels
 SCALE_COLUMNS = ("label", "scale", "sigma", "trusted", "converged_s", "scale_ratio", "final_scale_error", "scale_rmse",
                  "scale_rmse_local", "ate_se3", "ate_posyaw", "realtime_factor")  # fmt: skip
 NIS_COLUMNS = ("label", "nis_vision_median", "nis_vision_max", "nis_window_worst", "inconsistent_fraction",
-               "sigma_filter", "gated_vision", "resets", "saturated_fraction")  # fmt: skip
+               "disagreement_fraction", "disagreement_worst", "sigma_filter", "gated_vision", "resets",
+               "saturated_fraction")  # fmt: skip
 
 
 def frontend_line(f: dict[str, Any]) -> str:
@@ -89,7 +90,9 @@ def write_run_report(
             lines += ["", markdown(header, body, "Vision innovations (NIS of a 6-dof pose before the update; "
                                    "consistent: about 6; the worst windowed mean over its dof and the time the "
                                    "consistency monitor called inconsistent, where the reported sigma is inflated "
-                                   "from the estimator's own); saturated: the fraction of measurement components "
+                                   "from the estimator's own; the time and the worst size, in sigmas, of its scale's "
+                                   "disagreement with the reference estimator's, where the sigma is inflated too); "
+                                   "saturated: the fraction of measurement components "
                                    "outside the SVSF family's layer (the ASVSF: beyond its bound)", 3)]  # fmt: skip
     if run is not None and run.histories:
         lines += _figures(run_dir, run, reference, cfg)

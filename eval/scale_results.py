@@ -17,8 +17,11 @@ ate_se3, ate_posyaw  ATE RMSE (m) of the metric trajectory lambda(t) x(t) after 
 steps_per_s          filter steps (one prediction + one correction) per second, compiler excluded
 realtime_factor      seconds of flight the estimator went through per second of its run
 saturated_fraction   measurement components outside the SVSF family's boundary layer
-trusted              consistent (scale.consistency) and observable (scale.checks); trust_note says why not
+trusted              consistent (scale.consistency: its NIS, and its scale against the reference
+                     estimator's) and observable (scale.checks); trust_note says why not
 sigma, sigma_filter  the reported sigma (inflated where inconsistent) and the estimator's own
+disagreement_*       the fraction of the reference's estimates where this one's scale is beyond both
+                     sigmas of it, and the worst |difference| in sigmas (the cross-check)
 ===================  ===========================================================================
 
 Every time is in seconds since the first pose of the up-to-scale trajectory (the
@@ -107,6 +110,9 @@ def filter_row(
     if h.consistency is not None:
         row["inconsistent_fraction"] = h.consistency.fraction
         row["nis_window_worst"] = h.consistency.worst()
+    if h.agreement is not None:
+        row["disagreement_fraction"] = h.agreement.fraction
+        row["disagreement_worst"] = h.agreement.worst()
     nis = h.nis_vision[np.isfinite(h.nis_vision)]
     if nis.size:  # the vision innovations' consistency (6 dof)
         row["nis_vision_median"], row["nis_vision_max"] = float(np.median(nis)), float(nis.max())
@@ -181,6 +187,7 @@ def column_titles(cfg: EvaluationConfig | None = None, tolerance: float = 0.01) 
         "nis_vision_median": "vision NIS median", "nis_vision_max": "vision NIS max", "gated_vision": "poses gated",
         "resets": "resets", "trusted": "trusted", "sigma_filter": "its own sigma",
         "inconsistent_fraction": "time inconsistent", "nis_window_worst": "worst windowed NIS / dof",
+        "disagreement_fraction": "time disagreeing", "disagreement_worst": "worst disagreement (sigma)",
         "observable_from_s": "observable from (s)", "realtime_factor": "x real time",
     }  # fmt: skip
 

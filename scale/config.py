@@ -29,6 +29,13 @@ class ProcessNoise:
     attitude: float = 1e-6  # rad^2 / s
     attitude_rate: float = 1.0  # (rad/s)^2 / s: white angular acceleration
     scale: float = 1e-6  # 1 / s: lets lambda follow a slow drift (scenario 4: 2.5 % over a run)
+    # Raise ``acceleration`` to ``jerk_margin`` times the manoeuvres' white-jerk density
+    # measured in the IMU (:func:`scale.noise.measured_jerk_density`): a flight four times
+    # faster than another has 64 times its jerk density (150 (m/s^2)^2/s on V1_01 at 4x,
+    # about 1 on the MH flights), and an acceleration state held to a smaller one lags the
+    # manoeuvres: the filters' scale came out 3-23 % low there.
+    acceleration_from_data: bool = True
+    jerk_margin: float = bounded(3.0, 0.0, low_open=True)
 
     def diagonal(self) -> np.ndarray:
         return per_block(self.position, self.velocity, self.acceleration, self.attitude, self.attitude_rate,
@@ -152,7 +159,8 @@ class InputChecks:
 
 @dataclass
 class ConsistencyConfig:
-    """The windowed-NIS monitor of every estimator (:mod:`scale.consistency`)."""
+    """The windowed-NIS monitor of every estimator, and the cross-check of each against the
+    reference estimator (:mod:`scale.consistency`)."""
 
     window_s: float = bounded(5.0, 0.1)  # seconds of vision innovations per verdict
     quantile: float = bounded(0.999, 0.5, 1.0, low_open=True)  # of the windowed mean NIS's chi-square law
@@ -160,6 +168,9 @@ class ConsistencyConfig:
     # the run is called inconsistent (a warning line, a flag) when more than this fraction of
     # the time after the first window is inconsistent, or when the last window is
     warn_fraction: float = bounded(0.05, 0.0, 1.0)
+    # the estimator every other is cross-checked against when it ran, on its reported sigma
+    # (its model holds the IMU's biases, the paper's filters' does not); "": no cross-check
+    reference: str = "fixed-lag"
 
 
 @dataclass
@@ -179,7 +190,8 @@ class ImuDensities:
 
 @dataclass
 class ScaleConfig:
-    process: ProcessNoise = field(default_factory=ProcessNoise)
+    process: ProcessNoise = field(default_factory=ProcessNoise)  # Q of every filter but the SVSF
+    svsf_process: ProcessNoise = field(default_factory=ProcessNoise)  # the SVSF's (application_scale says why)
     measurement: MeasurementNoise = field(default_factory=MeasurementNoise)
     initial: InitialState = field(default_factory=InitialState)
     svsf: SVSFParams = field(default_factory=SVSFParams)
@@ -197,3 +209,7 @@ class ScaleConfig:
     # "numba": the compiled loop of scale.fast; "reference": the plain-numpy classes of
     # scale.filters (same results, ~10x slower; the readable definition)
     backend: Literal["numba", "reference"] = "numba"
+
+    def process_of(self, estimator: str) -> ProcessNoise:
+        """The process noise of filter ``estimator``: the SVSF's own, every other's ``process``."""
+        return self.svsf_process if estimator == "svsf" else self.process

@@ -15,6 +15,22 @@ Then (``action``):
   beside it (``ScaleHistory.sigma_filter``);
 - ``none``: the verdict only.
 
+The NIS sees only what an estimator's own model can explain. The paper's 16 states have no
+accelerometer bias: on a slow flight a bias of 0.1 m/s^2 moves the positions as much as the
+manoeuvres do, the filters take it for scale, and their innovations stay small while their
+scale is 3 times the truth (a render of V1_01 at half speed, docs/scale.md). So each estimator
+is also **cross-checked** against a reference estimator whose model holds the biases (the
+fixed-lag smoother, ``reference``), on its reported sigma (inflated where its own NIS found
+it inconsistent: an accelerometer bias step flags the smoother and leaves the SVSF's
+innovations small, and the SVSF was then handed out, trusted): at each of the reference's
+estimates, ``z = (lambda - lambda_ref) / sqrt(sigma^2 + sigma_ref^2)`` (the
+estimator's newest value at that time: causal); beyond the two-sided normal bound of the same
+``quantile`` (3.29 at 0.999) the estimator disagrees. The two share their data, so the
+difference's true variance is smaller than the sum used: the test errs toward quiet. The
+verdict (flagged at the end, or over more than ``warn_fraction`` of the comparisons) and, with
+``inflate``, the sigma: wherever it disagrees, at least ``sqrt(d^2 - sigma_ref^2)`` for the
+difference ``d``, the sigma that puts the disagreement at one sigma.
+
 The chi-square quantile is the Wilson-Hilferty approximation (relative error below 0.6 %
 from 12 degrees of freedom on, 0.1 % from 60), with the normal quantile from the standard library: no
 scipy.stats on this path.
@@ -119,3 +135,81 @@ def apply(h: ScaleHistory, cfg: ConsistencyConfig, dof: int = 6) -> Consistency:
         h.sigma = h.sigma * inflation(h, c)
     h.consistency = c
     return c
+
+
+@dataclass(frozen=True)
+class Agreement:
+    """The cross-check's verdict on one history against the reference estimator's."""
+
+    reference: str  # the estimator compared with
+    t_ns: np.ndarray  # the reference's estimate times
+    z: np.ndarray  # (lambda - lambda_ref) / sqrt(sigma^2 + sigma_ref^2) at each
+    needed_sigma: np.ndarray  # the sigma that puts the difference at one sigma (0: it is within)
+    bound: float  # |z| beyond this disagrees
+    disagrees: np.ndarray  # bool per comparison
+    fraction: float
+    at_end: bool
+    warn_fraction: float
+
+    @property
+    def flagged(self) -> bool:
+        """Disagreeing at the end, or over more than ``warn_fraction`` of the comparisons."""
+        return bool(self.at_end or self.fraction > self.warn_fraction)
+
+    def worst(self) -> float:
+        """The largest |z|."""
+        return float(np.max(np.abs(self.z))) if self.z.size else float("nan")
+
+
+def normal_bound(quantile: float) -> float:
+    """The two-sided bound of a standard normal with probability ``quantile`` inside."""
+    return NormalDist().inv_cdf(0.5 + 0.5 * quantile)
+
+
+def _newest_at(t_ns: np.ndarray, at_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per time of ``at_ns``: the index of the newest of ``t_ns`` at or before it, and whether one is."""
+    j = np.searchsorted(t_ns, at_ns, side="right") - 1
+    return np.clip(j, 0, max(t_ns.size - 1, 0)), j >= 0
+
+
+def agreement(h: ScaleHistory, reference: ScaleHistory, cfg: ConsistencyConfig) -> Agreement:
+    """The cross-check of ``h`` against ``reference`` (see the module docstring), on the
+    sigmas as reported (the NIS monitor's inflation included)."""
+    t = np.asarray(reference.t_ns, np.int64)
+    j, has = _newest_at(np.asarray(h.t_ns, np.int64), t)
+    keep = has & (t <= h.t_ns[-1]) if h.t_ns.size else np.zeros(t.size, bool)
+    t, j = t[keep], j[keep]
+    d = h.scale[j] - reference.scale[keep]
+    s_ref = reference.sigma[keep]
+    z = d / np.maximum(np.hypot(h.sigma[j], s_ref), 1e-300)
+    bound = normal_bound(cfg.quantile)
+    bad = np.abs(z) > bound
+    needed = np.where(bad, np.sqrt(np.maximum(d**2 - s_ref**2, 0.0)), 0.0)
+    fraction = float(bad.mean()) if bad.size else 0.0
+    return Agreement(reference.filter, t, z, needed, bound, bad, fraction, bool(bad[-1]) if bad.size else False,
+                     cfg.warn_fraction)  # fmt: skip
+
+
+def cross_check(h: ScaleHistory, reference: ScaleHistory, cfg: ConsistencyConfig) -> Agreement:
+    """Cross-check ``h`` against ``reference`` and, with ``action: inflate``, raise its reported
+    sigma in place wherever it disagrees (to the newest comparison's ``needed_sigma``)."""
+    a = agreement(h, reference, cfg)
+    if cfg.action == "inflate" and a.t_ns.size:
+        k, has = _newest_at(a.t_ns, np.asarray(h.t_ns, np.int64))
+        need = np.where(has & a.disagrees[k], a.needed_sigma[k], 0.0)
+        h.sigma = np.maximum(h.sigma, need)
+    h.agreement = a
+    return a
+
+
+def flagged_at(h: ScaleHistory, t_ns: np.ndarray) -> np.ndarray:
+    """Whether, at each of ``t_ns``, the newest NIS window was inconsistent or the newest
+    cross-check disagreed."""
+    bad = np.zeros(np.asarray(t_ns).size, bool)
+    if h.consistency is not None:
+        bad |= inconsistent_at(h.consistency, t_ns)
+    a = h.agreement
+    if a is not None and a.t_ns.size:
+        k, has = _newest_at(a.t_ns, np.asarray(t_ns, np.int64))
+        bad |= has & a.disagrees[k]
+    return bad

@@ -27,7 +27,7 @@ from mono_slam.scale.fusion import FusionInputs, run_fusion
 from mono_slam.scale.history import ScaleHistory
 from mono_slam.scale.initial import fit_motion
 from mono_slam.scale.model import LAM, PHI, X
-from mono_slam.scale.noise import measured_imu_noise, measured_position_noise
+from mono_slam.scale.noise import measured_imu_noise, measured_jerk_density, measured_position_noise
 
 
 def motion_onset_ns(
@@ -103,7 +103,8 @@ class ScaleRun:
 
     def trusted(self, name: str) -> tuple[bool, str]:
         """Whether estimator ``name``'s scale may be believed, and if not, why: its
-        consistency monitor flagged it, or the motion never showed the scale."""
+        consistency monitor flagged it, its scale disagreed with the reference estimator's
+        (the cross-check), or the motion never showed the scale."""
         h = self.histories[name]
         if self.checks.observable_from_s is None and self.cfg.checks.enabled:
             return False, "the motion does not show the scale"
@@ -112,6 +113,11 @@ class ScaleRun:
             where = "at the end" if c.at_end else f"over {100 * c.fraction:.0f} % of the time"
             return False, (f"its innovations are larger than its uncertainty says ({where}; windowed NIS up to "
                            f"{c.worst():.3g} times its dof)")  # fmt: skip
+        a = h.agreement
+        if a is not None and a.flagged:
+            where = "at the end" if a.at_end else f"over {100 * a.fraction:.0f} % of the time"
+            return False, (f"its scale disagrees with the {a.reference} estimator's beyond both sigmas ({where}; up "
+                           f"to {a.worst():.3g} sigma)")  # fmt: skip
         return True, "consistent"
 
     def product(self) -> tuple[str, bool, str]:
@@ -223,7 +229,8 @@ def estimate_scale(
     gyroscope checked against the poses' rotation (its bias, and a clock offset applied);
     the frames aligned; the fusion's start at motion onset; the IMU's coverage and the
     poses' excitation checked; the positions checked against the IMU (and the scale's first
-    guess); every estimator; the consistency monitor on each."""
+    guess); every estimator; the consistency monitor on each, and the cross-check of each
+    against the reference estimator."""
     from mono_slam.scale import consistency
 
     cfg = copy.deepcopy(cfg or ScaleConfig())
@@ -240,6 +247,10 @@ def estimate_scale(
                                            cfg.imu.accelerometer_noise_density * root_rate)  # fmt: skip
         cfg.measurement.attitude_rate = max(cfg.measurement.attitude_rate, sg,
                                             cfg.imu.gyroscope_noise_density * root_rate)  # fmt: skip
+    jerk = measured_jerk_density(imu) if imu.timestamps_ns.size > 100 else 0.0
+    for q in (cfg.process, cfg.svsf_process):  # the acceleration state must follow the manoeuvres
+        if q.acceleration_from_data:
+            q.acceleration = max(q.acceleration, q.jerk_margin * jerk)
     if cfg.measurement.vision_from_data and len(sTc) > 20:
         # the units of a pose source are arbitrary: never trust it more than its own noise
         cfg.measurement.position = max(cfg.measurement.position, measured_position_noise(sTc))
@@ -334,4 +345,9 @@ def estimate_scale(
         raise UnobservableScaleError("no estimator could run: " + "; ".join(report.notes[-len(filters) :]))
     for h in run.histories.values():
         consistency.apply(h, cfg.consistency)
+    ref = run.histories.get(cfg.consistency.reference)
+    if ref is not None:  # on its reported sigma: inflated where its own NIS found it inconsistent
+        for h in run.histories.values():
+            if h is not ref:
+                consistency.cross_check(h, ref, cfg.consistency)
     return run

@@ -196,7 +196,7 @@ def run_fusion(
     cfg = cfg or ScaleConfig()
     origin = int(inputs.vision_t[0]) if origin_ns is None else int(origin_ns)
     estimator.reset()
-    q = cfg.process.diagonal()
+    q = cfg.process_of(estimator.name).diagonal()
     R_v, R_i = cfg.measurement.vision(), cfg.measurement.imu()
     P0 = cfg.initial.covariance()
     angle_rows = np.array([False, False, False, True, True, True])
@@ -328,7 +328,8 @@ def _run_compiled(
         np.asarray(inputs.vision_sigma, np.float64),
     )  # fmt: skip
     par = fast.KernelParams(
-        kind=int(kernel), q=cfg.process.diagonal(), R_v=cfg.measurement.vision(), R_i=cfg.measurement.imu(),
+        kind=int(kernel), q=cfg.process_of(estimator.name).diagonal(), R_v=cfg.measurement.vision(),
+        R_i=cfg.measurement.imu(),
         P0=cfg.initial.covariance(), lam0=cfg.initial.scale,
         v0=np.zeros(3) if inputs.initial_velocity is None else np.asarray(inputs.initial_velocity, np.float64),
         lam_lo=cfg.safeguards.scale_min * cfg.initial.scale, lam_hi=cfg.safeguards.scale_max * cfg.initial.scale,

@@ -41,6 +41,8 @@ class ScaleHistory:
     # (``sigma`` is then the reported one, inflated where the innovations say so) and the verdict
     sigma_filter: np.ndarray | None = None
     consistency: Any = None
+    # set by the cross-check (scale.consistency.cross_check) against the reference estimator
+    agreement: Any = None
 
     @property
     def nis_times_ns(self) -> np.ndarray:

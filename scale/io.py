@@ -13,7 +13,7 @@ from mono_slam.datasets.formats.euroc import EUROC_bTc0, read_imu
 from mono_slam.datasets.sequence import ImuData, formats, open_sequence
 from mono_slam.datasets.trajio import ns_to_seconds_str, read_poses, write_formats, write_tum
 from mono_slam.scale.config import ScaleConfig
-from mono_slam.scale.consistency import inconsistent_at
+from mono_slam.scale.consistency import flagged_at
 from mono_slam.scale.estimate import ScaleRun, estimate_scale
 from mono_slam.scale.frames import ImuError
 from mono_slam.scale.history import ScaleHistory
@@ -51,9 +51,9 @@ def read_imu_source(path: str | Path) -> ImuSource:
 
 def write_scale_csv(path: Path, h: ScaleHistory) -> None:
     """t, lambda, the reported sigma, the estimator's own sigma, and whether the consistency
-    monitor called the estimate inconsistent at that time (1) or not (0)."""
+    monitor or the cross-check called the estimate inconsistent at that time (1) or not (0)."""
     own = h.sigma if h.sigma_filter is None else h.sigma_filter
-    bad = inconsistent_at(h.consistency, h.t_ns) if h.consistency is not None else np.zeros(h.t_ns.size, bool)
+    bad = flagged_at(h, h.t_ns)
     with atomic_open(path) as f:
         f.write("# t [s], lambda [m per SLAM unit], sigma, sigma of the estimator itself, inconsistent\n")
         for t, lam, s, s_own, b in zip(h.t_ns, h.scale, h.sigma, own, bad, strict=True):

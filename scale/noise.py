@@ -19,6 +19,25 @@ def measured_imu_noise(imu: ImuData, smoothing_samples: float = 10.0) -> tuple[f
     return float(np.sqrt(np.mean(a**2))), float(np.sqrt(np.mean(w**2)))
 
 
+def measured_jerk_density(imu: ImuData, smoothing_samples: float = 10.0, horizon_s: float = 0.25) -> float:
+    """The density ((m/s^2)^2 / s) of a white jerk that would move the accelerometer as the
+    manoeuvres do: the variance of the smoothed acceleration's increments over ``horizon_s``
+    (the same ~4 Hz smoothing as :func:`measured_imu_noise`, which leaves the vibration out)
+    divided by ``horizon_s``, averaged over the axes (a random walk of density q has increments of
+    variance q T). Gravity and a constant bias cancel in the increments."""
+    from scipy.ndimage import gaussian_filter1d
+
+    if imu.timestamps_ns.size < 3:
+        return 0.0
+    dt = float(np.median(np.diff(imu.timestamps_ns))) * 1e-9
+    k = max(1, round(horizon_s / dt))
+    if imu.timestamps_ns.size <= k:
+        return 0.0
+    a = gaussian_filter1d(imu.accel, smoothing_samples, axis=0)
+    d = a[k:] - a[:-k]
+    return float(np.mean(np.var(d, axis=0)) / (k * dt))
+
+
 def measured_position_noise(sTc: Trajectory) -> float:
     """Position noise of a pose source in its own units, from second differences:
     ``x[k+1] - 2 x[k] + x[k-1]`` of white noise has variance 6 sigma^2, while smooth motion

@@ -75,8 +75,10 @@ def test_both_loops_reset_on_a_covariance_that_is_not_positive_definite() -> Non
     cfg.measurement.vision_from_data = False
     for name in ("sigma_position", "sigma_velocity", "sigma_acceleration", "sigma_attitude", "sigma_attitude_rate"):
         setattr(cfg.initial, name, 0.0)
-    for name in ("position", "velocity", "acceleration", "attitude", "attitude_rate"):
-        setattr(cfg.process, name, 0.0)
+    for q in (cfg.process, cfg.svsf_process):
+        for name in ("position", "velocity", "acceleration", "attitude", "attitude_rate"):
+            setattr(q, name, 0.0)
+        q.acceleration_from_data = False
     cfg.start_at_motion = False
     cfg.checks.enabled = False
     fast, ref = both(sim, cfg)

@@ -446,7 +446,8 @@ def scale_cmd(
     product, trusted, why = run.product()
     if json_out:
         keys = ("scale", "sigma", "sigma_filter", "trusted", "trust_note", "converged_s", "observable_from_s",
-                "inconsistent_fraction", "steps_per_s", "realtime_factor", "resets", "saturated_fraction")  # fmt: skip
+                "inconsistent_fraction", "disagreement_fraction", "steps_per_s", "realtime_factor", "resets",
+                "saturated_fraction")  # fmt: skip
         _write_json({"filters": {r["filter"]: {k: r.get(k) for k in keys} for r in rows},
                      "product": {"estimator": product, "trusted": trusted, "why": why},
                      "checks": checks_summary(run)})  # fmt: skip
