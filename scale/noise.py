@@ -24,7 +24,10 @@ def measured_jerk_density(imu: ImuData, smoothing_samples: float = 10.0, horizon
     manoeuvres do: the variance of the smoothed acceleration's increments over ``horizon_s``
     (the same ~4 Hz smoothing as :func:`measured_imu_noise`, which leaves the vibration out)
     divided by ``horizon_s``, averaged over the axes (a random walk of density q has increments of
-    variance q T). Gravity and a constant bias cancel in the increments."""
+    variance q T). Gravity and a constant bias cancel in the increments. The smoothing (a
+    Gaussian of ``s`` seconds) takes ``2 s / sqrt(pi)`` from T: a white jerk of density q reads
+    ``q (1 - 2 s / (sqrt(pi) T))``, 0.77 q with the defaults (tested), which the margin that
+    multiplies it (``ProcessNoise.jerk_margin``) absorbs."""
     from scipy.ndimage import gaussian_filter1d
 
     if imu.timestamps_ns.size < 3:

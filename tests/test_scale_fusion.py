@@ -135,3 +135,41 @@ def test_scale_guess_from_motion_is_within_a_few_percent_of_the_truth(run30, lam
     cfg.initial.scale_from_motion = True
     h = estimate_scale(sTc, run30.imu, run30.bTc, ["ekf"], cfg).histories["ekf"]
     assert h.scale[-1] == pytest.approx(lam, rel=0.01)
+
+
+@pytest.mark.parametrize("q", [4.0, 40.0, 400.0])
+def test_the_jerk_density_of_a_white_jerk_in_closed_form(q: float) -> None:
+    """An accelerometer that reads a random walk of density q (plus gravity, a bias and 0.5
+    m/s^2 of white vibration) reads q (1 - 2 s / (sqrt(pi) T)) (s = 10 samples of 5 ms,
+    T = 0.25 s), within 10 % (the sample variance of 200 s), over 3 seeds; a constant reads 0."""
+    from mono_slam.datasets.sequence import ImuData
+    from mono_slam.scale.noise import measured_jerk_density
+
+    n, dt = 40_000, 0.005
+    expected = q * (1 - 2 * 0.05 / (np.sqrt(np.pi) * 0.25))
+    for seed in range(3):
+        rng = np.random.default_rng(seed)
+        a = np.cumsum(rng.normal(0, np.sqrt(q * dt), (n, 3)), axis=0) + np.array([0.1, -0.05, 9.81])
+        a = a + rng.normal(0, 0.5, (n, 3))
+        imu = ImuData(np.arange(n, dtype=np.int64) * 5_000_000, np.zeros((n, 3)), a)
+        assert measured_jerk_density(imu) == pytest.approx(expected, rel=0.10), seed
+    still = ImuData(np.arange(n, dtype=np.int64) * 5_000_000, np.zeros((n, 3)), np.tile([0.1, 0.0, 9.81], (n, 1)))
+    assert measured_jerk_density(still) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_the_acceleration_noise_is_raised_to_the_measured_jerk(run30) -> None:  # type: ignore[no-untyped-def]
+    """The settings as used: every filter's acceleration noise is at least ``jerk_margin``
+    times the jerk the IMU shows (the SVSF's own Q too), and stays as configured when off."""
+    from mono_slam.app.config import application_scale
+    from mono_slam.scale.noise import measured_jerk_density
+
+    sim = run30
+    jerk = measured_jerk_density(sim.imu)
+    cfg = application_scale()
+    cfg.process.jerk_margin = cfg.svsf_process.jerk_margin = 1e4 / jerk
+    run = estimate_scale(sim.poses, sim.imu, sim.bTc, ["ekf"], cfg)
+    assert run.cfg.process.acceleration == pytest.approx(1e4)
+    assert run.cfg.svsf_process.acceleration == pytest.approx(1e4)
+    cfg.process.acceleration_from_data = False
+    run = estimate_scale(sim.poses, sim.imu, sim.bTc, ["ekf"], cfg)
+    assert run.cfg.process.acceleration == 40.0
