@@ -84,6 +84,9 @@ def write_run_report(
                                            "reference scale, times in seconds since the first pose; ATE of the metric "
                                            "trajectory lambda(t) x(t) after SE(3) and position+yaw alignments (no "
                                            "scale correction)")]  # fmt: skip
+        untrusted = [r for r in rows if r.get("trusted") is False]
+        if untrusted:  # why each "no" of the table is one
+            lines += ["", "Not to be trusted:", ""] + [f"- {r['label']}: {r.get('trust_note', '')}" for r in untrusted]
         nis = [r for r in rows if "gated_vision" in r]
         if nis:
             header, body = table(nis, NIS_COLUMNS, titles)

@@ -20,7 +20,7 @@ from mono_slam.datasets.sequence import ImuData
 from mono_slam.datasets.trajectory import Trajectory
 from mono_slam.scale.checks import CheckReport, check_motion, check_rotation
 from mono_slam.scale.config import ScaleConfig
-from mono_slam.scale.filters import ScaleEstimator, make_filter
+from mono_slam.scale.filters import ScaleEstimator, labels, make_filter
 from mono_slam.scale.filters.base import Estimator, EstimatorFailedError
 from mono_slam.scale.frames import AlignmentError, FrameAlignment, ImuError, align_frames, rotation_between
 from mono_slam.scale.fusion import FusionInputs, run_fusion
@@ -116,8 +116,9 @@ class ScaleRun:
         a = h.agreement
         if a is not None and a.flagged:
             where = "at the end" if a.at_end else f"over {100 * a.fraction:.0f} % of the time"
-            return False, (f"its scale disagrees with the {a.reference} estimator's beyond both sigmas ({where}; up "
-                           f"to {a.worst():.3g} sigma)")  # fmt: skip
+            ref = labels().get(a.reference, a.reference)
+            return False, (f"its scale disagrees with the {ref}'s beyond both sigmas ({where}; up to "
+                           f"{a.worst():.3g} sigma)")  # fmt: skip
         return True, "consistent"
 
     def product(self) -> tuple[str, bool, str]:

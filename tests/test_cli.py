@@ -78,6 +78,20 @@ def test_run_writes_a_report_and_a_latest_link(short_synth: Path, tmp_path: Path
     assert r.exit_code in (0, 1)
 
 
+def test_the_report_says_why_an_estimator_is_not_trusted(tmp_path: Path) -> None:
+    """Each "no" of the report's scale table has its reason under it; a trusted row has none."""
+    from mono_slam.eval.run_report import write_run_report
+    from mono_slam.eval.scale_results import EvaluationConfig
+
+    why = "its scale disagrees with the fixed-lag smoother (online)'s beyond both sigmas (at the end; up to 9 sigma)"
+    rows = [{"filter": "ekf", "label": "EKF", "scale": 0.12, "trusted": False, "trust_note": why},
+            {"filter": "svsf", "label": "SVSF", "scale": 0.09, "trusted": True, "trust_note": "ok"}]  # fmt: skip
+    write_run_report(tmp_path, "x", [], {"filters": rows}, None, None, EvaluationConfig(), 0.01)
+    report = (tmp_path / "report.md").read_text()
+    assert f"Not to be trusted:\n\n- EKF: {why}" in report
+    assert "- SVSF:" not in report
+
+
 @pytest.mark.realdata
 def test_replay_synth_from_the_cli(euroc_root: Path, tmp_path: Path) -> None:
     out = tmp_path / "mh05"

@@ -166,7 +166,7 @@ def test_a_constant_accelerometer_bias_is_caught_by_the_cross_check(sim: Simulat
         assert h.agreement.flagged, name
         assert abs(error) < 1.5 * h.sigma[-1], name  # what it reports now covers it
     assert not run.histories["svsf"].consistency.flagged  # its own NIS does not see it
-    assert "disagrees with the fixed-lag" in run.trusted("svsf")[1]
+    assert "disagrees with the fixed-lag smoother (online)'s" in run.trusted("svsf")[1]
     assert run.product()[:2] == ("fixed-lag", True)
 
 
