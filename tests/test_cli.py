@@ -101,3 +101,22 @@ def test_replay_synth_from_the_cli(euroc_root: Path, tmp_path: Path) -> None:
     info = json.loads(runner.invoke(app, ["dataset", "info", str(out), "--json"]).stdout)
     assert info["cam0"]["frames"] == info["cam0"]["frames_on_disk"] == 20
     assert info["groundtruth"]["columns"] == 17
+
+
+def test_the_console_notes_each_untrusted_estimator_but_the_product(monkeypatch: pytest.MonkeyPatch) -> None:
+    """`scale` and `run` print one note per untrusted estimator of their table; the product's
+    own verdict is their warning line, so it gets no note."""
+    import io
+
+    from rich.console import Console
+
+    from mono_slam.app import cli
+
+    buf = io.StringIO()
+    monkeypatch.setattr(cli, "err_console", Console(file=buf, width=300))
+    rows = [{"filter": "ekf", "trusted": False, "trust_note": "its scale disagrees (pretend)"},
+            {"filter": "fixed-lag", "trusted": False, "trust_note": "the product's own"},
+            {"filter": "svsf", "trusted": True, "trust_note": "consistent"}, {"filter": "smoother"}]  # fmt: skip
+    cli._why_not_trusted(rows, "fixed-lag")
+    lines = buf.getvalue().splitlines()
+    assert lines == ["note: ekf is not to be trusted: its scale disagrees (pretend)"], lines

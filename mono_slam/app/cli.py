@@ -459,10 +459,20 @@ def scale_cmd(
                          column_titles(cfg.evaluation, tol))  # fmt: skip
     console.print(rows_table(f"scale (times since the first pose; converged: within {100 * tol:g} % of the final "
                              "value from then on)", header, body))  # fmt: skip
+    _why_not_trusted(rows, product)
     if not trusted:
         err_console.print(f"[yellow]warning:[/] the metric scale is not to be trusted: {escape(why)}")
     console.print(f"wrote {out}/<filter>/scale.csv and trajectory.tum (T_BS from {source.bTc_from}); the product's "
                   f"estimate: {product}")  # fmt: skip
+
+
+def _why_not_trusted(rows: list[dict[str, Any]], product: str) -> None:
+    """One note per estimator of the table that is not to be trusted (the product's own
+    verdict is the warning line that follows)."""
+    for r in rows:
+        if r.get("trusted") is False and r.get("filter") != product:
+            err_console.print(f"[yellow]note:[/] {escape(r['filter'])} is not to be trusted: "
+                              f"{escape(str(r.get('trust_note', '')))}")  # fmt: skip
 
 
 # ----------------------------------------------------------------------------- front ends
@@ -818,6 +828,7 @@ def run(
     console.print(rows_table(f"mono-slam run: {result.run_dir}", header, body))
     if result.product is not None:
         p = result.product
+        _why_not_trusted(result.summary, p["estimator"])
         label = labels().get(p["estimator"], p["estimator"])
         console.print(f"metric trajectory: {result.run_dir / p['trajectory']} ({label})")
         if not p["trusted"]:
