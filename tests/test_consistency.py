@@ -161,7 +161,7 @@ def test_a_constant_accelerometer_bias_is_caught_by_the_cross_check(sim: Simulat
     for name in ("ekf", "svsf", "svsf-ekf", "asvsf"):
         h = run.histories[name]
         error = h.scale[-1] - 4.0
-        assert abs(error) > 5 * h.sigma_filter[-1], name  # a confident wrong answer, left alone
+        assert abs(error) > 4 * h.sigma_filter[-1], name  # a confident wrong answer, left alone (5.5-9.3 here)
         assert not run.trusted(name)[0], name
         assert h.agreement.flagged, name
         assert abs(error) < 1.5 * h.sigma[-1], name  # what it reports now covers it

@@ -80,12 +80,14 @@ def application_scale() -> ScaleConfig:
     # a tracking glitch of the front end (MH_03's landing) otherwise doubles the scale
     cfg.safeguards.vision_gate_nis = 200.0
     # The acceleration state must follow the manoeuvres and the rotor vibration the IMU
-    # measures, or the scale takes what it cannot: with the paper-like 4 (m/s^2)^2/s the
-    # filters' scale RMSE was 1.0 % on MH_01, with 40 it is 0.4 % (docs/scale.md, "The process
-    # noise"). The velocity's stays 1e-4: a looser one (1e-2) took a constant accelerometer
-    # bias on a slow flight (86 -> 6 % on V1_01 at half speed) but hid a bias step from the
-    # NIS, the scale 6 sigma off and trusted; the cross-check flags the slow flight instead.
+    # measures, and the velocity must take some of the unmodelled accelerometer bias (the 16
+    # states have none), or the scale takes what they cannot: with the paper-like 4 and 1e-4
+    # the EKF's scale RMSE was 1.0 % on MH_01 and 1.65 % on the built-in sequence, with these
+    # 0.37 and 0.91 % (docs/scale.md, "The process noise"). A looser velocity noise (1e-2) took
+    # more of a slow flight's bias but hid a bias step from the NIS, the scale 6 sigma off and
+    # trusted; with 1e-3 a step of 0.5 m/s^2 is flagged, and the cross-check flags the rest.
     cfg.process.acceleration = 40.0
+    cfg.process.velocity = 1e-3
     # Not the SVSF's: it corrects the unmeasured states through P's correlations and applies
     # its whole bound outside its layer, and with a looser Q its lambda converged slower from
     # MH_05's take-off (4.2 % against 2.8 %); it keeps the paper-like Q (``svsf_process``)
