@@ -55,8 +55,40 @@ def chi2_quantile(q: float, k: float) -> float:
     return k * max(1.0 - h + z * math.sqrt(h), 0.0) ** 3
 
 
+class _Verdict:
+    """The rule the NIS monitor and the cross-check share: an estimator is flagged when it
+    fails at the end, or over more than ``warn_fraction`` of the time judged."""
+
+    fraction: float
+    at_end: bool
+    warn_fraction: float
+
+    @property
+    def flagged(self) -> bool:
+        return bool(self.at_end or self.fraction > self.warn_fraction)
+
+    def where(self) -> str:
+        """Where it failed, in words."""
+        return "at the end" if self.at_end else f"over {100 * self.fraction:.0f} % of the time"
+
+
+def _newest_at(t_ns: np.ndarray, at_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per time of ``at_ns``: the index of the newest of ``t_ns`` at or before it (clipped
+    into range), and whether there is one."""
+    j = np.searchsorted(t_ns, at_ns, side="right") - 1
+    return np.clip(j, 0, max(t_ns.size - 1, 0)), j >= 0
+
+
+def _flag_at(t_ns: np.ndarray, flags: np.ndarray, at_ns: np.ndarray) -> np.ndarray:
+    """Whether the newest of ``flags`` (at times ``t_ns``) at or before each of ``at_ns`` is set."""
+    if not t_ns.size:
+        return np.zeros(np.asarray(at_ns).size, bool)
+    k, has = _newest_at(t_ns, np.asarray(at_ns, np.int64))
+    return has & flags[k]
+
+
 @dataclass(frozen=True)
-class Consistency:
+class Consistency(_Verdict):
     """The monitor's verdict on one history."""
 
     t_ns: np.ndarray  # the vision innovations' times
@@ -68,11 +100,6 @@ class Consistency:
     dof: int
     action: str
     warn_fraction: float
-
-    @property
-    def flagged(self) -> bool:
-        """Inconsistent at the end, or over more than ``warn_fraction`` of the time."""
-        return bool(self.at_end or self.fraction > self.warn_fraction)
 
     def worst(self) -> float:
         """The largest windowed mean NIS over its dof (1: consistent on average)."""
@@ -106,10 +133,7 @@ def monitor(h: ScaleHistory, cfg: ConsistencyConfig, dof: int = 6) -> Consistenc
 
 def inconsistent_at(c: Consistency, t_ns: np.ndarray) -> np.ndarray:
     """Whether the newest window at or before each of ``t_ns`` is inconsistent."""
-    if not c.t_ns.size:
-        return np.zeros(t_ns.size, bool)
-    j = np.searchsorted(c.t_ns, t_ns, side="right") - 1
-    return (j >= 0) & c.inconsistent[np.clip(j, 0, c.t_ns.size - 1)]
+    return _flag_at(c.t_ns, c.inconsistent, t_ns)
 
 
 def inflation(h: ScaleHistory, c: Consistency) -> np.ndarray:
@@ -118,9 +142,7 @@ def inflation(h: ScaleHistory, c: Consistency) -> np.ndarray:
     f = np.ones(h.t_ns.size)
     if not c.t_ns.size:
         return f
-    j = np.searchsorted(c.t_ns, h.t_ns, side="right") - 1
-    has = j >= 0
-    jj = np.clip(j, 0, c.t_ns.size - 1)
+    jj, has = _newest_at(c.t_ns, h.t_ns)
     ratio = np.where(c.inconsistent[jj], c.mean_nis[jj] / c.dof, 1.0)
     f[has] = np.sqrt(np.maximum(ratio[has], 1.0))
     return f
@@ -138,7 +160,7 @@ def apply(h: ScaleHistory, cfg: ConsistencyConfig, dof: int = 6) -> Consistency:
 
 
 @dataclass(frozen=True)
-class Agreement:
+class Agreement(_Verdict):
     """The cross-check's verdict on one history against the reference estimator's."""
 
     reference: str  # the estimator compared with
@@ -151,11 +173,6 @@ class Agreement:
     at_end: bool
     warn_fraction: float
 
-    @property
-    def flagged(self) -> bool:
-        """Disagreeing at the end, or over more than ``warn_fraction`` of the comparisons."""
-        return bool(self.at_end or self.fraction > self.warn_fraction)
-
     def worst(self) -> float:
         """The largest |z|."""
         return float(np.max(np.abs(self.z))) if self.z.size else float("nan")
@@ -164,12 +181,6 @@ class Agreement:
 def normal_bound(quantile: float) -> float:
     """The two-sided bound of a standard normal with probability ``quantile`` inside."""
     return NormalDist().inv_cdf(0.5 + 0.5 * quantile)
-
-
-def _newest_at(t_ns: np.ndarray, at_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per time of ``at_ns``: the index of the newest of ``t_ns`` at or before it, and whether one is."""
-    j = np.searchsorted(t_ns, at_ns, side="right") - 1
-    return np.clip(j, 0, max(t_ns.size - 1, 0)), j >= 0
 
 
 def agreement(h: ScaleHistory, reference: ScaleHistory, cfg: ConsistencyConfig) -> Agreement:
@@ -208,8 +219,6 @@ def flagged_at(h: ScaleHistory, t_ns: np.ndarray) -> np.ndarray:
     bad = np.zeros(np.asarray(t_ns).size, bool)
     if h.consistency is not None:
         bad |= inconsistent_at(h.consistency, t_ns)
-    a = h.agreement
-    if a is not None and a.t_ns.size:
-        k, has = _newest_at(a.t_ns, np.asarray(t_ns, np.int64))
-        bad |= has & a.disagrees[k]
+    if h.agreement is not None:
+        bad |= _flag_at(h.agreement.t_ns, h.agreement.disagrees, t_ns)
     return bad

@@ -110,14 +110,12 @@ class ScaleRun:
             return False, "the motion does not show the scale"
         c = h.consistency
         if c is not None and c.flagged:
-            where = "at the end" if c.at_end else f"over {100 * c.fraction:.0f} % of the time"
-            return False, (f"its innovations are larger than its uncertainty says ({where}; windowed NIS up to "
+            return False, (f"its innovations are larger than its uncertainty says ({c.where()}; windowed NIS up to "
                            f"{c.worst():.3g} times its dof)")  # fmt: skip
         a = h.agreement
         if a is not None and a.flagged:
-            where = "at the end" if a.at_end else f"over {100 * a.fraction:.0f} % of the time"
             ref = labels().get(a.reference, a.reference)
-            return False, (f"its scale disagrees with the {ref}'s beyond both sigmas ({where}; up to "
+            return False, (f"its scale disagrees with the {ref}'s beyond both sigmas ({a.where()}; up to "
                            f"{a.worst():.3g} sigma)")  # fmt: skip
         return True, "consistent"
 
