@@ -61,6 +61,7 @@ from mono_slam.eval.scale_results import EvaluationConfig, estimator_rows, refer
 from mono_slam.frontend.slam import run_slam
 from mono_slam.scale.config import ProcessNoise
 from mono_slam.scale.estimate import estimate_scale
+from mono_slam.scale.noise import measured_jerk_density
 from mono_slam.scale.smoother import lowpass_imu, smooth_scale
 
 FLIGHTS = ("MH_01_easy", "MH_03_medium", "MH_05_difficult")
@@ -164,7 +165,8 @@ def main() -> None:
                 "no jerk from data": cells(poses, imu, bTc, seg, ref, cfg=no_jerk),
             }
             print(f"{name} (front end: Sim(3) scale {ref.scale:.4f}, windowed drift {100 * (ref.drift or 0):.1f} %; "
-                  f"offline smoother {100 * (sm.scale / ref.scale - 1):+.2f} %)", flush=True)  # fmt: skip
+                  f"offline smoother {100 * (sm.scale / ref.scale - 1):+.2f} %; the IMU's jerk density "
+                  f"{measured_jerk_density(imu):.3g} (m/s^2)^2/s)", flush=True)  # fmt: skip
             for k, v in rows.items():
                 print(f"  {k:<22} {v}", flush=True)
             fe_ate = frontend_accuracy(poses, gt, fe.tracked_fraction, reference=ref).ate_rmse_m

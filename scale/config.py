@@ -31,9 +31,9 @@ class ProcessNoise:
     scale: float = 1e-6  # 1 / s: lets lambda follow a slow drift (scenario 4: 2.5 % over a run)
     # Raise ``acceleration`` to ``jerk_margin`` times the manoeuvres' white-jerk density
     # measured in the IMU (:func:`scale.noise.measured_jerk_density`): a flight four times
-    # faster than another has 64 times its jerk density (150 (m/s^2)^2/s on V1_01 at 4x,
-    # about 1 on the MH flights), and an acceleration state held to a smaller one lags the
-    # manoeuvres: the filters' scale came out 3-23 % low there.
+    # faster than another has 64 times its jerk density (133 (m/s^2)^2/s on V1_01 at 4x, 0.8-1.3
+    # on the MH flights: bench_scale_ablation.py's headers), and an acceleration state held to
+    # a smaller one lags the manoeuvres: the filters' scale came out 3-23 % low there.
     acceleration_from_data: bool = True
     jerk_margin: float = bounded(3.0, 0.0, low_open=True)
 
