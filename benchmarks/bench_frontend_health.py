@@ -17,7 +17,8 @@ its own): the first map's span and its own drift are printed beside it.
 Run: ``.venv/bin/python benchmarks/bench_frontend_health.py [--no-p3p] [--no-gyro] [--no-widen] [--ekf] [NAME ...]``
 (about 15 minutes here; renders are cached in ``~/.cache/mono-slam``; names pick flights by a
 part of their name, ``--no-p3p`` turns the tracker's P3P hypothesis off, ``--no-gyro`` the
-gyroscope's bridge over gaps of frames, ``--no-widen`` the wider try on a frame the prediction
+gyroscope (its rotation at every frame and over gaps of frames), ``--gyro-gaps-only`` its
+rotation at every frame, ``--no-widen`` the wider try on a frame the prediction
 missed, ``--ekf`` the back end). ``MONO_SLAM_DATA`` points at
 the EuRoC excerpts.
 """
@@ -47,11 +48,11 @@ DROP_START = 0.04  # a frame starts a dropped burst with this probability
 DROP_BURST = (2, 6)  # frames
 
 
-def rendered(name: str, speed: float, duration_s: float | None) -> Path:
+def rendered(name: str, speed: float, duration_s: float | None, seed: int = 1) -> Path:
     out = cache_dir() / f"health-{name}"
     if not (out / "synthetic.yaml").is_file():
         print(f"rendering {out} ...", flush=True)
-        generate_sequence(out, SynthConfig(trajectory=str(V1_01_GT), speed=speed, duration_s=duration_s, seed=1,
+        generate_sequence(out, SynthConfig(trajectory=str(V1_01_GT), speed=speed, duration_s=duration_s, seed=seed,
                                            workers=2, png_compression=0), overwrite=True)  # fmt: skip
     return out
 
@@ -113,8 +114,10 @@ def main() -> None:
     cfg = FrontendConfig()
     if "--no-p3p" in sys.argv:  # the tracker without its P3P hypothesis, for the comparison
         cfg = replace(cfg, tracker=replace(cfg.tracker, pnp_hypothesis=False))
-    if "--no-gyro" in sys.argv:  # gaps of frames predicted by constant velocity alone
-        cfg = replace(cfg, gyro_gaps=False)
+    if "--no-gyro" in sys.argv:  # no gyroscope: gaps of frames and turns predicted by constant velocity alone
+        cfg = replace(cfg, gyro_gaps=False, gyro_frames=False)
+    if "--gyro-gaps-only" in sys.argv:  # the gyroscope across gaps of frames only (the default until 2026-12-24)
+        cfg = replace(cfg, gyro_frames=False)
     if "--no-widen" in sys.argv:  # a frame the prediction missed is not tracked again, wider
         cfg = replace(cfg, tracker=replace(cfg.tracker, widen_below=0.0))
     if "--ekf" in sys.argv:  # the EKF alone
@@ -126,6 +129,9 @@ def main() -> None:
         # the fast class of issue 20 (a render of a fast, aggressive flight lost its scale): at
         # 4x the EKF alone drifts 91 % and the back end does not hold it
         "V1_01 at 4x": rendered("V1_01-x4", 4.0, None),
+        # a render with another seed (its textures, its IMU's noise and bias) at 1.5x: its fast
+        # turns at take-off (30-50 deg/s) lost the scale with the gyroscope across gaps only
+        "V1_01 at 1.5x, seed 7 (60 s)": rendered("V1_01-x1.5-s7", 1.5, 60.0, seed=7),
     }
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(tmp)

@@ -31,6 +31,27 @@ def test_resting_camera_stays_put_and_keeps_its_features(euroc_root: Path) -> No
     assert len(tr.state.features) >= 30
 
 
+REST_TURN_MAX_DEG = 0.5  # the orientation's largest change from the first frame (measured 0.23)
+
+
+def test_the_real_gyroscope_s_rate_at_every_frame_keeps_the_resting_camera_put(euroc_root: Path,
+                                                                              tmp_path: Path) -> None:  # fmt: skip
+    """The pose source with the real IMU (its bias about 0.08 rad/s, found from the first 20 frame
+    pairs): the rate is measured at every frame after them and the camera neither moves nor turns."""
+    from scipy.spatial.transform import Rotation
+
+    from mono_slam.frontend.backend import BackendConfig
+    from mono_slam.frontend.sources import FrontendConfig, run_source
+
+    cfg = FrontendConfig(backend=BackendConfig(kind="none"))
+    res = run_source(euroc_root / "V1_01_easy_micro", tmp_path / "out", cfg)
+    n = len(res.trajectory.timestamps_ns)
+    assert n == 95 and any(f"measured the angular velocity at {n - 21} frames" in line for line in res.log)
+    p, q = res.trajectory.positions, Rotation.from_quat(res.trajectory.quaternions)
+    assert np.abs(p - p[0]).max() < REST_DRIFT_MAX
+    assert np.degrees((q[0].inv() * q).magnitude()).max() < REST_TURN_MAX_DEG
+
+
 def test_slam_command_writes_outputs_and_skips_bad_frames(euroc_root: Path, tmp_path: Path) -> None:
     import shutil
 

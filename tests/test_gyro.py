@@ -1,5 +1,5 @@
-"""The gyroscope's rotation across a gap of frames (mono_slam.frontend.gyro), numerically,
-and what it does for the tracker and the pose source."""
+"""The gyroscope's rotation across a gap of frames and its rate at every frame
+(mono_slam.frontend.gyro), numerically, and what they do for the tracker and the pose source."""
 
 from __future__ import annotations
 
@@ -19,6 +19,8 @@ from mono_slam.datasets.sequence import open_sequence
 from mono_slam.frontend.geometry import matrix_to_quat, quat_to_matrix
 from mono_slam.frontend.gyro import GyroBridge, so3_exp, so3_log
 from mono_slam.frontend.sources import FrontendConfig, run_source
+from mono_slam.frontend.state import MonoSlamState
+from mono_slam.frontend.tracker import TrackerConfig
 
 RATE_HZ = 200.0
 INTEGRAL_TOL_RAD = 1e-5  # 200 Hz samples of a smooth rate, midpoint rule, against a fine integral
@@ -129,7 +131,8 @@ def drop_frames(src: Path, dst: Path, gaps: list[range]) -> Path:
 
 def test_the_pose_source_bridges_gaps_and_leaves_frames_without_one_as_they_were(flight8: Path,
                                                                                  tmp_path: Path) -> None:  # fmt: skip
-    base = replace(FrontendConfig(), backend=replace(FrontendConfig().backend, kind="none"))
+    # the gyroscope across gaps alone: its rate at every frame has a test of its own below
+    base = replace(FrontendConfig(), gyro_frames=False, backend=replace(FrontendConfig().backend, kind="none"))
     on, off = base, replace(base, gyro_gaps=False)
     # no gap: the gyroscope is never asked, the trajectory is the one without it
     a = run_source(flight8, tmp_path / "a", on).trajectory
@@ -163,3 +166,100 @@ def test_an_imu_that_does_not_read_leaves_the_front_end_running_and_says_so(
     assert len(res.trajectory.timestamps_ns) > 0
     note = [line for line in res.log if line.startswith("gyroscope: not used")]
     assert len(note) == 1 and "data.csv:51" in note[0]
+
+
+# a measured rate of 0.62 rad/s over 0.05 s: the update's first-order rotation against the
+# exponential differs by O((w dt)^2 / 2) of 0.03 rad, below this
+RATE_ROTATION_TOL_RAD = 1e-4
+
+
+def test_a_measured_rate_turns_the_orientation_as_the_motion_model_does() -> None:
+    """After a prediction from a known orientation with an uncertain angular velocity, an exact
+    rate ``z`` sets the state's ``w`` to it and, through their covariance, the orientation to
+    ``q0 Exp(z dt)``: the model's own rotation over the interval (eq. 1-2)."""
+    state = MonoSlamState.at_rest(sigma_w=1.0)
+    dt, z = 0.05, np.array([0.3, -0.5, 0.2])
+    state.predict(dt, 4.0, 6.0)
+    S = state.P[10:13, 10:13] + np.eye(3) * 1e-6**2
+    nis = state.update_angular_rate(z, 1e-6)
+    assert nis == pytest.approx(float(z @ np.linalg.solve(S, z)), rel=1e-6)
+    np.testing.assert_allclose(state.x[10:13], z, atol=1e-6)
+    angle = np.linalg.norm(so3_log(quat_to_matrix(state.q).T @ so3_exp(z * dt)))
+    assert angle < RATE_ROTATION_TOL_RAD
+    assert np.all(np.sqrt(np.diag(state.P[10:13, 10:13])) < 2e-6)  # the rate now known to its sigma
+
+
+def test_the_rate_s_short_covariance_update_equals_the_joseph_form() -> None:
+    """``update_angular_rate`` updates P as ``P - K S K^T``; the general update's Joseph form
+    (``_correct``) gives the same state and covariance on a map of features."""
+    rng = np.random.default_rng(4)
+    a, cfg = MonoSlamState.at_rest(sigma_w=0.3), TrackerConfig()
+    for _ in range(20):
+        a.add_feature(rng.uniform([60, 60], [580, 420]), CAM, cfg.sigma_pixel, cfg.rho0, cfg.sigma_rho)
+    a.predict(0.05, cfg.sigma_accel, cfg.sigma_alpha)
+    b = MonoSlamState(a.x.copy(), a.P.copy())
+    z, sigma = np.array([0.4, -0.2, 0.9]), 0.02
+    nis = a.update_angular_rate(z, sigma)
+    R = np.eye(3) * sigma**2
+    nis_b = b._correct(z - b.x[10:13], b.P[:, 10:13].copy(), b.P[10:13, 10:13] + R, R)
+    assert nis == pytest.approx(nis_b, rel=1e-12)
+    np.testing.assert_allclose(a.x, b.x, atol=1e-12)
+    np.testing.assert_allclose(a.P, b.P, atol=1e-12)
+    np.testing.assert_array_equal(a.P, a.P.T)
+
+
+# the camera's position error after 15 frames of a sudden 2 rad/s turn about its centre, the
+# median over ten seeded maps (measured 0.023 m with the rate, 0.197 m without; the features'
+# depths 2-5 m, unknown to the EKF)
+TURN_POSITION_WITH_RATE_M, TURN_POSITION_WITHOUT_M = 0.05, 0.1
+
+
+def sudden_turn(seed: int, with_rate: bool, rate: float = 2.0, frames: int = 15) -> float:
+    """A map of 30 features of prior depth, the camera at rest, then turning about its centre at
+    ``rate`` rad/s from one frame to the next: the EKF's position error at the end."""
+    rng = np.random.default_rng(seed)
+    cfg = TrackerConfig()
+    state = MonoSlamState.at_rest()
+    points = []
+    for _ in range(30):
+        uv = rng.uniform([60, 60], [580, 420])
+        state.add_feature(uv, CAM, cfg.sigma_pixel, cfg.rho0, cfg.sigma_rho)
+        ray = CAM.unproject(uv[None])[0]
+        points.append(ray / np.linalg.norm(ray) * rng.uniform(2.0, 5.0))
+    axis = np.array([0.2, 1.0, 0.1]) / np.linalg.norm([0.2, 1.0, 0.1])
+    dt = 0.05
+    for k in range(1, frames + 1):
+        state.predict(dt, cfg.sigma_accel, cfg.sigma_alpha)
+        if with_rate:  # the gyroscope's rate with 2 mrad/s of noise
+            state.update_angular_rate(rate * axis + rng.normal(0.0, 0.002, 3), np.radians(cfg.gyro_rate_sigma_deg_s))
+        wRc = Rotation.from_rotvec(rate * dt * k * axis).as_matrix()
+        seen = np.array([CAM.project((p @ wRc)[None])[0] for p in points]) + rng.normal(0.0, 0.3, (30, 2))
+        rows = np.flatnonzero(np.all((seen > 10) & (seen < [CAM.width - 10, CAM.height - 10]), axis=1))
+        proj = state.project_batch(CAM)
+        R = np.eye(2 * rows.size) * cfg.sigma_pixel**2
+        state.update_features((seen[rows] - proj.uv[rows]).ravel(), proj, rows, R)
+    return float(np.linalg.norm(state.r))  # it never moved
+
+
+def test_with_the_gyroscope_s_rate_a_sudden_turn_is_not_taken_for_translation() -> None:
+    """The mechanism behind the fast turns that lost the map's scale (docs/frontend.md, "Fast
+    turns"): from image motion alone the EKF explains a turn it did not predict partly by a
+    translation, which the features of prior depth allow; the measured rate leaves it none."""
+    with_rate = np.median([sudden_turn(seed, True) for seed in range(10)])
+    without = np.median([sudden_turn(seed, False) for seed in range(10)])
+    assert with_rate < TURN_POSITION_WITH_RATE_M < TURN_POSITION_WITHOUT_M < without
+
+
+def test_the_pose_source_measures_the_rate_at_every_frame_once_the_bias_is_known(flight8: Path,
+                                                                                tmp_path: Path) -> None:  # fmt: skip
+    base = replace(FrontendConfig(), backend=replace(FrontendConfig().backend, kind="none"))
+    assert base.gyro_frames  # the default
+    res = run_source(flight8, tmp_path / "a", base)
+    plain = run_source(flight8, tmp_path / "b", replace(base, gyro_frames=False)).trajectory
+    n = len(res.trajectory.timestamps_ns)
+    # no gap: every frame after the first 20 pairs (the bias's min_pairs) and the first frame
+    line = [x for x in res.log if x.startswith("gyroscope:")]
+    assert len(line) == 1 and f"measured the angular velocity at {n - 21} frames, bridged 0 gaps" in line[0]
+    # before the bias is known the rate is not used: the frames so far are those without it
+    np.testing.assert_array_equal(res.trajectory.positions[:21], plain.positions[:21])
+    assert not np.array_equal(res.trajectory.positions, plain.positions)

@@ -125,9 +125,11 @@ def test_a_hands_jerk_is_held_with_the_prior_and_lost_without_it(tmp_path: Path)
     out = {}
     for prior in (False, True):
         # without the prior, the 2008 tracker: the wider prediction of a missed frame holds this
-        # jerk too (tracked 1.0, 0.6 deg; measured), so it is off in both runs here
+        # jerk too (tracked 1.0, 0.6 deg; measured), so it is off in both runs here; and without
+        # the gyroscope's rate, which holds it too (below): the prior is what a sequence without
+        # an IMU has
         tracker = replace(TrackerConfig(), rotation_prior=prior, widen_below=0.0)
-        cfg = FrontendConfig(tracker=tracker, backend=BackendConfig(kind="none"))
+        cfg = FrontendConfig(tracker=tracker, backend=BackendConfig(kind="none"), gyro_frames=False)
         out[prior] = run_source(seq, tmp_path / f"out_{prior}", cfg)
     without, with_ = out[False], out[True]
     assert with_.tracked_fraction >= JERK_TRACKED
@@ -135,6 +137,11 @@ def test_a_hands_jerk_is_held_with_the_prior_and_lost_without_it(tmp_path: Path)
     assert any("corrected the prediction of" in ln and not ln.endswith(" 0 frames") for ln in with_.log)
     # the failure the prior fixes is there without it
     assert without.tracked_fraction < JERK_TRACKED or _orientation_drift_deg(seq, without.trajectory) > 10
+    # the gyroscope's rate at every frame (the default with an IMU) holds the jerk without the prior
+    tracker = replace(TrackerConfig(), rotation_prior=False, widen_below=0.0)
+    gyro = run_source(seq, tmp_path / "out_gyro", FrontendConfig(tracker=tracker, backend=BackendConfig(kind="none")))
+    assert gyro.tracked_fraction >= JERK_TRACKED
+    assert _orientation_drift_deg(seq, gyro.trajectory) < JERK_DRIFT_DEG
 
 
 def test_a_smooth_flight_is_tracked_as_without_the_prior(flight8: Path, tmp_path: Path) -> None:
@@ -145,7 +152,7 @@ def test_a_smooth_flight_is_tracked_as_without_the_prior(flight8: Path, tmp_path
         # without the prior, the 2008 tracker: the wider prediction of a missed frame holds this
         # jerk too (tracked 1.0, 0.6 deg; measured), so it is off in both runs here
         tracker = replace(TrackerConfig(), rotation_prior=prior, widen_below=0.0)
-        cfg = FrontendConfig(tracker=tracker, backend=BackendConfig(kind="none"))
+        cfg = FrontendConfig(tracker=tracker, backend=BackendConfig(kind="none"), gyro_frames=False)
         runs.append(run_source(flight8, tmp_path / f"out_{prior}", cfg))
     a, b = runs[0].trajectory, runs[1].trajectory
     assert "rotation prior: corrected the prediction of 0 frames" in runs[1].log

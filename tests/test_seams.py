@@ -177,8 +177,12 @@ def test_a_new_sequence_format_is_one_class(toy_format: None, short_synth: Path,
     assert steps["frontend"]["status"] == "ok" and steps["evaluate"]["status"] == "ok"
     m = json.loads((latest / "metrics.json").read_text())
     assert m["frontend_ate_sim3"] < 0.05  # the front end, evaluated against the format's ground truth
-    # the same images and calibration as the EuRoC original: the same trajectory
-    ref = runner.invoke(app, ["slam", str(short_synth), "--out", str(tmp_path / "ref"), "--every", "2"])
+    # the same images and calibration as the EuRoC original: the same trajectory (the original
+    # has an IMU, whose gyroscope the front end would use: not here)
+    no_gyro = tmp_path / "no_gyro.yaml"
+    no_gyro.write_text("frontend:\n  gyro_frames: false\n  gyro_gaps: false\n")
+    ref = runner.invoke(app, ["slam", str(short_synth), "--out", str(tmp_path / "ref"), "--every", "2", "--config",
+                              str(no_gyro)])  # fmt: skip
     assert ref.exit_code == 0, ref.output
     a, b = read_tum(latest / "frontend" / "trajectory.tum"), read_tum(tmp_path / "ref" / "trajectory.tum")
     np.testing.assert_array_equal(a.timestamps_ns, b.timestamps_ns)

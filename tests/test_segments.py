@@ -127,8 +127,9 @@ def test_frames_that_keep_one_inlier_but_are_not_tracked_re_initialise_the_map(
     process = Tracker.process
     calls = {"n": 0}
 
-    def lost_from_frame_30(self: Tracker, t_ns: int, image: np.ndarray, turn: np.ndarray | None = None) -> FrameStats:
-        st = process(self, t_ns, image, turn)
+    def lost_from_frame_30(self: Tracker, t_ns: int, image: np.ndarray, turn: np.ndarray | None = None,
+                           rate: np.ndarray | None = None) -> FrameStats:  # fmt: skip
+        st = process(self, t_ns, image, turn, rate)
         k, calls["n"] = calls["n"], calls["n"] + 1
         if 30 <= k < 40:  # what a lost track looks like: its own hypothesis, nothing else
             return replace(st, inliers=1, rescued=0, tracked=False)

@@ -19,8 +19,9 @@ def scripted(tracker: Tracker, inliers: dict[float, int]) -> list[float]:
     try would, and reports ``inliers[widen]`` of 30 visible; returns the widen factors asked for."""
     asked: list[float] = []
 
-    def track(image, small, dt, turn, first, widen):  # type: ignore[no-untyped-def]
+    def track(image, small, dt, turn, rate, first, widen):  # type: ignore[no-untyped-def]
         asked.append(widen)
+        rates.append(rate)
         tracker.state.x = tracker.state.x + widen  # each try leaves its own state
         for info in tracker.info.values():
             info.attempts += 1
@@ -29,6 +30,8 @@ def scripted(tracker: Tracker, inliers: dict[float, int]) -> list[float]:
         visible = Visible(tracker.state.project_batch(CAM), np.arange(30), np.zeros((30, 2, 2)))
         return visible, {}, inliers[widen], 0
 
+    rates: list[np.ndarray | None] = []
+    tracker.rates_asked = rates  # type: ignore[attr-defined]
     tracker._track = track  # type: ignore[method-assign]
     tracker.manage = lambda image, visible: 0  # type: ignore[method-assign]  # the map as it was
     return asked
@@ -66,6 +69,19 @@ def test_a_wider_try_that_is_no_better_leaves_the_first_try_as_it_was() -> None:
     assert st.inliers == 8
     np.testing.assert_array_equal(tracker.state.x[: x0.size], x0 + 1.0)
     assert tracker.pnp_used == 1
+
+
+def test_the_wider_try_is_the_tracker_without_the_gyroscope_s_rate() -> None:
+    """The first try takes the gyroscope's rate; the wider one does not: with the rotation pinned
+    a fast flight's miss is its translation, which the rotation's share of the search regions
+    covered (docs/frontend.md, "Fast turns")."""
+    tracker, _, _ = known_map(1)
+    tracker.t_last = 0
+    asked = scripted(tracker, {1.0: 8, 2.0: 25})
+    rate = np.array([0.1, -0.2, 0.3])
+    tracker.process(50_000_000, FRAME, rate=rate)
+    rates = tracker.rates_asked  # type: ignore[attr-defined]
+    assert asked == [1.0, 2.0] and rates[0] is rate and rates[1] is None
 
 
 def test_off_means_one_try_whatever_the_frame() -> None:

@@ -1,4 +1,4 @@
-"""The camera's rotation across a gap of frames, from the gyroscope.
+"""The camera's rotation across a gap of frames, and its rate between frames, from the gyroscope.
 
 The 2008 model predicts the camera across a gap of frames with constant velocity. Over a
 few dropped frames of a fast flight the camera turns by degrees the model does not know, the
@@ -10,6 +10,10 @@ of consecutive samples, interpolated at the gap's ends) and turned into the came
 by the extrinsic rotation (``c0Rc1 = cRb b0Rb1 bRc``). The tracker takes it as a measurement
 of its orientation (:meth:`~mono_slam.frontend.tracker.Tracker.process`); only the rotation,
 since the accelerometer's translation needs the metric scale the front end does not have.
+Between frames without a gap, ``Log(c0Rc1) / dt`` is the camera's mean rate, a measurement of
+the EKF's angular velocity (:meth:`~mono_slam.frontend.state.MonoSlamState.update_angular_rate`):
+on a fast turn the images alone let the EKF take rotation for translation (docs/frontend.md,
+"Fast turns").
 
 The gyroscope's bias is estimated from the frames without a gap, where the EKF's own
 rotation between two tracked frames is good (``b ~ Log(c0Rc1_vis^T c0Rc1_gyro) / dt``,
@@ -35,6 +39,19 @@ def so3_exp(w: np.ndarray) -> np.ndarray:
     if a < 1e-8:
         return np.eye(3) + K + 0.5 * K @ K
     return np.eye(3) + np.sin(a) / a * K + (1.0 - np.cos(a)) / a**2 * K @ K
+
+
+def so3_exp_many(w: np.ndarray) -> np.ndarray:
+    """:func:`so3_exp` of each row of ``w`` (m, 3) at once: (m, 3, 3)."""
+    a = np.linalg.norm(w, axis=1)
+    K = np.zeros((w.shape[0], 3, 3))
+    K[:, 0, 1], K[:, 0, 2], K[:, 1, 2] = -w[:, 2], w[:, 1], -w[:, 0]
+    K[:, 1, 0], K[:, 2, 0], K[:, 2, 1] = w[:, 2], -w[:, 1], w[:, 0]
+    small = a < 1e-8
+    safe = np.where(small, 1.0, a)
+    s = np.where(small, 1.0, np.sin(safe) / safe)  # the series' first terms below 1e-8
+    c = np.where(small, 0.5, (1.0 - np.cos(safe)) / safe**2)
+    return np.eye(3) + s[:, None, None] * K + c[:, None, None] * (K @ K)
 
 
 def so3_log(R: np.ndarray) -> np.ndarray:
@@ -79,9 +96,14 @@ class GyroBridge:
         return self.t_ns.size >= 2 and int(self.t_ns[0]) <= t0_ns and t1_ns <= int(self.t_ns[-1])
 
     @property
+    def bias_known(self) -> bool:
+        """Whether enough frame pairs were seen for :attr:`bias` to be more than zero."""
+        return len(self._pairs) >= self.min_pairs
+
+    @property
     def bias(self) -> np.ndarray:
         """The gyroscope's bias (rad/s, body frame) from the frame pairs seen so far."""
-        if len(self._pairs) < self.min_pairs:
+        if not self.bias_known:
             return np.zeros(3)
         for pair in self._pairs:
             if pair.bias is None:
@@ -99,13 +121,18 @@ class GyroBridge:
         if bias is not None:
             w = w - bias
         R = np.eye(3)
-        for k in range(len(t) - 1):
-            R = R @ so3_exp(0.5 * (w[k] + w[k + 1]) * (t[k + 1] - t[k]))
+        for step in so3_exp_many(0.5 * (w[:-1] + w[1:]) * np.diff(t)[:, None]):
+            R = R @ step
         return R
 
     def camera_rotation(self, t0_ns: int, t1_ns: int) -> np.ndarray:
         """``c0Rc1``, the camera's rotation from ``t0`` to ``t1``, bias removed."""
         return self.bRc.T @ self.body_rotation(t0_ns, t1_ns, self.bias) @ self.bRc
+
+    def camera_rate(self, t0_ns: int, t1_ns: int) -> np.ndarray:
+        """The camera's mean angular velocity from ``t0`` to ``t1`` (rad/s, camera frame, bias
+        removed): ``Log(c0Rc1) / dt``, the constant rate that turns the camera so."""
+        return so3_log(self.camera_rotation(t0_ns, t1_ns)) / ((t1_ns - t0_ns) * 1e-9)
 
     def observe(self, t0_ns: int, t1_ns: int, c0Rc1: np.ndarray) -> None:
         """A frame pair whose rotation the camera measured (``c0Rc1``, no gap between them):

@@ -140,7 +140,7 @@ class MonoSlam(PoseSource):
         if self.overlay_dir is not None:
             writers.append(ImageSequenceWriter(self.overlay_dir))
         backend = start_backend(cam.sensor.model, self.cfg.backend) if self.cfg.backend.kind != "none" else None
-        bridge = gyro_bridge(seq, result.log) if self.cfg.gyro_gaps else None
+        bridge = gyro_bridge(seq, result.log) if self.cfg.gyro_gaps or self.cfg.gyro_frames else None
         gap_ns = gap_threshold_ns(cam.timestamps[idx], self.cfg.gap_factor)
         last: tuple[int, np.ndarray] | None = None  # the last tracked frame's time and wRc, with no gap since
         t0 = time.perf_counter()
@@ -162,10 +162,15 @@ class MonoSlam(PoseSource):
                     image = frame.image
                     t_ns, t_last = int(cam.timestamps[k]), tracker.t_last
                     gap = t_last is not None and t_ns - t_last > gap_ns
-                    turn = None
-                    if gap and bridge is not None and t_last is not None and bridge.covers(t_last, t_ns):
-                        turn = bridge.camera_rotation(t_last, t_ns)
-                    st = tracker.process(t_ns, image, turn)
+                    turn = rate = None  # the gyroscope's rotation over a gap, its rate between frames
+                    if bridge is not None and t_last is not None and bridge.covers(t_last, t_ns):
+                        if gap and self.cfg.gyro_gaps:
+                            turn = bridge.camera_rotation(t_last, t_ns)
+                        elif not gap and self.cfg.gyro_frames and bridge.bias_known:
+                            # not before its bias is: a render's 0.014 rad/s, taken as a turn
+                            # of the camera at rest, left V1_01 at 2x with a map of the wrong scale
+                            rate = bridge.camera_rate(t_last, t_ns)
+                    st = tracker.process(t_ns, image, turn, rate)
                     if new_map:
                         result.map_starts.append(st.t_ns)
                         new_map = False
@@ -240,7 +245,8 @@ class MonoSlam(PoseSource):
             result.log.append(f"rotation prior: corrected the prediction of {tracker.prior_fired} frames")
         if bridge is not None:
             b = ", ".join(f"{v:+.4f}" for v in bridge.bias)
-            result.log.append(f"gyroscope: bridged {tracker.gyro_bridged} gaps of frames (its bias [{b}] rad/s)")
+            rated = f"measured the angular velocity at {tracker.gyro_rated} frames, " if self.cfg.gyro_frames else ""
+            result.log.append(f"gyroscope: {rated}bridged {tracker.gyro_bridged} gaps of frames (its bias [{b}] rad/s)")
         if tracker.cfg.widen_below > 0:
             result.log.append(f"wider prediction: {tracker.widened} frames tracked again, the wider try kept on "
                               f"{tracker.widened_kept}")  # fmt: skip

@@ -77,6 +77,11 @@ class FrontendConfig:
     # `dataset info`'s gaps) is bridged by the gyroscope's rotation when the sequence has an IMU
     # (mono_slam.frontend.gyro)
     gyro_gaps: bool = True
+    # mono: between frames without a gap, the gyroscope's mean rate measures the EKF's angular
+    # velocity (once its bias is known): on a fast turn the EKF otherwise takes rotation for
+    # translation, its new features' parallax contradicts it and their depths never converge
+    # (docs/frontend.md, "Fast turns: the gyroscope's rate at every frame")
+    gyro_frames: bool = True
     gap_factor: float = bounded(GAP_FACTOR, 1.0, low_open=True)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)  # mono: a keyframe bundle adjustment behind it

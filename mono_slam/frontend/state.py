@@ -265,6 +265,27 @@ class MonoSlamState:
             self._correct(residual, self.P[:, 3:7].copy(), S, R)
         return nis
 
+    def update_angular_rate(self, w_meas: np.ndarray, sigma_rad_s: float) -> float:
+        """EKF update with a measurement of the camera's angular velocity ``w`` (rad/s, camera
+        frame: the state's ``w``, eq. 1-2), ``sigma_rad_s`` per axis. After :meth:`predict` the
+        state's ``w`` is the rate that turned the last frame's orientation into this one's
+        (``q_{k+1} = q_k x q((w_k + Omega) dt)``, ``w_{k+1} = w_k + Omega``), so a measured mean
+        rate over the interval corrects the orientation through their covariance, with no
+        assumption about the last frame's orientation (a measurement of ``q`` built on the last
+        frame's estimate would count that estimate twice, frame after frame). Returns the NIS."""
+        residual = np.asarray(w_meas, float) - self.x[10:13]
+        PHt = self.P[:, 10:13].copy()  # H = [0 I3 0] at w: P H^T is P's columns of w
+        L = np.linalg.cholesky(PHt[10:13] + np.eye(3) * sigma_rad_s**2)  # S = H P H^T + R = L L^T
+        KL = solve_triangular(L, PHt.T, lower=True).T  # K L, with K = P H^T S^-1
+        w = solve_triangular(L, residual, lower=True)
+        self.x = self.x + KL @ w
+        self.x[3:7] /= np.linalg.norm(self.x[3:7])
+        # P - K S K^T, not the Joseph form of _correct: with the gain exact to rounding (a 3 x 3
+        # S through its Cholesky factor) the two agree, and this one is two passes over P
+        # instead of five, at every frame (tests/test_gyro.py compares them)
+        self.P -= KL @ KL.T
+        return float(w @ w)
+
     def update_features(self, residual: np.ndarray, proj: BatchProjection, sel: np.ndarray, R: np.ndarray) -> float:
         """:meth:`update` for feature measurements, with ``P H^T`` and ``S`` built from the
         sparse rows of ``proj`` (13 non-zero columns per feature) instead of a dense ``H``."""

@@ -6,7 +6,9 @@ Per frame, as a recipe:
    orientation measured from the last frame's inliers, followed into this one, disagrees
    with it (a hand's jerk), the prediction is corrected by it (``prior``:
    :mod:`mono_slam.frontend.rotation_prior`); across a gap of frames, by the gyroscope's
-   rotation when the pose source has one (:meth:`Tracker.bridge`);
+   rotation when the pose source has one (:meth:`Tracker.bridge`), and between frames without
+   one by its mean rate, a measurement of the angular velocity
+   (``MonoSlamState.update_angular_rate``);
 2. ``search``: every feature predicted to be in view is looked for by NCC inside its
    95 % innovation ellipse (``mono_slam.frontend.matching.search``), with its first-view patch
    warped to the predicted view (``mono_slam.frontend.patches``);
@@ -19,8 +21,9 @@ Per frame, as a recipe:
 4. ``rescue``: the other matches are predicted again from the updated state and kept if
    their Mahalanobis distance passes chi2(2, 0.99); they make a second update;
    If the inliers are fewer than ``widen_below`` of the visible features, steps 1-4 run again
-   from the last frame's state with the motion noise times ``widen`` (a fast flight's
-   accelerations leave the default prediction's search regions), and the better try stands;
+   from the last frame's state with the motion noise times ``widen`` and without the
+   gyroscope's rate (a fast flight's accelerations leave the default prediction's search
+   regions), and the better try stands;
 5. ``manage``: features that fail too often or fall behind the camera are deleted,
    well-estimated ones are converted to XYZ (linearity index < 0.1), and new corners are
    detected (Shi-Tomasi) in image regions without features until ``target`` are visible.
@@ -97,6 +100,9 @@ class TrackerConfig:
     # (a residual bias of 0.026 rad/s allowed for; the estimate came within 0.001 rad/s of a
     # render's bias in bench_frontend_health.py)
     gyro_sigma_deg_s: float = bounded(1.5, 0.0, low_open=True)
+    # the gyroscope's mean rate between two frames without a gap (frontend.gyro_frames): a
+    # measurement of the angular velocity with this sigma per axis
+    gyro_rate_sigma_deg_s: float = bounded(1.5, 0.0, low_open=True)
     min_ncc: float = bounded(0.8, 0.0, 1.0, low_open=True)
     inlier_px: float = 3.0  # px: a low-innovation inlier of a 1-point hypothesis (MSAC threshold)
     hypotheses: int = 30
@@ -142,7 +148,7 @@ class Kept:
     x: np.ndarray
     P: np.ndarray
     counts: dict[int, tuple[int, int]]  # feature id: (attempts, matches)
-    counters: tuple[int, int, int]  # prior_fired, pnp_used, gyro_bridged
+    counters: tuple[int, int, int, int]  # prior_fired, pnp_used, gyro_bridged, gyro_rated
     streams: tuple[Mapping[str, Any], Mapping[str, Any]]  # the states of rng and prior_rng
 
 
@@ -226,6 +232,7 @@ class Tracker:
         self.prior_fired = 0  # frames whose prediction the rotation prior corrected
         self.pnp_used = 0  # frames whose inliers came from the P3P hypothesis
         self.gyro_bridged = 0  # frames whose orientation the gyroscope's rotation over a gap corrected
+        self.gyro_rated = 0  # frames whose angular velocity the gyroscope's mean rate since the last frame corrected
         self.widened = 0  # frames tracked again with a wider prediction (widen_below)
         self.widened_kept = 0  # of which the wider try had more inliers and stands
         self.retired: list[Retired] = []  # the features the last frame removed from the map
@@ -243,9 +250,12 @@ class Tracker:
             self._times[step] = self._times.get(step, 0.0) + time.perf_counter() - t0
 
     # ------------------------------------------------------------------------- the recipe
-    def process(self, t_ns: int, image: np.ndarray, turn: np.ndarray | None = None) -> FrameStats:
+    def process(self, t_ns: int, image: np.ndarray, turn: np.ndarray | None = None,
+                rate: np.ndarray | None = None) -> FrameStats:  # fmt: skip
         """Track one frame. ``turn``: the camera's rotation since the last frame (``c0Rc1``)
-        measured by other means (the gyroscope, over a gap of frames: :mod:`~mono_slam.frontend.gyro`)."""
+        measured by other means (the gyroscope, over a gap of frames: :mod:`~mono_slam.frontend.gyro`);
+        ``rate``: the camera's mean angular velocity since the last frame (rad/s, camera frame;
+        the gyroscope, between frames without a gap)."""
         self._times = {}
         first = self.t_last is None or not self.state.features  # a new map: its pose is the origin
         dt = (t_ns - self.t_last) * 1e-9 if self.t_last is not None else None
@@ -254,13 +264,17 @@ class Tracker:
         if self.cfg.rotation_prior:
             with self._timed("prior"):
                 small = shrink(image)
-        visible, matches, inliers, rescued = self._track(image, small, dt, turn, first, 1.0)
+        visible, matches, inliers, rescued = self._track(image, small, dt, turn, rate, first, 1.0)
         if last is not None and inliers + rescued < self.cfg.widen_below * len(visible):
             # the prediction missed: the same frame again from the last state, predicted wider
             self.widened += 1
             tried = self._keep(1), (visible, matches, inliers, rescued, self._inliers, self._rescued)
             self._restore(last)
-            wide = self._track(image, small, dt, turn, first, self.cfg.widen)
+            # without the gyroscope's rate: it pins the rotation, and what a fast flight's
+            # prediction misses is then its translation, which only the rotation's slack of the
+            # search regions covered (V1_01 at 4x: 2 of 3 RANSAC seeds lost the take-off's
+            # features with the rate in this try too, none without)
+            wide = self._track(image, small, dt, turn, None, first, self.cfg.widen)
             if wide[2] + wide[3] > inliers + rescued:
                 visible, matches, inliers, rescued = wide
                 self.widened_kept += 1
@@ -288,16 +302,21 @@ class Tracker:
         return FrameStats(t_ns, len(visible), len(matches), inliers, rescued, len(self.state.features),
                           self.state.x.size, new, dict(self._times), tracked, sigma, known)  # fmt: skip
 
-    def _track(self, image: np.ndarray, small: np.ndarray, dt: float | None, turn: np.ndarray | None, first: bool,
+    def _track(self, image: np.ndarray, small: np.ndarray, dt: float | None, turn: np.ndarray | None,
+               rate: np.ndarray | None, first: bool,
                widen: float) -> tuple[Visible, dict[int, np.ndarray], int, int]:  # fmt: skip
         """Predict (the motion noise times ``widen``), correct the prediction (the gyroscope's
-        ``turn``, the rotation prior), search and update: the frame up to its feature management."""
+        ``turn`` or ``rate``, the rotation prior), search and update: the frame up to its feature
+        management."""
         with self._timed("predict"):
             if dt is not None:
                 q_last = self.state.q.copy()
                 self.state.predict(dt, widen * self.cfg.sigma_accel, widen * self.cfg.sigma_alpha)
                 if turn is not None and not first:
                     self.bridge(q_last, turn, dt)
+                elif rate is not None and not first:
+                    self.state.update_angular_rate(rate, np.radians(self.cfg.gyro_rate_sigma_deg_s))
+                    self.gyro_rated += 1
         with self._timed("project"):
             visible = self.predict_visible()
         if self.cfg.rotation_prior:
@@ -323,13 +342,13 @@ class Tracker:
         P_kept = self._kept_buffers[slot][: P.size].reshape(P.shape)
         np.copyto(P_kept, P)
         return Kept(self.state.x.copy(), P_kept, counts,
-                    (self.prior_fired, self.pnp_used, self.gyro_bridged),
+                    (self.prior_fired, self.pnp_used, self.gyro_bridged, self.gyro_rated),
                     (self.rng.bit_generator.state, self.prior_rng.bit_generator.state))  # fmt: skip
 
     def _restore(self, kept: Kept) -> None:
         """Back to what :meth:`_keep` kept."""
         self.state.x, self.state.P = kept.x.copy(), kept.P.copy()
-        self.prior_fired, self.pnp_used, self.gyro_bridged = kept.counters
+        self.prior_fired, self.pnp_used, self.gyro_bridged, self.gyro_rated = kept.counters
         self.rng.bit_generator.state, self.prior_rng.bit_generator.state = kept.streams
         for fid, (attempts, matches) in kept.counts.items():
             info = self.info[fid]
