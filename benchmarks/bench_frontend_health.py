@@ -15,10 +15,10 @@ The whole run's drift mixes maps once the front end re-initialises (each map has
 its own): the first map's span and its own drift are printed beside it.
 
 Run: ``.venv/bin/python benchmarks/bench_frontend_health.py [--no-p3p] [--no-gyro] [--no-widen] [--ekf] [NAME ...]``
-(about 15 minutes here; renders are cached in ``~/.cache/mono-slam``; names pick flights by a
+(about 17 minutes here; renders are cached in ``~/.cache/mono-slam``; names pick flights by a
 part of their name, ``--no-p3p`` turns the tracker's P3P hypothesis off, ``--no-gyro`` the
-gyroscope (its rotation at every frame and over gaps of frames), ``--gyro-gaps-only`` its
-rotation at every frame, ``--no-widen`` the wider try on a frame the prediction
+gyroscope (its rate at every frame and its rotation over gaps of frames), ``--gyro-gaps-only``
+its rate at every frame, ``--no-widen`` the wider try on a frame the prediction
 missed, ``--ekf`` the back end). ``MONO_SLAM_DATA`` points at
 the EuRoC excerpts.
 """

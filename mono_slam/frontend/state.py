@@ -275,16 +275,10 @@ class MonoSlamState:
         frame's estimate would count that estimate twice, frame after frame). Returns the NIS."""
         residual = np.asarray(w_meas, float) - self.x[10:13]
         PHt = self.P[:, 10:13].copy()  # H = [0 I3 0] at w: P H^T is P's columns of w
-        L = np.linalg.cholesky(PHt[10:13] + np.eye(3) * sigma_rad_s**2)  # S = H P H^T + R = L L^T
-        KL = solve_triangular(L, PHt.T, lower=True).T  # K L, with K = P H^T S^-1
-        w = solve_triangular(L, residual, lower=True)
-        self.x = self.x + KL @ w
-        self.x[3:7] /= np.linalg.norm(self.x[3:7])
-        # P - K S K^T, not the Joseph form of _correct: with the gain exact to rounding (a 3 x 3
-        # S through its Cholesky factor) the two agree, and this one is two passes over P
-        # instead of five, at every frame (tests/test_gyro.py compares them)
-        self.P -= KL @ KL.T
-        return float(w @ w)
+        R = np.eye(3) * sigma_rad_s**2
+        # the short covariance form: at every frame, and with a 3 x 3 S the gain is exact to
+        # rounding (tests/test_gyro.py compares it with the Joseph form)
+        return self._correct(residual, PHt, PHt[10:13] + R, R, joseph=False)
 
     def update_features(self, residual: np.ndarray, proj: BatchProjection, sel: np.ndarray, R: np.ndarray) -> float:
         """:meth:`update` for feature measurements, with ``P H^T`` and ``S`` built from the
@@ -323,22 +317,30 @@ class MonoSlamState:
         S = np.einsum("kic,kcm->kim", J, PHt[cols, :]).reshape(2 * k, 2 * k) + R
         return PHt, 0.5 * (S + S.T)
 
-    def _correct(self, residual: np.ndarray, PHt: np.ndarray, S: np.ndarray, R: np.ndarray) -> float:
+    def _correct(self, residual: np.ndarray, PHt: np.ndarray, S: np.ndarray, R: np.ndarray,
+                 joseph: bool = True) -> float:  # fmt: skip
         """x += K r and the covariance in the Joseph form, expanded,
         ``P - K H P - (K H P)^T + K S K^T``: equal to ``(I - KH) P (I - KH)^T + K R K^T`` for
         any gain (so it stays right when K is not exactly optimal, as after rounding), but
         built from ``n x m`` products in ``O(n^2 m)`` instead of the ``O(n^3)`` of the
-        factored form; ``K S K^T = (K L)(K L)^T`` with ``S = L L^T``. Returns the NIS."""
+        factored form; ``K S K^T = (K L)(K L)^T`` with ``S = L L^T``. With ``joseph=False``,
+        ``P - K S K^T``: the same for the optimal gain, two passes over P instead of five.
+        Returns the NIS."""
         L = np.linalg.cholesky(S)
         # K = PHt S^-1 through the Cholesky factor: KL = PHt L^-T, K = KL L^-1
         KL = solve_triangular(L, PHt.T, lower=True).T
+        w = solve_triangular(L, residual, lower=True)
+        if not joseph:
+            self.x = self.x + KL @ w  # K r = KL L^-1 r
+            self.x[3:7] /= np.linalg.norm(self.x[3:7])
+            self.P -= KL @ KL.T
+            return float(w @ w)
         K = solve_triangular(L.T, KL.T, lower=False).T
         self.x = self.x + K @ residual
         self.x[3:7] /= np.linalg.norm(self.x[3:7])
         KHP = K @ PHt.T
         P = self.P - KHP - KHP.T + KL @ KL.T
         self.P = 0.5 * (P + P.T)
-        w = solve_triangular(L, residual, lower=True)
         return float(w @ w)
 
     def remove_many(self, fids: list[int]) -> None:
