@@ -32,8 +32,12 @@ Printed per flight and estimator: the scale RMSE against the global Sim(3) scale
 against the 10 s windowed one (``global / local``), t >= 10 s, and the vision NIS median.
 Then the targets of issue 19 on the replays and the built-in sequence (``today``): per
 estimator the scale RMSE, the time from which it stays within 1 % of the reference, the
-metric ATE SE(3) against the bound ``1.5 x the front end's Sim(3) ATE + 1 cm``, how many
-times faster than the flight it ran, and whether it is trusted; and which the product hands out.
+metric ATE SE(3) of the trajectory handed out (every pose with the last scale of its map)
+against the bound ``1.5 x the front end's Sim(3) ATE + 1 cm`` and of the live one (each pose as
+placed while running), how many times faster than the flight it ran, and whether it is trusted;
+which the product hands out; and what the data so far allows: the offline smoother on the poses
+up to t, every 2.5 s, against the fixed-lag smoother at t (the time from which it stays within
+1 % bounds any online estimator's).
 
 Run: ``.venv/bin/python benchmarks/bench_scale_ablation.py [--data ../shared/data/euroc]``
 (about 11 minutes, most of it the front end on the three replays and the three renders; 4 more
@@ -113,10 +117,43 @@ def targets(name: str, poses: Trajectory, imu: ImuData, bTc: np.ndarray, seg: np
         within = h.converged_s(ref.scale, 0.01)
         print(f"    {r['filter']:<10} scale RMSE {100 * r['scale_rmse']:5.2f} %, within 1 % from "
               f"{'never' if within is None else f'{within:5.1f} s'}, ATE SE(3) {r['ate_se3']:.3f} m "
-              f"({'<=' if r['ate_se3'] <= bound else '>'} bound), {r['realtime_factor']:6.0f} x real time, "
-              f"vision NIS median {r.get('nis_vision_median', np.nan):.2f}, trusted {r['trusted']}")  # fmt: skip
+              f"({'<=' if r['ate_se3'] <= bound else '>'} bound; live {r['ate_se3_live']:.3f} m), "
+              f"{r['realtime_factor']:6.0f} x real time, vision NIS median {r.get('nis_vision_median', np.nan):.2f}, "
+              f"trusted {r['trusted']}")  # fmt: skip
     p, trusted, why = run.product()
     print(f"    the product: {p} ({'trusted' if trusted else 'not trusted: ' + why})")
+    so_far(run, ref)
+
+
+def so_far(run, ref, step_s: float = 2.5, marks: tuple[float, ...] = (10.0, 30.0, 60.0)) -> None:  # type: ignore[no-untyped-def]
+    """What the data up to t allows: the offline smoother on the first map's poses up to t (the
+    same IMU, clock and frames as the online estimators), every ``step_s`` seconds, against the
+    fixed-lag smoother's estimate at t. Its 'within 1 % from' bounds any online estimator's."""
+    assert run.poses is not None and run.imu is not None and run.bTc is not None
+    poses = run.poses if run.segments is None else run.poses.subset(np.asarray(run.segments) == run.segments[0])
+    h = run.histories["fixed-lag"]
+    t_rel = (poses.timestamps_ns - run.origin_ns) * 1e-9
+    grid = np.arange(step_s * np.ceil(max(5.0, t_rel[0] + 5.0) / step_s), t_rel[-1] + 1e-9, step_s)
+    off, online = [], []
+    for T in grid:
+        sub = poses.subset(t_rel <= T)
+        try:
+            off.append(smooth_scale(sub, run.imu, run.bTc, alignment=run.alignment).scale / ref.scale - 1.0)
+        except (RuntimeError, ValueError):  # an ill-posed start: no optimum there
+            off.append(np.nan)
+        k = np.searchsorted(h.times_s, T, side="right") - 1
+        online.append(h.scale[k] / ref.scale - 1.0 if k >= 0 else np.nan)
+    off_a, on_a = np.abs(np.asarray(off)), np.abs(np.asarray(online))
+    bad = np.flatnonzero(~(off_a <= 0.01))
+    within = "never" if bad.size and bad[-1] == grid.size - 1 else f"{grid[bad[-1] + 1] if bad.size else grid[0]:.1f} s"
+    at = ", ".join(f"{m:g} s {100 * off[i]:+.2f} / {100 * online[i]:+.2f} %" for m in marks
+                   if (i := int(np.searchsorted(grid, m))) < grid.size)  # fmt: skip
+    late = grid >= 10.0
+    rms_off, rms_on = (100 * np.sqrt(np.nanmean(a[late] ** 2)) for a in (off_a, on_a))
+    print(
+        f"    the data so far (the offline smoother on the poses up to t, every {step_s:g} s): within 1 % from "
+        f"{within}; error offline / fixed-lag at {at}; RMS over t >= 10 s {rms_off:.2f} / {rms_on:.2f} %"
+    )
 
 
 def main() -> None:

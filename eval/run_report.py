@@ -23,7 +23,7 @@ from mono_slam.scale.estimate import ScaleRun
 from mono_slam.scale.filters import labels
 
 SCALE_COLUMNS = ("label", "scale", "sigma", "trusted", "converged_s", "scale_ratio", "final_scale_error", "scale_rmse",
-                 "scale_rmse_local", "ate_se3", "ate_posyaw", "realtime_factor")  # fmt: skip
+                 "scale_rmse_local", "ate_se3", "ate_posyaw", "ate_se3_live", "realtime_factor")  # fmt: skip
 NIS_COLUMNS = ("label", "nis_vision_median", "nis_vision_max", "nis_window_worst", "inconsistent_fraction",
                "disagreement_fraction", "disagreement_worst", "sigma_filter", "gated_vision", "resets",
                "saturated_fraction")  # fmt: skip
@@ -72,7 +72,8 @@ def write_run_report(
         p = m["product"]
         verdict = "trusted" if p["trusted"] else f"**not to be trusted**: {p['why']}"
         label = labels().get(p["estimator"], p["estimator"])
-        lines += [f"Metric trajectory (`{p['trajectory']}`): {label}, {verdict}.", ""]
+        lines += [f"Metric trajectory (`{p['trajectory']}`, every pose with the last scale of its map; as placed "
+                  f"while running: `{p.get('live_trajectory', '-')}`): {label}, {verdict}.", ""]  # fmt: skip
     checks = m.get("scale_checks") or {}
     if checks.get("notes"):
         lines += ["Scale input checks:", ""] + [f"- {n}" for n in checks["notes"]] + [""]
@@ -82,8 +83,9 @@ def write_run_report(
         header, body = table(rows, SCALE_COLUMNS, titles)
         lines += ["## Scale", "", markdown(header, body, "Per estimator: final scale and sigma; errors against the "
                                            "reference scale, times in seconds since the first pose; ATE of the metric "
-                                           "trajectory lambda(t) x(t) after SE(3) and position+yaw alignments (no "
-                                           "scale correction)")]  # fmt: skip
+                                           "trajectory handed out (every pose with the last scale of its map) after "
+                                           "SE(3) and position+yaw alignments (no scale correction), and of the "
+                                           "live one, lambda(t) x(t), each pose as placed while running")]  # fmt: skip
         untrusted = [r for r in rows if r.get("trusted") is False]
         if untrusted:  # why each "no" of the table is one
             lines += ["", "Not to be trusted:", ""] + [f"- {r['label']}: {r.get('trust_note', '')}" for r in untrusted]

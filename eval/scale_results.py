@@ -124,14 +124,16 @@ def filter_row(
     if reference.windowed is not None:
         row["scale_rmse_local"] = scale_rmse(h.times_s, h.scale, reference.windowed, cfg.scale_error_after_s)
     if reference.groundtruth_cam0 is not None:
-        metric = run.metric(h.filter)
-        for mode in ("se3", "posyaw"):
-            try:
-                e = evaluate(metric, reference.groundtruth_cam0, mode, max_diff_s=cfg.max_diff_s)  # type: ignore[arg-type]
-            except MonoSlamError:  # too few metric poses matched: no ATE, the rest of the row stands
-                row[f"ate_{mode}"] = None
-            else:
-                row[f"ate_{mode}"] = e.ate["rmse"]
+        # the trajectory handed out (each pose with its map's last scale) and the live one
+        for suffix, live in (("", False), ("_live", True)):
+            metric = run.metric(h.filter, live=live)
+            for mode in ("se3", "posyaw"):
+                try:
+                    e = evaluate(metric, reference.groundtruth_cam0, mode, max_diff_s=cfg.max_diff_s)  # type: ignore[arg-type]
+                except MonoSlamError:  # too few metric poses matched: no ATE, the rest of the row stands
+                    row[f"ate_{mode}{suffix}"] = None
+                else:
+                    row[f"ate_{mode}{suffix}"] = e.ate["rmse"]
     return row
 
 
@@ -183,7 +185,8 @@ def column_titles(cfg: EvaluationConfig | None = None, tolerance: float = 0.01) 
         "converged_s": f"converged to {100 * tolerance:g} % (s)", "scale_ratio": "scale / reference",
         "final_scale_error": "final scale error (rel.)", "scale_rmse": f"scale RMSE rel. (t >= {after} s)",
         "scale_rmse_local": f"local scale RMSE rel. (t >= {after} s)", "ate_se3": "ATE SE(3) (m)",
-        "ate_posyaw": "ATE pos+yaw (m)", "steps_per_s": "steps/s", "saturated_fraction": "saturated",
+        "ate_posyaw": "ATE pos+yaw (m)", "ate_se3_live": "live: ATE SE(3) (m)",
+        "ate_posyaw_live": "live: ATE pos+yaw (m)", "steps_per_s": "steps/s", "saturated_fraction": "saturated",
         "nis_vision_median": "vision NIS median", "nis_vision_max": "vision NIS max", "gated_vision": "poses gated",
         "resets": "resets", "trusted": "trusted", "sigma_filter": "its own sigma",
         "inconsistent_fraction": "time inconsistent", "nis_window_worst": "worst windowed NIS / dof",
@@ -194,7 +197,8 @@ def column_titles(cfg: EvaluationConfig | None = None, tolerance: float = 0.01) 
 
 # the kind of each column's figure (eval.tables.KIND_FORMATS); the others are scales and ratios
 COLUMN_KINDS = {"steps_per_s": "rate", "realtime_factor": "rate", "converged_s": "seconds",
-                "observable_from_s": "seconds", "ate_se3": "metres", "ate_posyaw": "metres"}  # fmt: skip
+                "observable_from_s": "seconds", "ate_se3": "metres", "ate_posyaw": "metres", "ate_se3_live": "metres",
+                "ate_posyaw_live": "metres"}  # fmt: skip
 
 
 def table(rows: list[dict[str, Any]], keys: tuple[str, ...], titles: dict[str, str]) -> tuple[list[str], list[list]]:

@@ -3,7 +3,7 @@
 alignment = align_frames(poses, imu)          # scale.frames
 inputs    = fusion_inputs(alignment, ...)     # measurements in the nav / vehicle frames
 history   = run_fusion(filter, inputs, cfg)   # scale.fusion, once per filter
-metric    = metric_trajectory(history, ...)   # lambda(t) * x(t) as camera poses
+metric    = metric_trajectory(history, ...)   # lambda * x(t) as camera poses (final or live)
 """
 
 from __future__ import annotations
@@ -62,13 +62,28 @@ def fusion_inputs(
                         vision_sigma=sig)  # fmt: skip
 
 
-def metric_trajectory(history: ScaleHistory, alignment: FrameAlignment) -> Trajectory:
-    """Camera poses in the navigation frame with metric positions lambda(t) x(t) (causal),
-    or the estimator's own metric trajectory when it made one."""
-    if history.metric is not None:
-        return history.metric
+def metric_trajectory(history: ScaleHistory, alignment: FrameAlignment, live: bool = False,
+                      map_of: np.ndarray | None = None) -> Trajectory:  # fmt: skip
+    """Camera poses in the navigation frame with metric positions, one per vision state.
+
+    ``live``: each pose as it was placed while the estimator ran, ``lambda(t) x(t)`` with the
+    estimate of its own time (causal; the paper's metric trajectory). Otherwise the trajectory
+    the product hands out: every pose with the last estimate of its map, ``lambda_end x(t)``:
+    what the online estimator knows when the run ends, with no further optimisation (a scale
+    known only at 60 s no longer leaves the first minute at the take-off's guess).
+    ``map_of``: the map id of each vision state (None: one map). An estimator that made its own
+    trajectories (``history.metric_live`` / ``metric_final``) is given those."""
+    own = history.metric_live if live else history.metric_final
+    if own is not None:
+        return own
     Y = history.vision_states
-    positions = Y[:, X] * Y[:, LAM : LAM + 1]
+    lam = Y[:, LAM].copy()
+    if not live and lam.size:
+        maps = np.zeros(lam.size, np.int64) if map_of is None else np.asarray(map_of)
+        for m in np.unique(maps):
+            mine = np.flatnonzero(maps == m)
+            lam[mine] = lam[mine[-1]]
+    positions = Y[:, X] * lam[:, None]
     rotations = alignment.camera_rotation_nav(Y[:, PHI])
     return Trajectory(history.vision_t_ns, positions, rotations.as_quat(), "nav", "cam0")
 
@@ -98,8 +113,18 @@ class ScaleRun:
     def notes(self) -> list[str]:
         return self.checks.notes
 
-    def metric(self, name: str) -> Trajectory:
-        return metric_trajectory(self.histories[name], self.alignment)
+    def metric(self, name: str, live: bool = False) -> Trajectory:
+        """Estimator ``name``'s metric camera trajectory: the one handed out (each pose with the
+        last scale of its map), or ``live``, as placed while it ran (:func:`metric_trajectory`)."""
+        h = self.histories[name]
+        return metric_trajectory(h, self.alignment, live, self.map_of(h.vision_t_ns))
+
+    def map_of(self, t_ns: np.ndarray) -> np.ndarray | None:
+        """The map id of the pose at or before each of ``t_ns`` (None: one map)."""
+        if self.segments is None or self.poses is None or len(self.poses) == 0:
+            return None
+        i = np.searchsorted(self.poses.timestamps_ns, t_ns, side="right") - 1
+        return np.asarray(self.segments)[np.clip(i, 0, len(self.poses) - 1)]
 
     def trusted(self, name: str) -> tuple[bool, str]:
         """Whether estimator ``name``'s scale may be believed, and if not, why: its

@@ -33,9 +33,12 @@ class ScaleHistory:
     # t = 0 of every time this history reports (times_s, converged_s, figures): the first
     # pose of the up-to-scale trajectory, whenever the filter itself started
     origin_ns: int = 0
-    # the estimator's own metric camera trajectory, when it is not lambda(t) x(t) in the
-    # navigation frame of the filters' state (the fixed-lag smoother's)
-    metric: Trajectory | None = None
+    # the estimator's own metric camera trajectories, when they are not lambda x(t) in the
+    # navigation frame of the filters' state (the fixed-lag smoother's, which has a frame of its
+    # own): each pose as placed while running, and each with the last estimate of its map
+    # (scale.estimate.metric_trajectory says which is which)
+    metric_live: Trajectory | None = None
+    metric_final: Trajectory | None = None
     nis_t_ns: np.ndarray | None = None  # the time of each nis_vision entry (None: vision_t_ns)
     # set by the consistency monitor (scale.consistency.apply): the estimator's own sigma
     # (``sigma`` is then the reported one, inflated where the innovations say so) and the verdict

@@ -61,16 +61,18 @@ def write_scale_csv(path: Path, h: ScaleHistory) -> None:
 
 
 def write_outputs(out: Path, run: ScaleRun, formats: tuple[str, ...] = ()) -> list[Path]:
-    """Per estimator ``<name>/scale.csv`` and its metric ``trajectory.tum`` (and in each of
-    ``formats``: :func:`datasets.trajio.write_formats`); the paths written."""
+    """Per estimator ``<name>/scale.csv``, its metric ``trajectory.tum`` (every pose with the
+    last scale of its map) and ``trajectory_live.tum`` (each pose as placed while it ran), and
+    each in ``formats`` (:func:`datasets.trajio.write_formats`); the paths written."""
     written = []
     for name, h in run.histories.items():
         folder = out / name
         write_scale_csv(folder / "scale.csv", h)
-        metric = run.metric(name)
-        write_tum(folder / "trajectory.tum", metric)
-        written += [folder / "scale.csv", folder / "trajectory.tum", *write_formats(folder / "trajectory.tum", metric,
-                                                                                     formats)]  # fmt: skip
+        written.append(folder / "scale.csv")
+        for file, live in (("trajectory.tum", False), ("trajectory_live.tum", True)):
+            metric = run.metric(name, live=live)
+            write_tum(folder / file, metric)
+            written += [folder / file, *write_formats(folder / file, metric, formats)]
     return written
 
 

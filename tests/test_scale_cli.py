@@ -52,6 +52,7 @@ def test_scale_command_writes_outputs_and_json(inputs, tmp_path: Path) -> None: 
     for name, v in summary.items():
         assert set(v) >= {"scale", "sigma", "converged_s", "trusted"} and v["trusted"] is True
         assert (out / name / "scale.csv").is_file() and (out / name / "trajectory.tum").is_file()
+        assert len(read_tum(out / name / "trajectory_live.tum")) == len(read_tum(out / name / "trajectory.tum"))
     assert summary["ekf"]["scale"] == pytest.approx(0.25, rel=0.02)
     metric = read_tum(out / "ekf" / "trajectory.tum")
     # the filter starts at motion onset (after ~3 s of rest) and runs to the end

@@ -301,7 +301,7 @@ def real_sequence(
     assert gt_cam0 is not None
     for name, h in res.histories.items():
         out.curves[name] = (h.times_s, h.scale)
-        e = evaluate(res.metric(name), gt_cam0, "se3", max_diff_s=evaluation.max_diff_s)
+        e = evaluate(res.metric(name, live=True), gt_cam0, "se3", max_diff_s=evaluation.max_diff_s)  # the paper's
         out.metric_xy[name] = e.est_aligned[:, :3, 3]
         out.truth_xy = e.ref[:, :3, 3]
     return out

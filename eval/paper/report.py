@@ -142,7 +142,8 @@ def real_report(out: Path, data: Path, seed: int = 0, log: Log = print) -> str:
         rows.append([f"{LABELS[n]}: scale RMSE", *(r.row(n)["scale_rmse"] for r in res),
                      *paper.TABLE2_SCALE_RMSE.get(n, (None, None, None))])  # fmt: skip
     for n in ESTIMATORS:
-        rows.append([f"{LABELS[n]}: ATE SE(3) (m)", *(r.row(n)["ate_se3"] for r in res), None, None, None])
+        # the paper's metric trajectory is lambda(t) x(t), each pose as it was placed: the live one
+        rows.append([f"{LABELS[n]}: ATE SE(3) (m)", *(r.row(n)["ate_se3_live"] for r in res), None, None, None])
     for n in ESTIMATORS:
         rows.append([f"{LABELS[n]}: final scale error", *(r.row(n)["final_scale_error"] for r in res), None, None,
                      None])  # fmt: skip
@@ -180,7 +181,7 @@ def real_report(out: Path, data: Path, seed: int = 0, log: Log = print) -> str:
     plots.save(fig, figures / "fig9_mh01_scale.png")
     fig, ax = plots.figure()
     x = np.arange(len(FILTER_NAMES))
-    ax.bar(x, [mh01.row(n)["ate_se3"] for n in FILTER_NAMES], color=[plots.COLORS.get(n) for n in FILTER_NAMES])
+    ax.bar(x, [mh01.row(n)["ate_se3_live"] for n in FILTER_NAMES], color=[plots.COLORS.get(n) for n in FILTER_NAMES])
     ax.set_xticks(x, [LABELS[n] for n in FILTER_NAMES])
     ax.set_ylabel("ATE RMSE after SE(3) (m)")
     ax.set_title("MH_01 trajectory RMSE per estimator (paper Fig. 11)")

@@ -44,7 +44,8 @@ def track(seq: Sequence | str | Path, out: str | Path, cfg: Config | None = None
 def recover_scale(seq: Sequence, poses: PoseSourceResult, cfg: Config | None = None) -> ScaleRun:
     """Every configured estimator's metric scale of ``poses`` from ``seq``'s IMU (a new map
     of the front end starts a new scale). ``run.product()`` names the estimate to use and
-    whether it is to be trusted; ``run.metric(name)`` is its metric camera trajectory."""
+    whether it is to be trusted; ``run.metric(name)`` is its metric camera trajectory (every pose with
+    the last scale of its map; ``live=True``: each pose as it was placed while running)."""
     from mono_slam.app.pipeline import sequence_imu
 
     cfg = cfg or Config()

@@ -148,8 +148,8 @@ def _imu_task(task: Task, cfg: Config) -> dict[str, Any]:
 
 # the figures of eval.scale_results that a task keeps, and what the summary averages
 KEPT = ("label", "scale", "sigma", "scale_ratio", "final_scale_error", "scale_rmse", "scale_rmse_local", "ate_se3",
-        "ate_posyaw", "converged_s")  # fmt: skip
-AVERAGED = ("scale", "scale_ratio", "final_scale_error", "scale_rmse", "scale_rmse_local", "ate_se3")
+        "ate_posyaw", "ate_se3_live", "converged_s")  # fmt: skip
+AVERAGED = ("scale", "scale_ratio", "final_scale_error", "scale_rmse", "scale_rmse_local", "ate_se3", "ate_se3_live")
 
 
 def _kept(row: dict[str, Any]) -> dict[str, Any]:

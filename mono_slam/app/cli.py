@@ -408,7 +408,7 @@ def dataset_synth(
 def scale_cmd(
     poses: Annotated[Path, typer.Option(help="Up-to-scale camera trajectory: TUM file or EuRoC CSV.")],
     imu: Annotated[Path, typer.Option(help="A sequence folder with an IMU, or a EuRoC imu0/ folder or its data.csv.")],
-    out: Annotated[Path, typer.Option(help="Output folder: <filter>/scale.csv and <filter>/trajectory.tum.")],
+    out: Annotated[Path, typer.Option(help="Output folder: <filter>/scale.csv, <filter>/trajectory[_live].tum.")],
     filters: Annotated[
         str | None, typer.Option(help="Comma-separated (default: config's filters).", callback=one_of(_filters))
     ] = None,
@@ -462,8 +462,8 @@ def scale_cmd(
     _why_not_trusted(rows, product)
     if not trusted:
         err_console.print(f"[yellow]warning:[/] the metric scale is not to be trusted: {escape(why)}")
-    console.print(f"wrote {out}/<filter>/scale.csv and trajectory.tum (T_BS from {source.bTc_from}); the product's "
-                  f"estimate: {product}")  # fmt: skip
+    console.print(f"wrote {out}/<filter>/scale.csv and trajectory[_live].tum (T_BS from {source.bTc_from}); the "
+                  f"product's estimate: {product}")  # fmt: skip
 
 
 def _why_not_trusted(rows: list[dict[str, Any]], product: str) -> None:
@@ -748,7 +748,7 @@ def ensure_default_sequence() -> Path:
 
 
 RUN_COLUMNS = ("filter", "scale", "sigma", "trusted", "scale_rmse", "scale_rmse_local", "final_scale_error",
-               "ate_se3", "ate_posyaw")  # fmt: skip
+               "ate_se3", "ate_posyaw", "ate_se3_live")  # fmt: skip
 
 
 @app.command("run")

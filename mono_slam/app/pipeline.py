@@ -2,7 +2,7 @@
 
     load      open and validate the sequence (any format)          -> dataset_info.json
     frontend  the configured pose source (frontend.source)         -> frontend/trajectory.tum ...
-    scale     the estimators on the up-to-scale poses + the IMU    -> scale/<filter>/..., metric_trajectory.tum
+    scale     the estimators on the up-to-scale poses + the IMU    -> scale/<filter>/..., metric_trajectory[_live].tum
     smoother  the GTSAM offline scale (unless --no-smoother)       -> smoother.json
     evaluate  against the ground truth, when the sequence has one  -> metrics.json
     report    summary table and figures                            -> report.md, figures/*.png
@@ -237,9 +237,10 @@ def _scale(run_dir: Path, cfg: Config, st: RunState) -> None:
     for name, h in st.scale.histories.items():
         logger.debug("scale %s: final %.4f, sigma %.4f, %d steps", name, h.scale[-1], h.sigma[-1], h.steps)
     name, trusted, why = _product(st)
-    metric = st.scale.metric(name)
-    write_tum(run_dir / "metric_trajectory.tum", metric)
-    write_formats(run_dir / "metric_trajectory.tum", metric, cfg.formats)
+    for file, live in (("metric_trajectory.tum", False), ("metric_trajectory_live.tum", True)):
+        metric = st.scale.metric(name, live=live)
+        write_tum(run_dir / file, metric)
+        write_formats(run_dir / file, metric, cfg.formats)
     if not trusted:
         logger.warning("the metric scale is not to be trusted: %s", why)
 
@@ -305,7 +306,8 @@ def _evaluate(run_dir: Path, cfg: Config, st: RunState, result: RunResult) -> No
     if st.scale is not None:
         m["scale_checks"] = checks_summary(st.scale)
         name, trusted, why = _product(st)
-        m["product"] = {"estimator": name, "trusted": trusted, "why": why, "trajectory": "metric_trajectory.tum"}
+        m["product"] = {"estimator": name, "trusted": trusted, "why": why, "trajectory": "metric_trajectory.tum",
+                        "live_trajectory": "metric_trajectory_live.tum"}  # fmt: skip
     if st.scale is not None or st.smoother is not None:
         m["filters"] = estimator_rows(st.scale, st.reference, ev, st.smoother)
     result.summary = m.get("filters", [])

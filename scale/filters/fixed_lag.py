@@ -14,8 +14,9 @@ Causality. Keyframe ``k`` is solved once the IMU up to ``t_k`` has been low-pass
 ``lowpass_delay_s`` (0.25 s at 200 Hz) after ``t_k``; its scale and sigma are emitted then.
 The first ``init_s`` seconds of keyframes are solved in one batch (Levenberg-Marquardt, from
 the motion fit of those seconds) when the last of them arrives: nothing is emitted before.
-The metric trajectory places each pose with the newest estimate available at its time
-(poses before the first estimate get the first one).
+Two metric trajectories: the live one places each pose with the newest estimate available at
+its time (poses before the first estimate get the first one), the final one each pose with the
+last estimate of its map (what the smoother knows when the run ends; no further solve).
 
 A new segment (a re-initialised front end: a new map with a scale and frame of its own)
 starts the smoother anew from the segment's first keyframe, with its own ``s`` and ``T``;
@@ -95,16 +96,11 @@ class FixedLagSmoother(ScaleEstimator):
                                   "motion does not show)")  # fmt: skip
         runtime = time.perf_counter() - start
         avail = np.asarray(out.available_ns, np.int64)
-        # the metric trajectory: every pose with the newest estimate available at its time
-        idx = np.clip(np.searchsorted(avail, poses.timestamps_ns, side="right") - 1, 0, len(out.scale) - 1)
-        wRs = np.array([T.rotation().matrix() for T in out.wTs])[idx]
-        wps = np.array([T.translation() for T in out.wTs])[idx]
-        scale_at = np.asarray(out.scale)[idx]
-        positions = np.einsum("nij,nj->ni", wRs, scale_at[:, None] * poses.positions) + wps
-        rotations = Rotation.from_matrix(wRs) * poses.rotations
-        metric = Trajectory(poses.timestamps_ns, positions, rotations.as_quat(), "nav", "cam0")
+        # live: every pose with the newest estimate available at its time
+        live = np.clip(np.searchsorted(avail, poses.timestamps_ns, side="right") - 1, 0, len(out.scale) - 1)
+        final = _last_of_each_map(np.asarray(out.t_ns, np.int64), poses.timestamps_ns, seg, live)
         Y = np.zeros((len(poses), 16))
-        Y[:, 15] = scale_at
+        Y[:, 15] = np.asarray(out.scale)[live]
         t0, t1 = int(poses.timestamps_ns[0]), int(poses.timestamps_ns[-1])
         steps = int(np.sum((imu.timestamps_ns >= t0) & (imu.timestamps_ns <= t1))) + len(poses)
         return ScaleHistory(
@@ -112,8 +108,31 @@ class FixedLagSmoother(ScaleEstimator):
             sigma=np.asarray(out.sigma), vision_t_ns=poses.timestamps_ns.copy(), vision_states=Y,
             nis_vision=np.asarray(out.nis), nis_imu=np.full(len(out.scale), np.nan), saturated_fraction=0.0,
             steps=steps, runtime_s=runtime, resets=[FilterReset(t, self.name, why) for t, why in out.resets],
-            origin_ns=problem.origin_ns, metric=metric, nis_t_ns=np.asarray(out.t_ns, np.int64),
+            origin_ns=problem.origin_ns, metric_live=_placed(poses, out, live), metric_final=_placed(poses, out, final),
+            nis_t_ns=np.asarray(out.t_ns, np.int64),
         )  # fmt: skip
+
+
+def _last_of_each_map(t_emit: np.ndarray, t_pose: np.ndarray, seg: np.ndarray, live: np.ndarray) -> np.ndarray:
+    """For each pose, the last estimate emitted within its map's time span (its keyframes), or
+    its ``live`` one where the map had none (too short to be solved on its own)."""
+    idx = live.copy()
+    for sid in np.unique(seg):
+        mine = seg == sid
+        inside = np.flatnonzero((t_emit >= t_pose[mine][0]) & (t_emit <= t_pose[mine][-1]))
+        if inside.size:
+            idx[mine] = inside[-1]
+    return idx
+
+
+def _placed(poses: Trajectory, out: _Output, idx: np.ndarray) -> Trajectory:
+    """The camera poses in the navigation frame, pose ``n`` through estimate ``idx[n]``'s scale
+    and SLAM-to-world transform: ``wTc = wTs (sRc, s sPc)``."""
+    wRs = np.array([T.rotation().matrix() for T in out.wTs])[idx]
+    wps = np.array([T.translation() for T in out.wTs])[idx]
+    positions = np.einsum("nij,nj->ni", wRs, np.asarray(out.scale)[idx][:, None] * poses.positions) + wps
+    rotations = Rotation.from_matrix(wRs) * poses.rotations
+    return Trajectory(poses.timestamps_ns, positions, rotations.as_quat(), "nav", "cam0")
 
 
 def _smooth(poses: Trajectory, imu: Any, problem: Any, hint: float | None, delay_ns: int,
