@@ -89,6 +89,9 @@ class TrackerConfig:
     rotation_prior: bool = True
     prior_gate: float = bounded(0.9, 0.0, 0.9999, low_open=True)
     prior_sigma_deg: float = bounded(0.2, 0.0, low_open=True)
+    # the prior also on a frame whose angular velocity the gyroscope measured (rate): it corrected
+    # none of the 3617 such frames of the MH_01 replay, and costs 2.5-3.5 ms a frame
+    prior_with_rate: bool = False
     # a frame whose inliers (low-innovation + rescued) are fewer than widen_below of the visible
     # features is tracked again from the last frame's state with the motion noise (sigma_accel,
     # sigma_alpha) times widen; the try with more inliers stands (0: never). A fast flight's
@@ -319,7 +322,9 @@ class Tracker:
                     self.gyro_rated += 1
         with self._timed("project"):
             visible = self.predict_visible()
-        if self.cfg.rotation_prior:
+        # the prior measures from the images the rotation a constant-velocity prediction misses;
+        # with the gyroscope's rate the prediction has it measured already (prior_with_rate)
+        if self.cfg.rotation_prior and (rate is None or self.cfg.prior_with_rate):
             with self._timed("prior"):
                 if self.last_frame is not None and len(visible) and self.rotation_prior(small, visible):
                     visible = self.predict_visible()
