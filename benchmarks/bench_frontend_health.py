@@ -14,7 +14,12 @@ the times the map lost its scale, and the verdict.
 The whole run's drift mixes maps once the front end re-initialises (each map has a scale of
 its own): the first map's span and its own drift are printed beside it.
 
-Run: ``.venv/bin/python benchmarks/bench_frontend_health.py [--no-p3p] [--no-gyro] [--no-widen] [--ekf] [NAME ...]``
+``--unseen`` runs instead seven 60 s renders of V1_01's path at other speeds and generator seeds
+(:data:`UNSEEN`), which no default was tuned on (each rendered into the cache on first use,
+about 2 minutes each).
+
+Run: ``.venv/bin/python benchmarks/bench_frontend_health.py [--unseen] [--no-p3p] [--no-gyro] [--no-widen] [--ekf]
+[NAME ...]``
 (about 17 minutes here; renders are cached in ``~/.cache/mono-slam``; names pick flights by a
 part of their name, ``--no-p3p`` turns the tracker's P3P hypothesis off, ``--no-gyro`` the
 gyroscope (its rate at every frame and its rotation over gaps of frames), ``--gyro-gaps-only``
@@ -44,6 +49,9 @@ from mono_slam.frontend.sources import FrontendConfig, run_source
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "euroc"
 EUROC = Path(os.environ.get("MONO_SLAM_DATA") or SHARED)
 V1_01_GT = EUROC / "V1_01_easy_micro" / "groundtruth_full_flight" / "data.csv"
+# ``--unseen``: renders of V1_01's path at speeds and with generator seeds (textures, IMU noise
+# and bias) that no default was tuned on, 60 s each (speed, seed)
+UNSEEN = ((1.0, 11), (1.25, 9), (1.5, 3), (1.5, 11), (2.5, 4), (3.0, 5), (3.5, 6))
 DROP_START = 0.04  # a frame starts a dropped burst with this probability
 DROP_BURST = (2, 6)  # frames
 
@@ -123,6 +131,12 @@ def main() -> None:
     if "--ekf" in sys.argv:  # the EKF alone
         cfg = replace(cfg, backend=replace(cfg.backend, kind="none"))
     only = [a for a in sys.argv[1:] if not a.startswith("--")]
+    if "--unseen" in sys.argv:  # only the renders nothing was tuned on
+        unseen = {f"V1_01 at {v:g}x, seed {n} (60 s)": rendered(f"V1_01-x{v:g}-s{n}", v, 60.0, seed=n)
+                  for v, n in UNSEEN}  # fmt: skip
+        with tempfile.TemporaryDirectory() as tmp:
+            _table(unseen, only, Path(tmp), cfg)
+        return
     flights = {
         "V1_01 at 0.5x (45 s)": rendered("V1_01-x0.5", 0.5, 90.0),
         "V1_01 at 2x": rendered("V1_01-x2", 2.0, None),
@@ -141,11 +155,15 @@ def main() -> None:
         for mh in ("MH_01_easy", "MH_03_medium", "MH_05_difficult"):
             if (cache_dir() / f"replay-{mh}" / "synthetic.yaml").is_file():
                 flights[f"{mh} replay"] = cache_dir() / f"replay-{mh}"
-        print(f"{'flight':<30} {'ATE (m)':>8} {'drift':>8} {'map 1 s':>7} {'drift':>7} {'span':>6} {'24 BA':>6} "
-              f"{'jump':>7} {'rejected':>9} {'reinit':>6} {'scale lost (s)':<16} verdict")  # fmt: skip
-        for name, path in flights.items():
-            if not only or any(o in name for o in only):
-                measure(name, path, work, cfg)
+        _table(flights, only, work, cfg)
+
+
+def _table(flights: dict[str, Path], only: list[str], work: Path, cfg: FrontendConfig) -> None:
+    print(f"{'flight':<30} {'ATE (m)':>8} {'drift':>8} {'map 1 s':>7} {'drift':>7} {'span':>6} {'24 BA':>6} "
+          f"{'jump':>7} {'rejected':>9} {'reinit':>6} {'scale lost (s)':<16} verdict")  # fmt: skip
+    for name, path in flights.items():
+        if not only or any(o in name for o in only):
+            measure(name, path, work, cfg)
 
 
 if __name__ == "__main__":

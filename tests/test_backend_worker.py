@@ -16,7 +16,7 @@ import pytest
 
 from mono_slam.datasets.formats.euroc import EUROC_CAM0
 from mono_slam.frontend import backend_worker
-from mono_slam.frontend.backend import BackendConfig
+from mono_slam.frontend.backend import BackendConfig, KeyframeBackend
 from mono_slam.frontend.backend_worker import BackendProcessError, InlineBackend, ProcessBackend, start_backend
 from mono_slam.frontend.sources import FrontendConfig, run_source
 
@@ -44,6 +44,33 @@ def test_a_back_end_in_its_own_process_gives_the_tracker_s_thread_s_result_to_th
     assert (out := tmp_path / "process" / "trajectory.tum").exists() and out.read_text() == (
         tmp_path / "inline" / "trajectory.tum"
     ).read_text()
+
+
+def test_only_a_keyframe_s_image_crosses_the_pipe(flight8: Path, tmp_path: Path,
+                                                 monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
+    """The tracker's side decides as the back end does (KeyframeRule on the same inputs): an
+    image goes with exactly the frames the back end keeps, which are a minority."""
+    kept: list[bool] = []  # the back end in the tracker's thread: did the frame become a keyframe
+    add = KeyframeBackend.add_frame
+
+    def counted(self: KeyframeBackend, *args: object, **kwargs: object) -> None:
+        n = len(self.keyframes)
+        add(self, *args, **kwargs)  # type: ignore[arg-type]
+        kept.append(len(self.keyframes) > n)
+
+    monkeypatch.setattr(KeyframeBackend, "add_frame", counted)
+    _track(flight8, tmp_path / "inline", process=False)
+    sent: list[bool] = []  # the back end in its process: did the frame's image go with it
+    call = ProcessBackend._call
+
+    def spied(self: ProcessBackend, method: str, *args: object, image: np.ndarray | None = None) -> None:
+        if method == "add_frame":
+            sent.append(image is not None)
+        call(self, method, *args, image=image)
+
+    monkeypatch.setattr(ProcessBackend, "_call", spied)
+    _track(flight8, tmp_path / "process", process=True)
+    assert sent == kept and 0 < sum(sent) < len(sent) / 2, (sum(sent), len(sent))
 
 
 def test_a_failure_in_the_back_end_s_process_is_one_line_with_the_child_s_traceback_kept() -> None:

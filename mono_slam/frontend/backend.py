@@ -127,6 +127,38 @@ class BackendConfig:
 
 
 @dataclass
+class KeyframeRule:
+    """Whether a tracked frame is kept as a keyframe (rule 1 of the module docstring), from
+    what the tracker hands over: the EKF's camera position, its inliers, their points. The back
+    end keeps its keyframes by it; a back end in a process of its own runs a twin on the
+    tracker's side (:class:`~mono_slam.frontend.backend_worker.ProcessBackend`), so that only
+    a keyframe's image, the one the back end looks at, crosses the pipe."""
+
+    cfg: BackendConfig
+    _last: tuple[np.ndarray, frozenset[int]] | None = None  # the last keyframe's EKF position, its features
+    _since: int = 0  # frames since it
+
+    def new_map(self) -> None:
+        """A new map: its first frame starts a new chain, a keyframe whatever it shows."""
+        self._last, self._since = None, 0
+
+    def keep(self, r: np.ndarray, observations: dict[int, np.ndarray], points: dict[int, np.ndarray]) -> bool:
+        self._since += 1
+        keep = self._last is None
+        if self._last is not None:
+            last_r, tracked = self._last
+            shared = len(tracked.intersection(observations)) / max(len(tracked), 1)
+            seen = list(points.values())  # the EKF's points and pose: one frame, one scale
+            depth = float(np.median(np.linalg.norm(np.array(seen) - r, axis=1))) if seen else np.inf
+            moved = float(np.linalg.norm(r - last_r)) / depth
+            soon = shared < self.cfg.min_shared or self._since >= self.cfg.max_gap
+            keep = moved >= self.cfg.parallax or (soon and moved >= 0.5 * self.cfg.parallax)
+        if keep:
+            self._last, self._since = (np.array(r, float), frozenset(observations)), 0
+        return keep
+
+
+@dataclass
 class _Keyframe:
     t_ns: int
     sTc_ekf: np.ndarray  # 4x4, the EKF's pose when it was kept
@@ -205,7 +237,7 @@ class KeyframeBackend:
         self.points: dict[int, np.ndarray] = {}  # feature id -> latest xyz (SLAM frame)
         self.refined: set[int] = set()  # points a bundle adjustment has estimated
         self.map_id = 0
-        self.since_keyframe = 0
+        self.rule = KeyframeRule(self.cfg)
         self.solves = 0
         self.solve_s = 0.0
         self.search_s = 0.0  # looking for retired points
@@ -234,7 +266,7 @@ class KeyframeBackend:
         self.retired.clear()
         self.seen_by.clear()
         self.loops.clear()
-        self.since_keyframe = 0
+        self.rule.new_map()
         self.early_complete = False
         self.missed_early = False
         self.early_kept = 0
@@ -296,17 +328,7 @@ class KeyframeBackend:
         for fid, p in points.items():  # the EKF's latest, until a bundle adjustment has refined the point
             if fid not in self.refined:
                 self.points[fid] = last.place_point(p) if last is not None and not new_chain else p
-        self.since_keyframe += 1
-        keep = new_chain
-        if last is not None and not new_chain:
-            tracked = set(last.obs) - last.revisits  # the EKF's features, not the retired points found again
-            shared = len(set(observations) & tracked) / max(len(tracked), 1)
-            seen = list(points.values())  # the EKF's points and pose: one frame, one scale
-            depth = float(np.median(np.linalg.norm(np.array(seen) - r, axis=1))) if seen else np.inf
-            moved = float(np.linalg.norm(r - last.sTc_ekf[:3, 3])) / depth
-            soon = shared < self.cfg.min_shared or self.since_keyframe >= self.cfg.max_gap
-            keep = moved >= self.cfg.parallax or (soon and moved >= 0.5 * self.cfg.parallax)
-        if keep:
+        if self.rule.keep(r, observations, points):
             if last is None:
                 refined, ratio = T, 1.0
             elif new_chain:  # the EKF continues its pose across a re-initialisation, so does the chain
@@ -327,7 +349,6 @@ class KeyframeBackend:
             self.keyframes.append(_Keyframe(t_ns, T, refined, obs, self.map_id, ratio=ratio, revisits=set(found)))
             for fid in obs:
                 self.seen_by.setdefault(fid, []).append(len(self.keyframes) - 1)
-            self.since_keyframe = 0
             if self.cfg.loop.enabled and image is not None:
                 self._close_loop(image, observations)
             self._solve()

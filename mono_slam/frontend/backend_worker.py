@@ -50,7 +50,7 @@ except ImportError:  # not POSIX: the back end runs in the tracker's thread ther
 from mono_slam.datasets.camera import Pinhole
 from mono_slam.datasets.errors import MonoSlamError
 from mono_slam.datasets.trajectory import Trajectory
-from mono_slam.frontend.backend import BackendConfig, KeyframeBackend
+from mono_slam.frontend.backend import BackendConfig, KeyframeBackend, KeyframeRule
 from mono_slam.frontend.tracker import Retired
 
 OUTBOX_BYTES = 24 << 20  # calls waiting for the child: about 64 frames of 752x480
@@ -254,6 +254,10 @@ class ProcessBackend:
                 os.close(fd)
         _grow_pipe(to_child_w)
         self._to = Outbox(to_child_w)
+        # the back end's keyframe decision, twinned here on the same inputs: only a keyframe's
+        # image crosses the pipe (every frame's was 0.36 MB at 752x480, 1.9 ms a frame of the
+        # tracker's time and as much of the child's; docs/frontend.md, "The tracker's own time")
+        self._keyframes = KeyframeRule(cfg)
         self._from = Connection(from_child_r, writable=False)
         self._call("start", camera, cfg)
 
@@ -267,12 +271,15 @@ class ProcessBackend:
             self._to.send(call, np.ascontiguousarray(image).reshape(-1).view(np.uint8).data)
 
     def new_map(self) -> None:
+        self._keyframes.new_map()
         self._call("new_map")
 
     def add_frame(self, t_ns: int, r: np.ndarray, q_wxyz: np.ndarray, observations: dict[int, np.ndarray],
                   points: dict[int, np.ndarray], image: np.ndarray | None = None) -> None:  # fmt: skip
-        self._call("add_frame", int(t_ns), np.array(r, float), np.array(q_wxyz, float), *_pack(observations, 2),
-                   *_pack(points, 3), image=image)  # fmt: skip
+        r = np.array(r, float)
+        obs, pts = _pack(observations, 2), _pack(points, 3)
+        kept = self._keyframes.keep(r, _unpack(*obs), _unpack(*pts))  # what the child will decide
+        self._call("add_frame", int(t_ns), r, np.array(q_wxyz, float), *obs, *pts, image=image if kept else None)
 
     def retire(self, retired: list[Retired]) -> None:
         if retired:
