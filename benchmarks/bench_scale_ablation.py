@@ -161,6 +161,7 @@ def main() -> None:
     ap.add_argument("--data", type=Path, default=Path(os.environ.get("MONO_SLAM_DATA", "../shared/data/euroc")))
     args = ap.parse_args()
     print("scale RMSE global / local in %, t >= 10 s (vision NIS median), per estimator: " + " | ".join(ESTIMATORS))
+    os.environ["MONO_SLAM_DATA"] = str(args.data.resolve())  # where bench_frontend_health finds V1_01's ground truth
     with tempfile.TemporaryDirectory() as tmp:
         from bench_frontend_health import rendered
 
