@@ -82,3 +82,25 @@ def test_each_maps_first_seconds_are_at_the_scale_it_ends_with(two_maps, name: s
         d_est = np.linalg.norm(final.positions[first] - final.positions[mine[-1]], axis=1)
         d_gt = np.linalg.norm(wTc[first, :3, 3] - wTc[mine[-1], :3, 3], axis=1)
         assert np.median(d_est / d_gt) == pytest.approx(1.0, abs=SEGMENT_SCALE), (name, m)
+
+
+def test_a_map_too_short_for_its_own_estimate_keeps_its_live_placement() -> None:
+    """A last map of 0.8 s (fewer poses than the smoother's first two keyframes need): its
+    poses are handed out as they were placed live, the earlier map at its own last estimate."""
+
+    def step(t: np.ndarray) -> np.ndarray:
+        return np.where(t < 29.2, 2.0, 1.0)
+
+    profile: ScaleProfile = step
+    sim = simulate_run(30.0, seed=3, scale=profile)
+    seg = (sim.true_scale < 2.0).astype(np.int64)
+    run = estimate_scale(sim.poses, sim.imu, sim.bTc, ["fixed-lag"], ScaleConfig(), seg)
+    h = run.histories["fixed-lag"]
+    assert run.segments is not None
+    short = np.asarray(run.segments) == 1
+    t_short = run.poses.timestamps_ns[short]
+    assert 0 < short.sum() < 2 * ScaleConfig().fixed_lag.keyframe_every  # too short to be solved
+    assert not np.any((h.t_ns >= t_short[0]) & (h.t_ns <= t_short[-1]))  # and it was not
+    final, live = run.metric("fixed-lag"), run.metric("fixed-lag", live=True)
+    np.testing.assert_array_equal(final.positions[short], live.positions[short])
+    assert not np.allclose(final.positions[~short], live.positions[~short])  # the first map did move
