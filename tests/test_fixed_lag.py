@@ -109,13 +109,9 @@ def test_a_new_segment_starts_a_new_scale() -> None:
     """A 60 s flight whose SLAM unit doubles at 30 s, marked as a new segment: the smoother
     starts again there, and each segment's scale ends within 3 % (tests/test_segments.py
     holds the filters to the same)."""
-    from mono_slam.eval.paper.slambox import ScaleProfile
+    from mono_slam.eval.paper.slambox import step_scale
 
-    def step(t: np.ndarray) -> np.ndarray:
-        return np.where(t < 30.0, 2.0, 1.0)
-
-    profile: ScaleProfile = step
-    sim = simulate_run(60.0, seed=7, scale=profile)
+    sim = simulate_run(60.0, seed=7, scale=step_scale(30.0, 2.0, 1.0))
     seg = (sim.true_scale < 2.0).astype(np.int64)
     run = estimate_scale(sim.poses, sim.imu, sim.bTc, ["fixed-lag"], ScaleConfig(), seg)
     h = run.histories["fixed-lag"]

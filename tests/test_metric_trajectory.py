@@ -10,7 +10,7 @@ import pytest
 
 from mono_slam.eval.align import umeyama
 from mono_slam.eval.paper.simulation import simulate_run
-from mono_slam.eval.paper.slambox import ScaleProfile
+from mono_slam.eval.paper.slambox import step_scale
 from mono_slam.scale.config import ScaleConfig
 from mono_slam.scale.estimate import ScaleRun, estimate_scale
 from mono_slam.scale.model import LAM, X
@@ -24,11 +24,7 @@ SEGMENT_SCALE = 0.03
 
 @pytest.fixture(scope="module")
 def two_maps() -> tuple[ScaleRun, object, np.ndarray]:
-    def step(t: np.ndarray) -> np.ndarray:
-        return np.where(t < SPLIT_S, 2.0, 1.0)
-
-    profile: ScaleProfile = step
-    sim = simulate_run(60.0, seed=7, scale=profile)
+    sim = simulate_run(60.0, seed=7, scale=step_scale(SPLIT_S, 2.0, 1.0))
     seg = (sim.true_scale < 2.0).astype(np.int64)
     return estimate_scale(sim.poses, sim.imu, sim.bTc, ["ekf", "fixed-lag"], ScaleConfig(), seg), sim, seg
 
@@ -87,12 +83,7 @@ def test_each_maps_first_seconds_are_at_the_scale_it_ends_with(two_maps, name: s
 def test_a_map_too_short_for_its_own_estimate_keeps_its_live_placement() -> None:
     """A last map of 0.8 s (fewer poses than the smoother's first two keyframes need): its
     poses are handed out as they were placed live, the earlier map at its own last estimate."""
-
-    def step(t: np.ndarray) -> np.ndarray:
-        return np.where(t < 29.2, 2.0, 1.0)
-
-    profile: ScaleProfile = step
-    sim = simulate_run(30.0, seed=3, scale=profile)
+    sim = simulate_run(30.0, seed=3, scale=step_scale(29.2, 2.0, 1.0))
     seg = (sim.true_scale < 2.0).astype(np.int64)
     run = estimate_scale(sim.poses, sim.imu, sim.bTc, ["fixed-lag"], ScaleConfig(), seg)
     h = run.histories["fixed-lag"]

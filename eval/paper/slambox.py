@@ -23,6 +23,11 @@ def constant_scale(value: float, drift_per_s: float = 0.0) -> ScaleProfile:
     return lambda t: value * (1.0 + drift_per_s * t)
 
 
+def step_scale(at_s: float, before: float, after: float) -> ScaleProfile:
+    """``before`` until ``at_s`` seconds, ``after`` from then on (a re-initialised map's scale)."""
+    return lambda t: np.where(t < at_s, before, after)
+
+
 def simulate_slam(
     wTb: Trajectory,
     bTc: np.ndarray,

@@ -144,8 +144,9 @@ class KeyframeRule:
 
     def keep(self, r: np.ndarray, observations: dict[int, np.ndarray], points: dict[int, np.ndarray]) -> bool:
         self._since += 1
-        keep = self._last is None
-        if self._last is not None:
+        if self._last is None:
+            keep = True
+        else:
             last_r, tracked = self._last
             shared = len(tracked.intersection(observations)) / max(len(tracked), 1)
             seen = list(points.values())  # the EKF's points and pose: one frame, one scale
