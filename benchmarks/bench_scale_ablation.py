@@ -65,6 +65,7 @@ from mono_slam.eval.scale_results import EvaluationConfig, estimator_rows, refer
 from mono_slam.frontend.slam import run_slam
 from mono_slam.scale.config import ProcessNoise
 from mono_slam.scale.estimate import estimate_scale
+from mono_slam.scale.history import within_from
 from mono_slam.scale.noise import measured_jerk_density
 from mono_slam.scale.smoother import lowpass_imu, smooth_scale
 
@@ -134,19 +135,21 @@ def so_far(run, ref, step_s: float = 2.5, marks: tuple[float, ...] = (10.0, 30.0
     h = run.histories["fixed-lag"]
     t_rel = (poses.timestamps_ns - run.origin_ns) * 1e-9
     grid = np.arange(step_s * np.ceil(max(5.0, t_rel[0] + 5.0) / step_s), t_rel[-1] + 1e-9, step_s)
-    off, online = [], []
+    offline, online = [], []
     for T in grid:
         sub = poses.subset(t_rel <= T)
         try:
-            off.append(smooth_scale(sub, run.imu, run.bTc, alignment=run.alignment).scale / ref.scale - 1.0)
+            offline.append(smooth_scale(sub, run.imu, run.bTc, alignment=run.alignment).scale)
         except (RuntimeError, ValueError):  # an ill-posed start: no optimum there
-            off.append(np.nan)
+            offline.append(np.inf)  # outside any tolerance
         k = np.searchsorted(h.times_s, T, side="right") - 1
-        online.append(h.scale[k] / ref.scale - 1.0 if k >= 0 else np.nan)
-    off_a, on_a = np.abs(np.asarray(off)), np.abs(np.asarray(online))
-    bad = np.flatnonzero(~(off_a <= 0.01))
-    within = "never" if bad.size and bad[-1] == grid.size - 1 else f"{grid[bad[-1] + 1] if bad.size else grid[0]:.1f} s"
-    at = ", ".join(f"{m:g} s {100 * off[i]:+.2f} / {100 * online[i]:+.2f} %" for m in marks
+        online.append(h.scale[k] if k >= 0 else np.nan)
+    off, on = np.asarray(offline) / ref.scale - 1.0, np.asarray(online) / ref.scale - 1.0
+    off[~np.isfinite(off)] = np.nan  # printed as no optimum
+    off_a, on_a = np.abs(off), np.abs(on)
+    t_within = within_from(grid, np.asarray(offline), ref.scale, 0.01)
+    within = "never" if t_within is None else f"{t_within:.1f} s"
+    at = ", ".join(f"{m:g} s {100 * off[i]:+.2f} / {100 * on[i]:+.2f} %" for m in marks
                    if (i := int(np.searchsorted(grid, m))) < grid.size)  # fmt: skip
     late = grid >= 10.0
     rms_off, rms_on = (100 * np.sqrt(np.nanmean(a[late] ** 2)) for a in (off_a, on_a))

@@ -65,10 +65,15 @@ class ScaleHistory:
         """The time (seconds since ``origin_ns``) from which lambda stays within ``tol``
         (relative) of ``reference`` (default: its own final value) to the end; None if it
         never does."""
-        ref = self.scale[-1] if reference is None else reference
-        bad = np.flatnonzero(np.abs(self.scale / ref - 1.0) > tol)
-        if bad.size == 0:
-            return float(self.times_s[0])
-        if bad[-1] == self.scale.size - 1:
-            return None
-        return float(self.times_s[bad[-1] + 1])
+        return within_from(self.times_s, self.scale, self.scale[-1] if reference is None else reference, tol)
+
+
+def within_from(t_s: np.ndarray, scale: np.ndarray, reference: float | np.ndarray, tol: float) -> float | None:
+    """The first of ``t_s`` from which ``scale`` stays within ``tol`` (relative) of
+    ``reference`` to the end; None if its last value is outside."""
+    bad = np.flatnonzero(np.abs(scale / reference - 1.0) > tol)
+    if bad.size == 0:
+        return float(t_s[0])
+    if bad[-1] == scale.size - 1:
+        return None
+    return float(t_s[bad[-1] + 1])
