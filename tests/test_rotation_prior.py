@@ -158,3 +158,31 @@ def test_a_smooth_flight_is_tracked_as_without_the_prior(flight8: Path, tmp_path
     assert "rotation prior: corrected the prediction of 0 frames" in runs[1].log
     assert np.array_equal(a.timestamps_ns, b.timestamps_ns)
     assert np.abs(a.positions - b.positions).max() < 1e-9
+
+
+def test_with_the_gyroscope_s_rate_the_prior_runs_only_on_frames_without_it(
+    flight8: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A frame whose angular velocity the gyroscope measured skips the prior (its prediction has
+    the rotation already), unless ``prior_with_rate``: the prior measures the frames before the
+    bias is known (the first 21) and no others."""
+    from mono_slam.frontend.tracker import Tracker
+
+    calls: list[int] = []
+    measure = Tracker.measure_orientation
+
+    def counted(self: Tracker, small: np.ndarray, visible: object) -> np.ndarray | None:
+        calls.append(1)
+        return measure(self, small, visible)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(Tracker, "measure_orientation", counted)
+    counts = {}
+    for with_rate in (False, True):
+        calls.clear()
+        tracker = replace(TrackerConfig(), widen_below=0.0, prior_with_rate=with_rate)
+        res = run_source(
+            flight8, tmp_path / f"out_{with_rate}", FrontendConfig(tracker=tracker, backend=BackendConfig(kind="none"))
+        )
+        counts[with_rate] = len(calls)
+        n = len(res.trajectory.timestamps_ns)
+    assert 0 < counts[False] <= 21 and counts[True] > n - 5, (counts, n)
