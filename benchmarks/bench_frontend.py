@@ -234,26 +234,38 @@ def accuracy(data: Path, out: Path, builtin: Path) -> None:
 
 
 def real(data: Path, out: Path, seeds: int = 6) -> None:
+    """Each real clip over ``seeds`` RANSAC seeds, with the back end (the default) and the EKF
+    alone: the back end must make no seed worse (issue 20)."""
     realseq = data.parent / "realseq"
-    print(f"real footage ({realseq}), RANSAC seeds 0-{seeds - 1}: ATE after Sim(3) in % of the path")
+    print(f"real footage ({realseq}), RANSAC seeds 0-{seeds - 1}: ATE after Sim(3) in % of the path, "
+          "default (back end) / EKF alone (--backend none)")  # fmt: skip
     for name in ("TUM_fr2_desk", "KITTI_00_f100"):
         seq = realseq / name
         ref = open_sequence(seq).groundtruth_cam0()
-        ate, tracked = [], []
+        ate: dict[str, list[float]] = {"window": [], "none": []}
+        tracked = []
         for seed in range(seeds):
-            r = run_slam(seq, out / f"{name}-{seed}", cfg=replace(TrackerConfig(), seed=seed))
-            a = frontend_accuracy(r.trajectory, ref, r.tracked_fraction)
-            ate.append(a.ate_percent)
-            tracked.append(a.tracked_fraction)
-        print(f"  {name:<14} path {a.path_m:.2f} m: ATE median {np.median(ate):.1f} % (range {min(ate):.1f}-"
-              f"{max(ate):.1f} %, seed 0 {ate[0]:.1f} %), tracked >= {100 * min(tracked):.0f} %"
-              "  (aim < 3 %)")  # fmt: skip
+            for kind in ate:
+                r = run_slam(seq, out / f"{name}-{seed}-{kind}", cfg=replace(TrackerConfig(), seed=seed),
+                             backend=replace(BackendConfig(), kind=kind))  # fmt: skip
+                a = frontend_accuracy(r.trajectory, ref, r.tracked_fraction)
+                ate[kind].append(a.ate_percent)
+                tracked.append(a.tracked_fraction)
+        on, off = np.array(ate["window"]), np.array(ate["none"])
+        worse = int(np.sum(on > off * (1 + 1e-9)))
+        print(f"  {name:<14} path {a.path_m:.2f} m: ATE median {np.median(on):.2f} / {np.median(off):.2f} % "
+              f"(range {on.min():.2f}-{on.max():.2f} / {off.min():.2f}-{off.max():.2f} %, seed 0 {on[0]:.2f} %), "
+              f"worse with the back end on {worse} of {seeds} seeds, tracked >= {100 * min(tracked):.0f} %  "
+              "(aim < 3 %)")  # fmt: skip
+        print("    per seed, m:", "  ".join(f"{x * a.path_m / 100:.4f}/{y * a.path_m / 100:.4f}"
+                                          for x, y in zip(on, off, strict=True)))  # fmt: skip
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--accuracy", action="store_true", help="also the MH_01/03/05 replays")
     ap.add_argument("--real", action="store_true", help="also TUM fr2_desk and KITTI 00 over six seeds")
+    ap.add_argument("--no-speed", action="store_true", help="skip the speed measurements (with --real, --accuracy)")
     ap.add_argument("--rerun", action="store_true", help="also the cost of a Rerun recording (needs the viz extra)")
     ap.add_argument("--data", type=Path, default=Path(os.environ.get("MONO_SLAM_DATA", "../shared/data/euroc")))
     args = ap.parse_args()
@@ -261,13 +273,14 @@ def main() -> None:
     seq = ensure_default_sequence(log=print)
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp)
-        speed(seq, out)
-        speed_steps(seq, out, "EuRoC-size frames (752x480), the built-in 60 s sequence")
         kitti = args.data.parent / "realseq" / "KITTI_00_f100"
-        if kitti.is_dir():
-            speed_steps(ping_pong(kitti, out / "kitti-ping-pong"), out,
-                        "KITTI-size frames (1241x376), the real KITTI 00 clip forth and back 5 times")  # fmt: skip
-        cost_vs_features(seq, out)
+        if not args.no_speed:
+            speed(seq, out)
+            speed_steps(seq, out, "EuRoC-size frames (752x480), the built-in 60 s sequence")
+            if kitti.is_dir():
+                speed_steps(ping_pong(kitti, out / "kitti-ping-pong"), out,
+                            "KITTI-size frames (1241x376), the real KITTI 00 clip forth and back 5 times")  # fmt: skip
+            cost_vs_features(seq, out)
         if args.rerun:
             recording_cost(seq, out)
         if args.real:

@@ -171,8 +171,8 @@ EARLY_SCALE_TOL = 0.01  # the joined early frames' scale against the refined map
 EARLY_POSITION_TOL_M = 0.0015  # each joined early frame from its anchor against the truth's (EKF's: up to 5 mm)
 
 
-def _early_map(parallax: float, points_off: float = 1.0, resection: float = 0.05
-               ) -> tuple[KeyframeBackend, np.ndarray, np.ndarray]:  # fmt: skip
+def _early_map(parallax: float, points_off: float = 1.0, resection: float = 0.05, glitch_m: float = 0.0,
+               glitch: float = 3.0) -> tuple[KeyframeBackend, np.ndarray, np.ndarray]:  # fmt: skip
     """A camera bobbing 3 cm up and down for 40 frames (no keyframe: far below the parallax),
     then sliding sideways 5 cm a frame. The EKF's map has a scale of its own early on (1.15
     of the truth's at the start, 1.0 from frame 40: its first depths converging), its camera
@@ -180,10 +180,13 @@ def _early_map(parallax: float, points_off: float = 1.0, resection: float = 0.05
     its camera's scale says); its poses from frame 40 on are the truth's, so the chain's
     keyframes, held at the EKF's poses, give the refined map the truth's scale and frame.
     ``resection``: the back end's ``early_map_resection`` (0: the EKF's points' similarities
-    alone). Returns the back end, the true positions and the output's."""
+    alone). ``glitch_m``: the EKF's pose of frame 20 alone that far off sideways (its points
+    and its steps around it right); ``glitch``: the back end's ``early_map_glitch``. Returns the
+    back end, the true positions and the output's."""
     rng = np.random.default_rng(3)
     pts = np.column_stack([rng.uniform(-1.5, 2.5, 200), rng.uniform(-1.0, 1.0, 200), rng.uniform(1.5, 3.0, 200)])
-    cfg = BackendConfig(kind="window", window=12, early_map_parallax=parallax, early_map_resection=resection)
+    cfg = BackendConfig(kind="window", window=12, early_map_parallax=parallax, early_map_resection=resection,
+                        early_map_glitch=glitch)  # fmt: skip
     be = KeyframeBackend(EUROC_CAM0, cfg)
     truth = []
     for k in range(70):
@@ -193,7 +196,8 @@ def _early_map(parallax: float, points_off: float = 1.0, resection: float = 0.05
         s_ekf = 1.15 - 0.15 * min(k, 40) / 40  # the EKF's scale: it scales the camera and its points alike
         obs = _observe(T, pts, rng, 0.3)
         s_points = s_ekf * (points_off if k < 40 else 1.0)
-        be.add_frame(k * 50_000_000, s_ekf * r, np.array([1.0, 0, 0, 0]), obs, {i: s_points * pts[i] for i in obs})
+        r_ekf = s_ekf * r + (np.array([0.0, 0.0, glitch_m]) if k == 20 else 0.0)
+        be.add_frame(k * 50_000_000, r_ekf, np.array([1.0, 0, 0, 0]), obs, {i: s_points * pts[i] for i in obs})
         truth.append(r)
     be.join_early_map()  # the chain's end
     return be, np.array(truth), be.trajectory().positions
@@ -212,6 +216,23 @@ def test_the_early_map_joins_the_refined_map_s_scale(resection: float) -> None:
     _, _, alone = _early_map(parallax=0.0)
     scale_alone = np.linalg.norm(alone[:20] - alone[:20].mean(0)) / np.linalg.norm(truth[:20] - truth[:20].mean(0))
     assert scale_alone > 1.1
+
+
+GLITCH_TOL_M = 0.004  # an early frame at its resection against the refined map (its EKF pose 2 cm off; 1.9 mm here)
+
+
+def test_an_early_frame_whose_ekf_pose_is_off_its_path_joins_at_its_resection() -> None:
+    """The real KITTI clip's first step after the map started in motion was 0.73 of the
+    truth's 0.43 (in the units the trajectory aligns to), the steps after it right: that one
+    frame took 0.40 of its 0.14 m ATE. The join places such a frame at its resection."""
+    be, truth, out = _early_map(parallax=0.3, glitch_m=0.02)
+    assert be.early_resected == 1 and "(1 at their resection)" in be.log_lines()[0]
+    err = np.linalg.norm((out[:40] - out[40]) - (truth[:40] - truth[40]), axis=1)
+    assert err[20] < GLITCH_TOL_M and np.delete(err, 20).max() < EARLY_POSITION_TOL_M
+    _, _, kept = _early_map(parallax=0.3, glitch_m=0.02, glitch=0.0)  # off: the EKF's pose, scaled
+    assert np.linalg.norm((kept[20] - kept[40]) - (truth[20] - truth[40])) > 0.015
+    clean, _, _ = _early_map(parallax=0.3)
+    assert clean.early_resected == 0  # nothing off its path: nothing moved
 
 
 def test_an_early_map_whose_points_disagree_with_its_camera_does_not_join_by_their_similarity() -> None:
@@ -441,6 +462,26 @@ def test_the_final_bundle_adjustment_moves_the_keyframes_held_at_the_ekf_s_take_
     assert max(np.linalg.norm(kf.sTc[:3, 3] - T[:3, 3]) for kf, T in zip(be.keyframes, truth, strict=True)) > 0.03
     be.adjust_all()
     for kf, T in zip(be.keyframes, truth, strict=True):
+        assert np.linalg.norm(kf.sTc[:3, 3] - T[:3, 3]) < FINAL_POSE_TOL_M
+
+
+def test_a_short_map_s_final_bundle_adjustment_counts_the_keyframes_held_at_the_take_off() -> None:
+    """Seven keyframes, four of them solved by windows (the real 20-frame KITTI clip's map):
+    too few for the final adjustment alone, enough with the three held at the EKF's take-off,
+    which it then brings to the truth (it used to skip the map: seed 1 of the clip, 0.141 m
+    against the EKF alone's 0.104)."""
+    be, truth, _ = _solved_chain(0.0)
+    del be.keyframes[7:]
+    centre = truth[2][:3, 3]
+    for kf in be.keyframes[:3]:
+        kf.sTc = kf.sTc.copy()
+        kf.sTc[:3, 3] = centre + 0.85 * (kf.sTc[:3, 3] - centre)
+        kf.solved = False
+    assert sum(kf.solved for kf in be.keyframes) == be.cfg.fixed + 1
+    assert np.linalg.norm(be.keyframes[0].sTc[:3, 3] - truth[0][:3, 3]) > 0.01
+    be.adjust_all()
+    assert len(be.final_log) == 1 and "7 keyframes" in be.final_log[0]
+    for kf, T in zip(be.keyframes, truth, strict=False):
         assert np.linalg.norm(kf.sTc[:3, 3] - T[:3, 3]) < FINAL_POSE_TOL_M
 
 

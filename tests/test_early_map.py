@@ -4,12 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from mono_slam.frontend.early_map import moving_scale, resected_centre
+from mono_slam.frontend.early_map import glitches, moving_scale, resected_centre
 
 SCALE_EXACT_TOL = 1e-9  # a scale linear in time, noise-free: recovered to rounding
 SCALE_NOISY_TOL = 0.01  # 2 mm of noise on 10 cm of bobbing, 0.5 s windows at 20 Hz, 1 s from the ends
 SCALE_NOISY_END_TOL = 0.02  # at the ends the window is one-sided and the scale's slope extrapolates
 CENTRE_TOL_M = 1e-6  # a noise-free resection
+RESECTION_NOISE_M = 0.01  # the centres' noise in the glitch tests; a glitch is 10 times it
 
 
 def _bobbing(n: int = 80, rate_hz: float = 20.0) -> tuple[np.ndarray, np.ndarray]:
@@ -56,3 +57,41 @@ def test_a_resection_finds_the_camera_centre_from_a_guess_off_by_10_cm() -> None
     got = resected_centre(pts, uv, K, guess, 8, 3.0)
     assert got is not None and np.linalg.norm(got - centre) < CENTRE_TOL_M
     assert resected_centre(pts[:5], uv[:5], K, guess, 8, 3.0) is None  # fewer than 8
+
+
+def _glitch_case(seed: int = 5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A 1 m/s path at 10 Hz, its placement exact, its resected centres 1 cm noisy."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(12) / 10.0
+    placed = np.column_stack([t, 0.05 * np.sin(t), np.zeros_like(t)])
+    return t, placed, placed + rng.normal(0.0, RESECTION_NOISE_M, placed.shape)
+
+
+def test_an_early_frame_placed_off_its_path_is_a_glitch_and_nothing_else_is() -> None:
+    t, placed, centres = _glitch_case()
+    after = np.array([1.2, 0.05 * np.sin(1.2), 0.0])
+    assert not glitches(t, placed, centres, 1.2, after, 3.0).any()  # noise alone: none
+    off = placed.copy()
+    off[1] += [0.10, 0.05, 0.0]  # the EKF's first step after starting in motion (the KITTI clip: 0.3 m of 0.43)
+    off[11] += [0.0, 0.0, 0.12]  # the last early frame: its next neighbour is the anchor
+    assert np.flatnonzero(glitches(t, off, centres, 1.2, after, 3.0)).tolist() == [1, 11]
+
+
+def test_a_failed_resection_is_not_taken_for_a_glitch() -> None:
+    t, placed, centres = _glitch_case()
+    after = np.array([1.2, 0.05 * np.sin(1.2), 0.0])
+    centres[4] += [0.0, 0.3, 0.0]  # the resection is off, the placement on the neighbours' line
+    assert not glitches(t, placed, centres, 1.2, after, 3.0).any()
+
+
+def test_no_glitch_without_enough_resections_a_factor_or_a_frame_before_it() -> None:
+    t, placed, centres = _glitch_case()
+    after = np.array([1.2, 0.05 * np.sin(1.2), 0.0])
+    off = placed.copy()
+    off[0] += [0.2, 0.0, 0.0]  # the first frame: no neighbour before it to judge by
+    off[6] += [0.2, 0.0, 0.0]
+    assert np.flatnonzero(glitches(t, off, centres, 1.2, after, 3.0)).tolist() == [6]
+    assert not glitches(t, off, centres, 1.2, after, 0.0).any()
+    few = np.full_like(centres, np.nan)
+    few[4:8] = centres[4:8]  # four resections: no median to judge by
+    assert not glitches(t, off, few, 1.2, after, 3.0).any()

@@ -100,8 +100,8 @@ def test_slam_reads_the_front_end_from_a_config_and_its_options_override_it(euro
 
 
 # Named tolerances for the real moving sequences (issue 4 aims at every frame tracked and
-# ATE < 3 % of the path). Measured 2026-12-13 over RANSAC seeds 0-5: TUM median 3.0 %
-# (2.2-5.3 %, seed 0 the worst), KITTI median 1.1 % (0.6-1.5 %), every frame tracked.
+# ATE < 3 % of the path). Measured 2026-12-24 over RANSAC seeds 0-5: TUM median 2.9 %
+# (2.2-5.5 %, seed 0 the worst), KITTI median 0.39 % (0.27-1.20 %), every frame tracked.
 REAL_TRACKED_MIN = 0.95
 REAL_ATE_MAX_PERCENT = {"TUM_fr2_desk": 8.0, "KITTI_00_f100": 3.0}
 
@@ -117,6 +117,30 @@ def test_real_moving_sequences_are_tracked(realseq_root: Path, tmp_path: Path, n
     assert acc.matched == 20 and not r.reinitialised
     assert acc.tracked_fraction >= REAL_TRACKED_MIN
     assert acc.ate_percent <= REAL_ATE_MAX_PERCENT[name], acc
+
+
+@pytest.mark.slow
+def test_the_back_end_makes_no_seed_of_the_real_forward_driving_clip_worse(realseq_root: Path, tmp_path: Path) -> None:
+    """Issue 20: real footage no worse with the back end than without. Measured 2026-12-24
+    over RANSAC seeds 0-5 (``benchmarks/bench_frontend.py --real``): 0.020-0.089 m against the
+    EKF alone's 0.047-0.104 (seed 1 was 0.141 against 0.104: the early map's first frame and
+    a final bundle adjustment skipped on a map this short, docs/frontend.md)."""
+    from dataclasses import replace
+
+    from mono_slam.eval.frontend import frontend_accuracy
+    from mono_slam.frontend.backend import BackendConfig
+    from mono_slam.frontend.slam import run_slam
+    from mono_slam.frontend.tracker import TrackerConfig
+
+    path = realseq_root / "KITTI_00_f100"
+    gt = open_sequence(path).groundtruth_cam0()
+    for seed in range(6):
+        ate = {}
+        for kind in ("window", "none"):
+            r = run_slam(path, tmp_path / f"{seed}-{kind}", cfg=replace(TrackerConfig(), seed=seed),
+                         backend=replace(BackendConfig(), kind=kind))  # fmt: skip
+            ate[kind] = frontend_accuracy(r.trajectory, gt, r.tracked_fraction).ate_rmse_m
+        assert ate["window"] <= ate["none"], (seed, ate)
 
 
 SHORT_TRACKED_MIN = 0.95

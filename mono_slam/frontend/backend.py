@@ -54,7 +54,7 @@ from mono_slam.datasets.camera import Pinhole
 from mono_slam.datasets.errors import InputError
 from mono_slam.datasets.ranges import bounded
 from mono_slam.datasets.trajectory import Trajectory
-from mono_slam.frontend.early_map import moving_scale, resected_centre, robust_similarity
+from mono_slam.frontend.early_map import glitches, moving_scale, resected_centre, robust_similarity
 from mono_slam.frontend.geometry import quat_to_matrix
 from mono_slam.frontend.health import FrontendHealth, Solve, assess, jumped
 from mono_slam.frontend.loop import LoopConfig, LoopDetector, Sim3, View, bend_chain, verify
@@ -103,6 +103,10 @@ class BackendConfig:
     # fitted to the EKF's motion around the frame, is determined to this relative sigma; else
     # (or with 0) from the similarity of the EKF's points it saw
     early_map_resection: float = bounded(0.05, 0.0)
+    # an early frame whose EKF pose is off its own path (farther from its resection than this
+    # many times the early frames' median, its resection on its neighbours' line: the first
+    # step of a map started in motion) is placed at its resection instead (0: never)
+    early_map_glitch: float = bounded(3.0, 0.0)
     # when the window has left the early map before it had the parallax to join it, the first
     # window that has it re-solves the chain from its start, the window held (0: never)
     chain_resolve_max: int = bounded(80, 0)  # at most this many keyframes in that bundle adjustment
@@ -251,6 +255,7 @@ class KeyframeBackend:
         self.resolved_keyframes = 0
         self.early_kept = 0  # the current chain's frames whose EKF points are kept for the join
         self.early_joined = 0  # frames placed by joining the early map, over all chains
+        self.early_resected = 0  # of them, placed at their resection (the EKF's pose off its path)
         self.early_refused: list[tuple[int, float, float]] = []  # (t_ns, the join's scale, the chain's): joins refused
         self.loops = LoopDetector(self.cfg.loop)
         self.loop_s = 0.0  # describing keyframes, recognising places, verifying, bending the chain
@@ -632,7 +637,11 @@ class KeyframeBackend:
         is right relative to its own map of the same instant where that map has converged. Only
         the scales are used: each early frame's position is the EKF's steps, scaled, summed
         back from the first frame that solved keyframes place (no step there); its orientation
-        is the EKF's as its keyframe places it (unchanged). A frame that saw fewer than
+        is the EKF's as its keyframe places it (unchanged). One exception: a frame whose own EKF
+        position is off the path the EKF's steps make around it (MonoSLAM's first step after a
+        map starts in motion, its depths still the prior: on the real KITTI clip 0.73 of the
+        truth's 0.43) and whose resection lies on that path is placed at its resection
+        (:func:`early_map.glitches`, ``early_map_glitch``; counted in the log). A frame that saw fewer than
         ``early_map_min_points`` of the points weighs nothing; when none saw enough, nothing
         joins; a join whose scales jump from the solved keyframes' after it beyond
         ``max_scale_jump`` is refused (logged).
@@ -652,7 +661,8 @@ class KeyframeBackend:
         later = self.frames[anchor]
         placed = self.keyframes[later.keyframe].place(later.sTc_ekf)
         turn = placed[:3, :3] @ later.sTc_ekf[:3, :3].T  # the EKF's frame into the chain's, at the anchor
-        resected = self._resection_scales(early, solved, turn) if self.cfg.early_map_resection > 0 else None
+        resected, centres = (self._resection_scales(early, solved, turn) if self.cfg.early_map_resection > 0
+                             else (None, np.full((len(early), 3), np.nan)))  # fmt: skip
         # each early frame's scale, once: from the resections where any determines one (a frame
         # they leave undetermined, in a hover, takes the nearest one's: it barely moves), else
         # from the points' similarities
@@ -678,13 +688,23 @@ class KeyframeBackend:
 
         # the EKF's steps, scaled, summed back from the anchor: the first frame after them,
         # placed by solved keyframes (so the join has no step there)
+        offsets = np.zeros((len(early), 3))
         offset = np.zeros(3)
         for n in reversed(range(len(early))):
             f = early[n]
             offset = offset - scale[n] * (later.sTc_ekf[:3, 3] - f.sTc_ekf[:3, 3])
-            f.joined = _Joined(anchor, offset.copy())
+            offsets[n] = offset
             later = f
+        # a frame whose own EKF pose is off the path the EKF's steps make around it: at its resection
+        at = placed[:3, 3]
+        t_s = np.array([f.t_ns for f in early], np.float64) * 1e-9
+        off_path = glitches(t_s, at + offsets @ turn.T, centres, self.frames[anchor].t_ns * 1e-9, at,
+                            self.cfg.early_map_glitch)  # fmt: skip
+        offsets[off_path] = (centres[off_path] - at) @ turn
+        for f, offset in zip(early, offsets, strict=True):
+            f.joined = _Joined(anchor, offset)
         self.early_joined += len(early)
+        self.early_resected += int(off_path.sum())
 
     def _similarity_scales(self, early: list[_Frame], solved: dict[int, np.ndarray]
                            ) -> tuple[np.ndarray, list[float]] | None:  # fmt: skip
@@ -712,8 +732,10 @@ class KeyframeBackend:
             scale.append(float(np.exp(w @ np.array(log_scales) / w.sum())))
         return np.array(fit_at), scale
 
-    def _resection_scales(self, early: list[_Frame], solved: dict[int, np.ndarray], turn: np.ndarray) -> np.ndarray:
-        """Each early frame's scale from resections: every early frame that saw
+    def _resection_scales(self, early: list[_Frame], solved: dict[int, np.ndarray], turn: np.ndarray
+                          ) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+        """Each early frame's scale from resections, and its resected centre (N x 3, NaN rows
+        where it has none): every early frame that saw
         ``early_map_min_points`` of the ``solved`` points is placed against them
         (:func:`early_map.resected_centre`, from the pose the EKF gives it), and the EKF's
         positions around each frame (turned into the chain's frame by ``turn``) are fitted to
@@ -722,7 +744,8 @@ class KeyframeBackend:
         cam = self.camera
         K = np.array([[cam.fx, 0.0, cam.cx], [0.0, cam.fy, cam.cy], [0.0, 0.0, 1.0]])
         t, x, y = [], [], []
-        for f in early:
+        centres = np.full((len(early), 3), np.nan)
+        for n, f in enumerate(early):
             ids = [i for i in (f.pixels or {}) if i in solved]
             if len(ids) < self.cfg.early_map_min_points:
                 continue
@@ -732,18 +755,22 @@ class KeyframeBackend:
                                      self.keyframes[f.keyframe].place(f.sTc_ekf), self.cfg.early_map_min_points,
                                      3.0 * self.cfg.pixel_sigma)  # fmt: skip
             if centre is not None:
+                centres[n] = centre
                 t.append(f.t_ns * 1e-9)
                 x.append(turn @ f.sTc_ekf[:3, 3])
                 y.append(centre)
         queries = np.array([f.t_ns * 1e-9 for f in early])
-        return moving_scale(np.array(t), np.array(x), np.array(y), queries, self.cfg.early_map_smoothing_s,
-                            self.cfg.early_map_resection)  # fmt: skip
+        scales = moving_scale(np.array(t), np.array(x), np.array(y), queries, self.cfg.early_map_smoothing_s,
+                              self.cfg.early_map_resection)  # fmt: skip
+        return scales, centres
 
     def adjust_all(self) -> None:
-        """The final bundle adjustment: for each map, every keyframe a window solved and every
-        refined point two of them saw, in one Levenberg-Marquardt of at most
-        ``final_iterations``, the map's first ``fixed`` solved keyframes held (the gauge and the
-        scale). The windows each saw 30 keyframes; this sees the whole map, so a revisit tied by
+        """The final bundle adjustment: for each map, every keyframe a window solved, those the
+        windows held at the EKF's take-off that see ``early_map_min_points`` of the points, and
+        every refined point two of them saw, in one Levenberg-Marquardt of at most
+        ``final_iterations``, ``fixed`` keyframes in the middle held (the gauge and the scale);
+        a map of at most ``fixed + 1`` such keyframes stays as the windows left it. The windows
+        each saw 30 keyframes; this sees the whole map, so a revisit tied by
         points found again (re-detection) also corrects the keyframes between the two visits,
         as a bundle adjustment after ORB-SLAM's loop closure does. Rule 1 of the front end's
         health applies: a result whose path over the map's keyframes moved by more than
@@ -756,7 +783,7 @@ class KeyframeBackend:
         for m in sorted({kf.map_id for kf in self.keyframes}):
             t0 = time.perf_counter()
             kfs = [k for k, kf in enumerate(self.keyframes) if kf.map_id == m and kf.solved]
-            if len(kfs) <= self.cfg.fixed + 1:
+            if not kfs:
                 continue
             pts = {fid for fid, c in self._views(kfs).items() if c >= 2 and fid in self.refined and fid in self.points}
             # the keyframes the windows held at the EKF's poses join (their take-off scale is the
@@ -765,6 +792,8 @@ class KeyframeBackend:
             held_at_ekf = [k for k, kf in enumerate(self.keyframes)
                            if kf.map_id == m and not kf.solved and len(kf.obs.keys() & pts) >= enough]  # fmt: skip
             kfs = sorted(kfs + held_at_ekf)
+            if len(kfs) <= self.cfg.fixed + 1:
+                continue
             mid = (len(kfs) - self.cfg.fixed) // 2
             held = set(kfs[mid : mid + self.cfg.fixed])
             graph, values = self._graph(kfs, held, pts)
@@ -818,6 +847,7 @@ class KeyframeBackend:
                 f"{self.revisits} observations of retired points found again ({len(self.retired)} retired), "
                 f"{self.search_s:.1f} s; {self.rejected} rejected (scale jump beyond {self.cfg.max_scale_jump:g}x); "
                 f"{self.early_joined} early frames joined to the refined map"
+                f"{f' ({self.early_resected} at their resection)' if self.early_resected else ''}"
                 f"{f' ({len(self.early_refused)} joins refused)' if self.early_refused else ''}; "
                 f"{self.resolved_keyframes} early keyframes "
                 f"re-solved with a later window; {self.loops.found} loops closed, "

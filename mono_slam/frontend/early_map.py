@@ -86,3 +86,34 @@ def moving_scale(t: np.ndarray, x: np.ndarray, y: np.ndarray, t_query: np.ndarra
         if scale > 0 and np.sqrt(max(var * g @ Minv @ g, 0.0)) < max_relative_sigma * scale:
             out[n] = scale
     return out
+
+
+def glitches(t: np.ndarray, placed: np.ndarray, centres: np.ndarray, t_after: float, after: np.ndarray,
+             factor: float, min_resected: int = 5) -> np.ndarray:  # fmt: skip
+    """Which early frames the EKF placed off its own path: a frame whose position ``placed``
+    (N x 3, at times ``t``, increasing) is farther from its resected centre (``centres``, a NaN
+    row where it has none) than ``factor`` times the median such distance, and whose centre
+    lies nearer than half that placement's distance to the line between its two neighbours'
+    placements (the last frame's next neighbour is the position ``after``, at ``t_after``).
+    The EKF's pose of one frame can be off while its motion across it is right (the first step
+    after a map starts in motion: MonoSLAM's depths are a prior there); a resection that fails
+    instead leaves its centre off the neighbours' line, and is not taken. The first frame has
+    no neighbour before it and is never one. Boolean mask (N); all false with fewer than
+    ``min_resected`` centres or ``factor`` 0."""
+    n = len(t)
+    out = np.zeros(n, bool)
+    have = np.isfinite(centres).all(axis=1)
+    if factor <= 0 or have.sum() < max(min_resected, 1):
+        return out
+    d = np.full(n, np.nan)
+    d[have] = np.linalg.norm(placed[have] - centres[have], axis=1)
+    bound = factor * float(np.median(d[have]))
+    nxt = np.vstack([placed[1:], after[None, :]])
+    t_nxt = np.append(t[1:], t_after)
+    for k in np.flatnonzero(have & (np.nan_to_num(d) > bound)):
+        if k == 0:
+            continue
+        w = (t[k] - t[k - 1]) / (t_nxt[k] - t[k - 1])
+        line = (1.0 - w) * placed[k - 1] + w * nxt[k]
+        out[k] = np.linalg.norm(centres[k] - line) < 0.5 * np.linalg.norm(placed[k] - line)
+    return out
