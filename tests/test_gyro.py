@@ -96,6 +96,26 @@ def test_the_bias_is_found_from_frame_pairs_and_taken_out_of_a_gap() -> None:
     assert corrected < (t1 - t0) * BIAS_TOL_RAD_S * np.sqrt(3)
 
 
+def test_the_bias_is_the_median_of_the_last_window_pairs_however_often_it_is_asked() -> None:
+    """The pairs' biases are worked out when the bias is asked for and kept in a ring: asked at
+    every pair, once at the end, or at random, it is the median of the last ``window`` pairs'
+    own biases (each worked out alone, in the order they came)."""
+    rng = np.random.default_rng(7)
+    pairs = []
+    for k in range(40):
+        t0, t1 = 0.05 * k, 0.05 * (k + 1)
+        pairs.append((int(t0 * 1e9), int(t1 * 1e9), so3_exp(rng.normal(0.0, 0.01, 3))))
+    alone = samples(smooth_rate)
+    own = np.array([alone._pair_bias(*p) for p in pairs])
+    for ask in ("every", "end", "random"):
+        g = GyroBridge(alone.t_ns, alone.gyro, alone.bRc, window=7, min_pairs=3)
+        for n, p in enumerate(pairs, start=1):
+            g.observe(*p)
+            if ask == "every" or (ask == "random" and rng.random() < 0.3):
+                np.testing.assert_array_equal(g.bias, np.median(own[max(n - 7, 0) : n], axis=0) if n >= 3 else 0.0)
+        np.testing.assert_array_equal(g.bias, np.median(own[-7:], axis=0))
+
+
 # the gap's turn (12 deg about a tilted axis) and what is left of the prediction's error after it
 TURN_DEG, BRIDGED_PX = 12.0, 2.0
 

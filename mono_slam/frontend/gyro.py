@@ -66,12 +66,11 @@ def so3_log(R: np.ndarray) -> np.ndarray:
 
 @dataclass
 class _Pair:
-    """A frame pair the camera measured (``c0Rc1``) and, once worked out, the bias it gives."""
+    """A frame pair the camera measured (``c0Rc1``), whose bias is worked out when asked for."""
 
     t0_ns: int
     t1_ns: int
     c0Rc1: np.ndarray
-    bias: np.ndarray | None = None
 
 
 @dataclass
@@ -84,12 +83,16 @@ class GyroBridge:
     bRc: np.ndarray
     window: int = 200  # frame pairs the bias is the median of (10 s at 20 Hz)
     min_pairs: int = 20  # fewer pairs than this: the bias is taken as zero
-    # the last frame pairs, each one's bias worked out when the bias is asked for (at a gap),
-    # not at every frame: most flights have no gap
-    _pairs: deque[_Pair] = field(init=False, repr=False)
+    # the frame pairs observed since the bias was last asked for, each one's bias worked out
+    # then; the last ``window`` pairs' biases, in a ring (the median does not need their order)
+    _pending: deque[_Pair] = field(init=False, repr=False)
+    _biases: np.ndarray = field(init=False, repr=False)
+    _count: int = field(init=False, default=0)  # pairs observed, at most ``window``
+    _done: int = field(init=False, default=0)  # pair biases written into the ring so far
 
     def __post_init__(self) -> None:
-        self._pairs = deque(maxlen=self.window)
+        self._pending = deque(maxlen=self.window)
+        self._biases = np.empty((self.window, 3))
 
     def covers(self, t0_ns: int, t1_ns: int) -> bool:
         """Whether the samples span ``[t0, t1]``."""
@@ -98,17 +101,19 @@ class GyroBridge:
     @property
     def bias_known(self) -> bool:
         """Whether enough frame pairs were seen for :attr:`bias` to be more than zero."""
-        return len(self._pairs) >= self.min_pairs
+        return self._count >= self.min_pairs
 
     @property
     def bias(self) -> np.ndarray:
-        """The gyroscope's bias (rad/s, body frame) from the frame pairs seen so far."""
+        """The gyroscope's bias (rad/s, body frame): the median of the last ``window`` frame
+        pairs' biases."""
         if not self.bias_known:
             return np.zeros(3)
-        for pair in self._pairs:
-            if pair.bias is None:
-                pair.bias = self._pair_bias(pair.t0_ns, pair.t1_ns, pair.c0Rc1)
-        return np.median(np.array([pair.bias for pair in self._pairs]), axis=0)
+        while self._pending:  # oldest first, so the ring keeps the newest ``window``
+            pair = self._pending.popleft()
+            self._biases[self._done % self.window] = self._pair_bias(pair.t0_ns, pair.t1_ns, pair.c0Rc1)
+            self._done += 1
+        return np.median(self._biases[: min(self._done, self.window)], axis=0)
 
     def body_rotation(self, t0_ns: int, t1_ns: int, bias: np.ndarray | None = None) -> np.ndarray:
         """``b0Rb1``: the rates minus ``bias`` integrated from ``t0`` to ``t1`` (inside the span)."""
@@ -138,7 +143,8 @@ class GyroBridge:
         """A frame pair whose rotation the camera measured (``c0Rc1``, no gap between them):
         one more sample of the bias."""
         if t1_ns > t0_ns and self.covers(t0_ns, t1_ns):
-            self._pairs.append(_Pair(t0_ns, t1_ns, c0Rc1))
+            self._pending.append(_Pair(t0_ns, t1_ns, c0Rc1))
+            self._count = min(self._count + 1, self.window)
 
     def _pair_bias(self, t0_ns: int, t1_ns: int, c0Rc1: np.ndarray) -> np.ndarray:
         """The bias one frame pair gives: the gyroscope's rotation against the camera's, per second."""
