@@ -485,6 +485,29 @@ def test_a_short_map_s_final_bundle_adjustment_counts_the_keyframes_held_at_the_
         assert np.linalg.norm(kf.sTc[:3, 3] - T[:3, 3]) < FINAL_POSE_TOL_M
 
 
+def test_each_map_s_final_bundle_adjustment_uses_its_own_points() -> None:
+    """A re-initialised tracker numbers its features from 0 again: the second map's points
+    have the first map's ids. Each map is adjusted with its own points (the first map was
+    adjusted against the last map's: on a long-gap render `62 keyframes, 220 points, error
+    5750344 -> 5750344`, or moved by metres and taken)."""
+    from mono_slam.frontend.backend import _Keyframe
+
+    be, truth, _ = _solved_chain(0.03)
+    be.new_map()
+    shift = np.array([5.0, 0.0, 0.0])  # the second map: the same views 5 m further on, the same ids
+    for k, kf in enumerate(list(be.keyframes)):
+        T = kf.sTc_ekf.copy()
+        T[:3, 3] = truth[k][:3, 3] + shift
+        be.keyframes.append(_Keyframe(kf.t_ns + 10**10, T, T.copy(), dict(kf.obs), 1, solved=True))
+    for i, p in be.ended_maps[0][0].items():
+        be.points[i] = p + shift
+        be.refined.add(i)
+    be.adjust_all()
+    assert len(be.final_log) == 2 and all("not taken" not in line for line in be.final_log)
+    for kf, T in zip(be.keyframes[: len(truth)], truth, strict=True):
+        assert np.linalg.norm(kf.sTc[:3, 3] - T[:3, 3]) < FINAL_POSE_TOL_M
+
+
 def test_a_final_bundle_adjustment_that_re_decides_the_scale_is_not_taken() -> None:
     """The chain placed twice as far as its held keyframes say: the adjustment would
     halve its path, beyond max_scale_jump (1.5x), so the windows' chain stands and the log says so."""

@@ -241,6 +241,9 @@ class KeyframeBackend:
         self.frames: list[_Frame] = []
         self.points: dict[int, np.ndarray] = {}  # feature id -> latest xyz (SLAM frame)
         self.refined: set[int] = set()  # points a bundle adjustment has estimated
+        # the points and refined ids of the maps that ended, for the final bundle adjustment: a
+        # new map's feature ids start again at 0, so the current map's points are not theirs
+        self.ended_maps: dict[int, tuple[dict[int, np.ndarray], set[int]]] = {}
         self.map_id = 0
         self.rule = KeyframeRule(self.cfg)
         self.solves = 0
@@ -266,9 +269,9 @@ class KeyframeBackend:
         """The EKF started a new map: the next frame starts a new keyframe chain (the last
         one's early map joins it first)."""
         self.join_early_map()
+        self.ended_maps[self.map_id] = (self.points, self.refined)
         self.map_id += 1
-        self.points.clear()
-        self.refined.clear()
+        self.points, self.refined = {}, set()
         self.retired.clear()
         self.seen_by.clear()
         self.loops.clear()
@@ -774,7 +777,9 @@ class KeyframeBackend:
         points found again (re-detection) also corrects the keyframes between the two visits,
         as a bundle adjustment after ORB-SLAM's loop closure does. Rule 1 of the front end's
         health applies: a result whose path over the map's keyframes moved by more than
-        ``max_scale_jump`` is not taken. Run once, when the run ends (``InlineBackend.finish``)."""
+        ``max_scale_jump`` is not taken. A map that ended is adjusted with its own points
+        (``ended_maps``: each map's feature ids start at 0, and until 2026-12-24 every map was
+        adjusted against the last map's points). Run once, when the run ends (``InlineBackend.finish``)."""
         import gtsam
 
         if self.cfg.final_iterations == 0:
@@ -785,7 +790,8 @@ class KeyframeBackend:
             kfs = [k for k, kf in enumerate(self.keyframes) if kf.map_id == m and kf.solved]
             if not kfs:
                 continue
-            pts = {fid for fid, c in self._views(kfs).items() if c >= 2 and fid in self.refined and fid in self.points}
+            points, refined = (self.points, self.refined) if m == self.map_id else self.ended_maps[m]
+            pts = {fid for fid, c in self._views(kfs).items() if c >= 2 and fid in refined and fid in points}
             # the keyframes the windows held at the EKF's poses join (their take-off scale is the
             # EKF's, still converging); the gauge is held in the middle of the map instead
             enough = self.cfg.early_map_min_points
@@ -798,7 +804,7 @@ class KeyframeBackend:
             held = set(kfs[mid : mid + self.cfg.fixed])
             graph, values = self._graph(kfs, held, pts)
             for fid in pts:
-                values.insert(L(fid), self.points[fid])
+                values.insert(L(fid), points[fid])
             params = gtsam.LevenbergMarquardtParams()
             params.setMaxIterations(self.cfg.final_iterations)
             params.setRelativeErrorTol(self.cfg.relative_tol)
@@ -820,7 +826,7 @@ class KeyframeBackend:
                 continue
             for k in kfs:
                 self.keyframes[k].sTc = result.atPose3(X(k)).matrix()
-            self.points.update({fid: result.atPoint3(L(fid)) for fid in pts})
+            points.update({fid: result.atPoint3(L(fid)) for fid in pts})
             self.final_log.append(line)
 
     def join_early_map(self) -> None:
