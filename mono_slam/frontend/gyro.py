@@ -87,7 +87,6 @@ class GyroBridge:
     # then; the last ``window`` pairs' biases, in a ring (the median does not need their order)
     _pending: deque[_Pair] = field(init=False, repr=False)
     _biases: np.ndarray = field(init=False, repr=False)
-    _count: int = field(init=False, default=0)  # pairs observed, at most ``window``
     _done: int = field(init=False, default=0)  # pair biases written into the ring so far
 
     def __post_init__(self) -> None:
@@ -101,7 +100,7 @@ class GyroBridge:
     @property
     def bias_known(self) -> bool:
         """Whether enough frame pairs were seen for :attr:`bias` to be more than zero."""
-        return self._count >= self.min_pairs
+        return min(self._done + len(self._pending), self.window) >= self.min_pairs  # the pairs of the window
 
     @property
     def bias(self) -> np.ndarray:
@@ -144,7 +143,6 @@ class GyroBridge:
         one more sample of the bias."""
         if t1_ns > t0_ns and self.covers(t0_ns, t1_ns):
             self._pending.append(_Pair(t0_ns, t1_ns, c0Rc1))
-            self._count = min(self._count + 1, self.window)
 
     def _pair_bias(self, t0_ns: int, t1_ns: int, c0Rc1: np.ndarray) -> np.ndarray:
         """The bias one frame pair gives: the gyroscope's rotation against the camera's, per second."""
