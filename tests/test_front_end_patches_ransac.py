@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from mono_slam.datasets.camera import PinholeRadtan
 from mono_slam.frontend.geometry import matrix_to_quat, quat_to_matrix
-from mono_slam.frontend.patches import Patch
+from mono_slam.frontend.patches import CORNERS, Patch, homographies, warp_many
 from mono_slam.frontend.state import MonoSlamState
 from mono_slam.frontend.tracker import FeatureInfo, Tracker, TrackerConfig, Visible
 
@@ -54,6 +54,53 @@ def test_warped_patch_matches_a_rolled_view_and_the_raw_patch_does_not() -> None
     assert ncc(patch.template, seen) < 0.8
     # no motion: the stored patch itself, untouched
     np.testing.assert_array_equal(patch.predict(p_w, np.zeros(3), np.array([1.0, 0, 0, 0]), CAM), patch.template)
+
+
+def test_the_batched_homographies_map_each_set_of_corners_onto_its_image() -> None:
+    """Closed form: random homographies (h33 = 1) applied to four points each are recovered
+    from the correspondences, all at once, and equal OpenCV's one at a time."""
+    rng = np.random.default_rng(3)
+    k = 20
+    spread = [[0.1, 0.1, 2.0], [0.1, 0.1, 2.0], [1e-3, 1e-3, 0.0]]
+    H = np.tile(np.eye(3), (k, 1, 1)) + rng.normal(0.0, spread, (k, 3, 3))
+    src = 6.0 * CORNERS + rng.normal(0.0, 0.5, (k, 4, 2))
+    h = np.einsum("kij,knj->kni", H, np.concatenate([src, np.ones((k, 4, 1))], axis=2))
+    dst = h[..., :2] / h[..., 2:]
+    np.testing.assert_allclose(homographies(src, dst), H, atol=1e-9)
+    for i in range(3):
+        cv = cv2.getPerspectiveTransform(src[i].astype(np.float32), dst[i].astype(np.float32))
+        np.testing.assert_allclose(homographies(src[i : i + 1].astype(np.float32).astype(np.float64),
+                                                dst[i : i + 1].astype(np.float32).astype(np.float64))[0], cv,
+                                   atol=1e-6)  # fmt: skip
+
+
+def test_warping_patches_together_is_warping_each_alone_and_the_single_homography_s_warp() -> None:
+    """The batch re-samples each patch as a warp of it alone does, and as OpenCV's warp
+    through the homography of the whole images' corners (how it was computed before) to a
+    hundredth of a grey level (that one is ill-conditioned in pixels of a few hundred)."""
+    img = texture(2)
+    rng = np.random.default_rng(4)
+    patches, dst = [], []
+    for _ in range(8):
+        u, v = int(rng.integers(60, 580)), int(rng.integers(60, 420))
+        p = Patch.cut(img, u, v, 5, CAM, np.zeros(3), np.array([1.0, 0, 0, 0]))
+        assert p is not None
+        patches.append(p)
+        A = np.array([[1.1, 0.15], [-0.1, 0.95]]) + rng.normal(0.0, 0.03, (2, 2))
+        centre = p.centre + rng.normal(0.0, 3.0, 2)
+        dst.append(np.vstack([centre + p.half * CORNERS @ A.T, centre]))
+    together = warp_many(patches, np.array(dst))
+    for p, d, t in zip(patches, dst, together, strict=True):
+        np.testing.assert_array_equal(t, p.warp(d))
+        corners = (p.centre + p.half * CORNERS).astype(np.float32)
+        to_big = np.array([[1.0, 0.0, p.margin - p.centre[0]], [0.0, 1.0, p.margin - p.centre[1]], [0.0, 0.0, 1.0]])
+        to_pred = np.array([[1.0, 0.0, d[4, 0] - p.half], [0.0, 1.0, d[4, 1] - p.half], [0.0, 0.0, 1.0]])
+        M = to_big @ np.linalg.inv(cv2.getPerspectiveTransform(corners, d[:4].astype(np.float32))) @ to_pred
+        size = 2 * p.half + 1
+        ref = cv2.warpPerspective(p.big, M, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                  borderMode=cv2.BORDER_REPLICATE)  # fmt: skip
+        np.testing.assert_allclose(t, ref, atol=0.01)
+    assert warp_many([], np.zeros((0, 5, 2))) == []
 
 
 OUTLIER_PX = 12.0

@@ -12,7 +12,7 @@ frame near the first view): then the template is the stored patch itself.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -39,15 +39,6 @@ class Patch:
     rays_c: np.ndarray
     r0: np.ndarray
     R0: np.ndarray
-    # what every warp of this patch reuses: the template's corners in the first image (the
-    # homography's source) and the map from the first image into the big patch
-    corners: np.ndarray = field(init=False, repr=False)
-    to_big: np.ndarray = field(init=False, repr=False)
-
-    def __post_init__(self) -> None:
-        self.corners = (self.centre + self.half * CORNERS).astype(np.float32)
-        self.to_big = np.array([[1.0, 0.0, self.margin - self.centre[0]], [0.0, 1.0, self.margin - self.centre[1]],
-                                [0.0, 0.0, 1.0]])  # fmt: skip
 
     @classmethod
     def cut(
@@ -77,14 +68,48 @@ class Patch:
 
     def warp(self, dst: np.ndarray) -> np.ndarray:
         """The template re-sampled so that its corners and centre land on ``dst`` (5, 2)."""
-        H = cv2.getPerspectiveTransform(self.corners, dst[:4].astype(np.float32))
-        size = 2 * self.half + 1
-        # template pixel t -> predicted image pixel dst_centre + t - half -> first image -> big patch
-        to_pred = np.array([[1.0, 0.0, dst[4, 0] - self.half], [0.0, 1.0, dst[4, 1] - self.half], [0.0, 0.0, 1.0]])
-        M = self.to_big @ np.linalg.inv(H) @ to_pred
-        return cv2.warpPerspective(
-            self.big, M, (size, size), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE
-        )
+        return warp_many([self], dst[None])[0]
+
+
+def homographies(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """The homographies (k, 3, 3), ``h33 = 1``, that map each set of four points ``src[i]``
+    (k, 4, 2) onto ``dst[i]``: the 8 x 8 linear system of the four correspondences
+    (Hartley and Zisserman, eq. 4.1 with h33 fixed, as OpenCV's getPerspectiveTransform),
+    solved for every set at once."""
+    k = src.shape[0]
+    x, y = src[..., 0], src[..., 1]
+    u, v = dst[..., 0], dst[..., 1]
+    A = np.zeros((k, 8, 8))
+    one, zero = np.ones_like(x), np.zeros_like(x)
+    A[:, 0::2] = np.stack([x, y, one, zero, zero, zero, -u * x, -u * y], axis=2)
+    A[:, 1::2] = np.stack([zero, zero, zero, x, y, one, -v * x, -v * y], axis=2)
+    b = np.empty((k, 8))
+    b[:, 0::2], b[:, 1::2] = u, v
+    h = np.linalg.solve(A, b[..., None])[..., 0]
+    return np.concatenate([h, np.ones((k, 1))], axis=1).reshape(k, 3, 3)
+
+
+def warp_many(patches: list[Patch], dst: np.ndarray) -> list[np.ndarray]:
+    """Each patch's template re-sampled so that its corners and centre land on ``dst[i]``
+    (k, 5, 2): the homographies back to the first image for all of them at once, then one
+    re-sampling each. Both views' corners are taken about their centres (the template's own
+    about its centre pixel, the predicted ones about the predicted centre), which keeps the
+    8 x 8 systems well conditioned (in image coordinates of a few hundred pixels their
+    entries span ten orders of magnitude); a template pixel ``t`` is then ``t - half`` about
+    the predicted centre, and ``margin`` plus its image about the first one in the stored
+    big patch."""
+    if not patches:
+        return []
+    half = np.array([pt.half for pt in patches], np.float64)
+    back = homographies(dst[:, :4] - dst[:, 4:5], half[:, None, None] * CORNERS)  # predicted -> first view
+    to_pred = np.tile(np.eye(3), (len(patches), 1, 1))
+    to_pred[:, 0:2, 2] = -half[:, None]
+    to_big = np.tile(np.eye(3), (len(patches), 1, 1))
+    to_big[:, 0:2, 2] = np.array([pt.margin for pt in patches], np.float64)[:, None]
+    M = to_big @ back @ to_pred
+    flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    return [cv2.warpPerspective(pt.big, M[i], (2 * pt.half + 1,) * 2, flags=flags, borderMode=cv2.BORDER_REPLICATE)
+            for i, pt in enumerate(patches)]  # fmt: skip
 
 
 def predict_templates(
@@ -115,4 +140,8 @@ def predict_templates(
     rel = (dst[:, :4] - dst[:, 4:5]) - np.array([pt.half for pt in patches])[:, None, None] * CORNERS
     ok &= np.all(np.isfinite(rel), axis=(1, 2))
     moved = ok & (np.max(np.abs(np.where(np.isfinite(rel), rel, 0.0)), axis=(1, 2)) >= min_warp_px)
-    return [pt.warp(dst[i]) if moved[i] else pt.template for i, pt in enumerate(patches)]
+    out = [pt.template for pt in patches]
+    at = np.flatnonzero(moved)
+    for i, t in zip(at, warp_many([patches[i] for i in at], dst[at]), strict=True):
+        out[i] = t
+    return out
