@@ -7,7 +7,7 @@ import pytest
 
 from mono_slam.datasets.formats.euroc import EUROC_CAM0
 from mono_slam.frontend.geometry import constant_velocity, init_from_pixel, inverse_depth_to_xyz
-from mono_slam.frontend.state import CAMERA, MonoSlamState
+from mono_slam.frontend.state import CAMERA, MonoSlamState, cholesky_solve_parts
 from mono_slam.frontend.tracker import TrackerConfig
 
 NOISE = TrackerConfig()  # the noise and the inverse-depth prior the tracker gives the state
@@ -190,3 +190,36 @@ def test_observers_get_the_point_the_tracker_uses_even_at_infinity() -> None:
     c = s.x[f.offset : f.offset + 3]
     assert np.linalg.norm(p - c) == pytest.approx(1.0 / MIN_RHO)
     assert p[2] > c[2]  # in front of the first view (its ray looks along +z)
+
+
+@pytest.mark.parametrize(("m", "n"), [(2, 19), (14, 100), (60, 253)])
+def test_the_update_s_triangular_solves_are_scipy_s_to_the_bit(m: int, n: int) -> None:
+    """The update's solves with the Cholesky factor skip scipy's per-call validation and call
+    its LAPACK routine as it does, so they must give its numbers exactly (a different routine
+    or layout would differ in the last bits, and the trajectories would no longer be the
+    same); a singular factor is refused."""
+    from scipy.linalg import LinAlgError, solve_triangular
+
+    rng = np.random.default_rng(m)
+    A = rng.normal(size=(m, m))
+    L = np.linalg.cholesky(A @ A.T + m * np.eye(m))
+    PHt, r = rng.normal(size=(n, m)), rng.normal(size=m)
+    KL = solve_triangular(L, PHt.T, lower=True).T
+    np.testing.assert_array_equal(cholesky_solve_parts(L, PHt.T, transpose=False).T, KL)
+    np.testing.assert_array_equal(cholesky_solve_parts(L, r, transpose=False), solve_triangular(L, r, lower=True))
+    np.testing.assert_array_equal(cholesky_solve_parts(L, KL.T, transpose=True).T,
+                                  solve_triangular(L.T, KL.T, lower=False).T)  # fmt: skip
+    L[m // 2, m // 2] = 0.0
+    with pytest.raises(LinAlgError):
+        cholesky_solve_parts(L, r, transpose=False)
+
+
+def test_an_update_with_a_residual_that_is_not_finite_is_refused() -> None:
+    state = MonoSlamState.at_rest()
+    x, P = state.x.copy(), state.P.copy()
+    H = np.zeros((2, state.x.size))
+    H[0, 0] = H[1, 1] = 1.0
+    with pytest.raises(ValueError, match="not finite"):
+        state.update(np.array([np.nan, 0.0]), H, np.eye(2))
+    np.testing.assert_array_equal(state.x, x)
+    np.testing.assert_array_equal(state.P, P)
