@@ -96,6 +96,34 @@ def test_an_outlier_observation_does_not_move_the_solution() -> None:
     assert np.abs(a - b).max() < OUTLIER_MOVE_M
 
 
+def test_the_window_s_kept_factors_give_the_same_solves_and_only_the_window_keeps_them(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Each keyframe keeps its projection factors while it is in the window, so that the next
+    solve adds them without building them: the solves must be those of factors built anew each
+    time, to the bit, and the keyframes that left the window must hold none."""
+
+    def run() -> KeyframeBackend:
+        rng, pts, poses = _scene(3, n_frames=20)
+        be = KeyframeBackend(EUROC_CAM0, BackendConfig(kind="window", window=8, fixed=2, parallax=0.0))
+        for k, T in enumerate(poses):
+            obs = _observe(T, pts, rng, 0.5)
+            r, q = _perturbed(T, rng, 0.03 if k >= 2 else 0.0, np.radians(1.0) if k >= 2 else 0.0)
+            be.add_frame(k * 50_000_000, r, q, obs, {i: pts[i] + rng.normal(0, 0.05, 3) for i in obs})
+        return be
+
+    kept = run()
+    assert kept.solves > 10 and len(kept.keyframes) == 20
+    holding = [k for k, kf in enumerate(kept.keyframes) if kf.factors]
+    assert holding == list(range(12, 20))  # the last window's 8
+    graph = KeyframeBackend._graph
+    monkeypatch.setattr(KeyframeBackend, "_graph", lambda self, *a, cache=False, **kw: graph(self, *a, **kw))
+    built = run()
+    assert not any(kf.factors for kf in built.keyframes)
+    for a, b in zip(kept.keyframes, built.keyframes, strict=True):
+        np.testing.assert_array_equal(a.sTc, b.sTc)
+
+
 @pytest.mark.slow
 def test_the_ekf_alone_is_unchanged_by_the_back_end_and_the_back_end_is_better(flight8: Path, tmp_path: Path) -> None:
     """--backend none gives the EKF's trajectory; with the back end on, the EKF's own poses are

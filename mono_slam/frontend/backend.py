@@ -45,7 +45,7 @@ from __future__ import annotations
 import itertools
 import time
 from dataclasses import dataclass, field, replace
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -173,6 +173,9 @@ class _Keyframe:
     ratio: float = 1.0  # the chain's scale over the EKF's (refined steps / EKF steps) after its solve
     revisits: set[int] = field(default_factory=set)  # ids in ``obs`` that are retired points found again
     solved: bool = False  # a bundle adjustment has placed it (else it is where the EKF put it, held)
+    # its projection factors by feature id, while it is in the window (built once, not at every
+    # solve: 1.7 us each, a thousand a solve; KeyframeBackend._graph)
+    factors: dict[int, Any] = field(default_factory=dict, repr=False)
 
     def place(self, sTc_ekf: np.ndarray, ratio: float | None = None) -> np.ndarray:
         """A pose the EKF gives, in the refined chain: this keyframe's refined pose composed
@@ -252,6 +255,7 @@ class KeyframeBackend:
         self.retired = RetiredMap(self.camera, self.cfg.redetect)
         self.seen_by: dict[int, list[int]] = {}  # feature id -> the current map's keyframes observing it
         self.history: list[Solve] = []  # every bundle adjustment: its scale against the EKF's, its parallax
+        self._cached: set[int] = set()  # the keyframes that keep their projection factors: the last window's
         self.early_complete = False  # the current chain's early map is complete (joins at the chain's end), or given up
         self.missed_early = False  # the window left the early map before it could join it
         self.resolved_chains = 0  # chains whose start a later window re-solved
@@ -394,7 +398,10 @@ class KeyframeBackend:
         if len(pts) - len(anchors) < 10:
             return
         X, L = _pose_key, _point_key
-        graph, values = self._graph(kfs, set(kfs[: self.cfg.fixed]), set(pts))
+        for k in self._cached - window:  # the keyframes that left the window need their factors no more
+            self.keyframes[k].factors.clear()
+        self._cached = window
+        graph, values = self._graph(kfs, set(kfs[: self.cfg.fixed]), set(pts), cache=True)
         self._graph(old, set(old), anchors, graph, values)  # the first visit: held, its views of the points found again
         for fid in pts:
             values.insert(L(fid), self.points[fid])
@@ -458,11 +465,14 @@ class KeyframeBackend:
                 count[fid] = count.get(fid, 0) + 1
         return count
 
-    def _graph(self, kfs: list[int], held: set[int], pts: set[int], graph=None, values=None):  # type: ignore[no-untyped-def]
+    def _graph(self, kfs: list[int], held: set[int], pts: set[int], graph=None, values=None,  # type: ignore[no-untyped-def]
+               cache: bool = False):  # fmt: skip
         """A bundle adjustment's keyframes: each of ``kfs`` at its refined pose (held by a prior
         where in ``held``) with a projection factor for each of its observations of ``pts``,
         added to ``graph`` and ``values`` (new ones by default); the points' values are the
-        caller's. Returns the graph and the values."""
+        caller's. Returns the graph and the values. With ``cache``, each keyframe keeps the
+        factors it made (``_Keyframe.factors``; an observation never changes once made), so the
+        next window's solve adds the same factors in the same order without building them."""
         import gtsam
 
         graph = gtsam.NonlinearFactorGraph() if graph is None else graph
@@ -475,9 +485,13 @@ class KeyframeBackend:
             values.insert(X(k), pose)
             if k in held:
                 graph.add(gtsam.PriorFactorPose3(X(k), pose, hold))
+            made = kf.factors if cache else {}
             for fid, uv in kf.obs.items():
                 if fid in pts:
-                    graph.add(gtsam.GenericProjectionFactorCal3_S2(uv, pixel, X(k), L(fid), K))
+                    factor = made.get(fid)
+                    if factor is None:
+                        factor = made[fid] = gtsam.GenericProjectionFactorCal3_S2(uv, pixel, X(k), L(fid), K)
+                    graph.add(factor)
         return graph, values
 
     def _noise_models(self):  # type: ignore[no-untyped-def]

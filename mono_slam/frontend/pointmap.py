@@ -23,7 +23,7 @@ import numpy as np
 from mono_slam.datasets.camera import Pinhole
 from mono_slam.datasets.ranges import bounded
 from mono_slam.frontend.geometry import matrix_to_quat
-from mono_slam.frontend.matching import CHI2_2_95, search
+from mono_slam.frontend.matching import CHI2_2_95, search_batch
 from mono_slam.frontend.patches import Patch, predict_templates
 
 
@@ -101,10 +101,7 @@ class RetiredMap:
         q = matrix_to_quat(sTc_ekf[:3, :3])
         templates = predict_templates([rp[k].patch for k in sel], pe[sel], sTc_ekf[:3, 3], q, self.camera)
         S = np.eye(2) * self.cfg.search_px**2 / CHI2_2_95  # the chi2 ellipse is the box's inscribed circle
-        img = image.astype(np.float32)
-        found = {}
-        for k, tpl in zip(sel, templates, strict=True):
-            m = search(img, tpl, uv[k], S, self.cfg.min_ncc)
-            if m is not None:
-                found[ids[k]] = m.uv
-        return found
+        # the tracker's compiled active search: the reference search's matches to the bit
+        found = search_batch(image.astype(np.float32), templates, uv[sel], np.broadcast_to(S, (sel.size, 2, 2)),
+                             self.cfg.min_ncc)  # fmt: skip
+        return {ids[k]: found[n] for n, k in enumerate(sel) if not np.isnan(found[n, 0])}
