@@ -91,7 +91,7 @@ def test_warping_patches_together_is_warping_each_alone_and_the_single_homograph
         dst.append(np.vstack([centre + p.half * CORNERS @ A.T, centre]))
     together = warp_many(patches, np.array(dst))
     for p, d, t in zip(patches, dst, together, strict=True):
-        np.testing.assert_array_equal(t, p.warp(d))
+        np.testing.assert_array_equal(t, warp_many([p], d[None])[0])
         corners = (p.centre + p.half * CORNERS).astype(np.float32)
         to_big = np.array([[1.0, 0.0, p.margin - p.centre[0]], [0.0, 1.0, p.margin - p.centre[1]], [0.0, 0.0, 1.0]])
         to_pred = np.array([[1.0, 0.0, d[4, 0] - p.half], [0.0, 1.0, d[4, 1] - p.half], [0.0, 0.0, 1.0]])

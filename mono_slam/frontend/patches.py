@@ -66,10 +66,6 @@ class Patch:
         """The template as the camera at (r_wc, q_wc) would see it, for the point ``p_w``."""
         return predict_templates([self], p_w[None], r_wc, q_wc, cam, min_warp_px)[0]
 
-    def warp(self, dst: np.ndarray) -> np.ndarray:
-        """The template re-sampled so that its corners and centre land on ``dst`` (5, 2)."""
-        return warp_many([self], dst[None])[0]
-
 
 def homographies(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """The homographies (k, 3, 3), ``h33 = 1``, that map each set of four points ``src[i]``

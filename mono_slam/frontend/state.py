@@ -45,6 +45,7 @@ from mono_slam.frontend.geometry import (
 )
 
 CAMERA = 13
+MIN_RHO = 1e-3  # inverse depth below which a point is placed at 1 / MIN_RHO (it may be at infinity or beyond)
 
 
 def cholesky_solve_parts(L: np.ndarray, B: np.ndarray, transpose: bool) -> np.ndarray:
@@ -57,9 +58,6 @@ def cholesky_solve_parts(L: np.ndarray, B: np.ndarray, transpose: bool) -> np.nd
     if info > 0:
         raise LinAlgError(f"singular matrix: resolution failed at diagonal {info - 1}")
     return np.asarray(x)
-
-
-MIN_RHO = 1e-3  # inverse depth below which a point is placed at 1 / MIN_RHO (it may be at infinity or beyond)
 
 
 @dataclass
