@@ -122,8 +122,12 @@ class PoseSourceResult:
         out = []
         if self.scale_lost:
             at = ", ".join(f"{t:.1f}" for t in self._seconds(self.scale_lost)[:5])
+            rejoined = sum(t not in self.map_starts for t in self.scale_lost)  # the maps after them joined
+            then = ("each starts a new segment with a scale of its own" if not rejoined else
+                    f"{len(self.scale_lost) - rejoined} start a new segment with a scale of its own, {rejoined} "
+                    "joined the map before by its places (one segment)")  # fmt: skip
             out.append(f"the map lost its scale {len(self.scale_lost)} time(s) (at {at} s: tracked on features of "
-                       "unknown depth only); each starts a new segment with a scale of its own")  # fmt: skip
+                       f"unknown depth only); {then}")  # fmt: skip
         if self.health is not None and self.health["trusted"] is False:
             out.append(f"the front end's scale is not to be trusted: {self.health['why']}")
         return out

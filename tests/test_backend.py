@@ -527,7 +527,7 @@ def test_each_map_s_final_bundle_adjustment_uses_its_own_points() -> None:
         T = kf.sTc_ekf.copy()
         T[:3, 3] = truth[k][:3, 3] + shift
         be.keyframes.append(_Keyframe(kf.t_ns + 10**10, T, T.copy(), dict(kf.obs), 1, solved=True))
-    for i, p in be.ended_maps[0][0].items():
+    for i, p in be.ended_maps[0].points.items():
         be.points[i] = p + shift
         be.refined.add(i)
     be.adjust_all()

@@ -255,3 +255,19 @@ def test_each_refused_solve_is_logged_with_its_jump() -> None:
     lines = be.refusals()
     assert len(lines) == be.rejected > 0
     assert all("refused the bundle adjustment at" in ln and "beyond 1.5x" in ln for ln in lines)
+
+
+def test_a_lost_scale_whose_map_joined_the_one_before_is_said_as_joined() -> None:
+    """Two losses of the scale, the second map joined the first by its places (its start no
+    longer a segment's): the warning says which started a segment and which joined."""
+    from mono_slam.datasets.poses import FrameTable, PoseSourceResult
+    from mono_slam.datasets.trajectory import Trajectory
+
+    t = np.arange(1, 11, dtype=np.int64) * 10**9
+    traj = Trajectory(t, np.zeros((10, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (10, 1)))
+    res = PoseSourceResult("mono", traj, FrameTable(("t_ns", "tracked")), map_starts=[int(t[6])],
+                           scale_lost=[int(t[3]), int(t[6])])  # fmt: skip
+    (line,) = res.warnings()
+    assert "lost its scale 2 time(s) (at 3.0, 6.0 s" in line
+    assert "1 start a new segment with a scale of its own, 1 joined the map before by its places" in line
+    assert list(res.segments) == [0] * 6 + [1] * 4

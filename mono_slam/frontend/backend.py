@@ -54,10 +54,11 @@ from mono_slam.datasets.camera import Pinhole
 from mono_slam.datasets.errors import InputError
 from mono_slam.datasets.ranges import bounded
 from mono_slam.datasets.trajectory import Trajectory
+from mono_slam.frontend import loop
 from mono_slam.frontend.early_map import glitches, moving_scale, resected_centre, robust_similarity
 from mono_slam.frontend.geometry import quat_to_matrix
 from mono_slam.frontend.health import FrontendHealth, Solve, assess, jumped
-from mono_slam.frontend.loop import LoopConfig, LoopDetector, Sim3, View, bend_chain, verify
+from mono_slam.frontend.loop import Keypoints, LoopConfig, LoopDetector, MapPlaces, Sim3, View, bend_chain, verify
 from mono_slam.frontend.pointmap import RedetectConfig, RetiredMap
 from mono_slam.frontend.tracker import Retired
 
@@ -176,6 +177,7 @@ class _Keyframe:
     # its projection factors by feature id, while it is in the window (built once, not at every
     # solve: 1.7 us each, a thousand a solve; KeyframeBackend._graph)
     factors: dict[int, Any] = field(default_factory=dict, repr=False)
+    keypoints: Keypoints | None = None  # its own ORB keypoints, in a map after the first (to join the one before)
 
     def place(self, sTc_ekf: np.ndarray, ratio: float | None = None) -> np.ndarray:
         """A pose the EKF gives, in the refined chain: this keyframe's refined pose composed
@@ -197,6 +199,16 @@ class _Joined:
 
     anchor: int  # the frame it is placed from: the first one placed by solved keyframes
     offset: np.ndarray  # its position minus the anchor's: the EKF's steps between, scaled, in the EKF's frame
+
+
+@dataclass
+class _EndedMap:
+    """What a map keeps when the tracker starts a new one: its points for the final bundle
+    adjustment, its features' descriptors for a later map to join it."""
+
+    points: dict[int, np.ndarray]
+    refined: set[int]
+    descriptors: dict[int, np.ndarray]
 
 
 @dataclass
@@ -244,9 +256,13 @@ class KeyframeBackend:
         self.frames: list[_Frame] = []
         self.points: dict[int, np.ndarray] = {}  # feature id -> latest xyz (SLAM frame)
         self.refined: set[int] = set()  # points a bundle adjustment has estimated
-        # the points and refined ids of the maps that ended, for the final bundle adjustment: a
-        # new map's feature ids start again at 0, so the current map's points are not theirs
-        self.ended_maps: dict[int, tuple[dict[int, np.ndarray], set[int]]] = {}
+        # the maps that ended, for the final bundle adjustment and the maps' joins: a new map's
+        # feature ids start again at 0, so the current map's points are not theirs
+        self.ended_maps: dict[int, _EndedMap] = {}
+        # map -> the similarity from its frame to the frame of the first map of those it joined
+        # (``join_maps``: one segment downstream); a map not in it is in its own frame
+        self.map_similarity: dict[int, Sim3] = {}
+        self.join_log: list[str] = []
         self.map_id = 0
         self.rule = KeyframeRule(self.cfg)
         self.solves = 0
@@ -273,7 +289,7 @@ class KeyframeBackend:
         """The EKF started a new map: the next frame starts a new keyframe chain (the last
         one's early map joins it first)."""
         self.join_early_map()
-        self.ended_maps[self.map_id] = (self.points, self.refined)
+        self.ended_maps[self.map_id] = _EndedMap(self.points, self.refined, dict(self.loops.descriptors))
         self.map_id += 1
         self.points, self.refined = {}, set()
         self.retired.clear()
@@ -364,6 +380,9 @@ class KeyframeBackend:
                 self.seen_by.setdefault(fid, []).append(len(self.keyframes) - 1)
             if self.cfg.loop.enabled and image is not None:
                 self._close_loop(image, observations)
+                if self.cfg.loop.join_maps and self.map_id > 0:
+                    uv, desc = self.loops.keypoints(image)
+                    self.keyframes[-1].keypoints = Keypoints(self._undistorted(uv) if len(uv) else uv, desc)
             self._solve()
         keep_points = not self.early_complete and self.cfg.early_map_parallax > 0 and self.early_kept < MAX_EARLY_FRAMES
         self.early_kept += keep_points
@@ -804,7 +823,7 @@ class KeyframeBackend:
             kfs = [k for k, kf in enumerate(self.keyframes) if kf.map_id == m and kf.solved]
             if not kfs:
                 continue
-            points, refined = (self.points, self.refined) if m == self.map_id else self.ended_maps[m]
+            points, refined = self._map_points(m)
             pts = {fid for fid, c in self._views(kfs).items() if c >= 2 and fid in refined and fid in points}
             # the keyframes the windows held at the EKF's poses join (their take-off scale is the
             # EKF's, still converging); the gauge is held in the middle of the map instead
@@ -843,6 +862,53 @@ class KeyframeBackend:
             points.update({fid: result.atPoint3(L(fid)) for fid in pts})
             self.final_log.append(line)
 
+    def _map_points(self, m: int) -> tuple[dict[int, np.ndarray], set[int]]:
+        """Map ``m``'s points and the ids a bundle adjustment refined."""
+        if m == self.map_id:
+            return self.points, self.refined
+        return self.ended_maps[m].points, self.ended_maps[m].refined
+
+    def _places(self, m: int) -> MapPlaces:
+        """Map ``m`` as another map sees it (:class:`~mono_slam.frontend.loop.MapPlaces`), in its
+        own frame: its refined points, their descriptors, the keyframes a bundle adjustment placed
+        and their keypoints."""
+        descriptors = self.loops.descriptors if m == self.map_id else self.ended_maps[m].descriptors
+        points, refined = self._map_points(m)
+        views = {k: (kf.sTc, kf.keypoints) for k, kf in enumerate(self.keyframes)
+                 if kf.map_id == m and kf.solved and kf.keypoints is not None}  # fmt: skip
+        return MapPlaces({i: points[i] for i in refined if i in points}, descriptors, views)
+
+    def join_maps(self, origin_ns: int = 0) -> list[int]:
+        """Each map joins the maps before it where its keyframes recognise their places
+        (:func:`~mono_slam.frontend.loop.join_maps`; the maps before: the last one, with those it
+        joined, in their first map's frame). Returns the maps that joined; their frames come out
+        in the frame they joined (:meth:`trajectory`). Run once, when the run ends, after the
+        final bundle adjustment (each map as its own adjustment left it)."""
+        if not (self.cfg.loop.enabled and self.cfg.loop.join_maps):
+            return []
+        joined: list[int] = []
+        group = [0]  # the maps of one frame, ending with the last map
+        for m in range(1, self.map_id + 1):
+            olds = [self._places(g).mapped(self.map_similarity.get(g, Sim3.identity())) for g in group]
+            new = self._places(m)
+            start = min((kf.t_ns for kf in self.keyframes if kf.map_id == m), default=None)
+            if start is None or not new.views:
+                group = [m]
+                continue
+            join = loop.join_maps(self.camera, new, olds, self.cfg.loop, self._rng)
+            when = f"map {m} (from {(start - origin_ns) * 1e-9:.2f} s)"
+            if join.S is None:
+                self.join_log.append(f"back end: {when} did not join the map before ({join.why})")
+                group = [m]
+                continue
+            self.map_similarity[m] = join.S
+            group.append(m)
+            joined.append(m)
+            self.join_log.append(f"back end: {when} joined the map before: {len(join.keyframes)} of its keyframes "
+                                 f"placed there by their keypoints agree ({join.resected} placed), seeing "
+                                 f"{join.points} of its points; scale {join.S.s:.3f}")  # fmt: skip
+        return joined
+
     def join_early_map(self) -> None:
         """The current chain's early map joins its refined map (``_join_early_map``), against the
         points the chain's solved keyframes saw from directions ``early_map_min_angle_deg``
@@ -859,7 +925,8 @@ class KeyframeBackend:
         """The verdict on the scale this back end hands on (:func:`~mono_slam.frontend.health.assess`)."""
         verdict = assess(self.history, self.cfg.max_disagreement, self.cfg.disagreement_solves,
                          self.cfg.low_parallax, origin_ns)  # fmt: skip
-        return replace(verdict, loops_closed=self.loops.found, loop_candidates_rejected=self.loops.rejected)
+        return replace(verdict, loops_closed=self.loops.found, loop_candidates_rejected=self.loops.rejected,
+                       maps_joined=len(self.map_similarity))  # fmt: skip
 
     def log_lines(self, origin_ns: int = 0) -> list[str]:
         """The run's log: what was kept, solved, found and refused, and in how long."""
@@ -876,7 +943,7 @@ class KeyframeBackend:
                  f"{at:.3f} against the {chain:.3f} of the solved keyframes after it (beyond "
                  f"{self.cfg.max_scale_jump:g}x): its frames stay the EKF's"
                  for t, at, chain in self.early_refused]  # fmt: skip
-        return [head, *joins, *self.final_log, *self.loops.log, *self.refusals(origin_ns)]
+        return [head, *joins, *self.final_log, *self.join_log, *self.loops.log, *self.refusals(origin_ns)]
 
     def refusals(self, origin_ns: int = 0, at_most: int = 20) -> list[str]:
         """A log line for each rejected solve (the first ``at_most``): when, and its jump."""
@@ -968,4 +1035,10 @@ class KeyframeBackend:
             for (n, j), wRa in zip(joined, placed, strict=True):
                 turn = wRa @ self.frames[j.anchor].sTc_ekf[:3, :3].T
                 positions[n] = positions[j.anchor] + turn @ j.offset
+        if self.map_similarity:  # a map that joined another one comes out in that one's frame
+            of_map = np.array([self.keyframes[f.keyframe].map_id for f in self.frames])
+            for m, S in self.map_similarity.items():
+                sel = of_map == m
+                positions[sel] = S(positions[sel])
+                quats[sel] = (Rotation.from_matrix(S.R) * Rotation.from_quat(quats[sel])).as_quat()
         return Trajectory(np.array([f.t_ns for f in self.frames], np.int64), positions, quats, "slam", "cam0")

@@ -75,6 +75,7 @@ class BackendReport:
     log: list[str]
     health: dict[str, Any]
     notes: list[str] = field(default_factory=list)  # how it ran (a fallback to the tracker's thread)
+    joined: list[int] = field(default_factory=list)  # maps (1 = the second) that joined the map before: one segment
 
 
 class BackendRunner(Protocol):
@@ -119,8 +120,9 @@ class InlineBackend:
         elif be.cfg.final_iterations > 0:
             be.final_log.append("back end: no final bundle adjustment (the run was interrupted)")
         be.join_early_map()
+        joined = be.join_maps(origin_ns)
         return BackendReport(be.trajectory(), self.marks, be.log_lines(origin_ns), be.health(origin_ns).summary(),
-                             list(self.notes))  # fmt: skip
+                             list(self.notes), joined)  # fmt: skip
 
     def close(self) -> None:
         pass

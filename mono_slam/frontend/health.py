@@ -66,6 +66,7 @@ class FrontendHealth:
     low_parallax_fraction: float | None
     loops_closed: int = 0  # loop closures the back end accepted (mono_slam.frontend.loop), not a verdict
     loop_candidates_rejected: int = 0  # places recognised that failed verification
+    maps_joined: int = 0  # maps started anew that joined the map before them by its places (one scale)
 
     def summary(self) -> dict[str, Any]:
         return asdict(self)

@@ -33,6 +33,21 @@ longer loop drifts further; this module finds the place by appearance instead:
    them) with it. The back end then adds the old points to the new keyframe's observations
    as points found again, so its bundle adjustment holds the first visit's keyframes and
    ties the two visits' points (the retired points' mechanism).
+5. **Maps joined** (:func:`join_maps`): a map the tracker started anew after it lost the last
+   one (a re-initialisation, or a scale lost) has a scale of its own. Each keyframe of such a
+   map keeps ``join_keypoints`` ORB keypoints of its own (our 30-40 features a keyframe, picked
+   anew on a second visit, match the old ones too rarely: 4-7 pairs on the renders tried). When
+   the run ends, each keyframe's keypoints are matched to the map before's refined points by
+   their features' descriptors (Lowe's test) and the keyframe placed in that map's frame by PnP
+   in RANSAC (:func:`resect`, ``join_min_inliers``), as ORB-SLAM relocalises. Its pose in its
+   own map and its pose there are one similarity apart: a RANSAC over pairs of placed keyframes
+   finds the similarity most of them agree with (centre within ``join_centre_tol`` of their
+   points' depth, orientation within ``join_angle_deg``), refitted on those (:func:`_similarity`).
+   The map joins when ``join_min_keyframes`` agree and span ``join_min_baseline`` of their
+   points' depth (the scale is a ratio of baselines). Its frames are then mapped into the old
+   map's frame and scale, and the two are one segment downstream (one scale). No pose graph:
+   each map stays as its own bundle adjustment left it, so a map that drifts by itself keeps
+   its drift.
 
 Convention: a similarity ``(R, t, s)`` maps ``x`` to ``s R x + t``; a camera's pose in the
 chain is the similarity from its frame (at the chain's scale over the EKF's) to the SLAM frame.
@@ -41,6 +56,7 @@ chain is the similarity from its frame (at the chain's scale over the EKF's) to 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -65,6 +81,15 @@ class LoopConfig:
     max_scale: float = bounded(2.0, 1.0, low_open=True)  # the loop's scale within this factor of 1
     iterations: int = bounded(300, 1)  # RANSAC's 3-point samples
     seed: int = bounded(0, 0)  # the verification RANSAC's random stream
+    join_maps: bool = True  # a map started anew joins the map before it where it recognises its places (step 5)
+    join_keypoints: int = bounded(500, 10)  # ORB keypoints a keyframe of a later map keeps for the join
+    join_min_inliers: int = bounded(10, 4)  # PnP inliers that place a new keyframe in the map before
+    join_min_keyframes: int = bounded(3, 2)  # placed keyframes that agree on one similarity, for a join
+    join_centre_tol: float = bounded(0.05, 0.0, low_open=True)  # agree: centre within this of its points' depth
+    join_angle_deg: float = bounded(3.0, 0.0, low_open=True)  # and orientation within this
+    join_min_baseline: float = bounded(0.2, 0.0)  # the agreeing keyframes' span over their points' depth
+    # a new map's scale is its depth prior's, not the old map's: any factor up to this one
+    join_max_scale: float = bounded(20.0, 1.0, low_open=True)
 
 
 @dataclass(frozen=True)
@@ -229,6 +254,23 @@ class LoopDetector:
     def clear(self) -> None:
         self.descriptors.clear()
 
+    def keypoints(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``join_keypoints`` corners of ``image`` (ORB's detector, full resolution only; their
+        distorted pixels, (n, 2)) and their descriptors ((n, 32)), described as the features are
+        (:meth:`describe`: upright, 31 px), so that the two match: a later map's keyframe, for
+        step 5."""
+        import cv2
+
+        if not hasattr(self, "_detector"):
+            self._detector = cv2.ORB.create(nfeatures=self.cfg.join_keypoints, nlevels=1,
+                                            edgeThreshold=DESCRIPTOR_PX // 2, patchSize=DESCRIPTOR_PX)  # fmt: skip
+        corners = self._detector.detect(image, None)
+        described = self.describe(image, {n: np.array(kp.pt) for n, kp in enumerate(corners)})
+        if not described:
+            return np.empty((0, 2)), np.empty((0, 32), np.uint8)
+        order = sorted(described)
+        return np.array([corners[n].pt for n in order], np.float64), np.array([described[n] for n in order])
+
     def describe(self, image: np.ndarray, pixels: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
         """ORB descriptors at the (distorted) ``pixels`` of ``image``; those too near the border
         for ORB's patch have none."""
@@ -263,10 +305,7 @@ class LoopDetector:
             return None
         db = np.array([self.descriptors[i] for i in old])
         qd = np.array([query[i] for i in q])
-        pairs: list[tuple[int, int]] = []
-        for m in self._matcher.knnMatch(qd, db, k=2):
-            if len(m) == 2 and m[0].distance <= self.cfg.max_hamming and m[0].distance < self.cfg.ratio * m[1].distance:
-                pairs.append((q[m[0].queryIdx], old[m[0].trainIdx]))
+        pairs = [(q[a], old[b]) for a, b in ratio_matches(self._matcher, qd, db, self.cfg)]
         votes: dict[int, int] = {}
         for _, j in pairs:
             for k in set(seen_by[j]):
@@ -277,3 +316,166 @@ class LoopDetector:
         if votes[best] < self.cfg.min_votes:
             return None
         return Match(best, [(i, j) for i, j in pairs if best in seen_by[j]])
+
+
+def ratio_matches(matcher: Any, qd: np.ndarray, db: np.ndarray, cfg: LoopConfig) -> list[tuple[int, int]]:
+    """(query row, database row) of each query descriptor's nearest neighbour, kept when within
+    ``max_hamming`` and nearer than ``ratio`` times the second nearest (Lowe's test)."""
+    near = [m for m in matcher.knnMatch(qd, db, k=2) if len(m) == 2]
+    return [(m[0].queryIdx, m[0].trainIdx) for m in near
+            if m[0].distance <= cfg.max_hamming and m[0].distance < cfg.ratio * m[1].distance]  # fmt: skip
+
+
+@dataclass(frozen=True)
+class Keypoints:
+    """A keyframe's own ORB keypoints for another map to recognise it by (step 5): undistorted
+    pixels and their descriptors."""
+
+    uv: np.ndarray  # (n, 2)
+    descriptors: np.ndarray  # (n, 32) uint8
+
+
+@dataclass(frozen=True)
+class MapPlaces:
+    """A map as step 5 sees it, in one frame: the refined points and their features'
+    descriptors (what a later map's keyframes are matched against), and its keyframes' poses
+    and keypoints (what it matches with, when it is the later map)."""
+
+    points: dict[int, np.ndarray]
+    descriptors: dict[int, np.ndarray]
+    views: dict[int, tuple[np.ndarray, Keypoints]]  # keyframe -> (sTc, its keypoints)
+
+    def mapped(self, S: Sim3) -> MapPlaces:
+        """The same map in the frame ``S`` maps it into."""
+        points = {i: S(p) for i, p in self.points.items()}
+        views = {k: ((S @ Sim3.from_pose(sTc)).pose(), kp) for k, (sTc, kp) in self.views.items()}
+        return MapPlaces(points, self.descriptors, views)
+
+
+@dataclass(frozen=True)
+class Resection:
+    """A new keyframe placed in the old maps' frame by its keypoints (step 5)."""
+
+    keyframe: int
+    sTc_new: np.ndarray  # its pose in its own map
+    sTc_old: np.ndarray  # its pose in the old maps' frame, by PnP
+    inliers: int
+    depth: float  # the median distance of its inlier points from it, in the old frame
+    points: frozenset[tuple[int, int]]  # its inliers' points, as (old map, id)
+
+
+@dataclass(frozen=True)
+class MapJoin:
+    """The verdict of :func:`join_maps`."""
+
+    S: Sim3 | None  # maps the new map's frame onto the old maps'; None: not joined
+    keyframes: list[int]  # the new keyframes whose resections agree with it
+    points: int  # the distinct old points their inliers are
+    resected: int  # new keyframes placed in the old frame at all
+    why: str  # why it did not join ("" when it did)
+
+
+def resect(camera: Pinhole, keyframe: int, sTc: np.ndarray, kp: Keypoints, olds: list[MapPlaces], matcher: Any,
+           dbs: list[tuple[list[int], np.ndarray]], cfg: LoopConfig) -> Resection | None:  # fmt: skip
+    """The new keyframe's pose in the old frame: its keypoints matched to each old map's
+    points by descriptor (nearest, Lowe's ratio test), then PnP in RANSAC (OpenCV's AP3P at
+    ``inlier_px``); the old map with most inliers, if they are ``join_min_inliers``."""
+    import cv2
+
+    best: Resection | None = None
+    K = camera.K
+    for o, ((ids, db), old) in enumerate(zip(dbs, olds, strict=True)):
+        if len(ids) < 4 or len(kp.uv) < 4:
+            continue
+        pairs = ratio_matches(matcher, kp.descriptors, db, cfg)
+        if len(pairs) < cfg.join_min_inliers:
+            continue
+        X = np.array([old.points[ids[j]] for _, j in pairs], np.float64)
+        uv = np.array([kp.uv[i] for i, _ in pairs], np.float64)
+        ok, rvec, tvec, inl = cv2.solvePnPRansac(X, uv, K, None, iterationsCount=cfg.iterations,
+                                                 reprojectionError=cfg.inlier_px, confidence=0.999,
+                                                 flags=cv2.SOLVEPNP_AP3P)  # fmt: skip
+        n = 0 if not ok or inl is None else len(inl)
+        if n < cfg.join_min_inliers or (best is not None and n <= best.inliers):
+            continue
+        cRw = cv2.Rodrigues(rvec)[0]
+        sTc_old = np.eye(4)
+        sTc_old[:3, :3], sTc_old[:3, 3] = cRw.T, -cRw.T @ tvec.ravel()
+        kept = np.asarray(inl, np.intp).ravel()
+        depth = float(np.median(np.linalg.norm(X[kept] - sTc_old[:3, 3], axis=1)))
+        best = Resection(keyframe, sTc, sTc_old, n, depth, frozenset((o, ids[pairs[n][1]]) for n in kept))
+    return best
+
+
+def _similarity(res: list[Resection]) -> Sim3:
+    """The similarity that maps the resected keyframes' own poses onto their poses in the old
+    frame: its rotation the chordal mean of theirs, its scale and translation the least-squares
+    fit of their centres given it (linear: ``c_old = s R c_new + t``)."""
+    M = sum(r.sTc_old[:3, :3] @ r.sTc_new[:3, :3].T for r in res)
+    U, _, Vt = np.linalg.svd(M)
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    a = np.array([R @ r.sTc_new[:3, 3] for r in res])
+    b = np.array([r.sTc_old[:3, 3] for r in res])
+    da, db = a - a.mean(axis=0), b - b.mean(axis=0)
+    s = float(np.sum(da * db) / max(float(np.sum(da * da)), 1e-300))
+    return Sim3(R, b.mean(axis=0) - s * a.mean(axis=0), s)
+
+
+def _agrees(S: Sim3, r: Resection, cfg: LoopConfig) -> bool:
+    """The resection is where ``S`` puts the keyframe: its centre within ``join_centre_tol`` of
+    its points' depth, its orientation within ``join_angle_deg``."""
+    moved = S @ Sim3.from_pose(r.sTc_new)
+    off = float(np.linalg.norm(moved.t - r.sTc_old[:3, 3]))
+    turn = np.clip((np.trace(moved.R.T @ r.sTc_old[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+    return off < cfg.join_centre_tol * r.depth and np.degrees(np.arccos(turn)) < cfg.join_angle_deg
+
+
+def join_maps(camera: Pinhole, new: MapPlaces, olds: list[MapPlaces], cfg: LoopConfig,
+              rng: np.random.Generator) -> MapJoin:  # fmt: skip
+    """The similarity that maps the ``new`` map onto the ``olds`` (one frame; module docstring,
+    step 5), if enough of its keyframes are resected there where one similarity puts them."""
+    import cv2
+
+    matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+    dbs = []
+    for old in olds:
+        ids = [j for j in old.descriptors if j in old.points]
+        dbs.append((ids, np.array([old.descriptors[j] for j in ids], np.uint8).reshape(-1, 32)))
+    res = [r for k, (sTc, kp) in sorted(new.views.items())
+           if (r := resect(camera, k, sTc, kp, olds, matcher, dbs, cfg)) is not None]  # fmt: skip
+    if len(res) < cfg.join_min_keyframes:
+        why = f"{len(res)} of its keyframes placed there by their keypoints (need {cfg.join_min_keyframes})"
+        return MapJoin(None, [], 0, len(res), why)
+    best: list[Resection] = []
+    for _ in range(cfg.iterations):  # RANSAC over the resections: a pair sets rotation, scale, translation
+        a, b = rng.choice(len(res), 2, replace=False)
+        base = np.linalg.norm(res[a].sTc_new[:3, 3] - res[b].sTc_new[:3, 3])
+        if base <= 0.0:
+            continue
+        S = _similarity([res[a], res[b]])
+        if not (np.isfinite(S.s) and S.s > 0):
+            continue
+        agree = [r for r in res if _agrees(S, r, cfg)]
+        if len(agree) > len(best):
+            best = agree
+    if len(best) >= 2:
+        S = _similarity(best)
+        refit = [r for r in res if _agrees(S, r, cfg)]
+        best = refit if len(refit) >= len(best) else best
+    kfs = [r.keyframe for r in best]
+    seen = len(frozenset().union(*(r.points for r in best)))
+    S = _similarity(best) if len(best) >= 2 else Sim3.identity()
+    centres = np.array([r.sTc_old[:3, 3] for r in best]).reshape(-1, 3)
+    spread = float(np.linalg.norm(centres.max(axis=0) - centres.min(axis=0))) if best else 0.0
+    depth = float(np.median([r.depth for r in best])) if best else 1.0
+    why = ""
+    if len(best) < cfg.join_min_keyframes:
+        why = f"{len(best)} of {len(res)} keyframes placed there agree on a similarity (need {cfg.join_min_keyframes})"
+    elif seen < cfg.min_confirmed:
+        why = f"the {len(best)} agreeing keyframes see {seen} of its points (need {cfg.min_confirmed})"
+    elif spread < cfg.join_min_baseline * depth:  # the scale is the ratio of their baselines
+        why = (f"the {len(best)} agreeing keyframes span {spread / depth:.2f} of their points' depth (need "
+               f"{cfg.join_min_baseline:g}): no scale")  # fmt: skip
+    elif not (np.isfinite(S.s) and S.s > 0) or max(S.s, 1.0 / S.s) > cfg.join_max_scale:
+        why = f"its scale {S.s:.3f} is beyond {cfg.join_max_scale:g}x"
+    return MapJoin(None if why else S, kfs, seen, len(res), why)

@@ -241,6 +241,10 @@ class MonoSlam(PoseSource):
             result.trajectory = report.trajectory
             result.log.extend(report.notes + report.log)
             result.health = report.health
+            # a map that joined the one before it (by its places) continues its segment: one scale
+            for m in sorted(report.joined, reverse=True):
+                if m - 1 < len(result.map_starts):
+                    del result.map_starts[m - 1]
         if tracker.cfg.rotation_prior:
             result.log.append(f"rotation prior: corrected the prediction of {tracker.prior_fired} frames")
         if bridge is not None:

@@ -1,0 +1,186 @@
+"""Maps joined (mono_slam.frontend.loop, step 5): a map started anew is placed in the map before
+by its keyframes' keypoints, and joins it only where one similarity explains them."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from mono_slam.datasets.camera import PinholeRadtan
+from mono_slam.frontend.loop import Keypoints, LoopConfig, MapPlaces, Sim3, join_maps
+
+CAMERA = PinholeRadtan(458.0, 457.0, 367.0, 248.0, 752, 480)
+PIXEL_NOISE = 0.3  # px, on the keypoints
+FLIPPED_BITS = 8  # of 256, between a point's descriptor in the old map and its keypoint's in the new
+SCALE_TOL = 0.01  # relative: the join's scale against the true one (PnP poses from 0.3 px keypoints)
+ANGLE_TOL_DEG = 0.3
+CENTRE_TOL_M = 0.01  # a new keyframe's centre, mapped by the join, against its true centre (4 m from its points)
+# the new map's frame: its scale is its own depth prior's (a re-initialised map), as if 2.5 times off
+DRIFT = Sim3(Rotation.from_rotvec([0.05, -0.02, 0.3]).as_matrix(), np.array([0.8, -0.4, 0.1]), 1.0 / 2.5)
+
+
+def _look_at(centre: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """A camera pose (camera to world) at ``centre`` looking at ``target`` (z forward, y down)."""
+    z = target - centre
+    z /= np.linalg.norm(z)
+    x = np.cross([0.0, 0.0, -1.0], z)
+    x /= np.linalg.norm(x)
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([x, np.cross(z, x), z])
+    T[:3, 3] = centre
+    return T
+
+
+def _pixels(T: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Undistorted pixels of the points ``p`` in the camera ``T``, and which are in the image."""
+    p_c = (p - T[:3, 3]) @ T[:3, :3]
+    uv = CAMERA.normalized_to_pixels(p_c[:, :2] / p_c[:, 2:3])
+    inside = (p_c[:, 2] > 0.1) & (uv[:, 0] > 20) & (uv[:, 0] < 732) & (uv[:, 1] > 20) & (uv[:, 1] < 460)
+    return uv, inside
+
+
+def _flip(rng: np.random.Generator, d: np.ndarray, bits: int) -> np.ndarray:
+    out = np.unpackbits(d.copy())
+    at = rng.choice(out.size, bits, replace=False)
+    out[at] ^= 1
+    return np.packbits(out)
+
+
+def _scene(seed: int, n_points: int = 300):  # type: ignore[no-untyped-def]
+    """A wall of points 4 m ahead, its descriptors, and the old map (the truth's frame)."""
+    rng = np.random.default_rng(seed)
+    pts = np.column_stack([rng.uniform(-3, 3, n_points), np.full(n_points, 4.0), rng.uniform(-1, 3, n_points)])
+    pts[:, 1] += rng.uniform(-0.5, 0.5, n_points)
+    desc = rng.integers(0, 256, (n_points, 32), dtype=np.uint8)
+    old = MapPlaces({i: pts[i] for i in range(n_points)}, {i: desc[i] for i in range(n_points)}, {})
+    return rng, pts, desc, old
+
+
+def _new_map(rng: np.random.Generator, pts: np.ndarray, desc: np.ndarray, centres: np.ndarray,
+             drift: Sim3 = DRIFT, distractors: int = 300) -> tuple[MapPlaces, list[np.ndarray]]:  # fmt: skip
+    """Keyframes at ``centres`` (true frame) looking at the wall, in a map ``drift`` of the truth:
+    their keypoints are the points they see (noisy pixels, descriptors a few bits off) and
+    ``distractors`` random ones. Returns the map and the keyframes' true poses."""
+    views, truth = {}, []
+    for k, c in enumerate(centres):
+        T = _look_at(c, c + np.array([0.0, 4.0, 0.0]))
+        uv, inside = _pixels(T, pts)
+        seen = np.flatnonzero(inside)
+        kp_uv = np.vstack([uv[seen] + rng.normal(0, PIXEL_NOISE, (seen.size, 2)),
+                           rng.uniform([0, 0], [752, 480], (distractors, 2))])  # fmt: skip
+        kp_desc = np.vstack([np.array([_flip(rng, desc[i], FLIPPED_BITS) for i in seen]).reshape(-1, 32),
+                             rng.integers(0, 256, (distractors, 32), dtype=np.uint8)])  # fmt: skip
+        views[k] = ((drift @ Sim3.from_pose(T)).pose(), Keypoints(kp_uv, kp_desc))
+        truth.append(T)
+    return MapPlaces({}, {}, views), truth
+
+
+CENTRES = np.array([[x, 0.0, 1.0] for x in np.linspace(-1.0, 1.0, 8)])  # a 2 m pass, 4 m from the wall
+
+
+def _angle_deg(R: np.ndarray) -> float:
+    return float(np.degrees(np.linalg.norm(Rotation.from_matrix(R).as_rotvec())))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_map_that_sees_the_map_before_again_joins_it_by_the_true_similarity(seed: int) -> None:
+    rng, pts, desc, old = _scene(seed)
+    new, truth = _new_map(rng, pts, desc, CENTRES)
+    join = join_maps(CAMERA, new, [old], LoopConfig(), rng)
+    assert join.S is not None, join.why
+    true = DRIFT.inverse()
+    assert join.S.s == pytest.approx(true.s, rel=SCALE_TOL)
+    assert _angle_deg(join.S.R.T @ true.R) < ANGLE_TOL_DEG
+    for (sTc, _), T in zip(new.views.values(), truth, strict=True):
+        assert np.linalg.norm(join.S(sTc[:3, 3]) - T[:3, 3]) < CENTRE_TOL_M
+    assert len(join.keyframes) == len(CENTRES) and join.points >= LoopConfig().min_confirmed
+
+
+def test_a_map_of_another_place_does_not_join() -> None:
+    """The new map's keyframes see a wall of other points (their own descriptors): nothing
+    places them in the map before."""
+    rng, pts, desc, old = _scene(3)
+    other = rng.integers(0, 256, desc.shape, dtype=np.uint8)
+    new, _ = _new_map(rng, pts, other, CENTRES)
+    join = join_maps(CAMERA, new, [old], LoopConfig(), rng)
+    assert join.S is None and join.resected == 0, join
+    assert "placed there" in join.why
+
+
+def test_keyframes_placed_by_wrong_similarities_are_outvoted_and_alone_are_refused() -> None:
+    """Three keyframes of the new map are resected where other similarities put them, each its
+    own (a place's appearance repeated elsewhere: their poses in the old map are exact, but not
+    where the new map's own poses and the one similarity put them). Beside eight right ones
+    they are left out; with only two right ones beside them, no similarity has three agreeing
+    keyframes and nothing joins."""
+    rng, pts, desc, old = _scene(4)
+    right, _ = _new_map(rng, pts, desc, CENTRES)
+    wrong: dict[int, tuple[np.ndarray, Keypoints]] = {}
+    for n, (k, shift) in enumerate(zip((1, 4, 6), (0.5, -0.7, 0.9), strict=True)):
+        drift = Sim3(DRIFT.R, DRIFT.t + np.array([shift, 0.0, 0.0]), DRIFT.s * (1.2 + 0.2 * n))
+        wrong[100 + k] = _new_map(rng, pts, desc, CENTRES[[k]], drift=drift)[0].views[0]
+    join = join_maps(CAMERA, MapPlaces({}, {}, {**right.views, **wrong}), [old], LoopConfig(), rng)
+    assert join.S is not None, join.why
+    assert sorted(join.keyframes) == list(range(len(CENTRES)))
+    assert join.S.s == pytest.approx(DRIFT.inverse().s, rel=SCALE_TOL)
+    few = {k: right.views[k] for k in (0, 7)} | wrong
+    refused = join_maps(CAMERA, MapPlaces({}, {}, few), [old], LoopConfig(), rng)
+    assert refused.S is None and "agree" in refused.why, refused
+    assert refused.resected == 5
+
+
+def test_keyframes_without_a_baseline_give_no_scale() -> None:
+    """Keyframes that all stand within 2 cm (4 m from the wall) are placed and agree, but the
+    ratio of their baselines is no scale: refused."""
+    rng, pts, desc, old = _scene(5)
+    new, _ = _new_map(rng, pts, desc, CENTRES * 0.01)
+    join = join_maps(CAMERA, new, [old], LoopConfig(), rng)
+    assert join.S is None and "no scale" in join.why, join
+    assert join.resected == len(CENTRES)
+
+
+def test_the_join_is_off_when_its_switch_is() -> None:
+    from mono_slam.frontend.backend import BackendConfig, KeyframeBackend
+
+    be = KeyframeBackend(CAMERA, BackendConfig(loop=replace(LoopConfig(), join_maps=False)))
+    be.new_map()
+    assert be.join_maps() == [] and not be.join_log
+
+
+@pytest.mark.slow
+def test_a_flight_that_loses_its_map_joins_the_new_one_to_it(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A rendered circle (the loop closure's, tests/test_loop.py) whose frames 160-169 are
+    untracked: the map re-initialises at 9.2 s and the new one, with a scale of its own, sees
+    the first one's places and joins it: one segment, and one Sim(3) fits the whole flight
+    (2026-12-24: 0.009 m; 0.707 m with the join off, each map alone 0.009 / 0.007 m)."""
+    from mono_slam.datasets.sequence import open_sequence
+    from mono_slam.datasets.synthetic.generate import render_motion
+    from mono_slam.datasets.synthetic.motion import circle_flight
+    from mono_slam.eval.frontend import frontend_accuracy
+    from mono_slam.frontend.sources import FrontendConfig, run_source
+    from mono_slam.frontend.tracker import FrameStats, Tracker
+
+    seq = render_motion(tmp_path / "circle", *circle_flight())
+    process, calls = Tracker.process, {"n": 0}
+
+    def lost_at_160(self: Tracker, t_ns: int, image: np.ndarray, turn: np.ndarray | None = None,
+                    rate: np.ndarray | None = None) -> FrameStats:  # fmt: skip
+        st = process(self, t_ns, image, turn, rate)
+        k, calls["n"] = calls["n"], calls["n"] + 1
+        return replace(st, inliers=1, rescued=0, tracked=False) if 160 <= k < 170 else st
+
+    monkeypatch.setattr(Tracker, "process", lost_at_160)
+    res = run_source(open_sequence(seq), tmp_path / "out", FrontendConfig())
+    assert len(res.reinitialised) == 1 and res.map_starts == [], res.log
+    assert any("map 1" in ln and "joined the map before" in ln for ln in res.log), res.log
+    assert res.health is not None and res.health["maps_joined"] == 1
+    gt = open_sequence(seq).groundtruth_cam0()
+    assert gt is not None
+    assert frontend_accuracy(res.trajectory, gt, res.tracked_fraction).ate_rmse_m < JOINED_ATE_M
+
+
+JOINED_ATE_M = 0.03  # the whole flight's Sim(3) ATE once joined: each map alone is within 1 cm
