@@ -206,6 +206,9 @@ class ScaleConfig:
     start_at_motion: bool = True
     start_lead_s: float = bounded(0.5, 0.0)
     convergence_tolerance: float = bounded(0.01, 0.0, 1.0, low_open=True)  # converged: within 1 % from then on
+    # a map after the first continues the metric trajectory at the last velocity of the map
+    # before, fitted over this many seconds (scale.estimate.bridge_maps)
+    bridge_fit_s: float = bounded(0.5, 0.0)
     # "numba": the compiled loop of scale.fast; "reference": the plain-numpy classes of
     # scale.filters (same results, ~10x slower; the readable definition)
     backend: Literal["numba", "reference"] = "numba"

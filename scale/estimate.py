@@ -88,6 +88,37 @@ def metric_trajectory(history: ScaleHistory, alignment: FrameAlignment, live: bo
     return Trajectory(history.vision_t_ns, positions, rotations.as_quat(), "nav", "cam0")
 
 
+def bridge_maps(traj: Trajectory, maps: np.ndarray | None, fit_s: float) -> Trajectory:
+    """The metric poses of each map after the first moved (translated) so that its first pose is
+    where the map before would have gone by then at its last velocity (fitted over its last
+    ``fit_s`` seconds); orientations as they are.
+
+    Why: a map of its own scale places its poses through its own scale and frame. Ours starts
+    at the pose where the last one was lost, in the same SLAM frame, so ``lambda_new x(t)``
+    starts ``(lambda_new - lambda_old) x`` away from where the camera was: on a render of V1_01
+    at 4x that lost its map at 15 s the product's metric trajectory jumped by metres there and
+    its SE(3) ATE was 3.1 m with every estimator consistent, each map's scale right (2026-12-24).
+    An estimator that starts a map afresh (the fixed-lag smoother: its own ``s`` and ``T``)
+    places it wherever its gauge says. Neither knows where the new map starts in the old one's
+    metric frame; the camera's motion across the gap (a fraction of a second) does."""
+    if maps is None or len(traj) == 0:
+        return traj
+    maps = np.asarray(maps)
+    starts = np.flatnonzero(np.diff(maps) != 0) + 1
+    if starts.size == 0:
+        return traj
+    t, p = traj.times_s, traj.positions.copy()
+    for k in starts:
+        before = np.flatnonzero(maps[:k] == maps[k - 1])
+        recent = before[t[before] >= t[k - 1] - fit_s]
+        v = np.zeros(3)
+        if recent.size >= 2 and t[recent[-1]] > t[recent[0]]:
+            v = np.polyfit(t[recent], p[recent], 1)[0]
+        mine = np.flatnonzero(maps == maps[k])
+        p[mine] += p[k - 1] + v * (t[k] - t[k - 1]) - p[k]
+    return Trajectory(traj.timestamps_ns, p, traj.quaternions, traj.frame, traj.child)
+
+
 # the online estimators in the order the product prefers them: the fixed-lag smoother (the most
 # accurate on the rendered MH replays and the built-in sequence, docs/scale.md), then the filters
 # by their accuracy there
@@ -115,9 +146,11 @@ class ScaleRun:
 
     def metric(self, name: str, live: bool = False) -> Trajectory:
         """Estimator ``name``'s metric camera trajectory: the one handed out (each pose with the
-        last scale of its map), or ``live``, as placed while it ran (:func:`metric_trajectory`)."""
+        last scale of its map), or ``live``, as placed while it ran (:func:`metric_trajectory`);
+        each map after the first continuing where the one before left off (:func:`bridge_maps`)."""
         h = self.histories[name]
-        return metric_trajectory(h, self.alignment, live, self.map_of(h.vision_t_ns))
+        maps = self.map_of(h.vision_t_ns)
+        return bridge_maps(metric_trajectory(h, self.alignment, live, maps), maps, self.cfg.bridge_fit_s)
 
     def map_of(self, t_ns: np.ndarray) -> np.ndarray | None:
         """The map id of the pose at or before each of ``t_ns`` (None: one map)."""

@@ -36,10 +36,17 @@ def test_a_filter_hands_out_its_maps_last_lambda_and_lives_on_its_own(two_maps) 
     assert maps is not None and set(np.unique(maps)) == {0, 1}
     Y = h.vision_states
     final, live = run.metric("ekf"), run.metric("ekf", live=True)
-    np.testing.assert_allclose(live.positions, Y[:, X] * Y[:, LAM : LAM + 1], rtol=EXACT)
+
+    def same_up_to_a_shift(a: np.ndarray, b: np.ndarray, shift: bool) -> None:
+        """Equal, or (the second map: bridged to the first, test below) equal but for one shift."""
+        if shift:
+            a, b = a - a[0], b - b[0]
+        np.testing.assert_allclose(a, b, rtol=EXACT, atol=EXACT * np.abs(b).max())
+
     for m in (0, 1):
         mine = np.flatnonzero(maps == m)
-        np.testing.assert_allclose(final.positions[mine], Y[mine][:, X] * Y[mine[-1], LAM], rtol=EXACT)
+        same_up_to_a_shift(live.positions[mine], Y[mine][:, X] * Y[mine, LAM : LAM + 1], shift=m > 0)
+        same_up_to_a_shift(final.positions[mine], Y[mine][:, X] * Y[mine[-1], LAM], shift=m > 0)
     np.testing.assert_allclose(final.quaternions, live.quaternions, rtol=EXACT)  # the scale moves positions only
 
 
@@ -93,5 +100,7 @@ def test_a_map_too_short_for_its_own_estimate_keeps_its_live_placement() -> None
     assert 0 < short.sum() < 2 * ScaleConfig().fixed_lag.keyframe_every  # too short to be solved
     assert not np.any((h.t_ns >= t_short[0]) & (h.t_ns <= t_short[-1]))  # and it was not
     final, live = run.metric("fixed-lag"), run.metric("fixed-lag", live=True)
-    np.testing.assert_array_equal(final.positions[short], live.positions[short])
+    # the same placement; each bridged from its own first map's end (test below)
+    np.testing.assert_allclose(final.positions[short] - final.positions[short][0],
+                               live.positions[short] - live.positions[short][0], rtol=EXACT, atol=1e-12)  # fmt: skip
     assert not np.allclose(final.positions[~short], live.positions[~short])  # the first map did move

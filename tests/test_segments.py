@@ -140,3 +140,29 @@ def test_frames_that_keep_one_inlier_but_are_not_tracked_re_initialise_the_map(
     assert len(res.reinitialised) == 1
     t = open_sequence(short_synth).camera.timestamps  # type: ignore[union-attr]
     assert res.reinitialised[0] == int(t[30 + 5 - 1])  # the fifth such frame
+
+
+BRIDGE_ATE_M = 0.06  # the whole flight's metric SE(3) ATE, both maps: 0.023 / 0.031 m bridged, 0.64 m not
+STEP_TOL_M = 0.03  # the metric step into the second map against the true one (0.096 m): 0.011 bridged, 1.2 m not
+
+
+@pytest.mark.parametrize("name", ["ekf", "fixed-lag"])
+def test_the_second_map_continues_the_metric_trajectory_where_the_first_left_off(name: str) -> None:
+    """Ours starts a new map at the pose where the last was lost, in the same SLAM frame, at a
+    scale of its own: lambda_new x(t) would start (lambda_new - lambda_old) x away from the
+    camera; the smoother starts a map where its gauge says. The product's trajectory continues
+    the first map's at its last velocity (scale.estimate.bridge_maps), so one SE(3) fits both."""
+    from mono_slam.eval.align import umeyama
+
+    sim, poses, segments, _ = two_maps(2.0)
+    run = estimate_scale(poses, sim.imu, sim.bTc, [name], ScaleConfig(), segments)
+    metric = run.metric(name)
+    wTc = sim.groundtruth.interpolate(metric.timestamps_ns).matrices() @ sim.bTc
+    R, t, _ = umeyama(metric.positions, wTc[:, :3, 3], False)
+    err = np.linalg.norm(metric.positions @ R.T + t - wTc[:, :3, 3], axis=1)
+    assert np.sqrt(np.mean(err**2)) < BRIDGE_ATE_M
+    maps = run.map_of(metric.timestamps_ns)
+    assert maps is not None
+    j = int(np.flatnonzero(np.diff(maps))[0]) + 1
+    step, true_step = (np.linalg.norm(p[j] - p[j - 1]) for p in (metric.positions, wTc[:, :3, 3]))
+    assert abs(step - true_step) < STEP_TOL_M
