@@ -14,12 +14,18 @@ the times the map lost its scale, and the verdict.
 The whole run's drift mixes maps once the front end re-initialises (each map has a scale of
 its own): the first map's span and its own drift are printed beside it.
 
+``--long-gaps`` runs instead the V1_01 renders at 2x and 4x with longer or denser gaps
+(:data:`LONG_GAPS`: bursts of 8-16 frames starting at 1 % of the frames, and of 2-6 at 4 % on
+the 4x render where every gap is a fast one; seeds 1-5), where the map is lost and started
+anew: the ``maps`` column counts the maps and those that joined the map before by its places
+(``--no-join`` turns the join off).
+
 ``--unseen`` runs instead seven 60 s renders of V1_01's path at other speeds and generator seeds
 (:data:`UNSEEN`), which no default was tuned on (each rendered into the cache on first use,
 about 2 minutes each).
 
-Run: ``.venv/bin/python benchmarks/bench_frontend_health.py [--unseen] [--no-p3p] [--no-gyro] [--no-widen] [--ekf]
-[NAME ...]``
+Run: ``.venv/bin/python benchmarks/bench_frontend_health.py [--unseen | --long-gaps] [--no-join] [--no-p3p]
+[--no-gyro] [--no-widen] [--ekf] [NAME ...]``
 (about 17 minutes here; renders are cached in ``~/.cache/mono-slam``; names pick flights by a
 part of their name, ``--no-p3p`` turns the tracker's P3P hypothesis off, ``--no-gyro`` the
 gyroscope (its rate at every frame and its rotation over gaps of frames), ``--gyro-gaps-only``
@@ -54,6 +60,10 @@ V1_01_GT = EUROC / "V1_01_easy_micro" / "groundtruth_full_flight" / "data.csv"
 UNSEEN = ((1.0, 11), (1.25, 9), (1.5, 3), (1.5, 11), (2.5, 4), (3.0, 5), (3.5, 6))
 DROP_START = 0.04  # a frame starts a dropped burst with this probability
 DROP_BURST = (2, 6)  # frames
+# ``--long-gaps``: (render, burst's shortest and longest, probability a frame starts one, seed);
+# no burst in the first 100 frames (the map's take-off)
+LONG_GAPS = tuple(("V1_01-x2", 8, 16, 0.01, n) for n in range(1, 6)) + tuple(("V1_01-x4", 2, 6, 0.04, n)
+                                                                              for n in range(1, 6))  # fmt: skip
 
 
 def rendered(name: str, speed: float, duration_s: float | None, seed: int = 1) -> Path:
@@ -65,8 +75,10 @@ def rendered(name: str, speed: float, duration_s: float | None, seed: int = 1) -
     return out
 
 
-def with_drops(src: Path, dst: Path, seed: int = 1) -> Path:
-    """``src`` with bursts of frames left out of cam0/data.csv (the images linked, not copied)."""
+def with_drops(src: Path, dst: Path, seed: int = 1, burst: tuple[int, int] = DROP_BURST, start: float = DROP_START,
+               after: int = 0) -> Path:  # fmt: skip
+    """``src`` with bursts of ``burst`` frames left out of cam0/data.csv (a frame after the first
+    ``after`` starts one with probability ``start``; the images linked, not copied)."""
     if dst.exists():
         shutil.rmtree(dst)
     (dst / "mav0" / "cam0").mkdir(parents=True)
@@ -78,8 +90,8 @@ def with_drops(src: Path, dst: Path, seed: int = 1) -> Path:
     lines = (src / "mav0" / "cam0" / "data.csv").read_text().splitlines()
     rng, kept, k = random.Random(seed), [lines[0]], 1
     while k < len(lines):
-        if rng.random() < DROP_START:
-            k += rng.randint(*DROP_BURST)
+        if k > after and rng.random() < start:
+            k += rng.randint(*burst)
             continue
         kept.append(lines[k])
         k += 1
@@ -110,7 +122,8 @@ def measure(name: str, path: Path, work: Path, cfg: FrontendConfig) -> None:
     print(f"{name:<30} {acc.ate_rmse_m:>8.3f} {drift:>8} {first_s:>7.1f} {first_drift:>7} "
           f"{h.get('ratio_span') or float('nan'):>6.2f} {h.get('ratio_change') or float('nan'):>6.2f} {jump:>7.2f} "
           f"{h.get('rejected', 0):>4}/{h.get('solves', 0):<4} {len(res.reinitialised):>6} "
-          f"{','.join(f'{t:.1f}' for t in lost) or '-':<16} {verdict}", flush=True)  # fmt: skip
+          f"{','.join(f'{t:.1f}' for t in lost) or '-':<16} {len(res.map_starts) + 1:>2}/{h.get('maps_joined', 0):<2} "
+          f"{verdict}", flush=True)  # fmt: skip
     for line in res.log:  # how many gaps the gyroscope bridged (and its bias), how many frames were tracked again
         if line.startswith(("gyroscope:", "wider prediction:")):
             print(f"{'':<30} {line}", flush=True)
@@ -130,7 +143,18 @@ def main() -> None:
         cfg = replace(cfg, tracker=replace(cfg.tracker, widen_below=0.0))
     if "--ekf" in sys.argv:  # the EKF alone
         cfg = replace(cfg, backend=replace(cfg.backend, kind="none"))
+    if "--no-join" in sys.argv:  # a map started anew keeps a scale of its own
+        cfg = replace(cfg, backend=replace(cfg.backend, loop=replace(cfg.backend.loop, join_maps=False)))
     only = [a for a in sys.argv[1:] if not a.startswith("--")]
+    if "--long-gaps" in sys.argv:
+        with tempfile.TemporaryDirectory() as tmp:
+            work = Path(tmp)
+            src = {"V1_01-x2": rendered("V1_01-x2", 2.0, None), "V1_01-x4": rendered("V1_01-x4", 4.0, None)}
+            gaps = {f"{r[-3:]}, {lo}-{hi} at {100 * p:g} %, seed {n}":
+                    with_drops(src[r], work / f"{r}-{n}", seed=n, burst=(lo, hi), start=p, after=100)
+                    for r, lo, hi, p, n in LONG_GAPS}  # fmt: skip
+            _table(gaps, only, work, cfg)
+        return
     if "--unseen" in sys.argv:  # only the renders nothing was tuned on
         unseen = {f"V1_01 at {v:g}x, seed {n} (60 s)": rendered(f"V1_01-x{v:g}-s{n}", v, 60.0, seed=n)
                   for v, n in UNSEEN}  # fmt: skip
@@ -160,7 +184,7 @@ def main() -> None:
 
 def _table(flights: dict[str, Path], only: list[str], work: Path, cfg: FrontendConfig) -> None:
     print(f"{'flight':<30} {'ATE (m)':>8} {'drift':>8} {'map 1 s':>7} {'drift':>7} {'span':>6} {'24 BA':>6} "
-          f"{'jump':>7} {'rejected':>9} {'reinit':>6} {'scale lost (s)':<16} verdict")  # fmt: skip
+          f"{'jump':>7} {'rejected':>9} {'reinit':>6} {'scale lost (s)':<16} {'maps/joined':<5} verdict")  # fmt: skip
     for name, path in flights.items():
         if not only or any(o in name for o in only):
             measure(name, path, work, cfg)
