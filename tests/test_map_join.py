@@ -184,3 +184,20 @@ def test_a_flight_that_loses_its_map_joins_the_new_one_to_it(tmp_path: Path, mon
 
 
 JOINED_ATE_M = 0.03  # the whole flight's Sim(3) ATE once joined: each map alone is within 1 cm
+
+
+def test_a_keyframe_s_keypoints_are_described_as_its_features_are() -> None:
+    """The join matches a later keyframe's keypoints to the old map's features by descriptor:
+    the two must be computed alike (upright, 31 px, full resolution), or a corner and the
+    feature at the same pixel would not match."""
+    import cv2
+
+    from mono_slam.frontend.loop import LoopDetector
+
+    rng = np.random.default_rng(0)
+    image = cv2.GaussianBlur(rng.integers(0, 256, (480, 752), dtype=np.uint8), (5, 5), 1.5)
+    det = LoopDetector()
+    uv, desc = det.keypoints(image)
+    assert 100 <= len(uv) <= LoopConfig().join_keypoints and desc.shape == (len(uv), 32)
+    same = det.describe(image, {n: uv[n] for n in range(len(uv))})
+    assert len(same) == len(uv) and all(np.array_equal(same[n], desc[n]) for n in same)

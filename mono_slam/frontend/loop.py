@@ -264,12 +264,11 @@ class LoopDetector:
         if not hasattr(self, "_detector"):
             self._detector = cv2.ORB.create(nfeatures=self.cfg.join_keypoints, nlevels=1,
                                             edgeThreshold=DESCRIPTOR_PX // 2, patchSize=DESCRIPTOR_PX)  # fmt: skip
-        corners = self._detector.detect(image, None)
-        described = self.describe(image, {n: np.array(kp.pt) for n, kp in enumerate(corners)})
-        if not described:
+        corners = [cv2.KeyPoint(kp.pt[0], kp.pt[1], DESCRIPTOR_PX) for kp in self._detector.detect(image, None)]
+        kept, desc = self._orb.compute(image, corners) if corners else ((), None)
+        if desc is None or not kept:
             return np.empty((0, 2)), np.empty((0, 32), np.uint8)
-        order = sorted(described)
-        return np.array([corners[n].pt for n in order], np.float64), np.array([described[n] for n in order])
+        return np.array([kp.pt for kp in kept], np.float64), desc
 
     def describe(self, image: np.ndarray, pixels: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
         """ORB descriptors at the (distorted) ``pixels`` of ``image``; those too near the border
