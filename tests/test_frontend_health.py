@@ -14,7 +14,7 @@ from mono_slam.datasets.formats.euroc import EUROC_CAM0
 from mono_slam.frontend import slam
 from mono_slam.frontend.backend import BackendConfig, KeyframeBackend
 from mono_slam.frontend.backend_worker import InlineBackend
-from mono_slam.frontend.health import FrontendHealth, Solve, assess, jumped
+from mono_slam.frontend.health import FrontendHealth, GapWatch, Solve, assess, jumped
 from mono_slam.frontend.slam import ScaleAnchor
 from mono_slam.frontend.tracker import FrameStats
 
@@ -271,3 +271,83 @@ def test_a_lost_scale_whose_map_joined_the_one_before_is_said_as_joined() -> Non
     assert "lost its scale 2 time(s) (at 3.0, 6.0 s" in line
     assert "1 start a new segment with a scale of its own, 1 joined the map before by its places" in line
     assert list(res.segments) == [0] * 6 + [1] * 4
+
+
+GAP_FRAMES, GAP_MIN = 6, 8.0  # the defaults: the next 6 frames' median of low-innovation inliers below 8
+
+
+def _watch(inliers_after_gap: list[int], new_map_at: int | None = None) -> GapWatch:
+    """Twenty frames of 30 inliers, a gap, then ``inliers_after_gap`` (a new map at that index)."""
+    w = GapWatch(GAP_FRAMES, GAP_MIN)
+    t = 0
+    for _ in range(20):
+        t += 50_000_000
+        w.frame(t, False, 30)
+    for k, n in enumerate(inliers_after_gap):
+        t += 50_000_000 if k else 500_000_000
+        if k == new_map_at:
+            w.new_map()
+        w.frame(t, k == 0, n)
+    return w
+
+
+def test_a_gap_after_which_the_map_goes_on_on_few_inliers_is_weak() -> None:
+    """The median of the six frames after a gap: 2-5 on the renders whose map drifted with the
+    EKF and the back end together, 11 and more on those that held (health.py, rule 3)."""
+    weak = _watch([2, 1, 3, 4, 3, 0, 30, 30])
+    assert [round(m, 1) for _, m in weak.weak] == [2.5]
+    assert not _watch([11, 5, 16, 24, 26, 27, 30]).weak  # one weak frame is not a weak gap
+    assert not _watch([2, 1, 3, 4, 3]).weak  # the run ended before six frames: nothing judged
+    assert not _watch([2, 1, 3, 4, 3, 0, 1], new_map_at=4).weak  # the map did not go on
+    assert not GapWatch(0, GAP_MIN).weak
+
+
+def test_a_weak_gap_makes_the_verdict_not_to_be_trusted_with_or_without_a_back_end() -> None:
+    w = _watch([2, 1, 3, 4, 3, 0])
+    trusted = FrontendHealth(True, "", 10, 0, 1.1, 1.05, 0.0).summary()
+    out = w.verdict(trusted, origin_ns=0)
+    assert out is not None and out["trusted"] is False and out["weak_gaps"] == 1
+    assert "1 gap(s) of frames after which the map went on held by few inliers" in out["why"]
+    assert "at 1.5 s (2.5)" in out["why"]  # the gap's time after the origin, and its median
+    assert trusted["trusted"] is True  # the input is not changed
+    none = w.verdict(None)
+    assert none is not None and none["trusted"] is False and none["solves"] == 0
+    said = FrontendHealth(False, "3 of 100 bundle adjustments rejected", 100, 3, 2.0, 1.6, 0.0).summary()
+    assert w.verdict(said)["why"].startswith("3 of 100 bundle adjustments rejected; 1 gap(s)")  # type: ignore[index]
+    assert _watch([30] * 8).verdict(trusted) is trusted
+
+
+def test_slam_watches_the_frames_after_a_gap(short_synth: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+                                             ) -> None:  # fmt: skip
+    """The wiring: the synthetic sequence with frames 40-44 left out of its list; the tracker
+    reports 2 low-innovation inliers on the six frames after the gap (still tracked): the run's
+    verdict is not to be trusted, with the gap's time, and the source says so."""
+    import os
+    from dataclasses import replace
+
+    from mono_slam.frontend.sources import FrontendConfig, run_source
+    from mono_slam.frontend.tracker import Tracker
+
+    seq = tmp_path / "gap"
+    (seq / "mav0" / "cam0").mkdir(parents=True)
+    for item in (short_synth / "mav0").iterdir():
+        if item.name != "cam0":
+            os.symlink(item, seq / "mav0" / item.name)
+    for item in ("sensor.yaml", "data"):
+        os.symlink(short_synth / "mav0" / "cam0" / item, seq / "mav0" / "cam0" / item)
+    lines = (short_synth / "mav0" / "cam0" / "data.csv").read_text().splitlines()
+    (seq / "mav0" / "cam0" / "data.csv").write_text("\n".join(lines[:41] + lines[46:]) + "\n")
+    t_gap = int(lines[46].split(",")[0])
+    process = Tracker.process
+
+    def few_after_the_gap(self: Tracker, t_ns: int, image: np.ndarray, turn: np.ndarray | None = None,
+                          rate: np.ndarray | None = None) -> FrameStats:  # fmt: skip
+        st = process(self, t_ns, image, turn, rate)
+        return replace(st, inliers=2) if t_gap <= t_ns < t_gap + 6 * 50_000_000 else st
+
+    monkeypatch.setattr(Tracker, "process", few_after_the_gap)
+    res = run_source(seq, tmp_path / "out", FrontendConfig())
+    assert res.health is not None and res.health["trusted"] is False and res.health["weak_gaps"] == 1, res.health
+    t0 = int(res.trajectory.timestamps_ns[0])
+    assert f"at {(t_gap - t0) * 1e-9:.1f} s (2)" in res.health["why"]
+    assert any("not to be trusted" in w for w in res.warnings())

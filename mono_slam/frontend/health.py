@@ -30,13 +30,20 @@ Two rules use them:
    the speed drifts as much in 2.5 s as at its own speed in 10 (a clock-time window flagged
    such a render, whose back end held its scale to 1 %, and trusted it at half the speed).
 
+3. the scale across a gap of frames (dropped frames: the front end's map goes on by the
+   gyroscope's rotation and its constant velocity) is not to be trusted when the map went on
+   after it held by few low-innovation inliers (:class:`GapWatch`): on renders of V1_01 at 2x
+   and 4x with bursts of dropped frames, the maps that drifted by 16-49 % with the EKF and the
+   back end together (which rule 2 cannot see) each had a gap whose next 6 frames kept a
+   median of 2-5 such inliers, the flights that held their scale 11 or more after every gap.
+
 A low parallax alone is not a verdict (a hovering camera has none, and its scale holds):
 it is reported, as the fraction of solves below ``low_parallax``, to say why.
 """
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
@@ -67,6 +74,7 @@ class FrontendHealth:
     loops_closed: int = 0  # loop closures the back end accepted (mono_slam.frontend.loop), not a verdict
     loop_candidates_rejected: int = 0  # places recognised that failed verification
     maps_joined: int = 0  # maps started anew that joined the map before them by its places (one scale)
+    weak_gaps: int = 0  # gaps of frames after which the map went on held by few inliers (rule 3)
 
     def summary(self) -> dict[str, Any]:
         return asdict(self)
@@ -122,3 +130,50 @@ def assess(solves: list[Solve], max_disagreement: float, window: int, low_parall
     if why and low > 0:
         why.append(f"{100 * low:.0f} % of the windows had a parallax below {low_parallax:g}")
     return FrontendHealth(not why, "; ".join(why), len(solves), len(rejected), span, change, low)
+
+
+@dataclass
+class GapWatch:
+    """Rule 3 of the module docstring, frame by frame: after each gap of frames, the median of
+    the low-innovation inliers of the next ``frames`` frames; below ``min_inliers``, that gap is
+    recorded as weak (its time, the median), unless a new map starts within those frames (the
+    map did not go on: a re-initialisation or a lost scale, each a new segment or joined)."""
+
+    frames: int
+    min_inliers: float
+    weak: list[tuple[int, float]] = field(default_factory=list)
+    _pending: tuple[int, list[int]] | None = None
+
+    def frame(self, t_ns: int, after_gap: bool, inliers: int) -> None:
+        if self.frames <= 0:
+            return
+        if after_gap:  # a gap within the frames after another one: the later one is judged
+            self._pending = (t_ns, [])
+        if self._pending is None:
+            return
+        seen = self._pending[1]
+        seen.append(inliers)
+        if len(seen) == self.frames:
+            median = float(np.median(seen))
+            if median < self.min_inliers:
+                self.weak.append((self._pending[0], median))
+            self._pending = None
+
+    def new_map(self) -> None:
+        self._pending = None
+
+    def verdict(self, health: dict[str, Any] | None, origin_ns: int = 0) -> dict[str, Any] | None:
+        """``health`` (a :class:`FrontendHealth` summary, or None without one) with this rule
+        added: not to be trusted when a gap was weak, and why."""
+        if not self.weak:
+            return health
+        at = ", ".join(f"{(t - origin_ns) * 1e-9:.1f} s ({m:g})" for t, m in self.weak[:5])
+        why = (f"{len(self.weak)} gap(s) of frames after which the map went on held by few inliers (the median of "
+               f"the next {self.frames} frames below {self.min_inliers:g}: at {at}): its scale across them is not "
+               "verified")  # fmt: skip
+        out = dict(health) if health is not None else FrontendHealth(None, "", 0, 0, None, None, None).summary()
+        out["trusted"] = False
+        out["why"] = "; ".join(w for w in (out.get("why") if health is not None and health.get("trusted") is False
+                                           else "", why) if w)  # fmt: skip
+        out["weak_gaps"] = len(self.weak)
+        return out

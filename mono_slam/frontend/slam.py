@@ -33,6 +33,7 @@ from mono_slam.frontend.backend import BackendConfig
 from mono_slam.frontend.backend_worker import start_backend
 from mono_slam.frontend.geometry import quat_to_matrix
 from mono_slam.frontend.gyro import GyroBridge
+from mono_slam.frontend.health import GapWatch
 from mono_slam.frontend.overlay import ImageSequenceWriter, VideoWriter, draw
 from mono_slam.frontend.sources import FrontendConfig, PoseSource, Progress, run_source
 from mono_slam.frontend.tracker import STEPS, FrameStats, Tracker, TrackerConfig
@@ -133,6 +134,7 @@ class MonoSlam(PoseSource):
         lost = 0
         new_map = False  # the next frame is the first of a re-initialised map
         anchor = ScaleAnchor(self.cfg.anchor_min_known, self.cfg.anchor_lost_frames)
+        gaps = GapWatch(self.cfg.gap_check_frames, self.cfg.gap_min_inliers)  # the frames after each gap
         writers: list[ImageSequenceWriter | VideoWriter] = []
         if self.video is not None:
             size = (cam.sensor.model.width, cam.sensor.model.height)
@@ -171,6 +173,7 @@ class MonoSlam(PoseSource):
                             # of the camera at rest, left V1_01 at 2x with a map of the wrong scale
                             rate = bridge.camera_rate(t_last, t_ns)
                     st = tracker.process(t_ns, image, turn, rate)
+                    gaps.frame(st.t_ns, gap, st.inliers)
                     if new_map:
                         result.map_starts.append(st.t_ns)
                         new_map = False
@@ -183,9 +186,11 @@ class MonoSlam(PoseSource):
                             backend.new_map()
                         lost = 0
                         anchor.reset()
+                        gaps.new_map()
                     elif (since := anchor.update(st)) is not None:  # the map goes on, its scale did not
                         result.scale_lost.append(since)
                         result.map_starts.append(since)
+                        gaps.new_map()
                         if backend is not None:
                             backend.new_map()
                     if self.observers and tracker.view is not None:
@@ -245,6 +250,8 @@ class MonoSlam(PoseSource):
             for m in sorted(report.joined, reverse=True):
                 if m - 1 < len(result.map_starts):
                     del result.map_starts[m - 1]
+        if ts:
+            result.health = gaps.verdict(result.health, ts[0])
         if tracker.cfg.rotation_prior:
             result.log.append(f"rotation prior: corrected the prediction of {tracker.prior_fired} frames")
         if bridge is not None:

@@ -83,6 +83,11 @@ class FrontendConfig:
     # (docs/frontend.md, "Fast turns: the gyroscope's rate at every frame")
     gyro_frames: bool = True
     gap_factor: float = bounded(GAP_FACTOR, 1.0, low_open=True)
+    # mono: the scale across a gap of frames is not to be trusted when the median of the
+    # low-innovation inliers of the gap_check_frames frames after it is below gap_min_inliers
+    # and the map goes on (mono_slam.frontend.health.GapWatch); 0 frames: never
+    gap_check_frames: int = bounded(6, 0.0)
+    gap_min_inliers: float = bounded(8.0, 0.0)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)  # mono: a keyframe bundle adjustment behind it
     colmap: ColmapConfig = field(default_factory=ColmapConfig)
