@@ -38,6 +38,8 @@ def frontend_line(f: dict[str, Any]) -> str:
     h = f.get("health")
     if h is None:
         return line
+    if h.get("maps_joined"):
+        line += f" {h['maps_joined']} map(s) started anew joined the map before by its places (one segment)."
     if h["trusted"] is None:
         return f"{line} Its scale: {h['why']}."
     span = "" if h["ratio_span"] is None else f", its two estimates within a factor {h['ratio_span']:.2f}"

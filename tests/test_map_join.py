@@ -201,3 +201,16 @@ def test_a_keyframe_s_keypoints_are_described_as_its_features_are() -> None:
     assert 100 <= len(uv) <= LoopConfig().join_keypoints and desc.shape == (len(uv), 32)
     same = det.describe(image, {n: uv[n] for n in range(len(uv))})
     assert len(same) == len(uv) and all(np.array_equal(same[n], desc[n]) for n in same)
+
+
+def test_the_report_s_front_end_line_says_a_map_joined() -> None:
+    from mono_slam.eval.run_report import frontend_line
+    from mono_slam.frontend.health import FrontendHealth
+
+    health = FrontendHealth(True, "", 120, 0, 1.2, 1.1, 0.0, maps_joined=1).summary()
+    line = frontend_line({"source": "mono", "frames": 900, "tracked_fraction": 0.99, "reinitialised": 1,
+                          "frames_per_s": 60.0, "health": health})  # fmt: skip
+    assert "1 re-initialisations" in line and "1 map(s) started anew joined the map before by its places" in line
+    alone = FrontendHealth(True, "", 120, 0, 1.2, 1.1, 0.0).summary()
+    assert "joined" not in frontend_line({"source": "mono", "frames": 900, "tracked_fraction": 0.99,
+                                          "reinitialised": 1, "frames_per_s": 60.0, "health": alone})  # fmt: skip
