@@ -321,7 +321,8 @@ def test_slam_watches_the_frames_after_a_gap(short_synth: Path, tmp_path: Path, 
                                              ) -> None:  # fmt: skip
     """The wiring: the synthetic sequence with frames 40-44 left out of its list; the tracker
     reports 2 low-innovation inliers on the six frames after the gap (still tracked): the run's
-    verdict is not to be trusted, with the gap's time, and the source says so."""
+    verdict is not to be trusted, with the gap's time, and the source says so; the frames from
+    the gap on are a segment of their own (their map is too short to join the one before)."""
     import os
     from dataclasses import replace
 
@@ -351,3 +352,18 @@ def test_slam_watches_the_frames_after_a_gap(short_synth: Path, tmp_path: Path, 
     t0 = int(res.trajectory.timestamps_ns[0])
     assert f"at {(t_gap - t0) * 1e-9:.1f} s (2)" in res.health["why"]
     assert any("not to be trusted" in w for w in res.warnings())
+    assert res.map_starts == [t_gap]  # with a back end, a new segment from the gap on (this one does not join)
+
+
+def test_a_weak_gap_whose_map_joined_the_one_before_is_verified() -> None:
+    """The frames from a weak gap on are a map of their own; when it joins the map before by
+    its places, the join measured the scale across the gap: the gap no longer makes the run
+    untrusted, and is counted as verified. A map started elsewhere verifies nothing."""
+    w = _watch([2, 1, 3, 4, 3, 0])
+    ((t_gap, _),) = w.weak
+    w.rejoined(t_gap + 1)
+    assert len(w.weak) == 1 and not w.verified
+    w.rejoined(t_gap)
+    trusted = FrontendHealth(True, "", 10, 0, 1.1, 1.05, 0.0).summary()
+    out = w.verdict(trusted)
+    assert out is not None and out["trusted"] is True and out["weak_gaps"] == 0 and out["weak_gaps_verified"] == 1

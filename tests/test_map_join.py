@@ -114,23 +114,30 @@ def test_a_map_of_another_place_does_not_join() -> None:
 def test_keyframes_placed_by_wrong_similarities_are_outvoted_and_alone_are_refused() -> None:
     """Three keyframes of the new map are resected where other similarities put them, each its
     own (a place's appearance repeated elsewhere: their poses in the old map are exact, but not
-    where the new map's own poses and the one similarity put them). Beside eight right ones
-    they are left out; with only two right ones beside them, no similarity has three agreeing
-    keyframes and nothing joins."""
+    where the new map's own poses and the one similarity put them). Beside ten right ones they
+    are left out; with only two right ones beside them, no similarity has three agreeing
+    keyframes and nothing joins; with eight right ones beside six wrong, the right ones are not
+    three quarters of those placed and nothing joins."""
     rng, pts, desc, old = _scene(4)
-    right, _ = _new_map(rng, pts, desc, CENTRES)
+    centres = np.array([[x, 0.0, 1.0] for x in np.linspace(-1.2, 1.2, 10)])
+    right, _ = _new_map(rng, pts, desc, centres)
     wrong: dict[int, tuple[np.ndarray, Keypoints]] = {}
     for n, (k, shift) in enumerate(zip((1, 4, 6), (0.5, -0.7, 0.9), strict=True)):
         drift = Sim3(DRIFT.R, DRIFT.t + np.array([shift, 0.0, 0.0]), DRIFT.s * (1.2 + 0.2 * n))
-        wrong[100 + k] = _new_map(rng, pts, desc, CENTRES[[k]], drift=drift)[0].views[0]
+        wrong[100 + k] = _new_map(rng, pts, desc, centres[[k]], drift=drift)[0].views[0]
     join = join_maps(CAMERA, MapPlaces({}, {}, {**right.views, **wrong}), [old], LoopConfig(), rng)
-    assert join.S is not None, join.why
-    assert sorted(join.keyframes) == list(range(len(CENTRES)))
+    assert join.S is not None, join.why  # 10 of 13 agree: above join_min_agreeing
+    assert sorted(join.keyframes) == list(range(len(centres)))
     assert join.S.s == pytest.approx(DRIFT.inverse().s, rel=SCALE_TOL)
-    few = {k: right.views[k] for k in (0, 7)} | wrong
+    few = {k: right.views[k] for k in (0, 9)} | wrong
     refused = join_maps(CAMERA, MapPlaces({}, {}, few), [old], LoopConfig(), rng)
     assert refused.S is None and "agree" in refused.why, refused
     assert refused.resected == 5
+    # eight right and six wrong: the right ones agree, but they are not enough of those placed
+    more_wrong = {200 + k: v for k, v in wrong.items()} | {300 + k: v for k, v in wrong.items()}
+    most = {k: right.views[k] for k in range(8)} | more_wrong
+    half = join_maps(CAMERA, MapPlaces({}, {}, most), [old], LoopConfig(), rng)
+    assert half.S is None and "need 75 %" in half.why, half
 
 
 def test_keyframes_without_a_baseline_give_no_scale() -> None:

@@ -36,6 +36,9 @@ Two rules use them:
    and 4x with bursts of dropped frames, the maps that drifted by 16-49 % with the EKF and the
    back end together (which rule 2 cannot see) each had a gap whose next 6 frames kept a
    median of 2-5 such inliers, the flights that held their scale 11 or more after every gap.
+   With a back end the frames from such a gap on are a map of their own (the pose source
+   starts it); if it joins the map before by its places (:func:`mono_slam.frontend.loop.join_maps`),
+   the join measured the scale across the gap and the gap is verified (:meth:`GapWatch.rejoined`).
 
 A low parallax alone is not a verdict (a hovering camera has none, and its scale holds):
 it is reported, as the fraction of solves below ``low_parallax``, to say why.
@@ -75,6 +78,7 @@ class FrontendHealth:
     loop_candidates_rejected: int = 0  # places recognised that failed verification
     maps_joined: int = 0  # maps started anew that joined the map before them by its places (one scale)
     weak_gaps: int = 0  # gaps of frames after which the map went on held by few inliers (rule 3)
+    weak_gaps_verified: int = 0  # of such gaps, those whose map after them joined the one before (rule 3 met)
 
     def summary(self) -> dict[str, Any]:
         return asdict(self)
@@ -142,38 +146,53 @@ class GapWatch:
     frames: int
     min_inliers: float
     weak: list[tuple[int, float]] = field(default_factory=list)
+    verified: list[tuple[int, float]] = field(default_factory=list)  # weak gaps whose map after joined the one before
     _pending: tuple[int, list[int]] | None = None
 
-    def frame(self, t_ns: int, after_gap: bool, inliers: int) -> None:
+    def frame(self, t_ns: int, after_gap: bool, inliers: int) -> int | None:
+        """This frame's low-innovation ``inliers``; the time of the gap it shows to be weak, if
+        it is the last of the frames after one, else None."""
         if self.frames <= 0:
-            return
+            return None
         if after_gap:  # a gap within the frames after another one: the later one is judged
             self._pending = (t_ns, [])
         if self._pending is None:
-            return
-        seen = self._pending[1]
+            return None
+        t_gap, seen = self._pending
         seen.append(inliers)
-        if len(seen) == self.frames:
-            median = float(np.median(seen))
-            if median < self.min_inliers:
-                self.weak.append((self._pending[0], median))
-            self._pending = None
+        if len(seen) < self.frames:
+            return None
+        self._pending = None
+        median = float(np.median(seen))
+        if median >= self.min_inliers:
+            return None
+        self.weak.append((t_gap, median))
+        return t_gap
 
     def new_map(self) -> None:
         self._pending = None
 
+    def rejoined(self, t_ns: int) -> None:
+        """The map started at ``t_ns`` joined the map before it by its places: if it started at
+        a weak gap, the scale across that gap is verified (the join measured it)."""
+        for w in [w for w in self.weak if w[0] == t_ns]:
+            self.weak.remove(w)
+            self.verified.append(w)
+
     def verdict(self, health: dict[str, Any] | None, origin_ns: int = 0) -> dict[str, Any] | None:
         """``health`` (a :class:`FrontendHealth` summary, or None without one) with this rule
         added: not to be trusted when a gap was weak, and why."""
-        if not self.weak:
+        if not self.weak and not self.verified:
             return health
+        out = dict(health) if health is not None else FrontendHealth(None, "", 0, 0, None, None, None).summary()
+        out["weak_gaps"], out["weak_gaps_verified"] = len(self.weak), len(self.verified)
+        if not self.weak:
+            return out
         at = ", ".join(f"{(t - origin_ns) * 1e-9:.1f} s ({m:g})" for t, m in self.weak[:5])
         why = (f"{len(self.weak)} gap(s) of frames after which the map went on held by few inliers (the median of "
                f"the next {self.frames} frames below {self.min_inliers:g}: at {at}): its scale across them is not "
                "verified")  # fmt: skip
-        out = dict(health) if health is not None else FrontendHealth(None, "", 0, 0, None, None, None).summary()
         out["trusted"] = False
         out["why"] = "; ".join(w for w in (out.get("why") if health is not None and health.get("trusted") is False
                                            else "", why) if w)  # fmt: skip
-        out["weak_gaps"] = len(self.weak)
         return out

@@ -43,11 +43,13 @@ longer loop drifts further; this module finds the place by appearance instead:
    own map and its pose there are one similarity apart: a RANSAC over pairs of placed keyframes
    finds the similarity most of them agree with (centre within ``join_centre_tol`` of their
    points' depth, orientation within ``join_angle_deg``), refitted on those (:func:`_similarity`).
-   The map joins when ``join_min_keyframes`` agree and span ``join_min_baseline`` of their
-   points' depth (the scale is a ratio of baselines). Its frames are then mapped into the old
-   map's frame and scale, and the two are one segment downstream (one scale). No pose graph:
-   each map stays as its own bundle adjustment left it, so a map that drifts by itself keeps
-   its drift.
+   The map joins when ``join_min_keyframes`` agree, and ``join_min_agreeing`` of those placed,
+   and span ``join_min_baseline`` of their points' depth (the scale is a ratio of baselines).
+   Its frames are then mapped into the old map's frame and scale, and the two are one segment
+   downstream (one scale). A map also starts, with a back end, at a gap of frames the map went
+   on across on few inliers (:class:`~mono_slam.frontend.health.GapWatch`): joined, the join
+   has measured the scale across that gap. No pose graph: each map stays as its own bundle
+   adjustment left it, so a map that drifts by itself keeps its drift.
 
 Convention: a similarity ``(R, t, s)`` maps ``x`` to ``s R x + t``; a camera's pose in the
 chain is the similarity from its frame (at the chain's scale over the EKF's) to the SLAM frame.
@@ -85,6 +87,9 @@ class LoopConfig:
     join_keypoints: int = bounded(500, 10)  # ORB keypoints a keyframe of a later map keeps for the join
     join_min_inliers: int = bounded(10, 4)  # PnP inliers that place a new keyframe in the map before
     join_min_keyframes: int = bounded(3, 2)  # placed keyframes that agree on one similarity, for a join
+    # and at least this fraction of the placed ones: a map that one similarity does not explain
+    # (it drifts by itself, or its placements are wrong) is not joined by one
+    join_min_agreeing: float = bounded(0.75, 0.0, 1.0)
     join_centre_tol: float = bounded(0.05, 0.0, low_open=True)  # agree: centre within this of its points' depth
     join_angle_deg: float = bounded(3.0, 0.0, low_open=True)  # and orientation within this
     join_min_baseline: float = bounded(0.2, 0.0)  # the agreeing keyframes' span over their points' depth
@@ -470,6 +475,9 @@ def join_maps(camera: Pinhole, new: MapPlaces, olds: list[MapPlaces], cfg: LoopC
     why = ""
     if len(best) < cfg.join_min_keyframes:
         why = f"{len(best)} of {len(res)} keyframes placed there agree on a similarity (need {cfg.join_min_keyframes})"
+    elif len(best) < cfg.join_min_agreeing * len(res):
+        why = (f"{len(best)} of {len(res)} keyframes placed there agree on a similarity (need "
+               f"{100 * cfg.join_min_agreeing:g} %)")  # fmt: skip
     elif seen < cfg.min_confirmed:
         why = f"the {len(best)} agreeing keyframes see {seen} of its points (need {cfg.min_confirmed})"
     elif spread < cfg.join_min_baseline * depth:  # the scale is the ratio of their baselines

@@ -173,7 +173,6 @@ class MonoSlam(PoseSource):
                             # of the camera at rest, left V1_01 at 2x with a map of the wrong scale
                             rate = bridge.camera_rate(t_last, t_ns)
                     st = tracker.process(t_ns, image, turn, rate)
-                    gaps.frame(st.t_ns, gap, st.inliers)
                     if new_map:
                         result.map_starts.append(st.t_ns)
                         new_map = False
@@ -193,6 +192,10 @@ class MonoSlam(PoseSource):
                         gaps.new_map()
                         if backend is not None:
                             backend.new_map()
+                    weak = gaps.frame(st.t_ns, gap, st.inliers)  # the map went on across a gap on few inliers
+                    if weak is not None and backend is not None and self.cfg.gap_new_segment:
+                        result.map_starts.append(weak)  # its scale from the gap on: its own, unless it joins
+                        backend.new_map()
                     if self.observers and tracker.view is not None:
                         r, q = tracker.pose()
                         event = FrameEvent(st.t_ns, cam.image_path(int(k)), st.tracked, r, q[[1, 2, 3, 0]],
@@ -249,7 +252,7 @@ class MonoSlam(PoseSource):
             # a map that joined the one before it (by its places) continues its segment: one scale
             for m in sorted(report.joined, reverse=True):
                 if m - 1 < len(result.map_starts):
-                    del result.map_starts[m - 1]
+                    gaps.rejoined(result.map_starts.pop(m - 1))
         if ts:
             result.health = gaps.verdict(result.health, ts[0])
         if tracker.cfg.rotation_prior:

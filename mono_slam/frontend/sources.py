@@ -88,6 +88,9 @@ class FrontendConfig:
     # and the map goes on (mono_slam.frontend.health.GapWatch); 0 frames: never
     gap_check_frames: int = bounded(6, 0.0)
     gap_min_inliers: float = bounded(8.0, 0.0)
+    # and (with a back end) the frames from such a gap on are a new segment, which joins the map
+    # before where its places are recognised (its scale then verified) or keeps a scale of its own
+    gap_new_segment: bool = True
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)  # mono: a keyframe bundle adjustment behind it
     colmap: ColmapConfig = field(default_factory=ColmapConfig)
