@@ -61,6 +61,17 @@ def short_synth(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def circle(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A render of :func:`~mono_slam.datasets.synthetic.motion.circle_flight`: 1.15 turns of a
+    1.5 m circle, looking out, in 27 s (the last 4 s come back to the first seconds' view); the
+    loop closure's and the maps' join's tests (tests/test_loop.py, tests/test_map_join.py)."""
+    from mono_slam.datasets.synthetic.generate import render_motion
+    from mono_slam.datasets.synthetic.motion import circle_flight
+
+    return render_motion(tmp_path_factory.mktemp("circle") / "seq", *circle_flight())
+
+
+@pytest.fixture(scope="session")
 def flight8(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """An 8 s generated flight (3 s at rest, then 5 s of motion), made once per session."""
     from mono_slam.datasets.synthetic.generate import SynthConfig, generate_sequence

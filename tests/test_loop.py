@@ -182,16 +182,6 @@ LOOP_END_TOL_M = 0.03  # the loop's end, aligned on its 2-10 s (eval.frontend.en
 LOOP_GAIN = 0.7  # and at most this fraction of the end error without it
 
 
-@pytest.fixture(scope="module")
-def circle(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """A render of :func:`~mono_slam.datasets.synthetic.motion.circle_flight`: 1.15 turns of a
-    1.5 m circle, looking out, in 27 s (the last 4 s come back to the first seconds' view)."""
-    from mono_slam.datasets.synthetic.generate import render_motion
-    from mono_slam.datasets.synthetic.motion import circle_flight
-
-    return render_motion(tmp_path_factory.mktemp("circle") / "seq", *circle_flight())
-
-
 def _circle_run(seq: Path, out: Path, loop: bool, end_s: float | None = None):  # type: ignore[no-untyped-def]
     """The default back end with its map of retired points not searched at each keyframe
     (with it, this render's revisit is tied by that search alone: 0.5 cm at the end), so that

@@ -159,19 +159,18 @@ def test_the_join_is_off_when_its_switch_is() -> None:
 
 
 @pytest.mark.slow
-def test_a_flight_that_loses_its_map_joins_the_new_one_to_it(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """A rendered circle (the loop closure's, tests/test_loop.py) whose frames 160-169 are
+def test_a_flight_that_loses_its_map_joins_the_new_one_to_it(circle: Path, tmp_path: Path,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
+    """The rendered circle (the loop closure's, tests/conftest.py) whose frames 160-169 are
     untracked: the map re-initialises at 9.2 s and the new one, with a scale of its own, sees
     the first one's places and joins it: one segment, and one Sim(3) fits the whole flight
     (2026-12-24: 0.009 m; 0.707 m with the join off, each map alone 0.009 / 0.007 m)."""
     from mono_slam.datasets.sequence import open_sequence
-    from mono_slam.datasets.synthetic.generate import render_motion
-    from mono_slam.datasets.synthetic.motion import circle_flight
     from mono_slam.eval.frontend import frontend_accuracy
     from mono_slam.frontend.sources import FrontendConfig, run_source
     from mono_slam.frontend.tracker import FrameStats, Tracker
 
-    seq = render_motion(tmp_path / "circle", *circle_flight())
+    seq = circle
     process, calls = Tracker.process, {"n": 0}
 
     def lost_at_160(self: Tracker, t_ns: int, image: np.ndarray, turn: np.ndarray | None = None,
