@@ -192,7 +192,6 @@ class GapWatch:
         why = (f"{len(self.weak)} gap(s) of frames after which the map went on held by few inliers (the median of "
                f"the next {self.frames} frames below {self.min_inliers:g}: at {at}): its scale across them is not "
                "verified")  # fmt: skip
-        out["trusted"] = False
-        out["why"] = "; ".join(w for w in (out.get("why") if health is not None and health.get("trusted") is False
-                                           else "", why) if w)  # fmt: skip
+        said = health["why"] if health is not None and health["trusted"] is False else ""  # an earlier rule's reason
+        out["trusted"], out["why"] = False, f"{said}; {why}" if said else why
         return out

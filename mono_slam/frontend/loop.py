@@ -250,6 +250,9 @@ class LoopDetector:
         import cv2
 
         self._orb = cv2.ORB.create(edgeThreshold=DESCRIPTOR_PX // 2, patchSize=DESCRIPTOR_PX)
+        # a later map's keyframe corners (step 5): ORB's detector at full resolution only
+        self._detector = cv2.ORB.create(nfeatures=self.cfg.join_keypoints, nlevels=1,
+                                        edgeThreshold=DESCRIPTOR_PX // 2, patchSize=DESCRIPTOR_PX)  # fmt: skip
         self._matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
         self.descriptors: dict[int, np.ndarray] = {}  # feature id -> 32 bytes
         self.found = 0  # loops accepted
@@ -266,9 +269,6 @@ class LoopDetector:
         step 5."""
         import cv2
 
-        if not hasattr(self, "_detector"):
-            self._detector = cv2.ORB.create(nfeatures=self.cfg.join_keypoints, nlevels=1,
-                                            edgeThreshold=DESCRIPTOR_PX // 2, patchSize=DESCRIPTOR_PX)  # fmt: skip
         corners = [cv2.KeyPoint(kp.pt[0], kp.pt[1], DESCRIPTOR_PX) for kp in self._detector.detect(image, None)]
         kept, desc = self._orb.compute(image, corners) if corners else ((), None)
         if desc is None or not kept:
@@ -407,7 +407,7 @@ def resect(camera: Pinhole, keyframe: int, sTc: np.ndarray, kp: Keypoints, olds:
         sTc_old[:3, :3], sTc_old[:3, 3] = cRw.T, -cRw.T @ tvec.ravel()
         kept = np.asarray(inl, np.intp).ravel()
         depth = float(np.median(np.linalg.norm(X[kept] - sTc_old[:3, 3], axis=1)))
-        best = Resection(keyframe, sTc, sTc_old, n, depth, frozenset((o, ids[pairs[n][1]]) for n in kept))
+        best = Resection(keyframe, sTc, sTc_old, n, depth, frozenset((o, ids[pairs[i][1]]) for i in kept))
     return best
 
 
@@ -463,8 +463,7 @@ def join_maps(camera: Pinhole, new: MapPlaces, olds: list[MapPlaces], cfg: LoopC
         if len(agree) > len(best):
             best = agree
     if len(best) >= 2:
-        S = _similarity(best)
-        refit = [r for r in res if _agrees(S, r, cfg)]
+        refit = [r for r in res if _agrees(_similarity(best), r, cfg)]
         best = refit if len(refit) >= len(best) else best
     kfs = [r.keyframe for r in best]
     seen = len(frozenset().union(*(r.points for r in best)))
