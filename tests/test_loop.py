@@ -10,6 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
+from testkit import look_at
 
 from mono_slam.datasets.camera import PinholeRadtan
 from mono_slam.datasets.sequence import open_sequence
@@ -35,18 +36,6 @@ def test_sim3_composes_and_inverts(seed: int, s: float) -> None:
     np.testing.assert_allclose(A.inverse()(A(x)), x, atol=SIM3_TOL * 100)
 
 
-def _look_at(centre: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """A camera pose (camera to world) at ``centre`` looking at ``target`` (z forward, y down)."""
-    z = target - centre
-    z /= np.linalg.norm(z)
-    x = np.cross([0.0, 0.0, -1.0], z)
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, :3] = np.column_stack([x, np.cross(z, x), z])
-    T[:3, 3] = centre
-    return T
-
-
 def _pixels(T: np.ndarray, p: np.ndarray) -> np.ndarray:
     p_c = (p - T[:3, 3]) @ T[:3, :3]
     return np.column_stack(
@@ -60,8 +49,8 @@ def _two_visits(seed: int, n: int = 40):  # type: ignore[no-untyped-def]
     rng = np.random.default_rng(seed)
     target = np.array([4.0, 0.0, 1.0])
     pts = target + rng.uniform(-1.5, 1.5, (n, 3))
-    T_old = _look_at(np.array([0.0, 0.0, 1.0]), target)
-    T_new_true = _look_at(np.array([0.2, 0.3, 1.1]), target)
+    T_old = look_at(np.array([0.0, 0.0, 1.0]), target)
+    T_new_true = look_at(np.array([0.2, 0.3, 1.1]), target)
     drift = Sim3(Rotation.from_rotvec([0.0, 0.0, 0.08]).as_matrix(), np.array([0.4, -0.3, 0.05]), 1.12)
     x_new = drift(pts) + rng.normal(0, 0.002, (n, 3))  # the new chain's estimate of the points
     T_new = (drift @ Sim3.from_pose(T_new_true)).pose()  # its camera, in its chain
@@ -110,7 +99,7 @@ def _drifted_chain(n: int, step_scale: float, seed: int = 0) -> tuple[list[Sim3]
     truth = []
     for k in range(n):
         a = 1.5 * np.pi * k / (n - 1)
-        T = _look_at(np.array([2 * np.cos(a), 2 * np.sin(a), 1.0]), np.array([4 * np.cos(a), 4 * np.sin(a), 1.0]))
+        T = look_at(np.array([2 * np.cos(a), 2 * np.sin(a), 1.0]), np.array([4 * np.cos(a), 4 * np.sin(a), 1.0]))
         truth.append(Sim3.from_pose(T))
     est = [truth[0]]
     for k in range(1, n):

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
+from testkit import look_at
 
 from mono_slam.datasets.camera import PinholeRadtan
 from mono_slam.frontend.loop import Keypoints, LoopConfig, MapPlaces, Sim3, join_maps
@@ -21,18 +22,6 @@ ANGLE_TOL_DEG = 0.3
 CENTRE_TOL_M = 0.01  # a new keyframe's centre, mapped by the join, against its true centre (4 m from its points)
 # the new map's frame: its scale is its own depth prior's (a re-initialised map), as if 2.5 times off
 DRIFT = Sim3(Rotation.from_rotvec([0.05, -0.02, 0.3]).as_matrix(), np.array([0.8, -0.4, 0.1]), 1.0 / 2.5)
-
-
-def _look_at(centre: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """A camera pose (camera to world) at ``centre`` looking at ``target`` (z forward, y down)."""
-    z = target - centre
-    z /= np.linalg.norm(z)
-    x = np.cross([0.0, 0.0, -1.0], z)
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, :3] = np.column_stack([x, np.cross(z, x), z])
-    T[:3, 3] = centre
-    return T
 
 
 def _pixels(T: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -67,7 +56,7 @@ def _new_map(rng: np.random.Generator, pts: np.ndarray, desc: np.ndarray, centre
     ``distractors`` random ones. Returns the map and the keyframes' true poses."""
     views, truth = {}, []
     for k, c in enumerate(centres):
-        T = _look_at(c, c + np.array([0.0, 4.0, 0.0]))
+        T = look_at(c, c + np.array([0.0, 4.0, 0.0]))
         uv, inside = _pixels(T, pts)
         seen = np.flatnonzero(inside)
         kp_uv = np.vstack([uv[seen] + rng.normal(0, PIXEL_NOISE, (seen.size, 2)),

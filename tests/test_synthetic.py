@@ -9,6 +9,7 @@ import cv2
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
+from testkit import look_at
 
 from mono_slam.datasets.errors import DatasetError
 from mono_slam.datasets.formats.euroc import EUROC_CAM0, EUROC_bTc0
@@ -26,20 +27,6 @@ IMU_DEAD_RECKONING_TOL_M = 0.02  # 20 s of noise-free IMU integration vs ground 
 IMU_ATTITUDE_TOL_DEG = 0.05
 REPLAY_POSITION_RMS_TOL_M = 0.003  # spline fit of real ground truth vs the original
 REPLAY_ROTATION_MAX_TOL_DEG = 0.5
-
-
-UP = np.array([0.0, 0.0, 1.0])
-
-
-def look_at(centre: np.ndarray, target: np.ndarray, up: np.ndarray = UP) -> np.ndarray:
-    """wTc of a camera at ``centre`` looking at ``target`` (camera y down)."""
-    z = (target - centre) / np.linalg.norm(target - centre)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    T = np.eye(4)
-    T[:3, :3] = np.c_[x, np.cross(z, x), z]
-    T[:3, 3] = centre
-    return T
 
 
 def checker(size: int = 256, square: int = 16) -> np.ndarray:
