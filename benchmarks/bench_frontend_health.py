@@ -18,13 +18,16 @@ its own): the first map's span and its own drift are printed beside it.
 (:data:`LONG_GAPS`: bursts of 8-16 frames starting at 1 % of the frames, and of 2-6 at 4 % on
 the 4x render where every gap is a fast one; seeds 1-5), where the map is lost and started
 anew: the ``maps`` column counts the maps and those that joined the map before by its places
-(``--no-join`` turns the join off).
+(``--no-join`` turns the join off). ``--scale`` adds, under each flight, the scale step on its
+trajectory (the application's settings, the four filters and the fixed-lag smoother, each
+segment its own scale): each estimator's metric SE(3) ATE of the trajectory handed out, whether
+it is trusted, and the product's choice.
 
 ``--unseen`` runs instead seven 60 s renders of V1_01's path at other speeds and generator seeds
 (:data:`UNSEEN`), which no default was tuned on (each rendered into the cache on first use,
 about 2 minutes each).
 
-Run: ``.venv/bin/python benchmarks/bench_frontend_health.py [--unseen | --long-gaps] [--no-join] [--no-p3p]
+Run: ``.venv/bin/python benchmarks/bench_frontend_health.py [--unseen | --long-gaps] [--no-join] [--scale] [--no-p3p]
 [--no-gyro] [--no-widen] [--ekf] [NAME ...]``
 (about 17 minutes here; renders are cached in ``~/.cache/mono-slam``; names pick flights by a
 part of their name, ``--no-p3p`` turns the tracker's P3P hypothesis off, ``--no-gyro`` the
@@ -46,11 +49,16 @@ from pathlib import Path
 
 import numpy as np
 
-from mono_slam.datasets.sequence import open_sequence
+from mono_slam.app.config import application_scale
+from mono_slam.datasets.poses import PoseSourceResult
+from mono_slam.datasets.sequence import Sequence, open_sequence
 from mono_slam.datasets.synthetic.default import cache_dir, ensure_default_sequence
 from mono_slam.datasets.synthetic.generate import SynthConfig, generate_sequence
+from mono_slam.datasets.trajectory import Trajectory
 from mono_slam.eval.frontend import frontend_accuracy
+from mono_slam.eval.scale_results import EvaluationConfig, estimator_rows, reference_from_groundtruth
 from mono_slam.frontend.sources import FrontendConfig, run_source
+from mono_slam.scale.estimate import estimate_scale
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "euroc"
 EUROC = Path(os.environ.get("MONO_SLAM_DATA") or SHARED)
@@ -127,6 +135,19 @@ def measure(name: str, path: Path, work: Path, cfg: FrontendConfig) -> None:
     for line in res.log:  # how many gaps the gyroscope bridged (and its bias), how many frames were tracked again
         if line.startswith(("gyroscope:", "wider prediction:")):
             print(f"{'':<30} {line}", flush=True)
+    if "--scale" in sys.argv and gt is not None and seq.imu is not None:
+        scale_step(res, seq, gt)
+
+
+def scale_step(res: PoseSourceResult, seq: Sequence, gt: Trajectory) -> None:
+    """The scale step on the front end's trajectory, as ``run`` makes it: a line per estimator."""
+    run = estimate_scale(res.trajectory, seq.imu, seq.bTc, ["ekf", "svsf", "svsf-ekf", "asvsf", "fixed-lag"],
+                         application_scale(), res.scale_segments)  # fmt: skip
+    rows = estimator_rows(run, reference_from_groundtruth(res.trajectory, gt, EvaluationConfig()))
+    name, trusted, _ = run.product()
+    cells = ", ".join(f"{r['filter']} {r['ate_se3']:.3f} m{'' if r['trusted'] else ' (untrusted)'}" for r in rows)
+    print(f"{'':<30} scale step, metric ATE SE(3): {cells}; the product: {name}, "
+          f"{'trusted' if trusted else 'NOT TRUSTED'}", flush=True)  # fmt: skip
 
 
 def main() -> None:
