@@ -209,10 +209,22 @@ class ScaleGraph:
         return gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), pim)
 
     def priors(self, x0: gtsam.Pose3, v0: np.ndarray) -> list[gtsam.NonlinearFactor]:
-        """The gauge (yaw and position of the first pose) and the first velocity and bias."""
+        """The gauge (yaw and position of the first pose) and the first velocity and bias.
+
+        The yaw is the rotation about the navigation frame's vertical, which the IMU cannot
+        see: held at 1e-3 rad, the two tilts (which gravity shows) left at 0.05. GTSAM's
+        pose prior measures the rotation error in the body's own axes, so the covariance is
+        turned into them (``Sigma_b = wRb^T Sigma_w wRb``): a diagonal in body axes held the
+        body's z axis instead, which is horizontal on EuRoC (its IMU's x axis points up), so it
+        pinned a tilt and left the yaw at 0.05 rad; a new map's smoother then placed its
+        trajectory 24 deg off the map before it about the vertical (a render of V1_01 at 4x
+        that re-initialised three times, 2026-12-24)."""
+        wRb = x0.rotation().matrix()
+        cov = np.zeros((6, 6))
+        cov[:3, :3] = wRb.T @ np.diag([0.05**2, 0.05**2, 1e-3**2]) @ wRb
+        cov[3:, 3:] = np.eye(3) * 1e-3**2
         return [
-            gtsam.PriorFactorPose3(X(0), x0, gtsam.noiseModel.Diagonal.Sigmas(
-                np.r_[0.05, 0.05, 1e-3, np.full(3, 1e-3)])),
+            gtsam.PriorFactorPose3(X(0), x0, gtsam.noiseModel.Gaussian.Covariance(cov)),
             gtsam.PriorFactorVector(V(0), v0, gtsam.noiseModel.Isotropic.Sigma(3, 0.05)),
             gtsam.PriorFactorConstantBias(B(0), self.bias0, gtsam.noiseModel.Diagonal.Sigmas(
                 np.r_[np.full(3, 0.1), np.full(3, 0.01)])),

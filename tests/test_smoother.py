@@ -102,3 +102,30 @@ def test_imu_lowpass_keeps_the_motion_and_removes_the_vibration() -> None:
     inner = slice(400, -400)  # away from the ends
     np.testing.assert_allclose(out.accel[inner, 0], motion[inner], atol=0.01)  # no attenuation, no delay
     np.testing.assert_allclose(out.gyro[inner, 1], motion[inner], atol=0.01)
+
+
+@pytest.mark.parametrize("up_axis", [0, 2])  # EuRoC's IMU has its x axis up; a body with z up
+def test_the_gauge_prior_holds_the_yaw_about_the_vertical_whatever_the_body_axes(up_axis: int) -> None:
+    """The first pose's prior: a turn about the navigation frame's vertical (the yaw the IMU
+    cannot see) costs 1e-3 rad a sigma, a tilt (which gravity shows) 0.05, whichever body
+    axis points up."""
+    from types import SimpleNamespace
+
+    import gtsam
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+
+    from mono_slam.scale.smoother import ScaleGraph, X
+
+    up = np.eye(3)[up_axis]
+    # a body turned so that its axis ``up_axis`` points along the world's z, then yawed by 40 deg
+    wRb = Rotation.from_euler("z", 40, degrees=True) * Rotation.align_vectors([[0, 0, 1]], [up])[0]
+    x0 = gtsam.Pose3(gtsam.Rot3(wRb.as_matrix()), np.array([1.0, 2.0, 3.0]))
+    fake = SimpleNamespace(bias0=gtsam.imuBias.ConstantBias())
+    prior = ScaleGraph.priors(fake, x0, np.zeros(3))[0]  # type: ignore[arg-type]
+    for axis, sigma in (((0, 0, 1), 1e-3), ((1, 0, 0), 0.05), ((0, 1, 0), 0.05)):
+        turned = Rotation.from_rotvec(1e-4 * np.asarray(axis, float)) * wRb  # a small turn in world axes
+        v = gtsam.Values()
+        v.insert(X(0), gtsam.Pose3(gtsam.Rot3(turned.as_matrix()), x0.translation()))
+        whitened = np.linalg.norm(prior.whitenedError(v))
+        assert whitened == pytest.approx(1e-4 / sigma, rel=1e-3), axis
