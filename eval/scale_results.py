@@ -152,6 +152,9 @@ def checks_summary(run: ScaleRun) -> dict[str, Any]:
         out["motion_fit"] = {"window_s": (f.t1_ns - f.t0_ns) * 1e-9, "scale": f.scale,
                              "relative_sigma": f.relative_sigma, "explained": f.explained,
                              "manoeuvre_m": f.manoeuvre_m, "residual_m": f.residual_m}  # fmt: skip
+    if c.bridges:  # the gaps before the later maps: how far the IMU moved the body from the last velocity
+        out["bridges"] = [{"at_s": b.at_s, "gap_s": b.gap_s, "miss_m": b.miss_m, "trusted": not b.bad}
+                          for b in c.bridges]  # fmt: skip
     return out
 
 

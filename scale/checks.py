@@ -11,6 +11,11 @@ From the closed-form fits of :mod:`scale.initial`:
   do not follow the IMU's manoeuvre (a constant velocity against an accelerating body,
   a mirrored frame) are an error; a scale that the motion does not show (a constant
   velocity, a pure rotation) is reported as not observable.
+- :func:`check_bridges` (the gaps between the maps of a re-initialised front end): the
+  product's metric trajectory places each later map where the one before would have taken the
+  camera at its last velocity; where the IMU says the body moved further than
+  ``max_bridge_miss_m`` from that velocity across the gap, the placement is an extrapolation the
+  data contradicts, and the run is not to be trusted (:meth:`scale.estimate.ScaleRun.trusted`).
 
 Each verdict is testable on its own; :func:`scale.estimate.estimate_scale` runs them in
 order and keeps their notes with the run.
@@ -22,10 +27,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mono_slam.datasets.sequence import ImuData
+from mono_slam.datasets.sequence import GRAVITY, ImuData
 from mono_slam.datasets.trajectory import Trajectory
 from mono_slam.scale.config import InputChecks
 from mono_slam.scale.frames import AlignmentError, ImuError
+from mono_slam.scale.inertial import strapdown
 from mono_slam.scale.initial import MotionFit, RateComparison, compare_rotation_rates, fit_motion
 
 DEG_PER_RAD = 180.0 / np.pi
@@ -33,6 +39,16 @@ DEG_PER_RAD = 180.0 / np.pi
 
 class InconsistentInputsError(AlignmentError):
     """The poses and the IMU cannot both be right (a mirrored frame, reversed poses, ...)."""
+
+
+@dataclass(frozen=True)
+class Bridge:
+    """The gap before a later map (:func:`check_bridges`)."""
+
+    at_s: float  # where the map before ends, seconds since the first pose
+    gap_s: float  # from the map before's last pose to this map's first
+    miss_m: float  # how far the IMU moved the body from the map before's last velocity across it
+    bad: bool  # beyond ``max_bridge_miss_m``
 
 
 @dataclass
@@ -44,6 +60,7 @@ class CheckReport:
     motion: MotionFit | None = None
     time_offset_applied_s: float = 0.0
     observable_from_s: float | None = None  # seconds since the first pose; None: never
+    bridges: list[Bridge] = field(default_factory=list)  # one per map after the first
 
 
 def check_rotation(sTc: Trajectory, imu: ImuData, bTc: np.ndarray, cfg: InputChecks,
@@ -123,3 +140,33 @@ def check_motion(sTc: Trajectory, imu: ImuData, bTc: np.ndarray, start_ns: int, 
     report.notes.append("the motion does not show the scale (a constant velocity or a pure rotation?): it is not "
                         "observable from these poses")  # fmt: skip
     return fit
+
+
+def check_bridges(sTc: Trajectory, segments: np.ndarray | None, imu: ImuData, bTc: np.ndarray, R_ns: np.ndarray,
+                  accel_bias: np.ndarray, origin_ns: int, cfg: InputChecks, report: CheckReport) -> None:  # fmt: skip
+    """Across each gap between two maps (``segments``: one id per pose of ``sTc``), how far
+    the IMU moves the body from the velocity it had at the map before's last pose
+    (:func:`scale.inertial.strapdown` from that pose's attitude, ``R_ns`` turning the SLAM
+    frame into the navigation frame; ``imu``'s gyroscope bias already removed): the error of a
+    bridge at that velocity whatever the velocity was (docs/scale.md, "Segments"). Notes each
+    beyond ``cfg.max_bridge_miss_m``."""
+    if segments is None or len(sTc) < 2:
+        return
+    seg = np.asarray(segments)
+    t = (sTc.timestamps_ns - origin_ns) * 1e-9
+    t_imu = (imu.timestamps_ns - origin_ns) * 1e-9
+    cRb = bTc[:3, :3].T
+    for k in np.flatnonzero(np.diff(seg) != 0) + 1:
+        e = k - 1
+        if t[e] < t_imu[0] or t[k] > t_imu[-1]:
+            continue
+        wRb = R_ns @ sTc.rotations[e].as_matrix() @ cRb
+        miss = float(np.linalg.norm(strapdown(t_imu, imu.gyro, imu.accel - accel_bias, t[e], t[k], wRb, GRAVITY)))
+        bridge = Bridge(float(t[e]), float(t[k] - t[e]), miss, miss > cfg.max_bridge_miss_m)
+        report.bridges.append(bridge)
+        if bridge.bad:
+            report.notes.append(
+                f"a map starts {bridge.gap_s:.2f} s after the one before ended (at {bridge.at_s:.1f} s), and across "
+                f"that gap the IMU moved the body {miss:.2f} m away from its last velocity: the metric trajectory "
+                f"places the new map by that velocity (more than checks.max_bridge_miss_m = "
+                f"{cfg.max_bridge_miss_m:g} m off)")  # fmt: skip

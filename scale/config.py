@@ -155,6 +155,10 @@ class InputChecks:
     # gravity from the first seconds of motion instead of the rest when the two differ by more
     # than an accelerometer bias explains (0.25 m/s^2 is 1.5 deg of g)
     max_rest_motion_deg: float = bounded(1.5, 0.0)
+    # a map after the first is placed where the map before would have taken the camera at its
+    # last velocity (scale.estimate.bridge_maps); when across the gap between them the IMU moves
+    # the body further than this from that velocity, the metric trajectory is not to be trusted
+    max_bridge_miss_m: float = bounded(0.1, 0.0)
 
 
 @dataclass

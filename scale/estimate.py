@@ -18,7 +18,7 @@ from mono_slam.datasets import cancel
 from mono_slam.datasets.errors import InputError, MonoSlamError
 from mono_slam.datasets.sequence import ImuData
 from mono_slam.datasets.trajectory import Trajectory
-from mono_slam.scale.checks import CheckReport, check_motion, check_rotation
+from mono_slam.scale.checks import CheckReport, check_bridges, check_motion, check_rotation
 from mono_slam.scale.config import ScaleConfig
 from mono_slam.scale.filters import ScaleEstimator, labels, make_filter
 from mono_slam.scale.filters.base import Estimator, EstimatorFailedError
@@ -160,9 +160,10 @@ class ScaleRun:
         return np.asarray(self.segments)[np.clip(i, 0, len(self.poses) - 1)]
 
     def trusted(self, name: str) -> tuple[bool, str]:
-        """Whether estimator ``name``'s scale may be believed, and if not, why: its
+        """Whether estimator ``name``'s metric trajectory may be believed, and if not, why: its
         consistency monitor flagged it, its scale disagreed with the reference estimator's
-        (the cross-check), or the motion never showed the scale."""
+        (the cross-check), the motion never showed the scale, or a later map is placed across
+        a gap by a velocity the IMU contradicts (:func:`scale.checks.check_bridges`)."""
         h = self.histories[name]
         if self.checks.observable_from_s is None and self.cfg.checks.enabled:
             return False, "the motion does not show the scale"
@@ -175,6 +176,10 @@ class ScaleRun:
             ref = labels().get(a.reference, a.reference)
             return False, (f"its scale disagrees with the {ref}'s beyond both sigmas ({a.where()}; up to "
                            f"{a.worst():.3g} sigma)")  # fmt: skip
+        bad = [b for b in self.checks.bridges if b.bad]
+        if bad:
+            return False, (f"{len(bad)} of its maps placed across a gap by a velocity the IMU contradicts (up to "
+                           f"{max(b.miss_m for b in bad):.2f} m off; the first at {bad[0].at_s:.1f} s)")  # fmt: skip
         return True, "consistent"
 
     def product(self) -> tuple[str, bool, str]:
@@ -190,7 +195,7 @@ class ScaleRun:
             if ok:
                 return n, True, "the first consistent estimator in the order " + ", ".join(order)
         ok, why = self.trusted(order[0])
-        return order[0], False, f"no estimator is consistent; {order[0]}: {why}"
+        return order[0], False, f"no estimator is to be trusted; {order[0]}: {why}"
 
     def run_filter(self, estimator: ScaleEstimator) -> ScaleHistory:
         """One more estimator over the same measurements and settings (a second reading of a
@@ -390,6 +395,9 @@ def estimate_scale(
             # sigma_v with a margin for the model) and converted to SLAM units
             cfg.measurement.position = max(cfg.measurement.position_metres / guess, measured_position_noise(sTc))
     fused = sTc.timestamps_ns >= (start or 0)
+    if cfg.checks.enabled:
+        check_bridges(sTc.subset(fused), None if segments is None else np.asarray(segments)[fused], gyro_corrected,
+                      bTc, alignment.R_ns, alignment.accel_bias, origin, cfg.checks, report)  # fmt: skip
     run = ScaleRun(alignment, {}, cfg, inputs, origin, sTc.subset(fused), imu, bTc,
                    None if segments is None else np.asarray(segments)[fused], report)  # fmt: skip
     for name in filters:

@@ -116,7 +116,7 @@ def test_a_front_end_that_loses_its_scale_is_never_trusted() -> None:
         assert delay is not None and delay < 1.0, (name, delay)
         assert not run.trusted(name)[0], name
     name, trusted, why = run.product()
-    assert not trusted and "no estimator is consistent" in why
+    assert not trusted and "no estimator is to be trusted" in why
 
 
 def _history(t_s: np.ndarray, scale: np.ndarray, sigma: np.ndarray, name: str) -> ScaleHistory:

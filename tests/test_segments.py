@@ -166,3 +166,50 @@ def test_the_second_map_continues_the_metric_trajectory_where_the_first_left_off
     j = int(np.flatnonzero(np.diff(maps))[0]) + 1
     step, true_step = (np.linalg.norm(p[j] - p[j - 1]) for p in (metric.positions, wTc[:, :3, 3]))
     assert abs(step - true_step) < STEP_TOL_M
+
+
+def test_strapdown_carries_a_turning_body_by_its_acceleration() -> None:
+    """A body yawing at 1 rad/s whose specific force keeps a constant acceleration ``a`` in
+    the navigation frame: from rest it moves ``a T^2 / 2`` in ``T``, whatever it turned."""
+    from scipy.spatial.transform import Rotation
+
+    from mono_slam.datasets.sequence import GRAVITY
+    from mono_slam.scale.inertial import strapdown
+
+    t = np.arange(0.0, 2.0, 0.005)
+    a = np.array([1.5, -0.7, 0.4])
+    wRb0 = Rotation.from_euler("xyz", [10, -20, 30], degrees=True)
+    wRb = Rotation.from_rotvec(np.outer(t, [0.0, 0.0, 1.0])) * wRb0  # a turn about the vertical
+    w_b = np.tile(wRb0.inv().apply([0.0, 0.0, 1.0]), (t.size, 1))  # its rate, in the body's axes
+    f_b = wRb.inv().apply(a + np.array([0.0, 0.0, GRAVITY]))
+    D = strapdown(t, w_b, f_b, 0.3, 1.1, wRb[60].as_matrix(), GRAVITY)
+    np.testing.assert_allclose(D, 0.5 * a * 0.8**2, atol=1e-4)
+
+
+BRIDGE_MISS_TOL = 0.2  # relative: the check's miss against the truth's (0.190 / 0.311 m against 0.197 / 0.349)
+
+
+@pytest.mark.parametrize("gap_s", [0.5, 1.0])
+def test_a_map_placed_across_a_gap_the_imu_contradicts_is_not_trusted(gap_s: float) -> None:
+    """The poses of the last ``gap_s`` seconds before the second map are missing: the metric
+    trajectory places that map at the first one's last velocity. The check measures how far
+    the IMU moved the body from that velocity, as far as the truth did (to BRIDGE_MISS_TOL),
+    and beyond checks.max_bridge_miss_m no estimator is trusted; with no gap every one is."""
+    sim, poses, segments, k = two_maps(2.0)
+    t = poses.times_s
+    run = estimate_scale(poses, sim.imu, sim.bTc, ["ekf", "fixed-lag"], ScaleConfig(), segments)
+    assert len(run.checks.bridges) == 1 and not run.checks.bridges[0].bad
+    assert run.product()[1]
+    keep = ~((t >= t[k] - gap_s) & (t < t[k]))
+    run = estimate_scale(poses.subset(keep), sim.imu, sim.bTc, ["ekf", "fixed-lag"], ScaleConfig(), segments[keep])
+    (bridge,) = run.checks.bridges
+    gt = sim.groundtruth
+    te, tk = poses.timestamps_ns[keep][[k - 1 - int(np.sum(~keep)), k - int(np.sum(~keep))]]
+    p = gt.interpolate(np.array([te - 5_000_000, te, tk])).positions  # the body's, 5 ms before for its velocity
+    truth = np.linalg.norm(p[2] - p[1] - (p[1] - p[0]) / 0.005 * (tk - te) * 1e-9)
+    assert bridge.gap_s == pytest.approx((tk - te) * 1e-9)
+    assert bridge.miss_m == pytest.approx(truth, rel=BRIDGE_MISS_TOL)
+    assert bridge.bad
+    _, trusted, why = run.product()
+    assert not trusted and "placed across a gap" in why
+    assert any("away from its last velocity" in n for n in run.notes)
