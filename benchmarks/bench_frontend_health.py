@@ -26,8 +26,10 @@ it is trusted, and the product's choice.
 ``--unseen`` runs instead seven 60 s renders of V1_01's path at other speeds and generator seeds
 (:data:`UNSEEN`), which no default was tuned on (each rendered into the cache on first use,
 about 2 minutes each).
+``--long-gaps --unseen`` puts the long gaps (8-16 frames at 1 %, seeds 1 and 2; 2-6 at 4 %) on
+four of those (:data:`UNSEEN_LONG_GAPS`): twelve runs no default was tuned on.
 
-Run: ``.venv/bin/python benchmarks/bench_frontend_health.py [--unseen | --long-gaps] [--no-join] [--scale] [--no-p3p]
+Run: ``.venv/bin/python benchmarks/bench_frontend_health.py [--unseen] [--long-gaps] [--no-join] [--scale] [--no-p3p]
 [--no-gyro] [--no-widen] [--ekf] [NAME ...]``
 (about 17 minutes here; renders are cached in ``~/.cache/mono-slam``; names pick flights by a
 part of their name, ``--no-p3p`` turns the tracker's P3P hypothesis off, ``--no-gyro`` the
@@ -68,6 +70,9 @@ V1_01_GT = EUROC / "V1_01_easy_micro" / "groundtruth_full_flight" / "data.csv"
 UNSEEN = ((1.0, 11), (1.25, 9), (1.5, 3), (1.5, 11), (2.5, 4), (3.0, 5), (3.5, 6))
 DROP_START = 0.04  # a frame starts a dropped burst with this probability
 DROP_BURST = (2, 6)  # frames
+# ``--long-gaps --unseen``: the long gaps (bursts of 8-16 frames at 1 %, seeds 1 and 2, and of 2-6
+# at 4 %, seed 1) on four of the unseen renders (speed, seed)
+UNSEEN_LONG_GAPS = ((1.5, 3), (2.5, 4), (3.0, 5), (1.25, 9))
 # ``--long-gaps``: (render, burst's shortest and longest, probability a frame starts one, seed);
 # no burst in the first 100 frames (the map's take-off)
 LONG_GAPS = tuple(("V1_01-x2", 8, 16, 0.01, n) for n in range(1, 6)) + tuple(("V1_01-x4", 2, 6, 0.04, n)
@@ -167,6 +172,18 @@ def main() -> None:
     if "--no-join" in sys.argv:  # a map started anew keeps a scale of its own
         cfg = replace(cfg, backend=replace(cfg.backend, loop=replace(cfg.backend.loop, join_maps=False)))
     only = [a for a in sys.argv[1:] if not a.startswith("--")]
+    if "--long-gaps" in sys.argv and "--unseen" in sys.argv:  # long gaps on renders nothing was tuned on
+        with tempfile.TemporaryDirectory() as tmp:
+            work = Path(tmp)
+            gaps = {}
+            for v, n in UNSEEN_LONG_GAPS:
+                src = rendered(f"V1_01-x{v:g}-s{n}", v, 60.0, seed=n)
+                for lo, hi, p, s in ((8, 16, 0.01, 1), (8, 16, 0.01, 2), (2, 6, 0.04, 1)):
+                    gaps[f"x{v:g} s{n}, {lo}-{hi} at {100 * p:g} %, seed {s}"] = with_drops(
+                        src, work / f"{v:g}-{n}-{lo}-{s}", seed=s, burst=(lo, hi), start=p, after=100
+                    )
+            _table(gaps, only, work, cfg)
+        return
     if "--long-gaps" in sys.argv:
         with tempfile.TemporaryDirectory() as tmp:
             work = Path(tmp)
