@@ -52,6 +52,15 @@ class FrameTable:
         return "\n".join(lines) + "\n"
 
 
+def segment_starts(segments: np.ndarray | None) -> np.ndarray:
+    """The index of each pose that begins a segment (a map) after the first, from one segment
+    id per pose (non-decreasing); none for None (one map). The inverse of
+    :meth:`PoseSourceResult.segment_of`."""
+    if segments is None:
+        return np.zeros(0, np.int64)
+    return np.flatnonzero(np.diff(np.asarray(segments)) != 0) + 1
+
+
 @dataclass
 class PoseSourceResult:
     """What every pose source returns."""

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mono_slam.datasets.poses import segment_starts
 from mono_slam.datasets.sequence import GRAVITY, ImuData
 from mono_slam.datasets.trajectory import Trajectory
 from mono_slam.scale.config import InputChecks
@@ -156,7 +157,7 @@ def check_bridges(sTc: Trajectory, segments: np.ndarray | None, imu: ImuData, bT
     t = (sTc.timestamps_ns - origin_ns) * 1e-9
     t_imu = (imu.timestamps_ns - origin_ns) * 1e-9
     cRb = bTc[:3, :3].T
-    for k in np.flatnonzero(np.diff(seg) != 0) + 1:
+    for k in segment_starts(seg):
         e = k - 1
         if t[e] < t_imu[0] or t[k] > t_imu[-1]:
             continue

@@ -16,6 +16,7 @@ import numpy as np
 
 from mono_slam.datasets import cancel
 from mono_slam.datasets.errors import InputError, MonoSlamError
+from mono_slam.datasets.poses import segment_starts
 from mono_slam.datasets.sequence import ImuData
 from mono_slam.datasets.trajectory import Trajectory
 from mono_slam.scale.checks import CheckReport, check_bridges, check_motion, check_rotation
@@ -104,7 +105,7 @@ def bridge_maps(traj: Trajectory, maps: np.ndarray | None, fit_s: float) -> Traj
     if maps is None or len(traj) == 0:
         return traj
     maps = np.asarray(maps)
-    starts = np.flatnonzero(np.diff(maps) != 0) + 1
+    starts = segment_starts(maps)
     if starts.size == 0:
         return traj
     t, p = traj.times_s, traj.positions.copy()

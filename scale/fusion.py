@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mono_slam.datasets.errors import InputError
+from mono_slam.datasets.poses import segment_starts
 from mono_slam.scale.config import ScaleConfig
 from mono_slam.scale.filters.base import Estimator, Kernel, Measurement
 from mono_slam.scale.history import ScaleHistory
@@ -76,9 +77,7 @@ class FusionInputs:
 
     def segment_starts(self) -> np.ndarray:
         """Indices of the vision poses that begin a new segment (never the first pose)."""
-        if self.vision_segment is None:
-            return np.zeros(0, np.int64)
-        return np.flatnonzero(np.diff(self.vision_segment) != 0) + 1
+        return segment_starts(self.vision_segment)
 
     def from_pose(self, i: int) -> FusionInputs:
         """The measurements from vision pose ``i`` on (one segment's start, say)."""

@@ -213,3 +213,16 @@ def test_a_map_placed_across_a_gap_the_imu_contradicts_is_not_trusted(gap_s: flo
     _, trusted, why = run.product()
     assert not trusted and "placed across a gap" in why
     assert any("away from its last velocity" in n for n in run.notes)
+
+
+def test_segment_starts_invert_the_segment_of_each_time() -> None:
+    """``segment_starts`` (the poses that begin a map after the first) and
+    ``PoseSourceResult.segment_of`` (the map of each time) are each other's inverse."""
+    from mono_slam.datasets.poses import FrameTable, PoseSourceResult, segment_starts
+
+    t = np.arange(12, dtype=np.int64) * 50_000_000
+    traj = Trajectory(t, np.zeros((12, 3)), np.tile([0.0, 0.0, 0.0, 1.0], (12, 1)), "slam", "cam0")
+    res = PoseSourceResult("file", traj, FrameTable(("t_ns", "tracked"), []), map_starts=[int(t[3]), int(t[8])])
+    assert segment_starts(res.segments).tolist() == [3, 8]
+    assert [int(t[i]) for i in segment_starts(res.segments)] == res.map_starts
+    assert segment_starts(None).size == 0 and segment_starts(np.zeros(5, np.int64)).size == 0

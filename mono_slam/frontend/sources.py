@@ -35,7 +35,7 @@ import numpy as np
 
 from mono_slam.datasets.atomic import atomic_write_text
 from mono_slam.datasets.errors import DatasetError, InputError
-from mono_slam.datasets.poses import FrameObserver, FrameTable, PoseSourceResult
+from mono_slam.datasets.poses import FrameObserver, FrameTable, PoseSourceResult, segment_starts
 from mono_slam.datasets.ranges import bounded
 from mono_slam.datasets.sequence import GAP_FACTOR, Sequence, SequenceOptions, open_sequence
 from mono_slam.datasets.trajio import read_poses, write_euroc_csv, write_tum
@@ -195,6 +195,6 @@ class TrajectoryFile(PoseSource):
             raise InputError("frontend.source 'file' needs frontend.poses (a TUM file or EuRoC CSV)")
         t0 = time.perf_counter()
         traj, seg = read_poses(self.cfg.poses)
-        starts = [int(traj.timestamps_ns[i]) for i in np.flatnonzero(np.diff(seg)) + 1] if seg is not None else []
+        starts = [int(traj.timestamps_ns[i]) for i in segment_starts(seg)]
         table = FrameTable(("t_ns", "tracked"), [(int(t), True) for t in traj.timestamps_ns])
         return PoseSourceResult(self.name, traj, table, runtime_s=time.perf_counter() - t0, map_starts=starts)
