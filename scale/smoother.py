@@ -196,9 +196,14 @@ class ScaleGraph:
     def preintegrate(self, k: int, bias: gtsam.imuBias.ConstantBias | None = None
                      ) -> gtsam.PreintegratedCombinedMeasurements:  # fmt: skip
         """The IMU between keyframes ``k`` and ``k + 1``."""
+        return self.preintegrate_between(int(self.t_kf[k]), int(self.t_kf[k + 1]), bias)
+
+    def preintegrate_between(self, a: int, b: int, bias: gtsam.imuBias.ConstantBias | None = None
+                             ) -> gtsam.PreintegratedCombinedMeasurements:  # fmt: skip
+        """The IMU from time ``a`` to ``b`` (ns)."""
         pim = gtsam.PreintegratedCombinedMeasurements(self.params, bias or self.bias0)
-        ti, a, b = self.imu.timestamps_ns, self.t_kf[k], self.t_kf[k + 1]
-        lo_i, hi_i = np.searchsorted(ti, a), np.searchsorted(ti, b)
+        ti = self.imu.timestamps_ns
+        lo_i, hi_i = (int(i) for i in np.searchsorted(ti, [a, b]))
         for m in range(max(lo_i - 1, 0), min(hi_i, ti.size - 1)):
             lo, hi = max(ti[m], a), min(ti[m + 1], b)
             if hi > lo:
@@ -208,8 +213,9 @@ class ScaleGraph:
     def imu_factor(self, k: int, pim: gtsam.PreintegratedCombinedMeasurements) -> gtsam.CombinedImuFactor:
         return gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), pim)
 
-    def priors(self, x0: gtsam.Pose3, v0: np.ndarray) -> list[gtsam.NonlinearFactor]:
-        """The gauge (yaw and position of the first pose) and the first velocity and bias.
+    def priors(self, x0: gtsam.Pose3, v0: np.ndarray, v_sigma: float = 0.05) -> list[gtsam.NonlinearFactor]:
+        """The gauge (yaw and position of the first pose) and the first velocity (``v_sigma``
+        m/s) and bias.
 
         The yaw is the rotation about the navigation frame's vertical, which the IMU cannot
         see: held at 1e-3 rad, the two tilts (which gravity shows) left at 0.05. GTSAM's
@@ -225,7 +231,7 @@ class ScaleGraph:
         cov[3:, 3:] = np.eye(3) * 1e-3**2
         return [
             gtsam.PriorFactorPose3(X(0), x0, gtsam.noiseModel.Gaussian.Covariance(cov)),
-            gtsam.PriorFactorVector(V(0), v0, gtsam.noiseModel.Isotropic.Sigma(3, 0.05)),
+            gtsam.PriorFactorVector(V(0), v0, gtsam.noiseModel.Isotropic.Sigma(3, v_sigma)),
             gtsam.PriorFactorConstantBias(B(0), self.bias0, gtsam.noiseModel.Diagonal.Sigmas(
                 np.r_[np.full(3, 0.1), np.full(3, 0.01)])),
         ]  # fmt: skip

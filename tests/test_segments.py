@@ -20,13 +20,13 @@ SWITCH_S = 30.0  # the second map begins here
 SCALE_TOL = 0.03  # relative: each segment's scale at its end
 
 
-def two_maps(second_scale: float):  # type: ignore[no-untyped-def]
-    """A 60 s simulated flight whose SLAM poses change scale at SWITCH_S: positions stay
+def two_maps(second_scale: float, switch_s: float = SWITCH_S):  # type: ignore[no-untyped-def]
+    """A 60 s simulated flight whose SLAM poses change scale at ``switch_s``: positions stay
     continuous (the new map starts at the current pose, as ours does), the SLAM unit
     becomes ``second_scale`` metres; segment ids 0 then 1."""
     sim = simulate_run(60.0, seed=4)
     t = sim.poses.times_s
-    k = int(np.searchsorted(t, SWITCH_S))
+    k = int(np.searchsorted(t, switch_s))
     p = sim.poses.positions.copy()
     p[k:] = p[k - 1] + (p[k:] - p[k - 1]) / second_scale
     poses = Trajectory(sim.poses.timestamps_ns, p, sim.poses.quaternions, "slam", "cam0")
@@ -226,3 +226,20 @@ def test_segment_starts_invert_the_segment_of_each_time() -> None:
     assert segment_starts(res.segments).tolist() == [3, 8]
     assert [int(t[i]) for i in segment_starts(res.segments)] == res.map_starts
     assert segment_starts(None).size == 0 and segment_starts(np.zeros(5, np.int64)).size == 0
+
+
+SHORT_MAP_TOL = 0.05  # relative: a 1.5 s second map's scale (the fixed-lag smoother 2.038, sigma 0.23; it was 0.992)
+
+
+def test_a_short_later_map_gets_its_own_scale_from_the_velocity_carried_into_it() -> None:
+    """A second map of the last 1.5 s (SLAM unit 2 m): its own seconds of motion do not show
+    the scale (their motion fit said 0.98), but the body's velocity goes on across the new map:
+    the fixed-lag smoother starts the map from the velocity the IMU carries from its last
+    solved keyframe, and comes out near 2, where the EKF (which carries its velocity too) is,
+    so neither is flagged against the other and the product is right."""
+    sim, poses, segments, _ = two_maps(2.0, switch_s=58.5)
+    run = estimate_scale(poses, sim.imu, sim.bTc, ["ekf", "fixed-lag"], ScaleConfig(), segments)
+    lag = run.histories["fixed-lag"]
+    assert lag.scale[-1] == pytest.approx(2.0, rel=SHORT_MAP_TOL)
+    assert run.trusted("ekf")[0] and run.trusted("fixed-lag")[0]
+    assert run.product()[:2] == ("fixed-lag", True)

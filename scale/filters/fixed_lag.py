@@ -19,7 +19,10 @@ its time (poses before the first estimate get the first one), the final one each
 last estimate of its map (what the smoother knows when the run ends; no further solve).
 
 A new segment (a re-initialised front end: a new map with a scale and frame of its own)
-starts the smoother anew from the segment's first keyframe, with its own ``s`` and ``T``;
+starts the smoother anew from the segment's first keyframe, with its own ``s`` and ``T`` and
+the body's velocity carried into it by the IMU from the last solved keyframe (its prior
+loosening with the time carried: the velocity is metric and goes on across a new map, where
+a short map's own motion fit does not show its scale);
 so does a failure of the incremental solver (GTSAM's ``IndeterminantLinearSystemException``
 on an ill-conditioned window), recorded as a reset with the previous scale as first guess.
 
@@ -47,6 +50,12 @@ if TYPE_CHECKING:
     from mono_slam.scale.history import ScaleHistory
 
 
+VELOCITY_SIGMA = 0.05  # m/s: the first velocity's prior, from the motion fit
+# m/s per second: how fast the prior on a velocity carried across a new map's gap loosens (an
+# accelerometer bias of 0.1 m/s^2 and a tilt of 1 deg, 0.17 m/s^2, with a margin)
+CARRIED_VELOCITY_GROWTH = 0.3
+
+
 @dataclass
 class _Output:
     """What the smoother emits, one entry per solved keyframe."""
@@ -58,6 +67,8 @@ class _Output:
     wTs: list[Any] = field(default_factory=list)  # gtsam.Pose3
     nis: list[float] = field(default_factory=list)
     resets: list[tuple[int, Reset]] = field(default_factory=list)
+    # the newest solved keyframe's time, navigation state and bias: where a new map's body starts
+    last: tuple[int, Any, Any] | None = None
 
 
 class FixedLagSmoother(ScaleEstimator):
@@ -164,6 +175,15 @@ def _smooth(poses: Trajectory, imu: Any, problem: Any, hint: float | None, delay
     if hint is not None and hint > 0:
         s0 = hint
     g = ScaleGraph(poses, imu, bTc, alignment, settings, s0, kf, raw_noise)
+    v_sigma = VELOCITY_SIGMA
+    if out.last is not None and out.last[0] < t0:
+        # a map after another: its first velocity is the body's, carried by the IMU from the last
+        # solved keyframe (metric and in the navigation frame, the velocity goes on across a new
+        # map), looser the longer it is carried. The motion fit of a short map's own seconds
+        # put a 1.5 s map (SLAM unit 2 m) at 0.98 and its velocity prior held it there, 9 sigma off
+        t_last, nav, bias = out.last
+        v0 = np.asarray(g.preintegrate_between(t_last, t0, bias).predict(nav, bias).velocity())
+        v_sigma = VELOCITY_SIGMA + CARRIED_VELOCITY_GROWTH * (t0 - t_last) * 1e-9
     walking = cfg.scale_walk > 0 or cfg.frame_walk > 0
 
     def s_key(k: int) -> int:
@@ -210,7 +230,7 @@ def _smooth(poses: Trajectory, imu: Any, problem: Any, hint: float | None, delay
     vel[0] = v0
     for k in range(n_init):
         values.insert(V(k), vel[k])
-    for f in g.priors(x_init[0], v0):
+    for f in g.priors(x_init[0], v0, v_sigma):
         graph.add(f)
     lm = gtsam.LevenbergMarquardtParams()
     lm.setMaxIterations(50)
@@ -241,6 +261,9 @@ def _smooth(poses: Trajectory, imu: Any, problem: Any, hint: float | None, delay
         out.sigma.append(float(np.sqrt(max(smoother.marginalCovariance(s_key(k))[0, 0], 0.0))))
         out.wTs.append(estimate.atPose3(t_key(k)))
         out.nis.append(nis_k)
+        x = estimate.atPose3(X(k))
+        out.last = (int(t_kf[k]), gtsam.NavState(x.rotation(), x.translation(), estimate.atVector(V(k))),
+                    estimate.atConstantBias(B(k)))  # fmt: skip
 
     try:
         emit(n_init - 1, est, np.nan)
