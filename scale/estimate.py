@@ -163,8 +163,9 @@ class ScaleRun:
     def trusted(self, name: str) -> tuple[bool, str]:
         """Whether estimator ``name``'s metric trajectory may be believed, and if not, why: its
         consistency monitor flagged it, its scale disagreed with the reference estimator's
-        (the cross-check), the motion never showed the scale, or a later map is placed across
-        a gap by a velocity the IMU contradicts (:func:`scale.checks.check_bridges`)."""
+        (the cross-check), the motion never showed the scale, a later map is placed across a
+        gap by a velocity the IMU contradicts (:func:`scale.checks.check_bridges`), or a map had
+        no estimate of its own (:meth:`unsolved_maps`)."""
         h = self.histories[name]
         if self.checks.observable_from_s is None and self.cfg.checks.enabled:
             return False, "the motion does not show the scale"
@@ -181,7 +182,26 @@ class ScaleRun:
         if bad:
             return False, (f"{len(bad)} of its maps placed across a gap by a velocity the IMU contradicts (up to "
                            f"{max(b.miss_m for b in bad):.2f} m off; the first at {bad[0].at_s:.1f} s)")  # fmt: skip
+        unsolved = self.unsolved_maps(h)
+        if unsolved:
+            at, n = unsolved[0]
+            return False, (f"{len(unsolved)} of its maps had no estimate of their own (the first at {at:.1f} s, {n} "
+                           "poses): their poses carry another map's scale")  # fmt: skip
         return True, "consistent"
+
+    def unsolved_maps(self, h: ScaleHistory) -> list[tuple[float, int]]:
+        """The maps (their start, seconds since the first pose, and their poses) in which
+        estimator history ``h`` emitted nothing: a map too short for the fixed-lag smoother to
+        solve places its poses with another map's estimate. The filters emit at every IMU step."""
+        if self.segments is None or self.poses is None or len(self.poses) == 0:
+            return []
+        seg, t = np.asarray(self.segments), self.poses.timestamps_ns
+        out = []
+        for m in np.unique(seg):
+            mine = t[seg == m]
+            if not np.any((h.t_ns >= mine[0]) & (h.t_ns <= mine[-1])):
+                out.append(((int(mine[0]) - self.origin_ns) * 1e-9, int(mine.size)))
+        return out
 
     def product(self) -> tuple[str, bool, str]:
         """The estimate the product hands out (its metric trajectory is ``run``'s headline):

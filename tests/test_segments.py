@@ -243,3 +243,19 @@ def test_a_short_later_map_gets_its_own_scale_from_the_velocity_carried_into_it(
     assert lag.scale[-1] == pytest.approx(2.0, rel=SHORT_MAP_TOL)
     assert run.trusted("ekf")[0] and run.trusted("fixed-lag")[0]
     assert run.product()[:2] == ("fixed-lag", True)
+
+
+def test_a_map_too_short_for_the_fixed_lag_smoother_is_not_handed_out_at_another_maps_scale() -> None:
+    """A second map of the last 0.6 s (13 poses, fewer than two keyframes' worth): the fixed-lag
+    smoother solves nothing in it, so its poses would carry the first map's scale (1.002 +- 0.001
+    against the true 2, trusted). It is not trusted, with the reason, and the product is the
+    EKF, whose scale of that map is within 3 of its sigmas of the truth."""
+    sim, poses, segments, _ = two_maps(2.0, switch_s=59.4)
+    run = estimate_scale(poses, sim.imu, sim.bTc, ["ekf", "fixed-lag"], ScaleConfig(), segments)
+    ok, why = run.trusted("fixed-lag")
+    assert not ok and "no estimate of their own" in why and "13 poses" in why
+    name, trusted, _ = run.product()
+    assert (name, trusted) == ("ekf", True)
+    ekf = run.histories["ekf"]
+    assert abs(ekf.scale[-1] - 2.0) < 3 * ekf.sigma[-1]
+    assert run.unsolved_maps(ekf) == []
