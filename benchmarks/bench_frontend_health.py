@@ -73,6 +73,7 @@ DROP_BURST = (2, 6)  # frames
 # ``--long-gaps --unseen``: the long gaps (bursts of 8-16 frames at 1 %, seeds 1 and 2, and of 2-6
 # at 4 %, seed 1) on four of the unseen renders (speed, seed)
 UNSEEN_LONG_GAPS = ((1.5, 3), (2.5, 4), (3.0, 5), (1.25, 9))
+UNSEEN_BURSTS = ((8, 16, 0.01, 1), (8, 16, 0.01, 2), (2, 6, 0.04, 1))  # (shortest, longest, probability, seed)
 # ``--long-gaps``: (render, burst's shortest and longest, probability a frame starts one, seed);
 # no burst in the first 100 frames (the map's take-off)
 LONG_GAPS = tuple(("V1_01-x2", 8, 16, 0.01, n) for n in range(1, 6)) + tuple(("V1_01-x4", 2, 6, 0.04, n)
@@ -177,10 +178,10 @@ def main() -> None:
             work = Path(tmp)
             gaps = {}
             for v, n in UNSEEN_LONG_GAPS:
-                src = rendered(f"V1_01-x{v:g}-s{n}", v, 60.0, seed=n)
-                for lo, hi, p, s in ((8, 16, 0.01, 1), (8, 16, 0.01, 2), (2, 6, 0.04, 1)):
+                render = rendered(f"V1_01-x{v:g}-s{n}", v, 60.0, seed=n)
+                for lo, hi, p, s in UNSEEN_BURSTS:
                     gaps[f"x{v:g} s{n}, {lo}-{hi} at {100 * p:g} %, seed {s}"] = with_drops(
-                        src, work / f"{v:g}-{n}-{lo}-{s}", seed=s, burst=(lo, hi), start=p, after=100
+                        render, work / f"{v:g}-{n}-{lo}-{s}", seed=s, burst=(lo, hi), start=p, after=100
                     )
             _table(gaps, only, work, cfg)
         return

@@ -416,11 +416,11 @@ def estimate_scale(
             # sigma_v with a margin for the model) and converted to SLAM units
             cfg.measurement.position = max(cfg.measurement.position_metres / guess, measured_position_noise(sTc))
     fused = sTc.timestamps_ns >= (start or 0)
+    fused_poses, fused_segments = sTc.subset(fused), None if segments is None else np.asarray(segments)[fused]
     if cfg.checks.enabled:
-        check_bridges(sTc.subset(fused), None if segments is None else np.asarray(segments)[fused], gyro_corrected,
-                      bTc, alignment.R_ns, alignment.accel_bias, origin, cfg.checks, report)  # fmt: skip
-    run = ScaleRun(alignment, {}, cfg, inputs, origin, sTc.subset(fused), imu, bTc,
-                   None if segments is None else np.asarray(segments)[fused], report)  # fmt: skip
+        check_bridges(fused_poses, fused_segments, gyro_corrected, bTc, alignment.R_ns, alignment.accel_bias, origin,
+                      cfg.checks, report)  # fmt: skip
+    run = ScaleRun(alignment, {}, cfg, inputs, origin, fused_poses, imu, bTc, fused_segments, report)
     for name in filters:
         cancel.check()  # a safe point: between estimators
         try:

@@ -55,6 +55,7 @@ S_KEY = gtsam.symbol("s", 0)
 T_KEY = gtsam.symbol("t", 0)
 
 HUBER_K = 3.0  # the pose factor's Huber threshold, in its sigmas
+VELOCITY_SIGMA = 0.05  # m/s: the prior on the first keyframe's velocity (from the motion fit, or carried)
 LOWPASS_TAPS = 101  # a Kaiser-windowed FIR (beta 6): passband to ~6.5 Hz at a 10 Hz cut-off, stopband from ~14 Hz
 
 
@@ -213,7 +214,8 @@ class ScaleGraph:
     def imu_factor(self, k: int, pim: gtsam.PreintegratedCombinedMeasurements) -> gtsam.CombinedImuFactor:
         return gtsam.CombinedImuFactor(X(k), V(k), X(k + 1), V(k + 1), B(k), B(k + 1), pim)
 
-    def priors(self, x0: gtsam.Pose3, v0: np.ndarray, v_sigma: float = 0.05) -> list[gtsam.NonlinearFactor]:
+    def priors(self, x0: gtsam.Pose3, v0: np.ndarray, v_sigma: float = VELOCITY_SIGMA
+               ) -> list[gtsam.NonlinearFactor]:  # fmt: skip
         """The gauge (yaw and position of the first pose) and the first velocity (``v_sigma``
         m/s) and bias.
 

@@ -50,7 +50,6 @@ if TYPE_CHECKING:
     from mono_slam.scale.history import ScaleHistory
 
 
-VELOCITY_SIGMA = 0.05  # m/s: the first velocity's prior, from the motion fit
 # m/s per second: how fast the prior on a velocity carried across a new map's gap loosens (an
 # accelerometer bias of 0.1 m/s^2 and a tilt of 1 deg, 0.17 m/s^2, with a margin)
 CARRIED_VELOCITY_GROWTH = 0.3
@@ -153,7 +152,17 @@ def _smooth(poses: Trajectory, imu: Any, problem: Any, hint: float | None, delay
     them, or the keyframe where iSAM2 failed)."""
     import gtsam
 
-    from mono_slam.scale.smoother import S_KEY, T_KEY, B, ScaleGraph, SmootherSettings, V, X, first_guess
+    from mono_slam.scale.smoother import (
+        S_KEY,
+        T_KEY,
+        VELOCITY_SIGMA,
+        B,
+        ScaleGraph,
+        SmootherSettings,
+        V,
+        X,
+        first_guess,
+    )
 
     cfg = problem.cfg.fixed_lag
     alignment, bTc = problem.alignment, problem.bTc
@@ -177,10 +186,11 @@ def _smooth(poses: Trajectory, imu: Any, problem: Any, hint: float | None, delay
     g = ScaleGraph(poses, imu, bTc, alignment, settings, s0, kf, raw_noise)
     v_sigma = VELOCITY_SIGMA
     if out.last is not None and out.last[0] < t0:
-        # a map after another: its first velocity is the body's, carried by the IMU from the last
-        # solved keyframe (metric and in the navigation frame, the velocity goes on across a new
-        # map), looser the longer it is carried. The motion fit of a short map's own seconds
-        # put a 1.5 s map (SLAM unit 2 m) at 0.98 and its velocity prior held it there, 9 sigma off
+        # a map after another (or a restart after a failure): its first velocity is the body's,
+        # carried by the IMU from the last solved keyframe (metric and in the navigation frame, the
+        # velocity goes on across a new map), looser the longer it is carried. The motion fit of a
+        # short map's own seconds put a 1.5 s map (SLAM unit 2 m) at 0.98 and its velocity prior
+        # held it there, 9 sigma off
         t_last, nav, bias = out.last
         v0 = np.asarray(g.preintegrate_between(t_last, t0, bias).predict(nav, bias).velocity())
         v_sigma = VELOCITY_SIGMA + CARRIED_VELOCITY_GROWTH * (t0 - t_last) * 1e-9
