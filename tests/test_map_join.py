@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 from testkit import look_at
 
 from mono_slam.datasets.camera import PinholeRadtan
-from mono_slam.frontend.loop import Keypoints, LoopConfig, MapPlaces, Sim3, join_maps
+from mono_slam.frontend.loop import Keypoints, LoopConfig, MapPlaces, Resection, Sim3, join_maps, scale_sigma
 
 CAMERA = PinholeRadtan(458.0, 457.0, 367.0, 248.0, 752, 480)
 PIXEL_NOISE = 0.3  # px, on the keypoints
@@ -137,6 +137,67 @@ def test_keyframes_without_a_baseline_give_no_scale() -> None:
     join = join_maps(CAMERA, new, [old], LoopConfig(), rng)
     assert join.S is None and "no scale" in join.why, join
     assert join.resected == len(CENTRES)
+
+
+SIGMA_RTOL = 0.15  # the closed-form standard error of the scale against its spread over 2000 draws
+
+
+def test_the_scale_sigma_is_the_spread_of_the_fitted_scale() -> None:
+    """Six keyframes' centres, placed in the old frame with 3 cm of noise per axis: the scale of
+    the fit varies over draws as :func:`scale_sigma` says (on average over the draws)."""
+    from mono_slam.frontend.loop import _similarity
+
+    rng = np.random.default_rng(11)
+    true = DRIFT.inverse()
+    centres = rng.uniform(-1.0, 1.0, (6, 3))
+    scales, sigmas = [], []
+    for _ in range(2000):
+        res = []
+        for k, c in enumerate(centres):
+            T = look_at(c, c + np.array([0.0, 4.0, 0.0]))
+            T_old = T.copy()
+            T_old[:3, 3] += rng.normal(0.0, 0.03, 3)
+            res.append(Resection(k, (DRIFT @ Sim3.from_pose(T)).pose(), T_old, 20, 4.0, frozenset()))
+        S = _similarity(res)
+        scales.append(S.s / true.s)
+        sigmas.append(scale_sigma(res, S))
+    assert float(np.mean(sigmas)) == pytest.approx(float(np.std(scales)), rel=SIGMA_RTOL)
+    assert scale_sigma(res[:1], S) == float("inf")
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_a_join_that_does_not_measure_the_scale_is_not_verified(seed: int) -> None:
+    """A 1 m pass 4 m from the wall (a quarter of the depth: baseline enough) whose keyframes'
+    own poses are 6 cm off each (a new map's own error): placed and agreeing, so the map joins,
+    but its scale is known to a few percent, which verifies nothing. The same pass without that
+    error is verified."""
+    rng, pts, desc, old = _scene(20 + seed)
+    exact, _ = _new_map(rng, pts, desc, CENTRES * 0.5)
+    good = join_maps(CAMERA, exact, [old], LoopConfig(), rng)
+    assert good.verified(LoopConfig()) and good.scale_sigma < 0.5 * LoopConfig().join_max_scale_sigma, good
+    views = {}
+    for k, (sTc, kp) in exact.views.items():
+        off = sTc.copy()
+        off[:3, 3] += DRIFT.s * rng.normal(0.0, 0.06, 3)
+        views[k] = (off, kp)
+    join = join_maps(CAMERA, MapPlaces({}, {}, views), [old], LoopConfig(), rng)
+    assert join.S is not None, join.why
+    assert not join.verified(LoopConfig()) and join.scale_sigma > LoopConfig().join_max_scale_sigma
+
+
+def test_a_map_joined_at_an_unverified_scale_is_not_to_be_trusted() -> None:
+    """The back end's verdict: a run whose solves agree is trusted, unless a map joined the
+    one before at a scale the join did not know to ``join_max_scale_sigma``; that map is named."""
+    from mono_slam.frontend.backend import BackendConfig, KeyframeBackend
+    from mono_slam.frontend.health import Solve
+
+    be = KeyframeBackend(CAMERA, BackendConfig())
+    be.history = [Solve(int(k * 1e8), 0, 1.0 + 0.001 * k, 0.3, True) for k in range(40)]
+    assert be.health().trusted is True
+    be.unverified_joins.append((2, int(64.45e9), 3.154, 0.055))
+    h = be.health()
+    assert h.trusted is False and h.unverified_joins == 1
+    assert "map 2 from 64.45 s at 3.154 +- 5.5 %" in h.why and "not verified" in h.why
 
 
 def test_the_join_is_off_when_its_switch_is() -> None:

@@ -262,6 +262,9 @@ class KeyframeBackend:
         # map -> the similarity from its frame to the frame of the first map of those it joined
         # (``join_maps``: one segment downstream); a map not in it is in its own frame
         self.map_similarity: dict[int, Sim3] = {}
+        # maps joined whose join's scale is known to worse than ``loop.join_max_scale_sigma``:
+        # (map, its start, the join's scale, its relative sigma)
+        self.unverified_joins: list[tuple[int, int, float, float]] = []
         self.join_log: list[str] = []
         self.map_id = 0
         self.rule = KeyframeRule(self.cfg)
@@ -904,9 +907,12 @@ class KeyframeBackend:
             self.map_similarity[m] = join.S
             group.append(m)
             joined.append(m)
+            if not join.verified(self.cfg.loop):
+                self.unverified_joins.append((m, start, join.S.s, join.scale_sigma))
             self.join_log.append(f"back end: {when} joined the map before: {len(join.keyframes)} of its keyframes "
                                  f"placed there by their keypoints agree ({join.resected} placed), seeing "
-                                 f"{join.points} of its points; scale {join.S.s:.3f}")  # fmt: skip
+                                 f"{join.points} of its points; scale {join.S.s:.3f} +- {100 * join.scale_sigma:.1f} %"
+                                 f"{'' if join.verified(self.cfg.loop) else ' (not verified)'}")  # fmt: skip
         return joined
 
     def join_early_map(self) -> None:
@@ -922,11 +928,21 @@ class KeyframeBackend:
         self._join_early_map(self._well_triangulated(solved, centres))
 
     def health(self, origin_ns: int = 0) -> FrontendHealth:
-        """The verdict on the scale this back end hands on (:func:`~mono_slam.frontend.health.assess`)."""
+        """The verdict on the scale this back end hands on (:func:`~mono_slam.frontend.health.assess`),
+        and not to be trusted where a map joined the one before at a scale the join does not
+        know to ``loop.join_max_scale_sigma`` (its frames carry that scale, unverified)."""
         verdict = assess(self.history, self.cfg.max_disagreement, self.cfg.disagreement_solves,
                          self.cfg.low_parallax, origin_ns)  # fmt: skip
-        return replace(verdict, loops_closed=self.loops.found, loop_candidates_rejected=self.loops.rejected,
-                       maps_joined=len(self.map_similarity))  # fmt: skip
+        verdict = replace(verdict, loops_closed=self.loops.found, loop_candidates_rejected=self.loops.rejected,
+                          maps_joined=len(self.map_similarity),
+                          unverified_joins=len(self.unverified_joins))  # fmt: skip
+        if not self.unverified_joins:
+            return verdict
+        at = ", ".join(f"map {m} from {(t - origin_ns) * 1e-9:.2f} s at {s:.3f} +- {100 * sigma:.1f} %"
+                       for m, t, s, sigma in self.unverified_joins)  # fmt: skip
+        why = (f"{len(self.unverified_joins)} map(s) joined the map before at a scale known to more than "
+               f"{100 * self.cfg.loop.join_max_scale_sigma:g} % ({at}): not verified")  # fmt: skip
+        return replace(verdict, trusted=False, why=f"{verdict.why}; {why}" if verdict.why else why)
 
     def log_lines(self, origin_ns: int = 0) -> list[str]:
         """The run's log: what was kept, solved, found and refused, and in how long."""

@@ -76,6 +76,7 @@ class BackendReport:
     health: dict[str, Any]
     notes: list[str] = field(default_factory=list)  # how it ran (a fallback to the tracker's thread)
     joined: list[int] = field(default_factory=list)  # maps (1 = the second) that joined the map before: one segment
+    unverified: list[int] = field(default_factory=list)  # of those, the ones whose join did not know their scale
 
 
 class BackendRunner(Protocol):
@@ -122,7 +123,7 @@ class InlineBackend:
         be.join_early_map()
         joined = be.join_maps(origin_ns)
         return BackendReport(be.trajectory(), self.marks, be.log_lines(origin_ns), be.health(origin_ns).summary(),
-                             list(self.notes), joined)  # fmt: skip
+                             list(self.notes), joined, [m for m, *_ in be.unverified_joins])  # fmt: skip
 
     def close(self) -> None:
         pass

@@ -38,7 +38,9 @@ Two rules use them:
    median of 2-5 such inliers, the flights that held their scale 11 or more after every gap.
    With a back end the frames from such a gap on are a map of their own (the pose source
    starts it); if it joins the map before by its places (:func:`mono_slam.frontend.loop.join_maps`),
-   the join measured the scale across the gap and the gap is verified (:meth:`GapWatch.rejoined`).
+   the join measured the scale across the gap and the gap is verified (:meth:`GapWatch.rejoined`),
+   provided the join knows that scale to ``loop.join_max_scale_sigma``: a join that does not
+   (few keyframes over a short span) verifies nothing, and its map is said wherever it started.
 
 A low parallax alone is not a verdict (a hovering camera has none, and its scale holds):
 it is reported, as the fraction of solves below ``low_parallax``, to say why.
@@ -79,6 +81,7 @@ class FrontendHealth:
     maps_joined: int = 0  # maps started anew that joined the map before them by its places (one scale)
     weak_gaps: int = 0  # gaps of frames after which the map went on held by few inliers (rule 3)
     weak_gaps_verified: int = 0  # of such gaps, those whose map after them joined the one before (rule 3 met)
+    unverified_joins: int = 0  # maps joined at a scale the join knew to worse than loop.join_max_scale_sigma
 
     def summary(self) -> dict[str, Any]:
         return asdict(self)

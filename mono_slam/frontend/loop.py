@@ -45,6 +45,9 @@ longer loop drifts further; this module finds the place by appearance instead:
    points' depth, orientation within ``join_angle_deg``), refitted on those (:func:`_similarity`).
    The map joins when ``join_min_keyframes`` agree, and ``join_min_agreeing`` of those placed,
    and span ``join_min_baseline`` of their points' depth (the scale is a ratio of baselines).
+   The fit's standard error of the scale (:func:`scale_sigma`) goes with it: beyond
+   ``join_max_scale_sigma`` the join is made but does not verify the later map's scale (the
+   back end's health says so, :meth:`~mono_slam.frontend.backend.KeyframeBackend.health`).
    Its frames are then mapped into the old map's frame and scale, and the two are one segment
    downstream (one scale). A map also starts, with a back end, at a gap of frames the map went
    on across on few inliers (:class:`~mono_slam.frontend.health.GapWatch`): joined, the join
@@ -93,6 +96,9 @@ class LoopConfig:
     join_centre_tol: float = bounded(0.05, 0.0, low_open=True)  # agree: centre within this of its points' depth
     join_angle_deg: float = bounded(3.0, 0.0, low_open=True)  # and orientation within this
     join_min_baseline: float = bounded(0.2, 0.0)  # the agreeing keyframes' span over their points' depth
+    # the join's scale, relative standard error of its fit (:func:`scale_sigma`): a join known
+    # to worse than this is made (its place is the best there is) but its scale is not verified
+    join_max_scale_sigma: float = bounded(0.02, 0.0, low_open=True)
     # a new map's scale is its depth prior's, not the old map's: any factor up to this one
     join_max_scale: float = bounded(20.0, 1.0, low_open=True)
 
@@ -377,6 +383,12 @@ class MapJoin:
     points: int  # the distinct old points their inliers are
     resected: int  # new keyframes placed in the old frame at all
     why: str  # why it did not join ("" when it did)
+    scale_sigma: float = float("inf")  # the relative standard error of its scale (:func:`scale_sigma`)
+
+    def verified(self, cfg: LoopConfig) -> bool:
+        """Joined, and its scale known to ``join_max_scale_sigma``: a measurement of the
+        later map's scale against the map before."""
+        return self.S is not None and self.scale_sigma <= cfg.join_max_scale_sigma
 
 
 def resect(camera: Pinhole, keyframe: int, sTc: np.ndarray, kp: Keypoints, olds: list[MapPlaces], matcher: Any,
@@ -423,6 +435,25 @@ def _similarity(res: list[Resection]) -> Sim3:
     da, db = a - a.mean(axis=0), b - b.mean(axis=0)
     s = float(np.sum(da * db) / max(float(np.sum(da * da)), 1e-300))
     return Sim3(R, b.mean(axis=0) - s * a.mean(axis=0), s)
+
+
+def scale_sigma(res: list[Resection], S: Sim3) -> float:
+    """The relative standard error of the scale of :func:`_similarity`'s fit ``S`` to the
+    resections ``res``: the linear least squares ``c_old = s R c_new + t`` given ``R``, whose
+    residuals ``e_i`` (3 rows each, 4 unknowns) give the noise of a centre, ``sigma^2 = sum |e_i|^2 /
+    (3 n - 4)``, and ``var(s) = sigma^2 / sum |R (c_new_i - mean)|^2``. Inf below two resections.
+    What it does not hold: an error the keyframes share (their PnP on one biased set of points)."""
+    n = len(res)
+    if n < 2:
+        return float("inf")
+    a = np.array([S.R @ r.sTc_new[:3, 3] for r in res])
+    b = np.array([r.sTc_old[:3, 3] for r in res])
+    da, db = a - a.mean(axis=0), b - b.mean(axis=0)
+    spread = float(np.sum(da * da))
+    if spread <= 0.0 or not S.s > 0.0:
+        return float("inf")
+    sigma2 = float(np.sum((db - S.s * da) ** 2)) / max(3 * n - 4, 1)
+    return float(np.sqrt(sigma2 / spread) / S.s)
 
 
 def _agrees(S: Sim3, r: Resection, cfg: LoopConfig) -> bool:
@@ -484,4 +515,4 @@ def join_maps(camera: Pinhole, new: MapPlaces, olds: list[MapPlaces], cfg: LoopC
                f"{cfg.join_min_baseline:g}): no scale")  # fmt: skip
     elif not (np.isfinite(S.s) and S.s > 0) or max(S.s, 1.0 / S.s) > cfg.join_max_scale:
         why = f"its scale {S.s:.3f} is beyond {cfg.join_max_scale:g}x"
-    return MapJoin(None if why else S, kfs, seen, len(res), why)
+    return MapJoin(None if why else S, kfs, seen, len(res), why, scale_sigma(best, S))

@@ -249,10 +249,13 @@ class MonoSlam(PoseSource):
             result.trajectory = report.trajectory
             result.log.extend(report.notes + report.log)
             result.health = report.health
-            # a map that joined the one before it (by its places) continues its segment: one scale
+            # a map that joined the one before it (by its places) continues its segment: one scale;
+            # a weak gap it started at is verified if the join knew that scale
             for m in sorted(report.joined, reverse=True):
                 if m - 1 < len(result.map_starts):
-                    gaps.rejoined(result.map_starts.pop(m - 1))
+                    start = result.map_starts.pop(m - 1)
+                    if m not in report.unverified:
+                        gaps.rejoined(start)
         if ts:
             result.health = gaps.verdict(result.health, ts[0])
         if tracker.cfg.rotation_prior:
