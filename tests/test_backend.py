@@ -558,3 +558,22 @@ def test_an_interrupted_run_ends_without_the_final_bundle_adjustment() -> None:
         unchanged = all(np.array_equal(kf.sTc[:3, 3], g) for kf, g in zip(be.keyframes, given, strict=True))
         assert unchanged is not final
         assert any("interrupted" in line for line in report.log) is not final
+
+
+def test_a_frame_on_few_observations_is_no_keyframe_but_a_map_s_first_is() -> None:
+    """Rule 1's floor: a frame that moved far enough is a keyframe on ``min_observations``
+    inliers and rescued matches, not on one fewer (after a gap of frames its pose is the
+    EKF's guess); a map's first frame is one whatever it has."""
+    from mono_slam.frontend.backend import KeyframeRule
+
+    cfg = BackendConfig()
+    points = {i: np.array([0.0, 0.0, 4.0]) + 0.1 * i for i in range(40)}
+    obs = {i: np.zeros(2) for i in range(40)}
+    rule = KeyframeRule(cfg)
+    assert rule.keep(np.zeros(3), {}, {})  # a map's first frame, with nothing
+    far = np.array([1.0, 0.0, 0.0])  # a quarter of the depth: beyond the parallax
+    few = dict(list(obs.items())[: cfg.min_observations - 1])
+    assert not rule.keep(far, few, points)
+    assert rule.keep(far, dict(list(obs.items())[: cfg.min_observations]), points)
+    rule.new_map()
+    assert rule.keep(far, few, points)

@@ -9,6 +9,10 @@ features (by feature id) and the EKF's estimate of those features. It
    of the last keyframe's features are still matched (or after ``max_gap`` tracked frames,
    moved by half of it): a resting camera makes no keyframes, so the keyframes that hold
    the gauge are apart and hold the scale (two at one place cannot: the chain collapses);
+   a frame held by fewer than ``min_observations`` inliers and rescued matches is not one
+   (but a map's first): after a gap of frames its pose is the EKF's guess, and a keyframe
+   there pulls the frames blended towards it (docs/frontend.md, "A keyframe on few
+   observations");
 2. after each new keyframe, solves a bundle adjustment over the last ``window`` keyframes and
    the points that at least two of them observe: projection factors on the undistorted
    pixels (``Cal3_S2``; the distortion is removed exactly by the camera model) with a Huber
@@ -78,6 +82,10 @@ class BackendConfig:
     parallax: float = 0.1  # a new keyframe after moving this fraction of the median point depth
     min_shared: float = 0.6  # or half of it, when fewer of the last keyframe's features are still matched
     max_gap: int = 15  # or half of it, after this many tracked frames
+    # and never (but a map's first) a frame the tracker held by fewer inliers and rescued
+    # matches than this: its pose is the EKF's guess (after a gap of frames, say), and a keyframe
+    # there, barely tied by its few observations, pulls the frames blended towards it
+    min_observations: int = bounded(10, 0)
     pixel_sigma: float = 1.0  # px
     huber: float = 1.345  # the Huber loss's threshold, in sigmas
     iterations: int = 8
@@ -151,6 +159,8 @@ class KeyframeRule:
         self._since += 1
         if self._last is None:
             keep = True
+        elif len(observations) < self.cfg.min_observations:
+            keep = False
         else:
             last_r, tracked = self._last
             shared = len(tracked.intersection(observations)) / max(len(tracked), 1)
