@@ -353,6 +353,12 @@ def test_slam_watches_the_frames_after_a_gap(short_synth: Path, tmp_path: Path, 
     assert f"at {(t_gap - t0) * 1e-9:.1f} s (2)" in res.health["why"]
     assert any("not to be trusted" in w for w in res.warnings())
     assert res.map_starts == [t_gap]  # with a back end, a new segment from the gap on (this one does not join)
+    # and those six frames, held by 2 inliers and no rescued match, are the EKF's guess across
+    # the gap: left out of the trajectory, untracked in the frame table, said in the log
+    guessed = [st.t_ns for st in res.stats if t_gap <= st.t_ns < t_gap + 6 * 50_000_000]
+    assert len(guessed) == 6 and not set(guessed) & set(res.trajectory.timestamps_ns.tolist())
+    assert not any(st.tracked for st in res.stats if st.t_ns in guessed)
+    assert any(line.startswith("gaps of frames: 6 frames after them") for line in res.log), res.log
 
 
 def test_a_weak_gap_whose_map_joined_the_one_before_is_verified() -> None:

@@ -135,6 +135,8 @@ class MonoSlam(PoseSource):
         new_map = False  # the next frame is the first of a re-initialised map
         anchor = ScaleAnchor(self.cfg.anchor_min_known, self.cfg.anchor_lost_frames)
         gaps = GapWatch(self.cfg.gap_check_frames, self.cfg.gap_min_inliers)  # the frames after each gap
+        since_gap: int | None = None  # frames since the last gap of frames (None: none yet)
+        guesses = 0  # frames after a gap left out of the trajectory (gap_min_observations)
         writers: list[ImageSequenceWriter | VideoWriter] = []
         if self.video is not None:
             size = (cam.sensor.model.width, cam.sensor.model.height)
@@ -173,6 +175,8 @@ class MonoSlam(PoseSource):
                             # of the camera at rest, left V1_01 at 2x with a map of the wrong scale
                             rate = bridge.camera_rate(t_last, t_ns)
                     st = tracker.process(t_ns, image, turn, rate)
+                    first_of_map = new_map
+                    since_gap = 0 if gap else None if since_gap is None else since_gap + 1
                     if new_map:
                         result.map_starts.append(st.t_ns)
                         new_map = False
@@ -196,6 +200,11 @@ class MonoSlam(PoseSource):
                     if weak is not None and backend is not None and self.cfg.gap_new_segment:
                         result.map_starts.append(weak)  # its scale from the gap on: its own, unless it joins
                         backend.new_map()
+                    after_gap = since_gap is not None and since_gap < self.cfg.gap_check_frames
+                    if (st.tracked and after_gap and not first_of_map
+                            and st.inliers + st.rescued < self.cfg.gap_min_observations):  # fmt: skip
+                        st = replace(st, tracked=False)  # the EKF's guess across the gap: not a pose to hand on
+                        guesses += 1
                     if self.observers and tracker.view is not None:
                         r, q = tracker.pose()
                         event = FrameEvent(st.t_ns, cam.image_path(int(k)), st.tracked, r, q[[1, 2, 3, 0]],
@@ -258,6 +267,10 @@ class MonoSlam(PoseSource):
                         gaps.rejoined(start)
         if ts:
             result.health = gaps.verdict(result.health, ts[0])
+        if guesses:
+            result.log.append(f"gaps of frames: {guesses} frames after them held by fewer than "
+                              f"{self.cfg.gap_min_observations} inliers and rescued matches left out of the trajectory "
+                              "(the EKF's guess across the gap; untracked in frames.csv)")  # fmt: skip
         if tracker.cfg.rotation_prior:
             result.log.append(f"rotation prior: corrected the prediction of {tracker.prior_fired} frames")
         if bridge is not None:

@@ -88,6 +88,10 @@ class FrontendConfig:
     # and the map goes on (mono_slam.frontend.health.GapWatch); 0 frames: never
     gap_check_frames: int = bounded(6, 0.0)
     gap_min_inliers: float = bounded(8.0, 0.0)
+    # mono: a frame among those after a gap held by fewer inliers and rescued matches than this
+    # is left out of the trajectory (frames.csv: untracked; the EKF goes on): its pose is the
+    # EKF's guess across the gap (docs/frontend.md, "A keyframe on few observations"); 0: never
+    gap_min_observations: int = bounded(10, 0)
     # and (with a back end) the frames from such a gap on are a new segment, which joins the map
     # before where its places are recognised (its scale then verified) or keeps a scale of its own
     gap_new_segment: bool = True
