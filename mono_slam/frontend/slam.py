@@ -200,10 +200,17 @@ class MonoSlam(PoseSource):
                     if weak is not None and backend is not None and self.cfg.gap_new_segment:
                         result.map_starts.append(weak)  # its scale from the gap on: its own, unless it joins
                         backend.new_map()
+                    if st.tracked and bridge is not None:  # a pair of frames without a gap: the gyroscope's bias
+                        wRc = quat_to_matrix(tracker.pose()[1])
+                        if last is not None and last[0] == t_last and not gap:
+                            bridge.observe(last[0], t_ns, last[1].T @ wRc)
+                        last = (t_ns, wRc)
                     after_gap = since_gap is not None and since_gap < self.cfg.gap_check_frames
                     if (st.tracked and after_gap and not first_of_map
                             and st.inliers + st.rescued < self.cfg.gap_min_observations):  # fmt: skip
-                        st = replace(st, tracked=False)  # the EKF's guess across the gap: not a pose to hand on
+                        # the EKF's guess across the gap: not a pose to hand on (the tracker, and
+                        # the gyroscope's bias above, see the frame as it tracked it)
+                        st = replace(st, tracked=False)
                         guesses += 1
                     if self.observers and tracker.view is not None:
                         r, q = tracker.pose()
@@ -214,11 +221,6 @@ class MonoSlam(PoseSource):
                     result.stats.append(st)
                     if st.tracked:  # the trajectory holds tracked frames only; the frame table says which
                         r, q = tracker.pose()
-                        if bridge is not None:  # a pair of frames without a gap: the gyroscope's bias
-                            wRc = quat_to_matrix(q)
-                            if last is not None and last[0] == t_last and not gap:
-                                bridge.observe(last[0], t_ns, last[1].T @ wRc)
-                            last = (t_ns, wRc)
                         ts.append(st.t_ns)
                         ps.append(r)
                         qs.append(q[[1, 2, 3, 0]])
