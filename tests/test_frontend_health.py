@@ -317,16 +317,14 @@ def test_a_weak_gap_makes_the_verdict_not_to_be_trusted_with_or_without_a_back_e
     assert _watch([30] * 8).verdict(trusted) is trusted
 
 
-def test_slam_watches_the_frames_after_a_gap(short_synth: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-                                             ) -> None:  # fmt: skip
-    """The wiring: the synthetic sequence with frames 40-44 left out of its list; the tracker
-    reports 2 low-innovation inliers on the six frames after the gap (still tracked): the run's
-    verdict is not to be trusted, with the gap's time, and the source says so; the frames from
-    the gap on are a segment of their own (their map is too short to join the one before)."""
+def _gap_with_few_inliers_after(short_synth: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+                                ) -> tuple[Path, int]:  # fmt: skip
+    """The synthetic sequence with frames 40-44 left out of its list (its IMU whole), and the
+    tracker patched to report 2 low-innovation inliers on the six frames after the gap (still
+    tracked); returns the sequence and the gap's end (the first frame after it)."""
     import os
     from dataclasses import replace
 
-    from mono_slam.frontend.sources import FrontendConfig, run_source
     from mono_slam.frontend.tracker import Tracker
 
     seq = tmp_path / "gap"
@@ -347,6 +345,18 @@ def test_slam_watches_the_frames_after_a_gap(short_synth: Path, tmp_path: Path, 
         return replace(st, inliers=2) if t_gap <= t_ns < t_gap + 6 * 50_000_000 else st
 
     monkeypatch.setattr(Tracker, "process", few_after_the_gap)
+    return seq, t_gap
+
+
+def test_slam_watches_the_frames_after_a_gap(short_synth: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+                                             ) -> None:  # fmt: skip
+    """The wiring: the synthetic sequence with frames 40-44 left out of its list; the tracker
+    reports 2 low-innovation inliers on the six frames after the gap (still tracked): the run's
+    verdict is not to be trusted, with the gap's time, and the source says so; the frames from
+    the gap on are a segment of their own (their map is too short to join the one before)."""
+    from mono_slam.frontend.sources import FrontendConfig, run_source
+
+    seq, t_gap = _gap_with_few_inliers_after(short_synth, tmp_path, monkeypatch)
     res = run_source(seq, tmp_path / "out", FrontendConfig())
     assert res.health is not None and res.health["trusted"] is False and res.health["weak_gaps"] == 1, res.health
     t0 = int(res.trajectory.timestamps_ns[0])
@@ -373,3 +383,35 @@ def test_a_weak_gap_whose_map_joined_the_one_before_is_verified() -> None:
     trusted = FrontendHealth(True, "", 10, 0, 1.1, 1.05, 0.0).summary()
     out = w.verdict(trusted)
     assert out is not None and out["trusted"] is True and out["weak_gaps"] == 0 and out["weak_gaps_verified"] == 1
+
+
+def test_a_guess_left_out_of_the_trajectory_changes_nothing_the_tracker_sees(
+        short_synth: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
+    """Leaving the frames after a gap out of the trajectory (``gap_min_observations``) is a
+    verdict on what is handed on, not a change to the tracking: the gyroscope bridge's bias still
+    sees those frames, so the EKF's poses after them are the same to the bit. When the bias
+    skipped them, the tracker's prediction across later gaps moved (the 2x long-gap render,
+    seed 1: 0.022 -> 1.31 m through one re-initialisation). The EKF alone (no back end), so
+    that the trajectory is the tracker's own."""
+    from dataclasses import replace
+
+    from mono_slam.frontend.sources import FrontendConfig, run_source
+
+    seq, t_gap = _gap_with_few_inliers_after(short_synth, tmp_path, monkeypatch)
+    ekf = FrontendConfig()
+    ekf = replace(ekf, backend=replace(ekf.backend, kind="none"))
+    left_out = run_source(seq, tmp_path / "left_out", ekf)
+    kept = run_source(seq, tmp_path / "kept", replace(ekf, gap_min_observations=0))
+    assert [st.t_ns for st in left_out.stats] == [st.t_ns for st in kept.stats]
+    differ = [st.t_ns for st, other in zip(left_out.stats, kept.stats, strict=True) if st.tracked != other.tracked]
+    assert len(differ) == 6 and all(t_gap <= t < t_gap + 6 * 50_000_000 for t in differ)
+    for st, other in zip(left_out.stats, kept.stats, strict=True):  # what the tracker saw, frame by frame
+        seen = ("inliers", "rescued", "matched", "features", "known_inliers")
+        assert [getattr(st, k) for k in seen] == [getattr(other, k) for k in seen]
+        assert st.sigma_position == other.sigma_position or np.isnan(st.sigma_position)
+    a, b = left_out.trajectory, kept.trajectory
+    common = np.isin(b.timestamps_ns, a.timestamps_ns)
+    assert len(a.timestamps_ns) == len(b.timestamps_ns) - 6 and common.sum() == len(a.timestamps_ns)
+    after = a.timestamps_ns > t_gap + 6 * 50_000_000
+    assert after.sum() > 10
+    np.testing.assert_array_equal(a.positions, b.positions[common])
