@@ -577,3 +577,37 @@ def test_a_frame_on_few_observations_is_no_keyframe_but_a_map_s_first_is() -> No
     assert rule.keep(far, dict(list(obs.items())[: cfg.min_observations]), points)
     rule.new_map()
     assert rule.keep(far, few, points)
+
+
+def _with_a_point_at_a_centre(final_min_depth: float) -> tuple[KeyframeBackend, list[np.ndarray], list[np.ndarray]]:
+    """``_solved_chain(0.03)`` and one more point, seen by keyframes 1 and 2 where both see it
+    without error, 0.01 mm in front of keyframe 1's centre and off its axis (keyframe 2 sees
+    it): where a window left a point seen twice on the 2x long-gap render, seed 2 (0.00035
+    units in front of a keyframe whose median point depth is 7.5)."""
+    be, truth, given = _solved_chain(0.03)
+    be.cfg = replace(be.cfg, final_min_depth=final_min_depth)
+    a, b = be.keyframes[2], be.keyframes[1]
+    p = b.sTc[:3, 3] + 1e-5 * b.sTc[:3, 2] + 3e-6 * b.sTc[:3, 0]
+    fid = max(be.points) + 1
+    be.points[fid] = p
+    be.refined.add(fid)
+    for kf in (a, b):
+        pc = (p - kf.sTc[:3, 3]) @ kf.sTc[:3, :3]
+        kf.obs[fid] = EUROC_CAM0.project(pc[None])[0]
+    assert EUROC_CAM0.in_image(a.obs[fid][None], 5)[0], "the point must be in keyframe 2's view"
+    return be, truth, given
+
+
+def test_a_point_at_a_keyframe_s_centre_does_not_stop_the_final_bundle_adjustment() -> None:
+    """Such a point's projection has an unbounded derivative: kept, the final bundle adjustment
+    cannot take a step (Levenberg-Marquardt gives up; every keyframe stays where the windows
+    left it, as map 1 of that run did: error 7195 -> 7195); left out, it brings the keyframes
+    to the truth, and its line says a point was left out."""
+    kept, _, given = _with_a_point_at_a_centre(0.0)
+    kept.adjust_all()
+    assert all(np.array_equal(kf.sTc[:3, 3], g) for kf, g in zip(kept.keyframes, given, strict=True)), kept.final_log
+    be, truth, _ = _with_a_point_at_a_centre(BackendConfig().final_min_depth)
+    be.adjust_all()
+    for kf, T in zip(be.keyframes, truth, strict=True):
+        assert np.linalg.norm(kf.sTc[:3, 3] - T[:3, 3]) < FINAL_POSE_TOL_M
+    assert len(be.final_log) == 1 and "1 points left out" in be.final_log[0], be.final_log

@@ -127,6 +127,11 @@ class BackendConfig:
     # points they share (the first ``fixed`` held), at most this many iterations (0: none; 3
     # took 0.7 s on the built-in sequence's 218 keyframes, 10 gave its ATE to 0.1 mm in 2.6 s)
     final_iterations: int = bounded(3, 0)
+    # and without a point closer to a keyframe that sees it than this fraction of the keyframe's
+    # median point depth, or behind it: a window can leave a point seen twice at a camera's centre,
+    # where its projection's derivative is unbounded and one such point makes the whole system
+    # indeterminate (0: keep every point)
+    final_min_depth: float = bounded(0.05, 0.0, 1.0)
     redetect: RedetectConfig = field(default_factory=RedetectConfig)  # retired points found again
     loop: LoopConfig = field(default_factory=LoopConfig)  # places found again by appearance (loop closure)
     # in a process of its own, on the second core (mono_slam.frontend.backend_worker); false: in
@@ -846,6 +851,8 @@ class KeyframeBackend:
             kfs = sorted(kfs + held_at_ekf)
             if len(kfs) <= self.cfg.fixed + 1:
                 continue
+            near = self._near_points(kfs, pts, points)
+            pts -= near
             mid = (len(kfs) - self.cfg.fixed) // 2
             held = set(kfs[mid : mid + self.cfg.fixed])
             graph, values = self._graph(kfs, held, pts)
@@ -867,6 +874,8 @@ class KeyframeBackend:
             line = (f"back end: final bundle adjustment of map {m}: {len(kfs)} keyframes, {len(pts)} points, "
                     f"error {graph.error(values):.0f} -> {graph.error(result):.0f}, keyframes moved {moved:.4f} "
                     f"RMS, path x{ratio:.3f}, {time.perf_counter() - t0:.1f} s")  # fmt: skip
+            if near:
+                line += f" ({len(near)} points left out at a keyframe's centre or behind it)"
             if jumped(ratio, 1.0, self.cfg.max_scale_jump):
                 self.final_log.append(f"{line}: not taken (beyond {self.cfg.max_scale_jump:g}x)")
                 continue
@@ -874,6 +883,23 @@ class KeyframeBackend:
                 self.keyframes[k].sTc = result.atPose3(X(k)).matrix()
             points.update({fid: result.atPoint3(L(fid)) for fid in pts})
             self.final_log.append(line)
+
+    def _near_points(self, kfs: list[int], pts: set[int], points: dict[int, np.ndarray]) -> set[int]:
+        """The points of ``pts`` that a keyframe of ``kfs`` sees closer than ``final_min_depth``
+        of its median point depth, or behind it (depth along its optical axis)."""
+        near: set[int] = set()
+        if self.cfg.final_min_depth <= 0:
+            return near
+        for k in kfs:
+            kf = self.keyframes[k]
+            ids = [fid for fid in kf.obs if fid in pts]
+            if not ids:
+                continue
+            sRc, s_c = kf.sTc[:3, :3], kf.sTc[:3, 3]
+            depth = (np.array([points[fid] for fid in ids]) - s_c) @ sRc[:, 2]
+            bound = self.cfg.final_min_depth * float(np.median(depth))
+            near.update(fid for fid, d in zip(ids, depth, strict=True) if d <= bound)
+        return near
 
     def _map_points(self, m: int) -> tuple[dict[int, np.ndarray], set[int]]:
         """Map ``m``'s points and the ids a bundle adjustment refined."""
