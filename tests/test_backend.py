@@ -579,13 +579,13 @@ def test_a_frame_on_few_observations_is_no_keyframe_but_a_map_s_first_is() -> No
     assert rule.keep(far, few, points)
 
 
-def _with_a_point_at_a_centre(final_min_depth: float) -> tuple[KeyframeBackend, list[np.ndarray], list[np.ndarray]]:
+def _with_a_point_at_a_centre(min_point_depth: float) -> tuple[KeyframeBackend, list[np.ndarray], list[np.ndarray]]:
     """``_solved_chain(0.03)`` and one more point, seen by keyframes 1 and 2 where both see it
     without error, 0.01 mm in front of keyframe 1's centre and off its axis (keyframe 2 sees
     it): where a window left a point seen twice on the 2x long-gap render, seed 2 (0.00035
     units in front of a keyframe whose median point depth is 7.5)."""
     be, truth, given = _solved_chain(0.03)
-    be.cfg = replace(be.cfg, final_min_depth=final_min_depth)
+    be.cfg = replace(be.cfg, min_point_depth=min_point_depth)
     a, b = be.keyframes[2], be.keyframes[1]
     p = b.sTc[:3, 3] + 1e-5 * b.sTc[:3, 2] + 3e-6 * b.sTc[:3, 0]
     fid = max(be.points) + 1
@@ -606,7 +606,7 @@ def test_a_point_at_a_keyframe_s_centre_does_not_stop_the_final_bundle_adjustmen
     kept, _, given = _with_a_point_at_a_centre(0.0)
     kept.adjust_all()
     assert all(np.array_equal(kf.sTc[:3, 3], g) for kf, g in zip(kept.keyframes, given, strict=True)), kept.final_log
-    be, truth, _ = _with_a_point_at_a_centre(BackendConfig().final_min_depth)
+    be, truth, _ = _with_a_point_at_a_centre(BackendConfig().min_point_depth)
     be.adjust_all()
     for kf, T in zip(be.keyframes, truth, strict=True):
         assert np.linalg.norm(kf.sTc[:3, 3] - T[:3, 3]) < FINAL_POSE_TOL_M

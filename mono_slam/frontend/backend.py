@@ -98,6 +98,12 @@ class BackendConfig:
     # disagreement_solves consecutive solves (a stretch of path: a solve follows each keyframe)
     max_scale_jump: float = bounded(1.5, low=1.0, low_open=True)
     max_disagreement: float = bounded(1.5, low=1.0, low_open=True)
+    # a bundle adjustment (a window's, the final one) leaves out a point closer to a keyframe that
+    # sees it than this fraction of the keyframe's median point depth, or behind it: a solve can
+    # leave a point seen twice at a camera's centre, where its projection's derivative is
+    # unbounded, and one such point makes the whole system indeterminate, so that every later
+    # solve that holds it takes no step (0: keep every point)
+    min_point_depth: float = bounded(0.05, 0.0, 1.0)
     disagreement_solves: int = bounded(24, 2)
     low_parallax: float = 0.05  # a window's baseline over its points' depth below this is reported
     # the early map (frames placed from keyframes held at the EKF's poses since the chain began)
@@ -127,11 +133,6 @@ class BackendConfig:
     # points they share (the first ``fixed`` held), at most this many iterations (0: none; 3
     # took 0.7 s on the built-in sequence's 218 keyframes, 10 gave its ATE to 0.1 mm in 2.6 s)
     final_iterations: int = bounded(3, 0)
-    # and without a point closer to a keyframe that sees it than this fraction of the keyframe's
-    # median point depth, or behind it: a window can leave a point seen twice at a camera's centre,
-    # where its projection's derivative is unbounded and one such point makes the whole system
-    # indeterminate (0: keep every point)
-    final_min_depth: float = bounded(0.05, 0.0, 1.0)
     redetect: RedetectConfig = field(default_factory=RedetectConfig)  # retired points found again
     loop: LoopConfig = field(default_factory=LoopConfig)  # places found again by appearance (loop closure)
     # in a process of its own, on the second core (mono_slam.frontend.backend_worker); false: in
@@ -285,6 +286,7 @@ class KeyframeBackend:
         self.rule = KeyframeRule(self.cfg)
         self.solves = 0
         self.solve_s = 0.0
+        self.near_points: set[tuple[int, int]] = set()  # (map, point) a window left out (min_point_depth)
         self.search_s = 0.0  # looking for retired points
         self.retired = RetiredMap(self.camera, self.cfg.redetect)
         self.seen_by: dict[int, list[int]] = {}  # feature id -> the current map's keyframes observing it
@@ -432,6 +434,11 @@ class KeyframeBackend:
                     votes[k] = votes.get(k, 0) + 1
         old = sorted(sorted(votes, key=lambda k: -votes[k])[: self.cfg.redetect.old_keyframes])
         pts = [fid for fid, c in count.items() if (c >= 2 or fid in anchors) and fid in self.points]
+        near = self._near_points(kfs + old, set(pts), self.points)
+        if near:
+            pts = [fid for fid in pts if fid not in near]
+            anchors -= near
+            self.near_points.update((self.map_id, fid) for fid in near)
         if len(pts) - len(anchors) < 10:
             return
         X, L = _pose_key, _point_key
@@ -875,7 +882,7 @@ class KeyframeBackend:
                     f"error {graph.error(values):.0f} -> {graph.error(result):.0f}, keyframes moved {moved:.4f} "
                     f"RMS, path x{ratio:.3f}, {time.perf_counter() - t0:.1f} s")  # fmt: skip
             if near:
-                line += f" ({len(near)} points left out at a keyframe's centre or behind it)"
+                line += f" ({len(near)} points left out at a keyframe centre or behind it)"
             if jumped(ratio, 1.0, self.cfg.max_scale_jump):
                 self.final_log.append(f"{line}: not taken (beyond {self.cfg.max_scale_jump:g}x)")
                 continue
@@ -885,10 +892,10 @@ class KeyframeBackend:
             self.final_log.append(line)
 
     def _near_points(self, kfs: list[int], pts: set[int], points: dict[int, np.ndarray]) -> set[int]:
-        """The points of ``pts`` that a keyframe of ``kfs`` sees closer than ``final_min_depth``
+        """The points of ``pts`` that a keyframe of ``kfs`` sees closer than ``min_point_depth``
         of its median point depth, or behind it (depth along its optical axis)."""
         near: set[int] = set()
-        if self.cfg.final_min_depth <= 0:
+        if self.cfg.min_point_depth <= 0:
             return near
         for k in kfs:
             kf = self.keyframes[k]
@@ -897,7 +904,7 @@ class KeyframeBackend:
                 continue
             sRc, s_c = kf.sTc[:3, :3], kf.sTc[:3, 3]
             depth = (np.array([points[fid] for fid in ids]) - s_c) @ sRc[:, 2]
-            bound = self.cfg.final_min_depth * float(np.median(depth))
+            bound = self.cfg.min_point_depth * float(np.median(depth))
             near.update(fid for fid, d in zip(ids, depth, strict=True) if d <= bound)
         return near
 
@@ -982,10 +989,11 @@ class KeyframeBackend:
 
     def log_lines(self, origin_ns: int = 0) -> list[str]:
         """The run's log: what was kept, solved, found and refused, and in how long."""
+        near = f"{len(self.near_points)} points left out at a keyframe centre or behind it; " * bool(self.near_points)
         head = (f"back end: {len(self.keyframes)} keyframes, {self.solves} bundle adjustments, {self.solve_s:.1f} s; "
                 f"{self.revisits} observations of retired points found again ({len(self.retired)} retired), "
                 f"{self.search_s:.1f} s; {self.rejected} rejected (scale jump beyond {self.cfg.max_scale_jump:g}x); "
-                f"{self.early_joined} early frames joined to the refined map"
+                f"{near}{self.early_joined} early frames joined to the refined map"
                 f"{f' ({self.early_resected} at their resection)' if self.early_resected else ''}"
                 f"{f' ({len(self.early_refused)} joins refused)' if self.early_refused else ''}; "
                 f"{self.resolved_keyframes} early keyframes "
