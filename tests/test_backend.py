@@ -611,3 +611,35 @@ def test_a_point_at_a_keyframe_s_centre_does_not_stop_the_final_bundle_adjustmen
     for kf, T in zip(be.keyframes, truth, strict=True):
         assert np.linalg.norm(kf.sTc[:3, 3] - T[:3, 3]) < FINAL_POSE_TOL_M
     assert len(be.final_log) == 1 and "1 points left out" in be.final_log[0], be.final_log
+
+
+def _window_with_a_point_at_a_centre(min_point_depth: float) -> tuple[KeyframeBackend, list[np.ndarray]]:
+    """``_run()``'s windows, but before the fourth frame one point the third keyframe sees is
+    moved to 0.01 mm in front of its centre, off its axis (as a solve left one on the 2x
+    long-gap render, seed 2)."""
+    rng, pts, poses = _scene(0)
+    cfg = BackendConfig(kind="window", window=12, fixed=2, parallax=0.0, min_point_depth=min_point_depth)
+    be = KeyframeBackend(EUROC_CAM0, cfg)
+    for k, T in enumerate(poses):
+        obs = _observe(T, pts, rng, 0.5)
+        r, q = (T[:3, 3], Rotation.from_matrix(T[:3, :3]).as_quat()[[3, 0, 1, 2]]) if k < 2 else \
+            _perturbed(T, rng, 0.03, np.radians(1.0))  # fmt: skip
+        guesses = {i: pts[i] + rng.normal(0, 0.05, 3) for i in obs}
+        if k == 3:
+            kf = be.keyframes[-1]
+            fid = next(i for i in kf.obs if i in be.points)
+            be.points[fid] = kf.sTc[:3, 3] + 1e-5 * kf.sTc[:3, 2] + 3e-6 * kf.sTc[:3, 0]
+        be.add_frame(k * 50_000_000, r, q, obs, guesses)
+    return be, poses
+
+
+def test_a_point_at_a_keyframe_s_centre_does_not_stop_the_windows() -> None:
+    """Kept, the point stalls the windows that hold it (a keyframe left 0.23 m off); left out,
+    every keyframe comes within ``POSE_TOL_M`` of the truth, and the log counts the point."""
+    kept, truth = _window_with_a_point_at_a_centre(0.0)
+    off = [np.linalg.norm(kf.sTc[:3, 3] - T[:3, 3]) for kf, T in zip(kept.keyframes, truth, strict=True)]
+    assert max(off) > 0.1 and not kept.near_points
+    be, truth = _window_with_a_point_at_a_centre(BackendConfig().min_point_depth)
+    for kf, T in zip(be.keyframes, truth, strict=True):
+        assert np.linalg.norm(kf.sTc[:3, 3] - T[:3, 3]) < POSE_TOL_M
+    assert len(be.near_points) == 1 and "1 points left out at a keyframe centre" in be.log_lines()[0]
