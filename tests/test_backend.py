@@ -606,6 +606,7 @@ def test_a_point_at_a_keyframe_s_centre_does_not_stop_the_final_bundle_adjustmen
     kept, _, given = _with_a_point_at_a_centre(0.0)
     kept.adjust_all()
     assert all(np.array_equal(kf.sTc[:3, 3], g) for kf, g in zip(kept.keyframes, given, strict=True)), kept.final_log
+    assert kept.final_log[0].endswith("took no step (Levenberg-Marquardt could not lower the error)")
     be, truth, _ = _with_a_point_at_a_centre(BackendConfig().min_point_depth)
     be.adjust_all()
     for kf, T in zip(be.keyframes, truth, strict=True):
@@ -634,12 +635,15 @@ def _window_with_a_point_at_a_centre(min_point_depth: float) -> tuple[KeyframeBa
 
 
 def test_a_point_at_a_keyframe_s_centre_does_not_stop_the_windows() -> None:
-    """Kept, the point stalls the windows that hold it (a keyframe left 0.23 m off); left out,
-    every keyframe comes within ``POSE_TOL_M`` of the truth, and the log counts the point."""
+    """Kept, the point stalls the windows that hold it (a keyframe left 0.23 m off; the log
+    counts the solves that took no step); left out, every keyframe comes within ``POSE_TOL_M``
+    of the truth, no solve stalls, and the log counts the point."""
     kept, truth = _window_with_a_point_at_a_centre(0.0)
     off = [np.linalg.norm(kf.sTc[:3, 3] - T[:3, 3]) for kf, T in zip(kept.keyframes, truth, strict=True)]
     assert max(off) > 0.1 and not kept.near_points
+    assert kept.stalled > 0 and f"{kept.stalled} solves took no step" in kept.log_lines()[0]
     be, truth = _window_with_a_point_at_a_centre(BackendConfig().min_point_depth)
     for kf, T in zip(be.keyframes, truth, strict=True):
         assert np.linalg.norm(kf.sTc[:3, 3] - T[:3, 3]) < POSE_TOL_M
     assert len(be.near_points) == 1 and "1 points left out at a keyframe centre" in be.log_lines()[0]
+    assert be.stalled == 0 and "took no step" not in be.log_lines()[0]

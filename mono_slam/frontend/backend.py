@@ -287,6 +287,7 @@ class KeyframeBackend:
         self.solves = 0
         self.solve_s = 0.0
         self.near_points: set[tuple[int, int]] = set()  # (map, point) a window left out (min_point_depth)
+        self.stalled = 0  # window solves that took no step
         self.search_s = 0.0  # looking for retired points
         self.retired = RetiredMap(self.camera, self.cfg.redetect)
         self.seen_by: dict[int, list[int]] = {}  # feature id -> the current map's keyframes observing it
@@ -453,9 +454,14 @@ class KeyframeBackend:
         params.setMaxIterations(self.cfg.iterations)
         params.setRelativeErrorTol(self.cfg.relative_tol)
         try:
-            result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+            optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+            result = optimizer.optimize()
         except RuntimeError:  # an indeterminate system (a point behind a camera, too few views)
             return
+        # a solve that took no step (Levenberg-Marquardt could not lower the error at any lambda:
+        # an ill-conditioned system) leaves the window as it came; counted in the log (on the
+        # benchmark's flights every solve takes 2-8 iterations)
+        self.stalled += optimizer.iterations() == 0
         # the chain's scale over the EKF's, over the window's path, and the window's parallax:
         # a solve that re-decides the scale is rejected (mono_slam.frontend.health, rule 1)
         refined = {k: result.atPose3(X(k)).matrix() for k in kfs}
@@ -869,7 +875,8 @@ class KeyframeBackend:
             params.setMaxIterations(self.cfg.final_iterations)
             params.setRelativeErrorTol(self.cfg.relative_tol)
             try:
-                result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+                optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+                result = optimizer.optimize()
             except RuntimeError:  # an indeterminate system: the windows' solution stands
                 self.final_log.append(f"back end: the final bundle adjustment of map {m} failed: the windows' stand")
                 continue
@@ -883,6 +890,8 @@ class KeyframeBackend:
                     f"RMS, path x{ratio:.3f}, {time.perf_counter() - t0:.1f} s")  # fmt: skip
             if near:
                 line += f" ({len(near)} points left out at a keyframe centre or behind it)"
+            if optimizer.iterations() == 0:
+                line += ": took no step (Levenberg-Marquardt could not lower the error)"
             if jumped(ratio, 1.0, self.cfg.max_scale_jump):
                 self.final_log.append(f"{line}: not taken (beyond {self.cfg.max_scale_jump:g}x)")
                 continue
@@ -990,6 +999,7 @@ class KeyframeBackend:
     def log_lines(self, origin_ns: int = 0) -> list[str]:
         """The run's log: what was kept, solved, found and refused, and in how long."""
         near = f"{len(self.near_points)} points left out at a keyframe centre or behind it; " * bool(self.near_points)
+        near += f"{self.stalled} solves took no step; " * bool(self.stalled)
         head = (f"back end: {len(self.keyframes)} keyframes, {self.solves} bundle adjustments, {self.solve_s:.1f} s; "
                 f"{self.revisits} observations of retired points found again ({len(self.retired)} retired), "
                 f"{self.search_s:.1f} s; {self.rejected} rejected (scale jump beyond {self.cfg.max_scale_jump:g}x); "
