@@ -200,8 +200,9 @@ class MonoSlam(PoseSource):
                     if weak is not None and backend is not None and self.cfg.gap_new_segment:
                         result.map_starts.append(weak)  # its scale from the gap on: its own, unless it joins
                         backend.new_map()
+                    r, q = tracker.pose()  # the frame's pose, as the tracker has it once the map is decided
                     if st.tracked and bridge is not None:  # a pair of frames without a gap: the gyroscope's bias
-                        wRc = quat_to_matrix(tracker.pose()[1])
+                        wRc = quat_to_matrix(q)
                         if last is not None and last[0] == t_last and not gap:
                             bridge.observe(last[0], t_ns, last[1].T @ wRc)
                         last = (t_ns, wRc)
@@ -213,14 +214,12 @@ class MonoSlam(PoseSource):
                         st = replace(st, tracked=False)
                         guesses += 1
                     if self.observers and tracker.view is not None:
-                        r, q = tracker.pose()
                         event = FrameEvent(st.t_ns, cam.image_path(int(k)), st.tracked, r, q[[1, 2, 3, 0]],
                                            tracker.view, tracker.state.points(), cam.sensor.model, image)  # fmt: skip
                         for o in self.observers:
                             o.on_frame(event)
                     result.stats.append(st)
                     if st.tracked:  # the trajectory holds tracked frames only; the frame table says which
-                        r, q = tracker.pose()
                         ts.append(st.t_ns)
                         ps.append(r)
                         qs.append(q[[1, 2, 3, 0]])
