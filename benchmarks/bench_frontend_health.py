@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import os
 import random
+import re
 import shutil
 import sys
 import tempfile
@@ -141,6 +142,11 @@ def measure(name: str, path: Path, work: Path, cfg: FrontendConfig) -> None:
     for line in res.log:  # how many gaps the gyroscope bridged (and its bias), how many frames were tracked again
         if line.startswith(("gyroscope:", "wider prediction:")):
             print(f"{'':<30} {line}", flush=True)
+        elif line.startswith("back end:") and "bundle adjustments" in line:  # its solves that met a degenerate point
+            near = re.search(r"(\d+) points left out at a keyframe centre", line)
+            stalled = re.search(r"(\d+) solves took no step", line)
+            print(f"{'':<30} back end: {near[1] if near else 0} points left out at a keyframe centre or behind it, "
+                  f"{stalled[1] if stalled else 0} solves took no step", flush=True)  # fmt: skip
     if "--scale" in sys.argv and gt is not None and seq.imu is not None:
         scale_step(res, seq, gt)
 
