@@ -144,9 +144,11 @@ def measure(name: str, path: Path, work: Path, cfg: FrontendConfig) -> None:
             print(f"{'':<30} {line}", flush=True)
         elif line.startswith("back end:") and "bundle adjustments" in line:  # its solves that met a degenerate point
             near = re.search(r"(\d+) points left out at a keyframe centre", line)
+            once = re.search(r"(\d+) points found again left out of a window that saw them once", line)
             stalled = re.search(r"(\d+) solves took no step", line)
             print(f"{'':<30} back end: {near[1] if near else 0} points left out at a keyframe centre or behind it, "
-                  f"{stalled[1] if stalled else 0} solves took no step", flush=True)  # fmt: skip
+                  f"{once[1] if once else 0} found again but seen once, {stalled[1] if stalled else 0} solves took "
+                  "no step", flush=True)  # fmt: skip
     if "--scale" in sys.argv and gt is not None and seq.imu is not None:
         scale_step(res, seq, gt)
 

@@ -647,3 +647,45 @@ def test_a_point_at_a_keyframe_s_centre_does_not_stop_the_windows() -> None:
         assert np.linalg.norm(kf.sTc[:3, 3] - T[:3, 3]) < POSE_TOL_M
     assert len(be.near_points) == 1 and "1 points left out at a keyframe centre" in be.log_lines()[0]
     assert be.stalled == 0 and "took no step" not in be.log_lines()[0]
+
+
+def _found_again_once(old_keyframes: int) -> KeyframeBackend:
+    """Twelve keyframes past the points; half of them (set A) seen only by the first six, then
+    retired. A thirteenth frame back at the start finds set A's points again; the window (five
+    keyframes) holds none of the six that saw them, and at most ``old_keyframes`` of those are
+    held beside it."""
+    rng, pts, poses = _scene(0)
+    redetect = replace(BackendConfig().redetect, old_keyframes=old_keyframes)
+    be = KeyframeBackend(EUROC_CAM0, BackendConfig(kind="window", window=5, fixed=2, parallax=0.0, redetect=redetect))
+    a = set(range(0, len(pts), 2))
+    for k, T in enumerate(poses):
+        obs = {i: uv for i, uv in _observe(T, pts, rng, 0.5).items() if k < 6 or i not in a}
+        r, q = T[:3, 3], Rotation.from_matrix(T[:3, :3]).as_quat()[[3, 0, 1, 2]]
+        be.add_frame(k * 50_000_000, r, q, obs, {i: pts[i] + rng.normal(0, 0.02, 3) for i in obs})
+    be.retire([Retired(i, _dummy_patch(), pts[i], True) for i in a if i in be.points])
+    assert len(be.retired) > 10
+    T = poses[0].copy()
+    T[:3, 3] = [0.02, 0.0, 0.0]
+    obs = _observe(T, pts, rng, 0.5)
+    found = {i: uv for i, uv in obs.items() if i in be.retired}
+    be.retired.search = lambda *a, **k: dict(found)  # type: ignore[method-assign]
+    new = {10_000 + i: uv for i, uv in obs.items() if i not in a}
+    q = Rotation.from_matrix(T[:3, :3]).as_quat()[[3, 0, 1, 2]]
+    be.add_frame(20 * 50_000_000, T[:3, 3] + [0.03, 0, 0], q, new, {10_000 + i: pts[i] for i in obs if i not in a},
+                 image=np.zeros((480, 752), np.uint8))  # fmt: skip
+    be.true_back = T[:3, 3]  # type: ignore[attr-defined]
+    return be
+
+
+def test_a_point_found_again_that_the_window_sees_once_waits_for_a_second_view() -> None:
+    """Held beside the window, the first visit's keyframes see the points found again: they
+    tie the revisit to the first visit. With none held, each is seen once in the window's
+    graph (its depth along that ray free: the system singular, and on a long-gap render of
+    V1_01 every such solve took no step): left out and counted, the window solves."""
+    tied = _found_again_once(old_keyframes=10)
+    assert tied.revisits > 10 and not tied.seen_once
+    assert np.linalg.norm(tied.keyframes[-1].sTc[:3, 3] - tied.true_back) < REVISIT_TOL_M  # type: ignore[attr-defined]
+    alone = _found_again_once(old_keyframes=0)
+    assert alone.revisits > 10 and len(alone.seen_once) == alone.revisits
+    assert f"{len(alone.seen_once)} points found again left out of a window that saw them once" in alone.log_lines()[0]
+    assert alone.stalled == 0

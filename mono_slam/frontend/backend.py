@@ -287,7 +287,8 @@ class KeyframeBackend:
         self.solves = 0
         self.solve_s = 0.0
         self.near_points: set[tuple[int, int]] = set()  # (map, point) a window left out (min_point_depth)
-        self.stalled = 0  # window solves that took no step
+        self.stalled = 0  # window solves and chain re-solves that took no step
+        self.seen_once: set[tuple[int, int]] = set()  # (map, point) found again that a window saw once
         self.search_s = 0.0  # looking for retired points
         self.retired = RetiredMap(self.camera, self.cfg.redetect)
         self.seen_by: dict[int, list[int]] = {}  # feature id -> the current map's keyframes observing it
@@ -434,6 +435,13 @@ class KeyframeBackend:
                 if k not in window:
                     votes[k] = votes.get(k, 0) + 1
         old = sorted(sorted(votes, key=lambda k: -votes[k])[: self.cfg.redetect.old_keyframes])
+        # a point found again that no held first-visit keyframe sees (more of them than
+        # ``old_keyframes`` voted) is seen once in the graph: its depth along that ray is free,
+        # which makes the system singular (one such solve took no step); it waits for a second view
+        old_views = self._views(old)
+        once = {fid for fid in anchors if count.get(fid, 0) + old_views.get(fid, 0) < 2}
+        anchors -= once
+        self.seen_once.update((self.map_id, fid) for fid in once)
         pts = [fid for fid, c in count.items() if (c >= 2 or fid in anchors) and fid in self.points]
         near = self._near_points(kfs + old, set(pts), self.points)
         if near:
@@ -663,11 +671,15 @@ class KeyframeBackend:
         params.setMaxIterations(4 * self.cfg.iterations)
         t0 = time.perf_counter()
         try:
-            result = gtsam.LevenbergMarquardtOptimizer(graph, values, params).optimize()
+            optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+            result = optimizer.optimize()
         except RuntimeError:
             return
         finally:
             self.solve_s += time.perf_counter() - t0
+        if optimizer.iterations() == 0:  # no step (an ill-conditioned system): nothing re-solved, counted
+            self.stalled += 1
+            return
         refined = {k: result.atPose3(X(k)).matrix() for k in joined}
         for n, k in enumerate(free):
             near = joined[max(0, n - 2) : n + 3]
@@ -999,6 +1011,9 @@ class KeyframeBackend:
     def log_lines(self, origin_ns: int = 0) -> list[str]:
         """The run's log: what was kept, solved, found and refused, and in how long."""
         near = f"{len(self.near_points)} points left out at a keyframe centre or behind it; " * bool(self.near_points)
+        near += f"{len(self.seen_once)} points found again left out of a window that saw them once; " * bool(
+            self.seen_once
+        )
         near += f"{self.stalled} solves took no step; " * bool(self.stalled)
         head = (f"back end: {len(self.keyframes)} keyframes, {self.solves} bundle adjustments, {self.solve_s:.1f} s; "
                 f"{self.revisits} observations of retired points found again ({len(self.retired)} retired), "
