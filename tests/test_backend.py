@@ -636,12 +636,15 @@ def _window_with_a_point_at_a_centre(min_point_depth: float) -> tuple[KeyframeBa
 
 def test_a_point_at_a_keyframe_s_centre_does_not_stop_the_windows() -> None:
     """Kept, the point stalls the windows that hold it (a keyframe left 0.23 m off; the log
-    counts the solves that took no step); left out, every keyframe comes within ``POSE_TOL_M``
-    of the truth, no solve stalls, and the log counts the point."""
+    counts the solves that took no step, and none of them counts as a solve: the keyframes
+    that only stalled windows held stay unsolved); left out, every keyframe comes within
+    ``POSE_TOL_M`` of the truth, no solve stalls, and the log counts the point."""
     kept, truth = _window_with_a_point_at_a_centre(0.0)
     off = [np.linalg.norm(kf.sTc[:3, 3] - T[:3, 3]) for kf, T in zip(kept.keyframes, truth, strict=True)]
     assert max(off) > 0.1 and not kept.near_points
     assert kept.stalled > 0 and f"{kept.stalled} solves took no step" in kept.log_lines()[0]
+    assert len(kept.history) == kept.solves < len(kept.keyframes) - 2
+    assert not any(kf.solved for kf in kept.keyframes[4:])
     be, truth = _window_with_a_point_at_a_centre(BackendConfig().min_point_depth)
     for kf, T in zip(be.keyframes, truth, strict=True):
         assert np.linalg.norm(kf.sTc[:3, 3] - T[:3, 3]) < POSE_TOL_M

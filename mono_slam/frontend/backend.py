@@ -467,9 +467,13 @@ class KeyframeBackend:
         except RuntimeError:  # an indeterminate system (a point behind a camera, too few views)
             return
         # a solve that took no step (Levenberg-Marquardt could not lower the error at any lambda:
-        # an ill-conditioned system) leaves the window as it came; counted in the log (on the
+        # an ill-conditioned system) is no solve: the window stays as it came, its new keyframes
+        # unsolved, and the health's history does not hear of it; counted in the log (on the
         # benchmark's flights every solve takes 2-8 iterations)
-        self.stalled += optimizer.iterations() == 0
+        if optimizer.iterations() == 0:
+            self.stalled += 1
+            self.solve_s += time.perf_counter() - t0
+            return
         # the chain's scale over the EKF's, over the window's path, and the window's parallax:
         # a solve that re-decides the scale is rejected (mono_slam.frontend.health, rule 1)
         refined = {k: result.atPose3(X(k)).matrix() for k in kfs}
