@@ -683,8 +683,8 @@ def _found_again_once(old_keyframes: int) -> KeyframeBackend:
 def test_a_point_found_again_that_the_window_sees_once_waits_for_a_second_view() -> None:
     """Held beside the window, the first visit's keyframes see the points found again: they
     tie the revisit to the first visit. With none held, each is seen once in the window's
-    graph (its depth along that ray free: the system singular, and on a long-gap render of
-    V1_01 every such solve took no step): left out and counted, the window solves."""
+    graph (its depth along that ray free: the system singular; on a long-gap render of V1_01
+    one window with seven of them took no step): left out and counted, the window solves."""
     tied = _found_again_once(old_keyframes=10)
     assert tied.revisits > 10 and not tied.seen_once
     assert np.linalg.norm(tied.keyframes[-1].sTc[:3, 3] - tied.true_back) < REVISIT_TOL_M  # type: ignore[attr-defined]
