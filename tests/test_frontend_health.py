@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from mono_slam.datasets.formats.euroc import EUROC_CAM0
+from mono_slam.datasets.sequence import open_sequence
 from mono_slam.frontend import slam
 from mono_slam.frontend.backend import BackendConfig, KeyframeBackend
 from mono_slam.frontend.backend_worker import InlineBackend
@@ -415,3 +416,64 @@ def test_a_guess_left_out_of_the_trajectory_changes_nothing_the_tracker_sees(
     after = a.timestamps_ns > t_gap + 6 * 50_000_000
     assert after.sum() > 10
     np.testing.assert_array_equal(a.positions, b.positions[common])
+
+
+# ----------------------------------------------------------------------------- a mirrored map
+def test_an_inverse_depth_known_below_zero_is_behind_the_camera() -> None:
+    """``Tracker.known_behind`` is ``depth_known`` of the mirrored solution: rho below zero by
+    more than its sigma over MAX_RELATIVE_DEPTH_SIGMA (0.25)."""
+    from mono_slam.frontend.tracker import Tracker
+
+    tracker = Tracker(EUROC_CAM0)
+    fid = tracker.state.add_feature(np.array([300.0, 200.0]), EUROC_CAM0, 1.0, 0.1, 0.5)
+    f = tracker.state.feature(fid)
+    o = f.offset + 5
+    for rho, sigma, behind, known in ((-0.2, 0.04, True, False), (-0.2, 0.06, False, False),
+                                      (0.2, 0.04, False, True), (-1e-4, 1e-6, True, False)):  # fmt: skip
+        tracker.state.x[o], tracker.state.P[o, o] = rho, sigma**2
+        assert tracker.known_behind(f) is behind and tracker.depth_known(f) is known
+    tracker.state.to_xyz(fid)
+    assert not tracker.known_behind(tracker.state.feature(fid))  # a point behind is not visible, not an inlier
+
+
+def _mirrored(t: int, behind: int, known: int, tracked: bool = True) -> FrameStats:
+    return FrameStats(t, 40, 35, 30, 0, 60, 400, 0, tracked=tracked, known_inliers=known, behind_inliers=behind)
+
+
+def test_a_frame_with_more_inliers_known_behind_than_in_front_shows_a_mirrored_map() -> None:
+    assert slam.mirror_frame(_mirrored(0, 3, 2), 3)
+    assert not slam.mirror_frame(_mirrored(0, 3, 3), 3)  # as many in front
+    assert not slam.mirror_frame(_mirrored(0, 2, 0), 3)  # too few to say
+    assert not slam.mirror_frame(_mirrored(0, 30, 2, tracked=False), 3)  # an untracked frame says nothing
+    assert not slam.mirror_frame(_mirrored(0, 30, 2), 0)  # 0: never
+
+
+def test_a_mirrored_map_is_re_initialised_and_its_frames_left_out(short_synth: Path, tmp_path: Path,
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:  # fmt: skip
+    """The wiring: frames 40-44 show a mirrored map; the fifth (``lost_frames``) re-initialises
+    it, the five are left out of the trajectory (untracked in the frame table), and the log
+    says it in one line."""
+    from dataclasses import replace
+
+    from mono_slam.frontend.sources import FrontendConfig, run_source
+
+    seen: list[int] = []
+    real = slam.mirror_frame
+
+    def frames_40_to_44(st: FrameStats, min_behind: int) -> bool:
+        seen.append(st.t_ns)
+        return 40 <= len(seen) - 1 < 45 or real(st, min_behind)
+
+    monkeypatch.setattr(slam, "mirror_frame", frames_40_to_44)
+    cfg = FrontendConfig()
+    ekf = replace(cfg, backend=replace(cfg.backend, kind="none"))
+    res = run_source(open_sequence(short_synth), tmp_path / "mirrored", ekf)
+    assert res.reinitialised == [seen[44]]
+    left_out = set(seen[40:45])
+    assert not left_out & set(res.trajectory.timestamps_ns.tolist())
+    assert len(res.trajectory.timestamps_ns) >= len(seen) - 5 - 2  # the others tracked (a new map's first frames)
+    said = [ln for ln in res.log if ln.startswith("mirrored map:")]
+    assert len(said) == 1 and "5 frames" in said[0] and "1 maps re-initialised" in said[0]
+    tracked = res.frames.columns.index("tracked")
+    assert [row[tracked] for row in res.frames.rows[40:45]] == [False] * 5
+    assert "behind_inliers" in res.frames.columns

@@ -39,8 +39,8 @@ from mono_slam.frontend.sources import FrontendConfig, PoseSource, Progress, run
 from mono_slam.frontend.tracker import STEPS, FrameStats, Tracker, TrackerConfig
 
 FRAME_COLUMNS = ("t_ns", "tracked", "visible", "matched", "inliers", "rescued", "features", "state_size", "new",
-                 *(f"ms_{k}" for k in STEPS), "sigma_position", "known_inliers", "backend_scale",
-                 "window_parallax")  # fmt: skip
+                 *(f"ms_{k}" for k in STEPS), "sigma_position", "known_inliers", "behind_inliers",
+                 "backend_scale", "window_parallax")  # fmt: skip
 
 
 @dataclass
@@ -103,12 +103,22 @@ class ScaleAnchor:
         self._held, self._since, self._count = False, None, 0
 
 
+def mirror_frame(st: FrameStats, min_behind: int) -> bool:
+    """Whether a tracked frame shows a mirrored map: at least ``min_behind`` (0: never) of its
+    inliers known to be behind the camera and more of them than known in front
+    (:meth:`~mono_slam.frontend.tracker.Tracker.known_behind`). Flipping the sign of every inverse
+    depth and of the camera's motion gives the same pixels to first order, and a map started at
+    rest during a fast flight can settle there: on a long-gap render of V1_01 at 3x one did for
+    255 frames, tracked, its motion running backwards."""
+    return min_behind > 0 and st.tracked and st.behind_inliers >= min_behind and st.behind_inliers > st.known_inliers
+
+
 def frame_row(s: FrameStats, health: tuple[float, float] = (np.nan, np.nan)) -> tuple[Any, ...]:
     """A row of ``frames.csv``; ``health``: the back end's scale against the EKF's and its
     window's parallax after this frame (:meth:`~mono_slam.frontend.backend.KeyframeBackend.latest`,
     filled in when the back end reports at the end of the run; NaN without one)."""
     return (s.t_ns, s.tracked, s.visible, s.matched, s.inliers, s.rescued, s.features, s.state_size, s.new,
-            *(1e3 * s.times.get(k, 0.0) for k in STEPS), s.sigma_position, s.known_inliers, *health)  # fmt: skip
+            *(1e3 * s.times.get(k, 0.0) for k in STEPS), s.sigma_position, s.known_inliers, s.behind_inliers, *health)  # fmt: skip
 
 
 class MonoSlam(PoseSource):
@@ -137,6 +147,7 @@ class MonoSlam(PoseSource):
         gaps = GapWatch(self.cfg.gap_check_frames, self.cfg.gap_min_inliers)  # the frames after each gap
         since_gap: int | None = None  # frames since the last gap of frames (None: none yet)
         guesses = 0  # frames after a gap left out of the trajectory (gap_min_observations)
+        mirrored, mirrors, behind_frames = 0, 0, 0  # frames in a row of a mirrored map; maps; frames left out
         writers: list[ImageSequenceWriter | VideoWriter] = []
         if self.video is not None:
             size = (cam.sensor.model.width, cam.sensor.model.height)
@@ -181,6 +192,11 @@ class MonoSlam(PoseSource):
                         result.map_starts.append(st.t_ns)
                         new_map = False
                     lost = lost + 1 if st.visible >= tracker.cfg.min_tracked_inliers and not st.tracked else 0
+                    behind = mirror_frame(st, self.cfg.mirror_min_behind)
+                    mirrored = mirrored + 1 if behind else 0
+                    if mirrored >= self.cfg.lost_frames:  # the mirrored solution: the map is lost
+                        mirrors += 1
+                        mirrored, lost = 0, self.cfg.lost_frames
                     if lost >= self.cfg.lost_frames:
                         tracker.new_map()
                         result.reinitialised.append(st.t_ns)
@@ -206,6 +222,9 @@ class MonoSlam(PoseSource):
                         if last is not None and last[0] == t_last and not gap:
                             bridge.observe(last[0], t_ns, last[1].T @ wRc)
                         last = (t_ns, wRc)
+                    if behind:  # a pose of the mirrored map runs backwards: not one to hand on
+                        st = replace(st, tracked=False)
+                        behind_frames += 1
                     after_gap = since_gap is not None and since_gap < self.cfg.gap_check_frames
                     if (st.tracked and after_gap and not first_of_map
                             and st.inliers + st.rescued < self.cfg.gap_min_observations):  # fmt: skip
@@ -272,6 +291,10 @@ class MonoSlam(PoseSource):
             result.log.append(f"gaps of frames: {guesses} frames after them held by fewer than "
                               f"{self.cfg.gap_min_observations} inliers and rescued matches left out of the trajectory "
                               "(the EKF's guess across the gap; untracked in frames.csv)")  # fmt: skip
+        if behind_frames:
+            result.log.append(f"mirrored map: {behind_frames} frames with at least {self.cfg.mirror_min_behind} "
+                              "inliers known behind the camera and more than in front left out of the trajectory "
+                              f"(untracked in frames.csv); {mirrors} maps re-initialised for it")  # fmt: skip
         if tracker.cfg.rotation_prior:
             result.log.append(f"rotation prior: corrected the prediction of {tracker.prior_fired} frames")
         if bridge is not None:

@@ -70,6 +70,11 @@ class FrontendConfig:
     # anchor_min_known inliers of known depth (mono_slam.frontend.slam.ScaleAnchor); 0: never
     anchor_lost_frames: int = bounded(10, 0.0)
     anchor_min_known: int = 3
+    # mono: the map is mirrored (its inverse depths below zero, its motion run backwards) when at
+    # least this many inliers are known behind the camera and more than are known in front, for
+    # lost_frames tracked frames in a row; it is then lost and re-initialised, and those frames
+    # are left out of the trajectory (0: never)
+    mirror_min_behind: int = bounded(3, 0.0)
     poses: str | None = None  # file: the trajectory file
     # mono: frames read and decoded this many ahead on a thread of their own (0: in line, one by one)
     prefetch: int = bounded(4, 0.0)

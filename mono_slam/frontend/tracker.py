@@ -180,6 +180,7 @@ class FrameStats:
     tracked: bool = True  # enough inliers (TrackerConfig.min_tracked_*), or the first frame of a map
     sigma_position: float = float("nan")  # the EKF's camera position sigma (RMS over axes, SLAM units)
     known_inliers: int = 0  # inliers whose depth the EKF knows (Tracker.depth_known): what holds the scale
+    behind_inliers: int = 0  # inliers the EKF knows to be behind the camera (Tracker.known_behind): a mirrored map
 
 
 @dataclass
@@ -301,9 +302,11 @@ class Tracker:
         )
         sigma = float(np.sqrt(max(np.trace(self.state.P[:3, :3]) / 3.0, 0.0)))
         used = self._inliers | self._rescued
-        known = sum(self.depth_known(f) for f in self.state.features if f.id in used)
+        seen = [f for f in self.state.features if f.id in used]
+        known = sum(self.depth_known(f) for f in seen)
+        behind = sum(self.known_behind(f) for f in seen)
         return FrameStats(t_ns, len(visible), len(matches), inliers, rescued, len(self.state.features),
-                          self.state.x.size, new, dict(self._times), tracked, sigma, known)  # fmt: skip
+                          self.state.x.size, new, dict(self._times), tracked, sigma, known, behind)  # fmt: skip
 
     def _track(self, image: np.ndarray, small: np.ndarray, dt: float | None, turn: np.ndarray | None,
                rate: np.ndarray | None, first: bool,
@@ -367,6 +370,17 @@ class Tracker:
             return True
         rho = self.state.x[f.offset + 5]
         return bool(rho > 0 and np.sqrt(self.state.P[f.offset + 5, f.offset + 5]) < MAX_RELATIVE_DEPTH_SIGMA * rho)
+
+    def known_behind(self, f: Feature) -> bool:
+        """Whether the EKF knows feature ``f`` to be behind the camera: an inverse depth below
+        zero by more than its sigma over MAX_RELATIVE_DEPTH_SIGMA. Its ray still projects in
+        front (the measurement sees ``rho (r0 - r) + m``), but flipping the sign of every rho and
+        of the motion gives the same pixels to first order: a map of such features is the
+        mirrored solution, and the camera's motion in it runs backwards."""
+        if f.kind == "xyz":
+            return False  # an xyz point behind the camera is not visible (predict_visible)
+        rho = self.state.x[f.offset + 5]
+        return bool(rho < 0 and np.sqrt(self.state.P[f.offset + 5, f.offset + 5]) < -MAX_RELATIVE_DEPTH_SIGMA * rho)
 
     # ------------------------------------------------------------------------- steps
     def predict_visible(self) -> Visible:
