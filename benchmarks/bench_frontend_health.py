@@ -139,8 +139,8 @@ def measure(name: str, path: Path, work: Path, cfg: FrontendConfig) -> None:
           f"{h.get('rejected', 0):>4}/{h.get('solves', 0):<4} {len(res.reinitialised):>6} "
           f"{','.join(f'{t:.1f}' for t in lost) or '-':<16} {len(res.map_starts) + 1:>2}/{h.get('maps_joined', 0):<2} "
           f"{verdict}", flush=True)  # fmt: skip
-    for line in res.log:  # how many gaps the gyroscope bridged (and its bias), how many frames were tracked again
-        if line.startswith(("gyroscope:", "wider prediction:")):
+    for line in res.log:  # gaps the gyroscope bridged (its bias), frames tracked again, frames of a mirrored map
+        if line.startswith(("gyroscope:", "wider prediction:", "mirrored map:")):
             print(f"{'':<30} {line}", flush=True)
         elif line.startswith("back end:") and "bundle adjustments" in line:  # its solves that met a degenerate point
             near = re.search(r"(\d+) points left out at a keyframe centre", line)
