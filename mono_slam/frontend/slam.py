@@ -118,7 +118,8 @@ def frame_row(s: FrameStats, health: tuple[float, float] = (np.nan, np.nan)) -> 
     window's parallax after this frame (:meth:`~mono_slam.frontend.backend.KeyframeBackend.latest`,
     filled in when the back end reports at the end of the run; NaN without one)."""
     return (s.t_ns, s.tracked, s.visible, s.matched, s.inliers, s.rescued, s.features, s.state_size, s.new,
-            *(1e3 * s.times.get(k, 0.0) for k in STEPS), s.sigma_position, s.known_inliers, s.behind_inliers, *health)  # fmt: skip
+            *(1e3 * s.times.get(k, 0.0) for k in STEPS), s.sigma_position, s.known_inliers, s.behind_inliers,
+            *health)  # fmt: skip
 
 
 class MonoSlam(PoseSource):
