@@ -107,9 +107,9 @@ def mirror_frame(st: FrameStats, min_behind: int) -> bool:
     """Whether a tracked frame shows a mirrored map: at least ``min_behind`` (0: never) of its
     inliers known to be behind the camera and more of them than known in front
     (:meth:`~mono_slam.frontend.tracker.Tracker.known_behind`). Flipping the sign of every inverse
-    depth and of the camera's motion gives the same pixels to first order, and a map started at
-    rest during a fast flight can settle there: on a long-gap render of V1_01 at 3x one did for
-    255 frames, tracked, its motion running backwards."""
+    depth and of the camera's motion gives the same pixels to first order, and a map left with
+    no feature of known depth (after a gap of frames in a fast flight) can settle there: on a
+    long-gap render of V1_01 at 3x one did for 255 frames, tracked, its motion running backwards."""
     return min_behind > 0 and st.tracked and st.behind_inliers >= min_behind and st.behind_inliers > st.known_inliers
 
 
