@@ -652,11 +652,11 @@ def test_a_point_at_a_keyframe_s_centre_does_not_stop_the_windows() -> None:
     assert be.stalled == 0 and "took no step" not in be.log_lines()[0]
 
 
-def _found_again_once(old_keyframes: int) -> KeyframeBackend:
+def _found_again_once(old_keyframes: int) -> tuple[KeyframeBackend, np.ndarray]:
     """Twelve keyframes past the points; half of them (set A) seen only by the first six, then
     retired. A thirteenth frame back at the start finds set A's points again; the window (five
     keyframes) holds none of the six that saw them, and at most ``old_keyframes`` of those are
-    held beside it."""
+    held beside it. Returns the back end and the revisit's true position."""
     rng, pts, poses = _scene(0)
     redetect = replace(BackendConfig().redetect, old_keyframes=old_keyframes)
     be = KeyframeBackend(EUROC_CAM0, BackendConfig(kind="window", window=5, fixed=2, parallax=0.0, redetect=redetect))
@@ -676,8 +676,7 @@ def _found_again_once(old_keyframes: int) -> KeyframeBackend:
     q = Rotation.from_matrix(T[:3, :3]).as_quat()[[3, 0, 1, 2]]
     be.add_frame(20 * 50_000_000, T[:3, 3] + [0.03, 0, 0], q, new, {10_000 + i: pts[i] for i in obs if i not in a},
                  image=np.zeros((480, 752), np.uint8))  # fmt: skip
-    be.true_back = T[:3, 3]  # type: ignore[attr-defined]
-    return be
+    return be, T[:3, 3]
 
 
 def test_a_point_found_again_that_the_window_sees_once_waits_for_a_second_view() -> None:
@@ -685,10 +684,10 @@ def test_a_point_found_again_that_the_window_sees_once_waits_for_a_second_view()
     tie the revisit to the first visit. With none held, each is seen once in the window's
     graph (its depth along that ray free: the system singular; on a long-gap render of V1_01
     one window with seven of them took no step): left out and counted, the window solves."""
-    tied = _found_again_once(old_keyframes=10)
+    tied, truth = _found_again_once(old_keyframes=10)
     assert tied.revisits > 10 and not tied.seen_once
-    assert np.linalg.norm(tied.keyframes[-1].sTc[:3, 3] - tied.true_back) < REVISIT_TOL_M  # type: ignore[attr-defined]
-    alone = _found_again_once(old_keyframes=0)
+    assert np.linalg.norm(tied.keyframes[-1].sTc[:3, 3] - truth) < REVISIT_TOL_M
+    alone, _ = _found_again_once(old_keyframes=0)
     assert alone.revisits > 10 and len(alone.seen_once) == alone.revisits
     assert f"{len(alone.seen_once)} points found again left out of a window that saw them once" in alone.log_lines()[0]
     assert alone.stalled == 0

@@ -1014,15 +1014,18 @@ class KeyframeBackend:
 
     def log_lines(self, origin_ns: int = 0) -> list[str]:
         """The run's log: what was kept, solved, found and refused, and in how long."""
-        near = f"{len(self.near_points)} points left out at a keyframe centre or behind it; " * bool(self.near_points)
-        near += f"{len(self.seen_once)} points found again left out of a window that saw them once; " * bool(
+        # the degenerate points left out of the solves, and the solves that took no step
+        left_out = f"{len(self.near_points)} points left out at a keyframe centre or behind it; " * bool(
+            self.near_points
+        )
+        left_out += f"{len(self.seen_once)} points found again left out of a window that saw them once; " * bool(
             self.seen_once
         )
-        near += f"{self.stalled} solves took no step; " * bool(self.stalled)
+        left_out += f"{self.stalled} solves took no step; " * bool(self.stalled)
         head = (f"back end: {len(self.keyframes)} keyframes, {self.solves} bundle adjustments, {self.solve_s:.1f} s; "
                 f"{self.revisits} observations of retired points found again ({len(self.retired)} retired), "
                 f"{self.search_s:.1f} s; {self.rejected} rejected (scale jump beyond {self.cfg.max_scale_jump:g}x); "
-                f"{near}{self.early_joined} early frames joined to the refined map"
+                f"{left_out}{self.early_joined} early frames joined to the refined map"
                 f"{f' ({self.early_resected} at their resection)' if self.early_resected else ''}"
                 f"{f' ({len(self.early_refused)} joins refused)' if self.early_refused else ''}; "
                 f"{self.resolved_keyframes} early keyframes "

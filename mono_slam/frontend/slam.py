@@ -195,16 +195,14 @@ class MonoSlam(PoseSource):
                     lost = lost + 1 if st.visible >= tracker.cfg.min_tracked_inliers and not st.tracked else 0
                     behind = mirror_frame(st, self.cfg.mirror_min_behind)
                     mirrored = mirrored + 1 if behind else 0
-                    if mirrored >= self.cfg.lost_frames:  # the mirrored solution: the map is lost
-                        mirrors += 1
-                        mirrored, lost = 0, self.cfg.lost_frames
-                    if lost >= self.cfg.lost_frames:
+                    mirrors += mirrored >= self.cfg.lost_frames  # the mirrored solution: the map is lost too
+                    if lost >= self.cfg.lost_frames or mirrored >= self.cfg.lost_frames:
                         tracker.new_map()
                         result.reinitialised.append(st.t_ns)
                         new_map = True
                         if backend is not None:
                             backend.new_map()
-                        lost = 0
+                        lost = mirrored = 0
                         anchor.reset()
                         gaps.new_map()
                     elif (since := anchor.update(st)) is not None:  # the map goes on, its scale did not

@@ -302,9 +302,8 @@ class Tracker:
         )
         sigma = float(np.sqrt(max(np.trace(self.state.P[:3, :3]) / 3.0, 0.0)))
         used = self._inliers | self._rescued
-        seen = [f for f in self.state.features if f.id in used]
-        known = sum(self.depth_known(f) for f in seen)
-        behind = sum(self.known_behind(f) for f in seen)
+        signs = [self.depth_sign(f) for f in self.state.features if f.id in used]
+        known, behind = signs.count(1), signs.count(-1)
         return FrameStats(t_ns, len(visible), len(matches), inliers, rescued, len(self.state.features),
                           self.state.x.size, new, dict(self._times), tracked, sigma, known, behind)  # fmt: skip
 
@@ -362,25 +361,30 @@ class Tracker:
             info = self.info[fid]
             info.attempts, info.matches = attempts, matches
 
-    def depth_known(self, f: Feature) -> bool:
-        """Whether the EKF knows feature ``f``'s depth: an xyz feature, or an inverse depth whose
-        sigma is below MAX_RELATIVE_DEPTH_SIGMA of itself. Before that its depth is the
-        initialisation prior's, and so is the scale of anything built on it."""
+    def depth_sign(self, f: Feature) -> int:
+        """What the EKF knows of feature ``f``'s depth: 1 in front of the camera (an xyz feature,
+        or an inverse depth whose sigma is below MAX_RELATIVE_DEPTH_SIGMA of itself), -1 behind it
+        (the same rule for an inverse depth below zero), 0 nothing yet (its depth is still the
+        initialisation prior's, and so is the scale of anything built on it).
+
+        Behind: the ray still projects in front (the measurement sees ``rho (r0 - r) + m``), but
+        flipping the sign of every rho and of the motion gives the same pixels to first order: a
+        map of such features is the mirrored solution, and the camera's motion in it runs
+        backwards. An xyz point behind the camera is not visible (predict_visible), never an inlier."""
         if f.kind == "xyz":
-            return True
-        rho = self.state.x[f.offset + 5]
-        return bool(rho > 0 and np.sqrt(self.state.P[f.offset + 5, f.offset + 5]) < MAX_RELATIVE_DEPTH_SIGMA * rho)
+            return 1
+        rho = float(self.state.x[f.offset + 5])
+        if not np.sqrt(self.state.P[f.offset + 5, f.offset + 5]) < MAX_RELATIVE_DEPTH_SIGMA * abs(rho):
+            return 0
+        return 1 if rho > 0 else -1
+
+    def depth_known(self, f: Feature) -> bool:
+        """Whether the EKF knows feature ``f``'s depth in front of the camera (:meth:`depth_sign`)."""
+        return self.depth_sign(f) > 0
 
     def known_behind(self, f: Feature) -> bool:
-        """Whether the EKF knows feature ``f`` to be behind the camera: an inverse depth below
-        zero by more than its sigma over MAX_RELATIVE_DEPTH_SIGMA. Its ray still projects in
-        front (the measurement sees ``rho (r0 - r) + m``), but flipping the sign of every rho and
-        of the motion gives the same pixels to first order: a map of such features is the
-        mirrored solution, and the camera's motion in it runs backwards."""
-        if f.kind == "xyz":
-            return False  # an xyz point behind the camera is not visible (predict_visible)
-        rho = self.state.x[f.offset + 5]
-        return bool(rho < 0 and np.sqrt(self.state.P[f.offset + 5, f.offset + 5]) < -MAX_RELATIVE_DEPTH_SIGMA * rho)
+        """Whether the EKF knows feature ``f`` to be behind the camera (:meth:`depth_sign`)."""
+        return self.depth_sign(f) < 0
 
     # ------------------------------------------------------------------------- steps
     def predict_visible(self) -> Visible:
